@@ -1,0 +1,39 @@
+# The two set-up commands of README.md:
+#   make quickstart   create the environment, then run the quickstart study on the embedded default
+#   make test         create the environment, then run the test suite
+# VENV may point elsewhere (CI keeps one per pyproject.toml hash so it installs only when that changes).
+
+PYTHON ?= python3.11
+VENV ?= .venv
+BIN := $(VENV)/bin
+# The stamp names the dependencies and this checkout's path: the editable install must point here.
+STAMP := $(VENV)/.installed-$(shell (cat pyproject.toml; echo $(CURDIR)) | cksum | cut -d' ' -f1)
+
+export RAY_USAGE_STATS_ENABLED := 0
+export PYTHONUNBUFFERED := 1
+
+.PHONY: install quickstart test bench clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), "Python 3.11 is required, found " + sys.version' \
+		|| { echo "make: set PYTHON to a Python 3.11 interpreter (PYTHON=/path/to/python3.11 make ...)"; exit 2; }
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --upgrade pip
+	$(BIN)/pip install -e ".[dev]"
+	$(BIN)/rerun analytics disable >/dev/null 2>&1 || true
+	rm -f $(VENV)/.installed-*
+	touch $@
+
+quickstart: install
+	$(BIN)/ablations sweep experiments/quickstart.yaml
+
+test: install
+	$(BIN)/python -m pytest -q
+
+bench: install
+	for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) runs

@@ -1,0 +1,34 @@
+# The quickstart study: the whole Grasping Student pipeline once, small, on the embedded default.
+#   ablations sweep experiments/quickstart.yaml            (what `make quickstart` runs)
+#   ablations sweep experiments/quickstart.yaml --scale cpu  (larger images and nets, longer)
+# Every stage is real: pybullet scenes, trained networks, picks in the simulator.
+name: quickstart
+description: >
+  Collect pybullet scenes with scripted labellers, train the affordance proxy, train the teacher at two
+  label fractions, pseudo-label every scene with the teacher, train the student, and judge teacher and
+  student by simulated picks with 95% Wilson intervals.
+scale: smoke
+seeds: [0]
+stages:
+  data:
+    step: grasping.studies:collect_sim_dataset
+    params: {n_human: 80, n_robot: 80}
+  proxy:
+    step: grasping.studies:train_affordance
+    needs: [data]
+  teacher:
+    step: grasping.studies:train_teacher
+    needs: [data, proxy]
+    grid: {label_fraction: [0.25, 1.0]}
+  pseudo_labels:
+    step: grasping.studies:pseudo_label
+    needs: [data, teacher]
+    params: {angles_sampled: 16, top_n: 1}
+  student:
+    step: grasping.studies:train_student
+    needs: [data, proxy, teacher, pseudo_labels]
+  evaluate:
+    step: grasping.studies:evaluate_in_sim
+    needs: [teacher, student]
+    params: {picks: 40, models: [teacher, student], record_episodes: 1}
+summary: [teacher, student, evaluate]

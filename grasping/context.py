@@ -1,0 +1,85 @@
+"""The seam between the science and the platform: what a step function may ask of its ``ctx``.
+
+Step functions in ``grasping.studies`` are plain functions ``step(ctx, **params) -> dict``. The platform
+(``ablations``) passes a ctx that satisfies ``StepContext`` and wraps the call for Ray; tests pass a tiny
+in-memory ctx. Nothing here imports ray or mlflow.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any, Protocol, TypeVar, runtime_checkable
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+@runtime_checkable
+class Upstream(Protocol):
+    """A finished trial that this trial depends on."""
+
+    @property
+    def stage(self) -> str: ...
+
+    @property
+    def params(self) -> Mapping[str, Any]:
+        """The upstream trial's parameters (grid values and fixed params, ``seed`` included)."""
+        ...
+
+    @property
+    def result(self) -> Mapping[str, Any]:
+        """The JSON-able dict that the upstream step returned."""
+        ...
+
+    def artifact(self, path: str) -> Path:
+        """A local copy of a file or directory the upstream trial logged at artifact ``path``."""
+        ...
+
+
+@runtime_checkable
+class StepContext(Protocol):
+    """Services a step may use. Everything is keyword-friendly and returns plain values."""
+
+    @property
+    def scale(self) -> str:
+        """Preset name: ``smoke``, ``cpu`` or ``paper``."""
+        ...
+
+    @property
+    def seed(self) -> int: ...
+
+    @property
+    def cpus(self) -> int:
+        """CPUs this trial was given: steps size their thread pools by it (``torch.set_num_threads``)."""
+        ...
+
+    @property
+    def workdir(self) -> Path:
+        """A scratch directory private to this trial attempt."""
+        ...
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        """A directory whose contents survive a retry of this trial (for resuming long training)."""
+        ...
+
+    def upstream(self, stage: str) -> Upstream:
+        """The one trial of ``stage`` (named in this stage's ``needs``) that feeds this trial."""
+        ...
+
+    def log_params(self, params: Mapping[str, Any]) -> None: ...
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None: ...
+
+    def log_artifact(self, local_path: Path, artifact_path: str | None = None) -> None:
+        """Log a file or a directory (its contents) under ``artifact_path``."""
+        ...
+
+    def log_episode(self, rrd_path: Path) -> None:
+        """Log a rerun recording of an episode, so that ``ablations replay`` finds it."""
+        ...
+
+    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None = None) -> list[R]:
+        """Apply a picklable ``fn`` to every item, possibly in parallel on a pool; results in item order."""
+        ...

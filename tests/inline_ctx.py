@@ -1,0 +1,80 @@
+"""A tiny in-memory ctx that satisfies grasping.context.StepContext, for testing steps without the platform."""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass
+class InlineUpstream:
+    stage: str
+    params: Mapping[str, Any]
+    result: Mapping[str, Any]
+    artifact_root: Path
+
+    def artifact(self, path: str) -> Path:
+        local = self.artifact_root / path
+        if not local.exists():
+            raise FileNotFoundError(f"upstream {self.stage!r} logged no artifact {path!r}")
+        return local
+
+
+@dataclass
+class InlineContext:
+    root: Path
+    scale: str = "smoke"
+    seed: int = 0
+    cpus: int = 1
+    upstreams: dict[str, InlineUpstream] = field(default_factory=dict)
+    params: dict[str, Any] = field(default_factory=dict)
+    metrics: list[tuple[dict[str, float], int | None]] = field(default_factory=list)
+    episodes: list[Path] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        for sub in ("work", "checkpoints", "artifacts"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
+
+    @property
+    def workdir(self) -> Path:
+        return self.root / "work"
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        return self.root / "checkpoints"
+
+    @property
+    def artifact_root(self) -> Path:
+        return self.root / "artifacts"
+
+    def upstream(self, stage: str) -> InlineUpstream:
+        return self.upstreams[stage]
+
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        self.params.update(params)
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        self.metrics.append((dict(metrics), step))
+
+    def log_artifact(self, local_path: Path, artifact_path: str | None = None) -> None:
+        local_path = Path(local_path)
+        dest = self.artifact_root / (artifact_path or "")
+        dest.mkdir(parents=True, exist_ok=True)
+        if local_path.is_dir():
+            shutil.copytree(local_path, dest, dirs_exist_ok=True)
+        else:
+            shutil.copy2(local_path, dest / local_path.name)
+
+    def log_episode(self, rrd_path: Path) -> None:
+        self.log_artifact(rrd_path, "episodes")
+        self.episodes.append(self.artifact_root / "episodes" / Path(rrd_path).name)
+
+    def map(self, fn: Callable[[Any], Any], items: Iterable[Any], *, num_workers: int | None = None) -> list[Any]:
+        return [fn(item) for item in items]
+
+    def as_upstream(self, stage: str, result: Mapping[str, Any]) -> InlineUpstream:
+        """This trial, seen by a downstream trial."""
+        return InlineUpstream(stage=stage, params=dict(self.params), result=result, artifact_root=self.artifact_root)
