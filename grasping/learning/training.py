@@ -1,0 +1,325 @@
+"""The training loop shared by teacher, student and proxy, and one convenience function for each.
+
+``fit`` is the paper's recipe: Adam (or AdamW), lr 1e-3, weight decay 1e-5, a cosine schedule (stepped
+per batch) down to the minimum lr, a checkpoint after every epoch, and a restarted call that finds a
+checkpoint continues after its last finished epoch. Every epoch reseeds torch, numpy and the shuffling
+from (seed, epoch), so a resumed run draws the same batches, distant angles and noise as an unbroken one.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, Dataset, WeightedRandomSampler
+from tqdm.auto import tqdm
+
+from grasping.learning.config import NetConfig, TrainConfig
+from grasping.learning.metrics import ema, evaluate_with_proxy
+from grasping.learning.proxy import ProxyLoss, balanced_accuracy_from, balanced_weights, predict_at_labels, success_labels
+from grasping.learning.teacher import ImitationLoss
+from grasping.nets.rotation import RotationNet
+
+LossFn = Callable[[nn.Module, dict[str, Tensor]], Tensor]
+CHECKPOINT_NAME = "last.pt"
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> CUDA when available, else CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _epoch_seed(seed: int, epoch: int) -> int:
+    return (seed * 1_000_003 + epoch * 7_919 + 12_345) % 2**31
+
+
+def _seed_all(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
+    return {k: v.to(device, non_blocking=True) if isinstance(v, Tensor) else v for k, v in batch.items()}
+
+
+def _save_atomic(state: dict[str, Any], path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def fit(
+    model: nn.Module,
+    train_ds: Dataset,
+    *,
+    loss_fn: LossFn,
+    config: TrainConfig,
+    seed: int,
+    checkpoint_dir: Path | str | None,
+    val_fn: Callable[[nn.Module], Mapping[str, float]] | None = None,
+    on_epoch: Callable[[dict[str, float]], None] | None = None,
+    progress: bool = True,
+    sample_weights: Sequence[float] | np.ndarray | None = None,
+    ema_keys: Sequence[str] = (),
+    ema_alpha: float = 0.8,
+) -> list[dict[str, float]]:
+    """Train ``model`` in place on ``train_ds`` (data-contract items) and return the per-epoch history.
+
+    ``loss_fn(model, batch)`` gives the batch's scalar loss. ``val_fn(model)`` (optional) returns metrics
+    merged into each epoch's record; for every name in ``ema_keys`` the record also gets ``<name>_ema``
+    over the epochs so far. ``sample_weights`` switches shuffling to weighted resampling with
+    replacement (the proxy's balanced sampler), ``len(train_ds)`` draws per epoch. ``on_epoch(record)``
+    runs after each epoch's checkpoint is written (log metrics there).
+    """
+    n = len(train_ds)
+    if n == 0:
+        raise ValueError("fit: train_ds is empty")
+    if sample_weights is not None and len(sample_weights) != n:
+        raise ValueError(f"fit: {len(sample_weights)} sample_weights for {n} training items")
+    device = resolve_device(config.device)
+    model.to(device)
+    opt_cls = torch.optim.Adam if config.optimizer == "adam" else torch.optim.AdamW
+    optimizer = opt_cls(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    # A lone last sample would give batch-norm a batch of one: drop it rather than crash.
+    drop_last = n % config.batch_size == 1 and n > 1
+    steps_per_epoch = n // config.batch_size if drop_last else math.ceil(n / config.batch_size)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
+        optimizer, T_max=config.epochs * steps_per_epoch, eta_min=config.min_lr
+    )
+    history: list[dict[str, float]] = []
+    start_epoch = 0
+    ckpt_path = None
+    if checkpoint_dir is not None:
+        ckpt_dir = Path(checkpoint_dir)
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        ckpt_path = ckpt_dir / CHECKPOINT_NAME
+        if ckpt_path.exists():
+            state = torch.load(ckpt_path, map_location=device, weights_only=True)
+            identity = {"seed": seed, "config": config.to_dict(), "n_train": n}
+            for key, want in identity.items():
+                if state.get(key) != want:
+                    raise ValueError(
+                        f"fit: checkpoint {ckpt_path} was written with {key}={state.get(key)!r}, this run has "
+                        f"{want!r}; use a fresh checkpoint_dir or the same settings"
+                    )
+            model.load_state_dict(state["model"])
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            history = [dict(r) for r in state["history"]]
+            start_epoch = int(state["epoch"])
+
+    for epoch in range(start_epoch, config.epochs):
+        _seed_all(_epoch_seed(seed, epoch))
+        gen = torch.Generator().manual_seed(_epoch_seed(seed, epoch))
+        sampler = None
+        if sample_weights is not None:
+            weights = torch.as_tensor(np.asarray(sample_weights, dtype=np.float64))
+            sampler = WeightedRandomSampler(weights, num_samples=n, replacement=True, generator=gen)
+        loader = DataLoader(
+            train_ds,
+            batch_size=config.batch_size,
+            shuffle=sampler is None,
+            sampler=sampler,
+            generator=gen if sampler is None else None,
+            drop_last=drop_last,
+            num_workers=config.num_workers,
+            pin_memory=device.type == "cuda",
+        )
+        model.train()
+        losses, seen, t0 = [], 0, time.perf_counter()
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress, leave=False)
+        for step, batch in enumerate(bar):
+            batch = _to_device(batch, device)
+            loss = loss_fn(model, batch)
+            if not torch.isfinite(loss):
+                raise RuntimeError(f"fit: loss is {float(loss)} at epoch {epoch}, step {step}")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            scheduler.step()
+            losses.append(float(loss.detach()))
+            seen += int(batch["depth"].shape[0])
+            bar.set_postfix(loss=f"{losses[-1]:.4f}")
+        bar.close()
+        elapsed = time.perf_counter() - t0
+        record: dict[str, float] = {
+            "epoch": float(epoch),
+            "train_loss": float(np.mean(losses)),
+            "lr": float(scheduler.get_last_lr()[0]),
+            "train_samples_per_s": seen / elapsed if elapsed > 0 else float("nan"),
+        }
+        if val_fn is not None:
+            record.update({k: float(v) for k, v in val_fn(model).items()})
+            model.train()
+        for key in ema_keys:
+            if key in record:
+                past = [r[key] for r in history if key in r] + [record[key]]
+                record[f"{key}_ema"] = ema(past, ema_alpha)[-1]
+        history.append(record)
+        if ckpt_path is not None:
+            _save_atomic(
+                {
+                    "epoch": epoch + 1,
+                    "model": model.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "scheduler": scheduler.state_dict(),
+                    "history": history,
+                    "seed": seed,
+                    "config": config.to_dict(),
+                    "n_train": n,
+                },
+                ckpt_path,
+            )
+        if on_epoch is not None:
+            on_epoch(dict(record))
+        if progress:
+            shown = ", ".join(f"{k}={v:.4g}" for k, v in record.items() if k != "epoch")
+            tqdm.write(f"epoch {epoch + 1}/{config.epochs}: {shown}")
+    model.eval()
+    return history
+
+
+def _mean_loss(model: nn.Module, dataset: Dataset, loss_fn: LossFn, *, batch_size: int, seed: int) -> float:
+    """Validation loss with its own fixed random draws, leaving the training RNG untouched."""
+    device = next(model.parameters()).device
+    total, count = 0.0, 0
+    model.eval()
+    with torch.random.fork_rng(devices=[]), torch.inference_mode():
+        torch.manual_seed(seed)
+        for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False):
+            batch = _to_device(batch, device)
+            b = int(batch["depth"].shape[0])
+            total += float(loss_fn(model, batch)) * b
+            count += b
+    return total / max(count, 1)
+
+
+def _grasp_val_fn(
+    val_ds: Dataset | None, proxy: nn.Module | None, loss_fn: LossFn, config: TrainConfig, seed: int,
+    allowed_mask: np.ndarray | None,
+) -> Callable[[nn.Module], dict[str, float]] | None:
+    if val_ds is None or len(val_ds) == 0:
+        return None
+    side = int(val_ds[0]["depth"].shape[-1])
+
+    def val_fn(model: nn.Module) -> dict[str, float]:
+        out = {"val_loss": _mean_loss(model, val_ds, loss_fn, batch_size=config.eval_batch_size, seed=seed)}
+        if proxy is not None:
+            proxy.to(next(model.parameters()).device)
+            out.update(
+                evaluate_with_proxy(
+                    model, proxy, val_ds, batch_size=config.eval_batch_size, n_angles=config.n_angles,
+                    ban_radius_px=config.ban_radius_px(side), allowed_mask=allowed_mask,
+                )
+            )
+        return out
+
+    return val_fn
+
+
+def _train_grasp_net(
+    train_ds: Dataset, *, val_ds: Dataset | None, proxy: nn.Module | None, net_config: NetConfig,
+    train_config: TrainConfig, seed: int, checkpoint_dir: Path | str | None, progress: bool,
+    on_epoch: Callable[[dict[str, float]], None] | None, allowed_mask: np.ndarray | None,
+) -> tuple[RotationNet, list[dict[str, float]]]:
+    _seed_all(seed)
+    model = RotationNet.from_config(net_config)
+    loss_fn = ImitationLoss.from_config(train_config)
+    history = fit(
+        model, train_ds, loss_fn=loss_fn, config=train_config, seed=seed, checkpoint_dir=checkpoint_dir,
+        val_fn=_grasp_val_fn(val_ds, proxy, loss_fn, train_config, seed, allowed_mask), on_epoch=on_epoch,
+        progress=progress, ema_keys=("proxy_success_rate",),
+    )
+    return model, history
+
+
+def train_teacher(
+    train_ds: Dataset,
+    *,
+    val_ds: Dataset | None = None,
+    proxy: nn.Module | None = None,
+    net_config: NetConfig,
+    train_config: TrainConfig,
+    seed: int,
+    checkpoint_dir: Path | str | None = None,
+    progress: bool = True,
+    on_epoch: Callable[[dict[str, float]], None] | None = None,
+    allowed_mask: np.ndarray | None = None,
+) -> tuple[RotationNet, list[dict[str, float]]]:
+    """Algorithm 1 on labelled attempts. With ``val_ds`` each epoch logs ``val_loss``; with a ``proxy``
+    too, the proxy metrics at the dataset's angles and ``proxy_success_rate_ema`` (alpha 0.8)."""
+    return _train_grasp_net(
+        train_ds, val_ds=val_ds, proxy=proxy, net_config=net_config, train_config=train_config, seed=seed,
+        checkpoint_dir=checkpoint_dir, progress=progress, on_epoch=on_epoch, allowed_mask=allowed_mask,
+    )
+
+
+def train_student(
+    train_ds: Dataset,
+    *,
+    val_ds: Dataset | None = None,
+    proxy: nn.Module | None = None,
+    net_config: NetConfig,
+    train_config: TrainConfig,
+    seed: int,
+    checkpoint_dir: Path | str | None = None,
+    progress: bool = True,
+    on_epoch: Callable[[dict[str, float]], None] | None = None,
+    allowed_mask: np.ndarray | None = None,
+) -> tuple[RotationNet, list[dict[str, float]]]:
+    """Algorithm 2's second half: a fresh net trained exactly as the teacher on pseudo-labelled scenes
+    (a ``PseudoLabelDataset`` of labelled and unlabelled scenes). ``val_ds`` holds validation scenes
+    with the teacher's angles, which is where the paper conditions the student's proxy metric."""
+    labels = success_labels(train_ds)
+    if not np.all(labels == 1):
+        raise ValueError(f"train_student: pseudo-labels are successes; train_ds has {int((labels != 1).sum())} others")
+    return _train_grasp_net(
+        train_ds, val_ds=val_ds, proxy=proxy, net_config=net_config, train_config=train_config, seed=seed,
+        checkpoint_dir=checkpoint_dir, progress=progress, on_epoch=on_epoch, allowed_mask=allowed_mask,
+    )
+
+
+def train_proxy(
+    train_ds: Dataset,
+    *,
+    val_ds: Dataset | None = None,
+    net_config: NetConfig,
+    train_config: TrainConfig,
+    seed: int,
+    checkpoint_dir: Path | str | None = None,
+    progress: bool = True,
+    on_epoch: Callable[[dict[str, float]], None] | None = None,
+) -> tuple[RotationNet, list[dict[str, float]]]:
+    """Algorithm 3 with balanced resampling; with ``val_ds`` each epoch logs ``val_loss``,
+    ``val_accuracy`` and ``val_balanced_accuracy`` (the paper: 80%)."""
+    _seed_all(seed)
+    model = RotationNet.from_config(net_config)
+    loss_fn = ProxyLoss.from_config(train_config)
+    val_fn = None
+    if val_ds is not None and len(val_ds) > 0:
+
+        def val_fn(net: nn.Module) -> dict[str, float]:
+            probs, labels = predict_at_labels(net, val_ds, batch_size=train_config.eval_batch_size,
+                                              n_angles=train_config.n_angles)
+            return {
+                "val_loss": _mean_loss(net, val_ds, loss_fn, batch_size=train_config.eval_batch_size, seed=seed),
+                "val_accuracy": float(((probs > 0.5) == (labels > 0.5)).mean()),
+                "val_balanced_accuracy": balanced_accuracy_from(probs, labels),
+            }
+
+    history = fit(
+        model, train_ds, loss_fn=loss_fn, config=train_config, seed=seed, checkpoint_dir=checkpoint_dir,
+        val_fn=val_fn, on_epoch=on_epoch, progress=progress, sample_weights=balanced_weights(success_labels(train_ds)),
+    )
+    return model, history

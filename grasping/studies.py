@@ -1,0 +1,230 @@
+"""Step functions: the only seam between the science and the platform.
+
+Each step is a plain function ``step(ctx, **params) -> dict`` (see ``grasping.context``). The platform
+runs it as a Ray task inside an MLflow child run; tests run it in-process with a tiny ctx. Results are
+returned as JSON-able values; files (datasets, models, episodes) travel as artifacts.
+
+Data flow of the paper: ``collect_sim_dataset`` -> ``train_affordance`` (all robot experience) ->
+``train_teacher`` (a fraction of the human-labelled picks) -> ``pseudo_label`` (every training scene,
+labels from the teacher) -> ``train_student`` -> ``evaluate_in_sim`` (picks in the pybullet cell).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from grasping.context import StepContext
+from grasping.data import GraspTable, label_subset, read_dataset, split_by_scene, write_dataset
+from grasping.data.torch_dataset import GraspDataset
+from grasping.episode import collect_attempts, episode_id
+from grasping.evaluation import evaluate_models
+from grasping.learning.config import TrainConfig
+from grasping.learning.persist import load_model, save_model
+from grasping.learning.pseudo_labels import pseudo_label as teacher_labels
+from grasping.learning.training import train_proxy, train_student as fit_student, train_teacher as fit_teacher
+from grasping.presets import Scale, scale as scale_named
+
+SPLITS = {"train": 0.8, "val": 0.1, "test": 0.1}
+MODEL_FILE = "model/model.pt"
+
+
+def _begin(ctx: StepContext) -> Scale:
+    # One thread per CPU the trial was given: two cores shared by several workers must not be oversubscribed.
+    torch.set_num_threads(max(1, int(ctx.cpus)))
+    return scale_named(ctx.scale)
+
+
+def _seed(ctx: StepContext, *salt: int) -> int:
+    return int(np.random.SeedSequence([int(ctx.seed), *salt]).generate_state(1)[0] % 2**31)
+
+
+def _train_config(base: TrainConfig, epochs: int | None) -> TrainConfig:
+    if epochs is None:
+        return base
+    from dataclasses import replace
+
+    return replace(base, epochs=epochs)
+
+
+def _dataset(ctx: StepContext) -> tuple[GraspTable, dict[str, list[str]]]:
+    data = ctx.upstream("data")
+    table = read_dataset(data.artifact("dataset"), load_rgb=False)
+    splits = json.loads(data.artifact("splits.json").read_text())
+    return table, splits
+
+
+def _part(table: GraspTable, splits: dict[str, list[str]], name: str, *, source: str | None = None) -> GraspTable:
+    part = table.select(scene_ids=splits[name])
+    return part.select(source=source) if source is not None else part
+
+
+def _log_history(ctx: StepContext, history: list[dict[str, float]]) -> None:
+    for epoch, metrics in enumerate(history):
+        ctx.log_metrics({k: float(v) for k, v in metrics.items() if np.isfinite(v)}, step=epoch)
+
+
+def _save(ctx: StepContext, model: torch.nn.Module, *, role: str, meta: dict[str, Any]) -> None:
+    path = save_model(model, ctx.workdir / MODEL_FILE, meta={"role": role, **meta})
+    ctx.log_artifact(path, "model")
+
+
+def collect_sim_dataset(ctx: StepContext, *, n_human: int = 2000, n_robot: int = 3000) -> dict[str, Any]:
+    """Picks in the pybullet cell by the human-like oracle (labelled set) and the exploring policy
+    (robot experience), written as one dataset with episode-level train/val/test splits."""
+    scale = _begin(ctx)
+    jobs = [("human", n_human, _seed(ctx, 1)), ("robot", n_robot, _seed(ctx, 2))]
+    parts = ctx.map(_collect, [(scale.sim, labeller, n, seed) for labeller, n, seed in jobs])
+    attempts = [a for part in parts for a in part]
+    out = ctx.workdir / "dataset"
+    write_dataset(out, attempts, workspace=scale.sim.workspace, n_angles=scale.n_angles)
+    table = read_dataset(out, load_rgb=False)
+    parts = split_by_scene(table, fractions=SPLITS, seed=_seed(ctx, 3), group_of=episode_id)
+    splits = {name: sorted(set(part.scene_id.astype(str))) for name, part in parts.items()}
+    (ctx.workdir / "splits.json").write_text(json.dumps(splits))
+    ctx.log_artifact(out, "dataset")
+    ctx.log_artifact(ctx.workdir / "splits.json")
+    result: dict[str, Any] = {"n_attempts": len(table)}
+    for source in ("human", "robot"):
+        part = table.select(source=source)
+        result[f"n_{source}"] = len(part)
+        result[f"{source}_success_rate"] = float(part.success.mean()) if len(part) else float("nan")
+    result.update({f"n_{name}_scenes": len(ids) for name, ids in splits.items()})
+    ctx.log_metrics({k: v for k, v in result.items() if isinstance(v, float)})
+    return result
+
+
+def _collect(job: tuple[Any, str, int, int]) -> list:
+    config, labeller, n, seed = job
+    return collect_attempts(config=config, seed=seed, n_attempts=n, labeller=labeller, scene_prefix=labeller[0])
+
+
+def train_affordance(ctx: StepContext, *, epochs: int | None = None) -> dict[str, Any]:
+    """Algorithm 3: the affordance proxy on all robot experience (human-chosen and exploring picks)."""
+    scale = _begin(ctx)
+    table, splits = _dataset(ctx)
+    train = GraspDataset(_part(table, splits, "train"), n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 10))
+    val = GraspDataset(_part(table, splits, "val"), n_angles=scale.n_angles, augment=None, seed=0)
+    model, history = train_proxy(
+        train, val_ds=val, net_config=scale.proxy_net, train_config=_train_config(scale.proxy_train, epochs),
+        seed=_seed(ctx, 11), checkpoint_dir=ctx.checkpoint_dir, progress=False,
+    )
+    _log_history(ctx, history)
+    _save(ctx, model, role="proxy", meta={"scale": scale.name})
+    last = history[-1]
+    return {
+        "balanced_accuracy": float(last.get("val_balanced_accuracy", float("nan"))),
+        "accuracy": float(last.get("val_accuracy", float("nan"))),
+        "n_train": len(train),
+        "n_val": len(val),
+    }
+
+
+def _grasp_result(history: list[dict[str, float]], n_train: int) -> dict[str, Any]:
+    last = history[-1]
+    keys = ("proxy_success_rate_ema", "proxy_success_rate", "entropy", "top5_success_rate", "val_loss")
+    out = {k: float(last[k]) for k in keys if k in last}
+    out["n_train"] = n_train
+    return out
+
+
+def train_teacher(ctx: StepContext, *, label_fraction: float, epochs: int | None = None) -> dict[str, Any]:
+    """Algorithm 1: imitation on ``label_fraction`` of the human-labelled training picks; judged every
+    epoch by the proxy on the human-labelled validation scenes."""
+    scale = _begin(ctx)
+    if not 0 < label_fraction <= 1:
+        raise ValueError(f"train_teacher label_fraction={label_fraction}: must be in (0, 1]")
+    table, splits = _dataset(ctx)
+    labelled = label_subset(_part(table, splits, "train", source="human"), label_fraction, _seed(ctx, 20))
+    train = GraspDataset(labelled, n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 21))
+    val = GraspDataset(_part(table, splits, "val", source="human"), n_angles=scale.n_angles, augment=None, seed=0)
+    proxy = load_model(ctx.upstream("proxy").artifact(MODEL_FILE))
+    model, history = fit_teacher(
+        train, val_ds=val, proxy=proxy, net_config=scale.grasp_net,
+        train_config=_train_config(scale.grasp_train, epochs), seed=_seed(ctx, 22),
+        checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
+    )
+    _log_history(ctx, history)
+    _save(ctx, model, role="teacher", meta={"label_fraction": label_fraction, "scale": scale.name})
+    return {**_grasp_result(history, len(train)), "n_labels": len(labelled)}
+
+
+def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1) -> dict[str, Any]:
+    """Algorithm 2, first half: the teacher labels every training scene (labelled and unlabelled alike)
+    with its argmax over ``angles_sampled`` angles of the 64 grid, ``top_n`` grasps per scene."""
+    scale = _begin(ctx)
+    table, splits = _dataset(ctx)
+    scenes = _part(table, splits, "train")
+    teacher = load_model(ctx.upstream("teacher").artifact(MODEL_FILE))
+    labels = teacher_labels(
+        teacher, scenes.depth, angles_sampled=angles_sampled, top_n=top_n, n_angles=scale.n_angles,
+        ban_radius_px=scale.grasp_train.ban_radius_px(scenes.width), rng=np.random.default_rng(_seed(ctx, 30)),
+        batch_size=scale.grasp_train.eval_batch_size, allowed_mask=scale.sim.workspace.graspable_mask(),
+    )
+    index = np.array([label.scene_index for label in labels], dtype=np.int64)
+    labelled = scenes.subset(index).with_labels(
+        rows=np.array([label.row for label in labels]), cols=np.array([label.col for label in labels]),
+        angles=np.array([label.angle_index for label in labels]), success=True, source="teacher",
+    )
+    out = ctx.workdir / "labels"
+    write_dataset(out, labelled, workspace=scenes.workspace, n_angles=scale.n_angles)
+    ctx.log_artifact(out, "labels")
+    scores = np.array([label.score for label in labels], dtype=np.float64)
+    return {
+        "n_scenes": len(scenes),
+        "n_labels": len(labels),
+        "mean_teacher_score": float(scores.mean()) if len(scores) else float("nan"),
+    }
+
+
+def train_student(ctx: StepContext, *, epochs: int | None = None) -> dict[str, Any]:
+    """Algorithm 2, second half: a fresh network trained exactly as the teacher on the pseudo-labels,
+    judged by the proxy on the same validation scenes as the teacher."""
+    scale = _begin(ctx)
+    table, splits = _dataset(ctx)
+    labels = read_dataset(ctx.upstream("pseudo_labels").artifact("labels"), load_rgb=False)
+    train = GraspDataset(labels, n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 40))
+    val = GraspDataset(_part(table, splits, "val", source="human"), n_angles=scale.n_angles, augment=None, seed=0)
+    proxy = load_model(ctx.upstream("proxy").artifact(MODEL_FILE))
+    model, history = fit_student(
+        train, val_ds=val, proxy=proxy, net_config=scale.grasp_net,
+        train_config=_train_config(scale.grasp_train, epochs), seed=_seed(ctx, 41),
+        checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
+    )
+    _log_history(ctx, history)
+    _save(ctx, model, role="student", meta={"scale": scale.name})
+    return _grasp_result(history, len(train))
+
+
+def evaluate_in_sim(
+    ctx: StepContext,
+    *,
+    picks: int = 25000,
+    models: tuple[str, ...] = ("teacher", "student"),
+    record_episodes: int = 1,
+) -> dict[str, Any]:
+    """Judge each upstream model by picks in the pybullet cell (the paper's epochs, 16 angles, argmax),
+    every model on the same sequence of scenes; success rates with 95% Wilson intervals."""
+    scale = _begin(ctx)
+    if picks < 1:
+        raise ValueError(f"evaluate_in_sim picks={picks}: must be at least 1")
+    model_paths = {name: ctx.upstream(name).artifact(MODEL_FILE) for name in models}
+    scores = evaluate_models(
+        model_paths=model_paths, scale=scale, seed=_seed(ctx, 50), picks=picks,
+        record_episodes=record_episodes, record_dir=ctx.workdir / "episodes", map_fn=ctx.map,
+    )
+    table: dict[str, Any] = {}
+    for name, score in scores.items():
+        ctx.log_metrics({f"{name}_success_rate": score.rate, f"{name}_ci_low": score.ci[0], f"{name}_ci_high": score.ci[1]})
+        for path in score.episodes:
+            ctx.log_episode(path)
+        table[f"{name}_success"] = score.rate
+        table[f"{name}_95ci"] = f"[{score.ci[0]:.3f}, {score.ci[1]:.3f}]"
+        table[f"{name}_picks"] = score.attempts
+    return {"table": table, **{f"{n}_success_rate": s.rate for n, s in scores.items()},
+            **{f"{n}_attempts": s.attempts for n, s in scores.items()},
+            **{f"{n}_epochs": s.epochs for n, s in scores.items()}}

@@ -1,0 +1,236 @@
+"""What a step sees as ``ctx`` inside a Ray worker, and the worker-side entry point of a trial.
+
+``TrialContext`` satisfies the step-context protocol structurally (the platform does not import the
+science): ``scale``, ``seed``, ``cpus``, ``workdir``, ``checkpoint_dir``, ``upstream(stage)``,
+``log_params``, ``log_metrics``, ``log_artifact``, ``log_episode`` and ``map``. It logs into the trial's
+child run through the tracking server whose URI the driver passed in, so workers on any node write to
+the same place and never touch the database behind it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+import uuid
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, TypeVar
+
+import mlflow.artifacts
+from mlflow import MlflowClient
+
+from ablations.spec import import_step
+from ablations.track import EPISODES_DIR, TAG_EPISODES, log_metrics, log_params, quiet_mlflow
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+@dataclass(frozen=True)
+class UpstreamInfo:
+    """The driver's description of one finished upstream trial (picklable, shipped to the worker)."""
+
+    stage: str
+    key: str
+    run_id: str
+    params: Mapping[str, Any]
+    result: Mapping[str, Any]
+
+
+@dataclass(frozen=True)
+class TrialTask:
+    """Everything a worker needs to run one trial attempt."""
+
+    key: str
+    stage: str
+    step: str
+    params: Mapping[str, Any]
+    seed: int
+    scale: str
+    cpus: int
+    run_id: str
+    tracking_uri: str
+    runs_root: str
+    upstream: Mapping[str, UpstreamInfo] = field(default_factory=dict)
+
+
+class Mapper(Protocol):
+    """How ``ctx.map`` spreads work; the seam where an actor pool plugs in."""
+
+    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None) -> list[R]: ...
+
+
+class InProcessMapper:
+    """Runs ``fn`` over the items here, in order. An actor-pool mapper (restartable actors, each item
+    counted once) replaces this without changing any step: steps only ever call ``ctx.map``."""
+
+    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None) -> list[R]:
+        return [fn(item) for item in items]
+
+
+class UpstreamRun:
+    """A finished upstream trial: its stage, params (seed included), result and artifacts."""
+
+    def __init__(self, info: UpstreamInfo, *, tracking_uri: str, cache_root: Path) -> None:
+        self._info = info
+        self._uri = tracking_uri
+        self._cache = cache_root
+
+    @property
+    def stage(self) -> str:
+        return self._info.stage
+
+    @property
+    def key(self) -> str:
+        return self._info.key
+
+    @property
+    def run_id(self) -> str:
+        return self._info.run_id
+
+    @property
+    def params(self) -> Mapping[str, Any]:
+        return self._info.params
+
+    @property
+    def result(self) -> Mapping[str, Any]:
+        return self._info.result
+
+    def artifact(self, path: str) -> Path:
+        """A local copy of artifact ``path`` of the upstream run, cached by run id and path."""
+        rel = path.strip("/")
+        target = self._cache / self.run_id / rel
+        if target.exists():
+            return target
+        staging = self._cache / self.run_id / f".partial-{uuid.uuid4().hex}"
+        staging.mkdir(parents=True, exist_ok=True)
+        try:
+            try:
+                local = mlflow.artifacts.download_artifacts(
+                    run_id=self.run_id, artifact_path=rel, dst_path=str(staging), tracking_uri=self._uri
+                )
+            except Exception as e:  # noqa: BLE001 - turn a missing artifact into a readable error
+                listed = [f.path for f in MlflowClient(tracking_uri=self._uri).list_artifacts(self.run_id)]
+                raise FileNotFoundError(
+                    f"upstream {self.stage} (run {self.run_id}) has no artifact {rel!r}; it has: {listed} ({e})"
+                ) from e
+            target.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                # Atomic publish: concurrent trials reading the same artifact never see a partial copy.
+                os.replace(local, target)
+            except OSError:
+                if not target.exists():
+                    raise
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+        return target
+
+
+class TrialContext:
+    """The ``ctx`` of one trial attempt."""
+
+    def __init__(self, task: TrialTask, *, mapper: Mapper | None = None) -> None:
+        quiet_mlflow()
+        self._task = task
+        self._client = MlflowClient(tracking_uri=task.tracking_uri)
+        root = Path(task.runs_root)
+        # Local for now; a cluster version syncs this directory to the artifact store so that a retry
+        # on another node resumes from it.
+        self._checkpoint_dir = root / "checkpoints" / task.key
+        self._checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        self._workdir = Path(tempfile.mkdtemp(prefix=f"ablations-{task.key}-"))
+        self._upstream = {
+            stage: UpstreamRun(info, tracking_uri=task.tracking_uri, cache_root=root / "cache")
+            for stage, info in task.upstream.items()
+        }
+        self._mapper = mapper or InProcessMapper()
+        self.episodes = 0
+
+    @property
+    def scale(self) -> str:
+        return self._task.scale
+
+    @property
+    def seed(self) -> int:
+        return self._task.seed
+
+    @property
+    def cpus(self) -> int:
+        return self._task.cpus
+
+    @property
+    def workdir(self) -> Path:
+        return self._workdir
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        return self._checkpoint_dir
+
+    @property
+    def run_id(self) -> str:
+        """The MLflow run this trial logs into (not part of the step protocol)."""
+        return self._task.run_id
+
+    def upstream(self, stage: str) -> UpstreamRun:
+        try:
+            return self._upstream[stage]
+        except KeyError:
+            needs = ", ".join(self._upstream) or "nothing"
+            raise KeyError(f"stage {self._task.stage!r} does not need {stage!r}; it needs: {needs}") from None
+
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        log_params(self._client, self.run_id, params)
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        log_metrics(self._client, self.run_id, metrics, step=step)
+
+    def log_artifact(self, local_path: Path, artifact_path: str | None = None) -> None:
+        local_path = Path(local_path)
+        if local_path.is_dir():
+            self._client.log_artifacts(self.run_id, str(local_path), artifact_path)
+        elif local_path.is_file():
+            self._client.log_artifact(self.run_id, str(local_path), artifact_path)
+        else:
+            raise FileNotFoundError(f"log_artifact: {local_path} does not exist")
+
+    def log_episode(self, rrd_path: Path) -> None:
+        rrd_path = Path(rrd_path)
+        if not rrd_path.is_file():
+            raise FileNotFoundError(f"log_episode: {rrd_path} is not a file")
+        self._client.log_artifact(self.run_id, str(rrd_path), EPISODES_DIR)
+        self.episodes += 1
+        self._client.set_tag(self.run_id, TAG_EPISODES, str(self.episodes))
+
+    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None = None) -> list[R]:
+        return self._mapper.map(fn, items, num_workers=num_workers)
+
+    def close(self) -> None:
+        shutil.rmtree(self._workdir, ignore_errors=True)
+
+
+def cpus_for(reserved: float) -> int:
+    """``ctx.cpus`` for a reservation: whole CPUs, at least one."""
+    return max(1, math.floor(reserved))
+
+
+def run_trial(task: TrialTask) -> dict[str, Any]:
+    """Worker side of a trial: build the ctx, call the step, return its (JSON-checked) result."""
+    fn = import_step(task.step)
+    # A reused worker may have served another sweep: MLflow's fluent API, if a step uses it, goes here.
+    os.environ["MLFLOW_TRACKING_URI"] = task.tracking_uri
+    ctx = TrialContext(task)
+    try:
+        result = fn(ctx, **task.params)
+    finally:
+        ctx.close()
+    if not isinstance(result, Mapping):
+        raise TypeError(f"{task.step} returned {type(result).__name__}; a step returns a dict (its result)")
+    try:
+        clean = json.loads(json.dumps(dict(result), allow_nan=True))
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"{task.step} returned a result that is not JSON-able: {e}") from None
+    return {"result": clean, "episodes": ctx.episodes}

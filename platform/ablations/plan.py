@@ -1,0 +1,194 @@
+"""A study -> the DAG of its trials, each keyed by a content hash of what it computes.
+
+A stage's trials are the product of (one trial of each needed stage) x (its own grid) x (the seeds, for
+root stages), keeping only lineage-consistent combinations: when two chosen upstream trials share an
+ancestor stage they must share the very same ancestor trial, and all upstream trials must carry the
+same seed. So ``evaluate`` needing ``[teacher, student]`` gets one trial per (teacher, student of that
+teacher), and each seed is one replicate of the whole pipeline.
+
+The key hashes (step path, params, seed, scale, sorted upstream keys): two trials with equal keys
+compute the same thing, which is what lets a finished one be reused across sweeps.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from ablations.spec import Stage, Study, check_scale
+
+KEY_HEX = 16
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One call of a step: its parameters, seed, scale and the upstream trials it reads."""
+
+    key: str
+    """Content hash (hex) of step, params, seed, scale and upstream keys."""
+    stage: str
+    """Stage name."""
+    step: str
+    """Import path ``module:function``."""
+    params: Mapping[str, Any]
+    """Keyword arguments of the step: stage params plus this trial's grid values."""
+    seed: int
+    """``ctx.seed``: the root seed this trial descends from."""
+    scale: str
+    """``ctx.scale``."""
+    upstream: Mapping[str, str]
+    """Needed stage -> key of the trial that feeds this one."""
+    lineage: Mapping[str, str]
+    """Every ancestor stage, and this stage, -> trial key (for lineage consistency)."""
+    labels: Mapping[str, Any]
+    """What tells this trial apart, for display: grid values along its lineage, then ``seed``."""
+    name: str
+    """Display name, e.g. ``teacher[label_fraction=0.2,seed=0]``."""
+
+    @property
+    def logged_params(self) -> dict[str, Any]:
+        """The params as an upstream reader sees them: step params with ``seed`` included."""
+        return {**self.params, "seed": self.seed}
+
+
+def trial_key(*, step: str, params: Mapping[str, Any], seed: int, scale: str, upstream_keys: list[str]) -> str:
+    """The stable content hash of a trial (short sha256 hex)."""
+    blob = json.dumps(
+        {"step": step, "params": params, "seed": seed, "scale": scale, "upstream": sorted(upstream_keys)},
+        sort_keys=True,
+        separators=(",", ":"),
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:KEY_HEX]
+
+
+def format_value(value: Any) -> str:
+    """A compact rendering for names: JSON for containers, plain for scalars."""
+    if isinstance(value, str):
+        return value
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, (list, dict, bool)) or value is None:
+        return json.dumps(value)
+    return str(value)
+
+
+def trial_name(stage: str, labels: Mapping[str, Any]) -> str:
+    return f"{stage}[{','.join(f'{k}={format_value(v)}' for k, v in labels.items())}]"
+
+
+@dataclass(frozen=True)
+class Plan:
+    """All trials of a study at one scale, in an order where upstreams come first."""
+
+    study: Study
+    """The validated study."""
+    scale: str
+    """Scale every trial runs at."""
+    trials: tuple[Trial, ...]
+    """Topologically ordered trials."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_by_key", {t.key: t for t in self.trials})
+
+    def __getitem__(self, key: str) -> Trial:
+        return self._by_key[key]  # type: ignore[attr-defined]
+
+    def __iter__(self) -> Iterator[Trial]:
+        return iter(self.trials)
+
+    def __len__(self) -> int:
+        return len(self.trials)
+
+    def of_stage(self, stage: str) -> list[Trial]:
+        return [t for t in self.trials if t.stage == stage]
+
+    def dependants(self, key: str) -> list[Trial]:
+        """Trials that (transitively) read the trial ``key``, in plan order."""
+        return [t for t in self.trials if t.key != key and key in t.lineage.values()]
+
+    @property
+    def spec_hash(self) -> str:
+        """Hash of the whole plan (study name and every trial key): equal plans, equal hash."""
+        blob = json.dumps({"name": self.study.name, "trials": sorted(t.key for t in self.trials)})
+        return hashlib.sha256(blob.encode()).hexdigest()[:KEY_HEX]
+
+
+def _grid_points(stage: Stage) -> list[dict[str, Any]]:
+    names = list(stage.grid)
+    return [dict(zip(names, combo)) for combo in itertools.product(*(stage.grid[n] for n in names))]
+
+
+def _consistent(chosen: tuple[Trial, ...]) -> tuple[dict[str, str], int] | None:
+    """Merged lineage and common seed of a combination of upstream trials, or None if they clash."""
+    lineage: dict[str, str] = {}
+    seeds = {t.seed for t in chosen}
+    if len(seeds) != 1:
+        return None
+    for t in chosen:
+        for stage, key in t.lineage.items():
+            if lineage.setdefault(stage, key) != key:
+                return None
+    return lineage, seeds.pop()
+
+
+def _labels(study: Study, lineage: Mapping[str, str], points: Mapping[str, Mapping[str, Any]], seed: int) -> dict:
+    """Grid values along the lineage (stage order), qualified as ``stage.param`` only where names clash."""
+    entries = [(s, k, v) for s in study.topological() if s in lineage for k, v in points.get(s, {}).items()]
+    counts: dict[str, int] = {}
+    for _, k, _ in entries:
+        counts[k] = counts.get(k, 0) + 1
+    labels = {(k if counts[k] == 1 and k != "seed" else f"{s}.{k}"): v for s, k, v in entries}
+    labels["seed"] = seed
+    return labels
+
+
+def build_plan(study: Study, *, scale: str | None = None) -> Plan:
+    """Expand ``study`` into its trials at ``scale`` (default: the study's own)."""
+    scale = check_scale(scale or study.scale)
+    by_stage: dict[str, list[Trial]] = {}
+    # Grid values of each trial by stage, so that descendants can show what they descend from.
+    points_of: dict[str, dict[str, Any]] = {}
+    trials: list[Trial] = []
+    for stage_name in study.topological():
+        stage = study.stages[stage_name]
+        combos: list[tuple[tuple[Trial, ...], dict[str, str], int]] = []
+        if stage.needs:
+            for chosen in itertools.product(*(by_stage[n] for n in stage.needs)):
+                merged = _consistent(chosen)
+                if merged is not None:
+                    combos.append((chosen, *merged))
+        else:
+            combos = [((), {}, seed) for seed in study.seeds]
+        made: list[Trial] = []
+        for chosen, lineage, seed in combos:
+            for point in _grid_points(stage):
+                params = {**stage.params, **point}
+                upstream = {t.stage: t.key for t in chosen}
+                key = trial_key(
+                    step=stage.step, params=params, seed=seed, scale=scale, upstream_keys=list(upstream.values())
+                )
+                full_lineage = {**lineage, stage_name: key}
+                points_of[key] = point
+                by_stage_points = {s: points_of[k] for s, k in full_lineage.items()}
+                labels = _labels(study, full_lineage, by_stage_points, seed)
+                made.append(
+                    Trial(
+                        key=key,
+                        stage=stage_name,
+                        step=stage.step,
+                        params=params,
+                        seed=seed,
+                        scale=scale,
+                        upstream=upstream,
+                        lineage=full_lineage,
+                        labels=labels,
+                        name=trial_name(stage_name, labels),
+                    )
+                )
+        by_stage[stage_name] = made
+        trials.extend(made)
+    return Plan(study=study, scale=scale, trials=tuple(trials))

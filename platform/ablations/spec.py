@@ -1,0 +1,493 @@
+"""Study YAML -> a validated, frozen ``Study``; every mistake is one line naming file, line and field.
+
+Validation happens entirely at load time, before anything is started: each step is imported and its
+signature checked against the stage's ``params`` and ``grid`` (names, required parameters, and values
+against the type hints, in pydantic's strict JSON mode so that ``float`` takes ints but ``int`` does
+not take ``"3"``). Line numbers come from the composed YAML node tree, so errors point into the file.
+"""
+
+from __future__ import annotations
+
+import builtins
+import importlib
+import inspect
+import json
+import re
+import typing
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+
+SCALES: tuple[str, ...] = ("smoke", "cpu", "paper")
+# Names a step never receives as a keyword: the platform passes them through ctx.
+RESERVED_PARAMS: frozenset[str] = frozenset({"ctx", "seed", "scale"})
+_STAGE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
+_STEP_PATH = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
+
+Loc = tuple[str | int, ...]
+
+
+class SpecError(ValueError):
+    """A study file is invalid; ``str()`` is one line ``file:line: field: what is wrong``."""
+
+    def __init__(self, *, file: Path | str, path: str, message: str, line: int | None = None) -> None:
+        self.file = str(file)
+        self.path = path
+        self.line = line
+        self.message = message
+        where = f"{self.file}:{line}" if line is not None else self.file
+        super().__init__(f"{where}: {path or '<top level>'}: {message}" if path else f"{where}: {message}")
+
+
+# ----------------------------------------------------------------------------- raw structure (pydantic)
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class _ResourcesModel(_Strict):
+    cpus: float = Field(1.0, gt=0, description="CPUs reserved per trial (Ray num_cpus).")
+    gpus: float = Field(0.0, ge=0, description="GPUs reserved per trial (Ray num_gpus).")
+    custom: dict[str, float] = Field(default_factory=dict, description="Custom Ray resources, e.g. robot_cell: 1.")
+
+
+class _StageModel(_Strict):
+    step: str = Field(description="Import path 'module:function' of the step.")
+    needs: list[str] = Field(default_factory=list, description="Upstream stages.")
+    params: dict[str, Any] = Field(default_factory=dict, description="Fixed keyword parameters.")
+    grid: dict[str, list[Any]] = Field(default_factory=dict, description="Lists whose product gives the trials.")
+    resources: _ResourcesModel = Field(default_factory=_ResourcesModel)
+    retries: int = Field(0, ge=0, description="Retries of a trial whose worker was lost.")
+    retry_exceptions: list[str] = Field(default_factory=list, description="Exception class names also retried.")
+    max_concurrent: int | None = Field(None, ge=1, description="At most this many trials of the stage at once.")
+
+
+class _StudyModel(_Strict):
+    name: str = Field(min_length=1, description="Sweep name; also the MLflow experiment name.")
+    description: str = ""
+    scale: Literal["smoke", "cpu", "paper"] = "smoke"
+    seeds: list[int] = Field(default_factory=lambda: [0], min_length=1)
+    stages: dict[str, _StageModel] = Field(min_length=1)
+    summary: list[str] | None = None
+
+
+def _model_at(loc: Loc) -> type[BaseModel] | None:
+    """The model that owns the mapping at ``loc`` (for listing allowed keys)."""
+    if loc == ():
+        return _StudyModel
+    if len(loc) == 2 and loc[0] == "stages":
+        return _StageModel
+    if len(loc) == 3 and loc[0] == "stages" and loc[2] == "resources":
+        return _ResourcesModel
+    return None
+
+
+# ----------------------------------------------------------------------------- validated study
+
+
+@dataclass(frozen=True)
+class Resources:
+    """What one trial of a stage reserves on the cluster."""
+
+    cpus: float = 1.0
+    """CPUs per trial (Ray ``num_cpus``); ``ctx.cpus`` is this rounded down, at least 1."""
+    gpus: float = 0.0
+    """GPUs per trial (Ray ``num_gpus``)."""
+    custom: Mapping[str, float] = field(default_factory=dict)
+    """Custom Ray resources, e.g. ``{"robot_cell": 1}``."""
+
+    def __post_init__(self) -> None:
+        if self.cpus <= 0:
+            raise ValueError(f"resources.cpus={self.cpus}: must be > 0")
+        if self.gpus < 0:
+            raise ValueError(f"resources.gpus={self.gpus}: must be >= 0")
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of a study: a step function, its fixed params, a grid, and how to run it."""
+
+    name: str
+    """Stage name, unique in the study."""
+    step: str
+    """Import path ``module:function``."""
+    needs: tuple[str, ...]
+    """Upstream stage names."""
+    params: Mapping[str, Any]
+    """Fixed keyword parameters."""
+    grid: Mapping[str, tuple[Any, ...]]
+    """Parameter -> values; the cartesian product gives one trial each."""
+    resources: Resources
+    """Per-trial reservation."""
+    retries: int = 0
+    """Ray ``max_retries``: retries after a lost worker (and the listed exceptions)."""
+    retry_exceptions: tuple[str, ...] = ()
+    """Exception class names (builtin or ``module.Class``) that are retried too."""
+    max_concurrent: int | None = None
+    """Driver-enforced bound on running trials of this stage."""
+
+
+@dataclass(frozen=True)
+class Study:
+    """A validated study file."""
+
+    name: str
+    """Sweep / MLflow experiment name."""
+    description: str
+    """Free text."""
+    scale: str
+    """Default scale preset passed as ``ctx.scale``."""
+    seeds: tuple[int, ...]
+    """Every root trial runs once per seed."""
+    stages: Mapping[str, Stage]
+    """Stages in file order."""
+    summary: tuple[str, ...]
+    """Stages whose results form the final table."""
+    path: Path
+    """The file it was loaded from."""
+
+    def downstream(self, stage: str) -> set[str]:
+        """``stage`` and every stage that (transitively) needs it."""
+        out = {stage}
+        changed = True
+        while changed:
+            changed = False
+            for s in self.stages.values():
+                if s.name not in out and out.intersection(s.needs):
+                    out.add(s.name)
+                    changed = True
+        return out
+
+    def topological(self) -> list[str]:
+        """Stage names so that every stage comes after its needs (file order among equals)."""
+        done: list[str] = []
+        while len(done) < len(self.stages):
+            for s in self.stages.values():
+                if s.name not in done and all(n in done for n in s.needs):
+                    done.append(s.name)
+                    break
+        return done
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def format_loc(loc: Loc) -> str:
+    """``('stages', 'teacher', 'grid', 'lf', 1)`` -> ``stages.teacher.grid.lf[1]``."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+class _Locator:
+    """Maps a field path to a 1-based line in the YAML file, using the composed node tree."""
+
+    def __init__(self, root: yaml.Node | None) -> None:
+        self.root = root
+
+    def line(self, loc: Loc, *, key: bool = False) -> int | None:
+        """Line of the value at ``loc`` (of its key if ``key``); for a missing entry, of its owner's key."""
+        node = self.root
+        if node is None:
+            return None
+        owner_line = node.start_mark.line + 1
+        for i, part in enumerate(loc):
+            found: tuple[yaml.Node, yaml.Node] | None = None
+            if isinstance(node, yaml.MappingNode):
+                found = next(
+                    ((k, v) for k, v in node.value if isinstance(k, yaml.ScalarNode) and k.value == str(part)), None
+                )
+            elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value):
+                found = (node.value[part], node.value[part])
+            if found is None:
+                return owner_line
+            if key and i == len(loc) - 1:
+                return found[0].start_mark.line + 1
+            owner_line = found[0].start_mark.line + 1
+            node = found[1]
+        return node.start_mark.line + 1
+
+
+def _find_duplicate_key(node: yaml.Node | None, loc: Loc = ()) -> tuple[Loc, int] | None:
+    if isinstance(node, yaml.MappingNode):
+        seen: set[str] = set()
+        for k, v in node.value:
+            name = k.value if isinstance(k, yaml.ScalarNode) else str(k)
+            if name in seen:
+                return (*loc, name), k.start_mark.line + 1
+            seen.add(name)
+            found = _find_duplicate_key(v, (*loc, name))
+            if found:
+                return found
+    elif isinstance(node, yaml.SequenceNode):
+        for i, v in enumerate(node.value):
+            found = _find_duplicate_key(v, (*loc, i))
+            if found:
+                return found
+    return None
+
+
+def _pydantic_message(err: Mapping[str, Any], loc: Loc) -> str:
+    kind = err["type"]
+    if kind == "extra_forbidden":
+        model = _model_at(loc[:-1])
+        allowed = ", ".join(model.model_fields) if model else "none"
+        return f"unknown key {loc[-1]!r}; allowed keys: {allowed}"
+    if kind == "missing":
+        return "required field is missing"
+    if kind == "literal_error" and loc == ("scale",):
+        return f"{err.get('input')!r} is not a scale; allowed: {', '.join(SCALES)}"
+    return f"{err.get('input')!r}: {err['msg']}"
+
+
+def import_step(path: str) -> Callable[..., Any]:
+    """Import ``module:function``; raises ``ImportError``/``TypeError`` with a readable message."""
+    module_name, _, attr = path.partition(":")
+    module = importlib.import_module(module_name)
+    try:
+        fn = getattr(module, attr)
+    except AttributeError:
+        raise ImportError(f"module {module_name!r} has no attribute {attr!r}") from None
+    if not callable(fn):
+        raise TypeError(f"{path} is not a function (it is {type(fn).__name__!r})")
+    return fn
+
+
+def resolve_exception(name: str) -> type[BaseException]:
+    """A builtin exception name (``ValueError``) or ``module.Class`` / ``module:Class``."""
+    if ":" in name or "." in name:
+        module_name, _, attr = name.replace(":", ".").rpartition(".")
+        obj = getattr(importlib.import_module(module_name), attr, None)
+    else:
+        obj = getattr(builtins, name, None)
+    if not (isinstance(obj, type) and issubclass(obj, BaseException)):
+        raise ValueError(f"{name!r} is not an exception class")
+    return obj
+
+
+def _type_hints(fn: Callable[..., Any]) -> dict[str, Any]:
+    try:
+        return typing.get_type_hints(fn)
+    except Exception:  # noqa: BLE001 - an unresolvable hint only disables checking of that parameter
+        hints: dict[str, Any] = {}
+        for name, p in inspect.signature(fn).parameters.items():
+            ann = p.annotation
+            if ann is inspect.Parameter.empty:
+                continue
+            if isinstance(ann, str):
+                try:
+                    ann = eval(ann, getattr(fn, "__globals__", {}))  # noqa: S307 - the module's own hint
+                except Exception:  # noqa: BLE001
+                    continue
+            hints[name] = ann
+        return hints
+
+
+def _check_value(annotation: Any, value: Any) -> str | None:
+    """None if ``value`` fits ``annotation`` (strict JSON mode), else pydantic's short message."""
+    try:
+        adapter = TypeAdapter(annotation)
+    except Exception:  # noqa: BLE001 - a hint pydantic cannot build a schema for is not checked
+        return None
+    try:
+        adapter.validate_json(json.dumps(value), strict=True)
+    except ValidationError as e:
+        return e.errors()[0]["msg"]
+    return None
+
+
+def _hint_name(annotation: Any) -> str:
+    return getattr(annotation, "__name__", None) or str(annotation).replace("typing.", "")
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def load_study(path: Path | str) -> Study:
+    """Read and validate a study file; raises ``SpecError`` on the first problem found."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise SpecError(file=path, path="", message=f"cannot read study file ({e.strerror})") from None
+    try:
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        line = mark.line + 1 if mark else None
+        raise SpecError(file=path, path="", line=line, message=f"not valid YAML: {getattr(e, 'problem', e)}") from None
+    where = _Locator(root)
+
+    def fail(loc: Loc, message: str, *, key: bool = False) -> SpecError:
+        return SpecError(file=path, path=format_loc(loc), line=where.line(loc, key=key), message=message)
+
+    if not isinstance(data, dict):
+        raise fail((), "a study file is a mapping with at least 'name' and 'stages'")
+    dup = _find_duplicate_key(root)
+    if dup:
+        raise SpecError(file=path, path=format_loc(dup[0]), line=dup[1], message="duplicate key")
+    try:
+        json.dumps(data)
+    except TypeError as e:
+        raise fail((), f"values must be plain YAML (numbers, strings, lists, mappings): {e}") from None
+
+    try:
+        raw = _StudyModel.model_validate(data)
+    except ValidationError as e:
+        err = e.errors()[0]
+        loc = tuple(err["loc"])
+        # A value typed as a dict/list reports the container; missing fields point at the owner.
+        if err["type"] == "missing":
+            raise fail(loc, f"required field {loc[-1]!r} is missing") from None
+        raise fail(loc, _pydantic_message(err, loc), key=err["type"] == "extra_forbidden") from None
+
+    stages: dict[str, Stage] = {}
+    for name, st in raw.stages.items():
+        sloc: Loc = ("stages", name)
+        if not _STAGE_NAME.match(name):
+            raise fail(sloc, f"stage name {name!r} must be letters, digits, '_' or '-'", key=True)
+        for i, need in enumerate(st.needs):
+            if need not in raw.stages:
+                raise fail((*sloc, "needs", i), f"unknown stage {need!r}; stages are: {', '.join(raw.stages)}")
+            if need == name:
+                raise fail((*sloc, "needs", i), "a stage cannot need itself")
+        if len(set(st.needs)) != len(st.needs):
+            raise fail((*sloc, "needs"), "a stage is listed twice")
+        for key, values in st.grid.items():
+            if not values:
+                raise fail((*sloc, "grid", key), "a grid entry needs at least one value")
+            canon = [json.dumps(v, sort_keys=True) for v in values]
+            if len(set(canon)) != len(canon):
+                raise fail((*sloc, "grid", key), "grid values must be distinct")
+            if key in st.params:
+                raise fail((*sloc, "grid", key), f"{key!r} is both in params and in grid; keep one")
+        for section in ("params", "grid"):
+            for key in getattr(st, section):
+                if key in RESERVED_PARAMS:
+                    raise fail((*sloc, section, key), f"{key!r} is reserved (the step reads ctx.{key})", key=True)
+        for i, exc in enumerate(st.retry_exceptions):
+            try:
+                resolve_exception(exc)
+            except (ImportError, ValueError) as e:
+                raise fail((*sloc, "retry_exceptions", i), f"{e}; use a builtin name or module.Class") from None
+        _check_step(st, sloc, fail)
+        stages[name] = Stage(
+            name=name,
+            step=st.step,
+            needs=tuple(st.needs),
+            params=dict(st.params),
+            grid={k: tuple(v) for k, v in st.grid.items()},
+            resources=Resources(cpus=st.resources.cpus, gpus=st.resources.gpus, custom=dict(st.resources.custom)),
+            retries=st.retries,
+            retry_exceptions=tuple(st.retry_exceptions),
+            max_concurrent=st.max_concurrent,
+        )
+
+    cycle = _find_cycle(stages)
+    if cycle:
+        raise fail(("stages", cycle[0], "needs"), f"cycle: {' -> '.join(cycle)}")
+    if len(set(raw.seeds)) != len(raw.seeds):
+        raise fail(("seeds",), "seeds must be distinct")
+    if raw.summary is not None:
+        for i, s in enumerate(raw.summary):
+            if s not in stages:
+                raise fail(("summary", i), f"unknown stage {s!r}; stages are: {', '.join(stages)}")
+        summary = tuple(raw.summary)
+    else:
+        needed = {n for s in stages.values() for n in s.needs}
+        summary = tuple(s for s in stages if s not in needed)
+    return Study(
+        name=raw.name,
+        description=raw.description,
+        scale=raw.scale,
+        seeds=tuple(raw.seeds),
+        stages=stages,
+        summary=summary,
+        path=path.resolve(),
+    )
+
+
+def _check_step(st: _StageModel, sloc: Loc, fail: Callable[..., SpecError]) -> None:
+    if not _STEP_PATH.match(st.step):
+        raise fail((*sloc, "step"), f"{st.step!r} is not an import path; write 'package.module:function'")
+    try:
+        fn = import_step(st.step)
+    except Exception as e:  # noqa: BLE001 - any import-time failure of user code is a spec error
+        raise fail((*sloc, "step"), f"cannot import {st.step}: {type(e).__name__}: {e}") from None
+    try:
+        sig = inspect.signature(fn)
+    except (TypeError, ValueError):
+        return
+    ps = list(sig.parameters.values())
+    if not ps or ps[0].kind not in (ps[0].POSITIONAL_ONLY, ps[0].POSITIONAL_OR_KEYWORD):
+        raise fail((*sloc, "step"), f"{st.step} must take the context as its first positional parameter")
+    by_name = {p.name: p for p in ps[1:] if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    takes_kwargs = any(p.kind is p.VAR_KEYWORD for p in ps)
+    hints = _type_hints(fn)
+    given: dict[str, list[tuple[Loc, Any]]] = {}
+    for key, value in st.params.items():
+        given[key] = [((*sloc, "params", key), value)]
+    for key, values in st.grid.items():
+        given[key] = [((*sloc, "grid", key, i), v) for i, v in enumerate(values)]
+    for key, entries in given.items():
+        if key not in by_name:
+            if takes_kwargs:
+                continue
+            allowed = ", ".join(by_name) or "none"
+            raise fail(entries[0][0][:4], f"{st.step} has no parameter {key!r}; its parameters: {allowed}", key=True)
+        if key in hints:
+            for loc, value in entries:
+                problem = _check_value(hints[key], value)
+                if problem:
+                    hint = _hint_name(hints[key])
+                    raise fail(loc, f"{value!r} does not fit {key}: {hint} of {st.step} ({problem})")
+    for p in ps[1:]:
+        if p.kind is p.POSITIONAL_ONLY and p.default is p.empty:
+            raise fail((*sloc, "step"), f"{st.step}: positional-only parameter {p.name!r} cannot be passed")
+        if p.name in RESERVED_PARAMS and p.default is p.empty and p.kind is not p.VAR_POSITIONAL:
+            raise fail((*sloc, "step"), f"{st.step}: drop parameter {p.name!r}; the platform gives it as ctx.{p.name}")
+        if p.name in by_name and p.default is p.empty and p.name not in given:
+            raise fail(sloc, f"{st.step} requires parameter {p.name!r}; give it in params or grid", key=True)
+
+
+def _find_cycle(stages: Mapping[str, Stage]) -> list[str] | None:
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(name: str) -> list[str] | None:
+        state[name] = 1
+        stack.append(name)
+        for need in stages[name].needs:
+            if state.get(need) == 1:
+                return [*stack[stack.index(need):], need]
+            if need not in state:
+                found = visit(need)
+                if found:
+                    return found
+        stack.pop()
+        state[name] = 2
+        return None
+
+    for name in stages:
+        if name not in state:
+            found = visit(name)
+            if found:
+                return found
+    return None
+
+
+def check_scale(scale: str) -> str:
+    """Return ``scale`` if it is a known preset name, else raise ``ValueError`` listing them."""
+    if scale not in SCALES:
+        raise ValueError(f"scale {scale!r} is unknown; allowed: {', '.join(SCALES)}")
+    return scale

@@ -1,0 +1,427 @@
+"""Run a study's plan on Ray, tracked in MLflow: reuse what is finished, run what is ready, report.
+
+The driver (this process) owns the bookkeeping: it opens the sweep's parent run, looks up a FINISHED run
+for every trial key (those are reused, not rerun), creates each child run before launching its Ray
+task, and writes ``result.json`` and the terminal status when the task returns. A Ray task only runs
+the step and logs into its run. Trials start as soon as their upstreams are done (``ray.wait``), within
+each stage's ``max_concurrent``; a failed trial skips its dependants and nothing else.
+
+Seams for the cluster version: ``ray_runtime`` already ships the checkout to a remote cluster and
+passes the tracking URI; retries use Ray's ``max_retries`` (lost workers) and ``retry_exceptions``; a
+trial's ``checkpoint_dir`` is keyed by trial key so that a retry resumes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import urllib.parse
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import ray
+from rich.console import Console
+from rich.markup import escape
+
+from ablations.context import TrialTask, UpstreamInfo, cpus_for, run_trial
+from ablations.gitinfo import GitInfo, git_info
+from ablations.plan import Plan, Trial, build_plan
+from ablations.progress import Summary, SweepProgress, build_summary, print_summary
+from ablations.spec import Study, resolve_exception
+from ablations.track import (
+    FAILED,
+    FINISHED,
+    MLFLOW_GIT,
+    PENDING,
+    REUSED,
+    SKIPPED,
+    TAG_EPISODES,
+    TAG_GIT,
+    TAG_GIT_DIRTY,
+    TAG_SCALE,
+    TAG_SUMMARY,
+    Tracker,
+    TrialRecord,
+    quiet_mlflow,
+)
+
+WORKING_DIR_EXCLUDES = [".venv", "runs", ".git", "mlruns", "**/__pycache__", "*.rrd", ".pytest_cache", "*.egg-info"]
+_LOOPBACK = {"127.0.0.1", "localhost", "::1", ""}
+
+
+class SweepError(RuntimeError):
+    """A sweep that cannot start as asked (unknown ``--force`` stage, resources no node has, ...)."""
+
+
+@dataclass
+class SweepOutcome:
+    """What a sweep did, for the CLI to print and tests to check."""
+
+    exit_code: int
+    """0 if every trial finished or was reused, 1 if any failed."""
+    parent_run_id: str
+    experiment_id: str
+    summary: Summary
+    records: list[TrialRecord]
+    reused: int
+    ran: int
+    failed: list[TrialRecord] = field(default_factory=list)
+    skipped: list[TrialRecord] = field(default_factory=list)
+
+
+@ray.remote
+def _trial_task(task: TrialTask) -> dict[str, Any]:
+    return run_trial(task)
+
+
+def forced_stages(study: Study, force: Iterable[str]) -> set[str]:
+    """The ``--force`` stages and everything downstream of them."""
+    out: set[str] = set()
+    for stage in force:
+        if stage not in study.stages:
+            raise SweepError(f"--force {stage!r}: no such stage in {study.path}; stages are: {', '.join(study.stages)}")
+        out |= study.downstream(stage)
+    return out
+
+
+def _host(uri_or_address: str) -> str:
+    if "://" not in uri_or_address:
+        uri_or_address = f"x://{uri_or_address}"
+    return urllib.parse.urlparse(uri_or_address).hostname or ""
+
+
+@contextlib.contextmanager
+def ray_runtime(*, address: str | None, tracking_uri: str, project_root: Path) -> Iterator[bool]:
+    """Use the running Ray, or start a local one, or connect to ``address``; yield True if started here."""
+    if ray.is_initialized():
+        yield False
+        return
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    env_vars = {
+        "MLFLOW_TRACKING_URI": tracking_uri,
+        "RAY_USAGE_STATS_ENABLED": "0",
+        "MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT": "true",
+        "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false",
+    }
+    if address in (None, "local"):
+        # Local workers inherit the driver's environment; no runtime_env needed (it costs startup).
+        os.environ.update({k: v for k, v in env_vars.items() if k not in os.environ})
+        ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, logging_level="WARNING")
+    else:
+        if _host(tracking_uri) in _LOOPBACK and _host(address) not in _LOOPBACK | {"auto"}:
+            raise SweepError(
+                f"Ray cluster {address} cannot reach the tracking server {tracking_uri} on loopback; "
+                "pass --tracking-uri (or MLFLOW_TRACKING_URI) with a server the cluster can reach"
+            )
+        import ablations
+
+        ray.init(
+            address=address,
+            logging_level="WARNING",
+            runtime_env={
+                "working_dir": str(project_root),
+                "excludes": WORKING_DIR_EXCLUDES,
+                # The platform lives in platform/ablations, not at the checkout's top level.
+                "py_modules": [str(Path(ablations.__file__).parent)],
+                "env_vars": env_vars,
+            },
+        )
+    try:
+        yield True
+    finally:
+        ray.shutdown()
+
+
+def _needs_of(study: Study, stage: str) -> dict[str, float]:
+    r = study.stages[stage].resources
+    need = {"CPU": r.cpus, **dict(r.custom)}
+    if r.gpus:
+        need["GPU"] = r.gpus
+    return need
+
+
+def infeasible_stages(study: Study, stages: Iterable[str]) -> list[str]:
+    """Stages whose per-trial resources no alive Ray node has (one line each)."""
+    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+    problems = []
+    for stage in stages:
+        need = _needs_of(study, stage)
+        if not any(all(node.get(k, 0) >= v for k, v in need.items()) for node in nodes):
+            have = [{k: v for k, v in node.items() if not k.startswith("node:") and "memory" not in k} for node in nodes]
+            problems.append(f"stage {stage!r} needs {need} per trial; no Ray node has that (nodes: {have})")
+    return problems
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def failure_text(error: BaseException) -> str:
+    """Plain text of a failed task: the worker-side traceback for a step's exception, Ray's account else."""
+    text = _ANSI.sub("", str(error)).strip()
+    if isinstance(error, ray.exceptions.RayTaskError):
+        # Ray renders the worker traceback with its own "ray::task() (pid, ip)" header line.
+        return f"Traceback (most recent call last), in the Ray worker:\n{text}"
+    return f"{type(error).__name__}: {text}"
+
+
+class _Driver:
+    """The launch/wait loop over one plan."""
+
+    def __init__(
+        self,
+        *,
+        plan: Plan,
+        tracker: Tracker,
+        experiment_id: str,
+        parent_id: str,
+        records: dict[str, TrialRecord],
+        progress: SweepProgress,
+        git: GitInfo,
+        runs_root: Path,
+    ) -> None:
+        self.plan, self.tracker, self.exp, self.parent = plan, tracker, experiment_id, parent_id
+        self.records, self.progress, self.git, self.runs_root = records, progress, git, runs_root
+        self.running: dict[ray.ObjectRef, str] = {}
+        self.ran = 0
+
+    def _upstream_info(self, trial: Trial) -> dict[str, UpstreamInfo]:
+        out = {}
+        for stage, key in trial.upstream.items():
+            rec, up = self.records[key], self.plan[key]
+            out[stage] = UpstreamInfo(
+                stage=stage, key=key, run_id=rec.run_id or "", params=up.logged_params, result=rec.result or {}
+            )
+        return out
+
+    def _child(self, trial: Trial) -> str:
+        return self.tracker.create_trial_run(
+            experiment_id=self.exp,
+            parent_id=self.parent,
+            record=self.records[trial.key],
+            params=trial.logged_params,
+            tags={TAG_SCALE: trial.scale, MLFLOW_GIT: self.git.commit_tag, TAG_GIT: self.git.commit_tag,
+                  TAG_GIT_DIRTY: str(self.git.dirty).lower()},
+            upstream=dict(trial.upstream),
+            upstream_runs={s: self.records[k].run_id or "" for s, k in trial.upstream.items()},
+        )  # fmt: skip
+
+    def _launch(self, trial: Trial) -> None:
+        stage = self.plan.study.stages[trial.stage]
+        rec = self.records[trial.key]
+        rec.run_id = self._child(trial)
+        task = TrialTask(
+            key=trial.key,
+            stage=trial.stage,
+            step=trial.step,
+            params=dict(trial.params),
+            seed=trial.seed,
+            scale=trial.scale,
+            cpus=cpus_for(stage.resources.cpus),
+            run_id=rec.run_id,
+            tracking_uri=self.tracker.uri,
+            runs_root=str(self.runs_root),
+            upstream=self._upstream_info(trial),
+        )
+        retry_exc = [resolve_exception(n) for n in stage.retry_exceptions]
+        ref = _trial_task.options(
+            num_cpus=stage.resources.cpus,
+            num_gpus=stage.resources.gpus,
+            resources=dict(stage.resources.custom) or None,
+            max_retries=stage.retries,
+            retry_exceptions=retry_exc or False,
+            name=trial.name,
+        ).remote(task)
+        self.running[ref] = trial.key
+        self.ran += 1
+        self.progress.started(trial.key)
+
+    def _skip(self, trial: Trial, because: str) -> None:
+        rec = self.records[trial.key]
+        rec.status, rec.skipped_because = SKIPPED, because
+        rec.run_id = self._child(trial)
+        self.tracker.skip_trial(rec.run_id, because=because)
+        self.progress.ended(trial.key)
+
+    def _settle(self, ref: ray.ObjectRef) -> None:
+        key = self.running.pop(ref)
+        rec = self.records[key]
+        try:
+            out = ray.get(ref)
+        except Exception as e:  # noqa: BLE001 - any failure of a trial is recorded, not raised
+            text = failure_text(e)
+            rec.status = FAILED
+            rec.error = next((ln for ln in text.strip().splitlines()[::-1] if ln.strip()), type(e).__name__)
+            self.tracker.fail_trial(rec.run_id or "", error=f"{rec.name} failed (trial key {key})\n\n{text}")
+        else:
+            rec.status, rec.result, rec.episodes = FINISHED, out["result"], int(out["episodes"])
+            self.tracker.finish_trial(rec.run_id or "", result=out["result"])
+        self.progress.ended(key)
+
+    def _ready(self) -> list[Trial]:
+        busy: dict[str, int] = {}
+        for key in self.running.values():
+            busy[self.plan[key].stage] = busy.get(self.plan[key].stage, 0) + 1
+        ready = []
+        for trial in self.plan:
+            if self.records[trial.key].status != PENDING:
+                continue
+            ups = [self.records[k] for k in trial.upstream.values()]
+            bad = [u.name for u in ups if u.status in (FAILED, SKIPPED)]
+            if bad:
+                self._skip(trial, because=", ".join(bad))
+                continue
+            if all(u.status in (FINISHED, REUSED) for u in ups):
+                limit = self.plan.study.stages[trial.stage].max_concurrent
+                if limit is None or busy.get(trial.stage, 0) < limit:
+                    busy[trial.stage] = busy.get(trial.stage, 0) + 1
+                    ready.append(trial)
+        return ready
+
+    def run(self) -> None:
+        try:
+            while True:
+                for trial in self._ready():
+                    self._launch(trial)
+                if not self.running:
+                    return
+                done, _ = ray.wait(list(self.running), num_returns=1, timeout=1.0)
+                for ref in done:
+                    self._settle(ref)
+                self.progress.refresh()
+        except BaseException:
+            # Interrupted (Ctrl-C) or the driver broke: stop the work and leave no run RUNNING.
+            for ref, key in list(self.running.items()):
+                with contextlib.suppress(Exception):
+                    ray.cancel(ref, force=True)
+                rec = self.records[key]
+                rec.status = FAILED
+                if rec.run_id:
+                    with contextlib.suppress(Exception):
+                        self.tracker.fail_trial(rec.run_id, error="interrupted: the sweep driver stopped", status="KILLED")
+            raise
+
+
+def _reuse_finished(plan: Plan, tracker: Tracker, records: dict[str, TrialRecord], forced: set[str]) -> None:
+    """Mark every trial that has a FINISHED run (any experiment) as reused, with its result read back."""
+    exp_ids = tracker.experiment_ids()
+    for trial in plan:
+        if trial.stage in forced:
+            continue
+        run = tracker.finished_run(trial.key, experiment_ids=exp_ids)
+        if run is None:
+            continue
+        try:
+            result = tracker.read_result(run.info.run_id)
+        except Exception:  # noqa: BLE001 - a finished run whose result is gone is simply rerun
+            continue
+        rec = records[trial.key]
+        rec.status, rec.run_id, rec.result = REUSED, run.info.run_id, result
+        rec.episodes = int(run.data.tags.get(TAG_EPISODES, "0"))
+
+
+def run_sweep(
+    study: Study,
+    *,
+    tracking_uri: str,
+    runs_root: Path,
+    scale: str | None = None,
+    force: Iterable[str] = (),
+    address: str | None = None,
+    console: Console | None = None,
+) -> SweepOutcome:
+    """Run (or resume) ``study``; ``console`` gets the live display. Ray is only started if a trial
+    has to run (a fully finished sweep just reads its results back)."""
+    quiet_mlflow()
+    console = console or Console()
+    plan = build_plan(study, scale=scale)
+    forced = forced_stages(study, force)
+    git = git_info(study.path)
+    runs_root = Path(runs_root).resolve()
+    tracker = Tracker(tracking_uri)
+    records = {t.key: TrialRecord(key=t.key, stage=t.stage, name=t.name, labels=dict(t.labels)) for t in plan}
+    _reuse_finished(plan, tracker, records, forced)
+    reused = sum(r.status == REUSED for r in records.values())
+    to_run = sorted({t.stage for t in plan if records[t.key].status == PENDING})
+
+    with contextlib.ExitStack() as stack:
+        problems: list[str] = []
+        if to_run:
+            runtime = ray_runtime(address=address, tracking_uri=tracking_uri, project_root=git.root or Path.cwd())
+            started_here = stack.enter_context(runtime)
+            problems = infeasible_stages(study, to_run)
+            if problems and started_here:
+                raise SweepError("; ".join(problems))
+        experiment_id = tracker.experiment_id(study.name) or ""
+        parent_id, reopened = tracker.open_parent(
+            experiment_id=experiment_id,
+            sweep=study.name,
+            spec_hash=plan.spec_hash,
+            tags={
+                TAG_SCALE: plan.scale,
+                MLFLOW_GIT: git.commit_tag,
+                TAG_GIT: git.commit_tag,
+                TAG_GIT_DIRTY: str(git.dirty).lower(),
+                TAG_SUMMARY: json.dumps(list(study.summary)),
+                "mlflow.note.content": study.description,
+                "ablations.study_file": str(study.path),
+            },
+        )
+        stale = tracker.kill_stale_children(parent_id, experiment_id)
+        console.print(
+            f"[bold]{escape(study.name)}[/] ({plan.scale}): {len(plan)} trials, reused {reused} finished trials"
+            + (f", {stale} left running by a stopped driver will rerun" if stale else "")
+            + f"; parent run {parent_id}" + (" (reopened)" if reopened else "")
+        )
+        for p in problems:
+            console.print(f"[yellow]warning:[/] {escape(p)} (waiting for the cluster to provide it)")
+
+        progress = SweepProgress(list(records.values()), stages=study.topological(), console=console)
+        driver = _Driver(
+            plan=plan, tracker=tracker, experiment_id=experiment_id, parent_id=parent_id,
+            records=records, progress=progress, git=git, runs_root=runs_root,
+        )  # fmt: skip
+        status = "KILLED"
+        try:
+            with progress:
+                driver.run()
+            status = "FAILED" if any(r.status == FAILED for r in records.values()) else "FINISHED"
+        finally:
+            tracker.close_parent(parent_id, status=status, records=records.values())
+
+    ordered = [records[t.key] for t in plan]
+    failed = [r for r in ordered if r.status == FAILED]
+    return SweepOutcome(
+        exit_code=1 if failed else 0,
+        parent_run_id=parent_id,
+        experiment_id=experiment_id,
+        summary=build_summary(study.summary, ordered),
+        records=ordered,
+        reused=reused,
+        ran=driver.ran,
+        failed=failed,
+        skipped=[r for r in ordered if r.status == SKIPPED],
+    )
+
+
+def report(console: Console, outcome: SweepOutcome, *, sweep: str, browse: str = "ablations ui") -> None:
+    """The end-of-sweep text: tables, counts, failures, and how to browse and replay."""
+    print_summary(console, outcome.summary)
+    console.print(
+        f"reused {outcome.reused} finished trials, ran {outcome.ran}, "
+        f"failed {len(outcome.failed)}, skipped {len(outcome.skipped)}"
+    )
+    for r in outcome.failed:
+        console.print(f"[red]failed:[/] {escape(r.name)}: {escape(r.error or '')}  (run {r.run_id}, artifact error.txt)")
+    for r in outcome.skipped:
+        console.print(f"[yellow]skipped:[/] {escape(r.name)} because {escape(r.skipped_because or '')} failed")
+    console.print(f"parent run: {outcome.parent_run_id}  (experiment {sweep})")
+    console.print(f"browse:  {browse}")
+    console.print(f"compare: ablations runs {sweep}")
+    if outcome.summary.replay_run_id:
+        console.print(f"replay:  ablations replay {outcome.summary.replay_run_id}")
+

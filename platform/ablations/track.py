@@ -1,0 +1,290 @@
+"""MLflow bookkeeping of sweeps: one parent run per sweep, one child run per trial, found by tags.
+
+Everything goes through ``MlflowClient(tracking_uri=...)`` against a tracking server (the embedded one
+or a cluster's), never a local store, so that the driver and any number of Ray workers can write at
+once. A trial's identity is its content key (tag ``ablations.trial_key``): a FINISHED run with that key,
+in any experiment, is a result that can be reused. The driver owns each run's lifecycle (create,
+``result.json``, terminal status); workers only log params, metrics and artifacts into it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mlflow import MlflowClient
+from mlflow.entities import Metric, Param, Run, RunTag, ViewType
+from mlflow.exceptions import MlflowException
+
+TAG_SWEEP = "ablations.sweep"
+TAG_ROLE = "ablations.role"
+TAG_SPEC = "ablations.spec_hash"
+TAG_SCALE = "ablations.scale"
+TAG_GIT = "ablations.git_commit"
+TAG_GIT_DIRTY = "ablations.git_dirty"
+TAG_STAGE = "ablations.stage"
+TAG_KEY = "ablations.trial_key"
+TAG_UPSTREAM = "ablations.upstream"
+TAG_UPSTREAM_RUNS = "ablations.upstream_runs"
+TAG_LABELS = "ablations.labels"
+TAG_EPISODES = "ablations.episodes"
+TAG_SKIPPED = "ablations.skipped_because"
+TAG_ERROR = "ablations.error"
+TAG_SUMMARY = "ablations.summary_stages"
+TAG_OPENED = "ablations.last_opened_ms"
+MLFLOW_PARENT = "mlflow.parentRunId"
+MLFLOW_GIT = "mlflow.source.git.commit"
+RESULT_ARTIFACT = "result.json"
+ERROR_ARTIFACT = "error.txt"
+TRIALS_ARTIFACT = "trials.json"
+EPISODES_DIR = "episodes"
+_PARAM_MAX = 6000
+_BATCH = 100
+
+# Statuses of a trial as the platform sees them (MLflow's are FINISHED/FAILED/KILLED/RUNNING).
+FINISHED, REUSED, FAILED, SKIPPED, RUNNING, PENDING = "finished", "reused", "failed", "skipped", "running", "pending"
+
+
+def quiet_mlflow() -> None:
+    """Keep MLflow from printing run URLs and download progress bars into the sweep's display."""
+    os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+
+
+def flatten(params: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
+    """Nested mappings -> dotted keys; values as MLflow param strings (JSON for lists)."""
+    out: dict[str, str] = {}
+    for k, v in params.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(flatten(v, prefix=f"{name}."))
+        else:
+            text = v if isinstance(v, str) else json.dumps(v)
+            out[name] = text if len(text) <= _PARAM_MAX else text[: _PARAM_MAX - 1] + "…"
+    return out
+
+
+def log_params(client: MlflowClient, run_id: str, params: Mapping[str, Any]) -> None:
+    items = [Param(k, v) for k, v in flatten(params).items()]
+    for i in range(0, len(items), _BATCH):
+        client.log_batch(run_id, params=items[i : i + _BATCH])
+
+
+def log_metrics(client: MlflowClient, run_id: str, metrics: Mapping[str, float], step: int | None = None) -> None:
+    now = int(time.time() * 1000)
+    items = [Metric(k, float(v), now, step or 0) for k, v in metrics.items()]
+    for i in range(0, len(items), _BATCH):
+        client.log_batch(run_id, metrics=items[i : i + _BATCH])
+
+
+@dataclass
+class TrialRecord:
+    """A trial as the sweep (or ``ablations runs``) knows it: where it ran and what it returned."""
+
+    key: str
+    stage: str
+    name: str
+    labels: Mapping[str, Any]
+    status: str = PENDING
+    run_id: str | None = None
+    result: Mapping[str, Any] | None = None
+    episodes: int = 0
+    error: str | None = None
+    skipped_because: str | None = None
+    duration_s: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "key": self.key,
+            "stage": self.stage,
+            "name": self.name,
+            "labels": dict(self.labels),
+            "status": self.status,
+            "run_id": self.run_id,
+            "episodes": self.episodes,
+        }
+
+
+class Tracker:
+    """The sweep driver's view of the tracking server."""
+
+    def __init__(self, tracking_uri: str) -> None:
+        quiet_mlflow()
+        self.uri = tracking_uri
+        self.client = MlflowClient(tracking_uri=tracking_uri)
+
+    # ------------------------------------------------------------------ experiments and parent runs
+
+    def experiment_id(self, name: str, *, create: bool = True) -> str | None:
+        exp = self.client.get_experiment_by_name(name)
+        if exp is not None:
+            if exp.lifecycle_stage == "deleted":
+                self.client.restore_experiment(exp.experiment_id)
+            return exp.experiment_id
+        return self.client.create_experiment(name) if create else None
+
+    def parents(self, sweep: str, experiment_id: str) -> list[Run]:
+        """Parent runs of ``sweep``, most recently opened first."""
+        runs = self.client.search_runs(
+            [experiment_id],
+            filter_string=f"tags.`{TAG_SWEEP}` = '{_q(sweep)}' and tags.`{TAG_ROLE}` = 'sweep'",
+            max_results=1000,
+        )
+        return sorted(runs, key=lambda r: int(r.data.tags.get(TAG_OPENED, r.info.start_time or 0)), reverse=True)
+
+    def open_parent(
+        self, *, experiment_id: str, sweep: str, spec_hash: str, tags: Mapping[str, str]
+    ) -> tuple[str, bool]:
+        """The parent run of this exact sweep (same name and plan hash), reopened; or a new one."""
+        found = [r for r in self.parents(sweep, experiment_id) if r.data.tags.get(TAG_SPEC) == spec_hash]
+        opened = {TAG_OPENED: str(int(time.time() * 1000))}
+        if found:
+            run_id = found[0].info.run_id
+            self.client.update_run(run_id, status="RUNNING")
+            self._set_tags(run_id, {**tags, **opened})
+            return run_id, True
+        all_tags = {TAG_SWEEP: sweep, TAG_ROLE: "sweep", TAG_SPEC: spec_hash, **tags, **opened}
+        run = self.client.create_run(experiment_id, tags=all_tags, run_name=sweep)
+        return run.info.run_id, False
+
+    def close_parent(self, run_id: str, *, status: str, records: Iterable[TrialRecord]) -> None:
+        records = list(records)
+        self.client.log_text(run_id, json.dumps([r.to_json() for r in records], indent=1), TRIALS_ARTIFACT)
+        counts: dict[str, float] = {}
+        for r in records:
+            counts[f"trials_{r.status}"] = counts.get(f"trials_{r.status}", 0) + 1
+        counts["trials_total"] = len(records)
+        log_metrics(self.client, run_id, counts)
+        self.client.set_terminated(run_id, status=status)
+
+    def kill_stale_children(self, parent_id: str, experiment_id: str) -> int:
+        """Children left RUNNING by a driver that died: mark them KILLED (they will be rerun)."""
+        stale = self.client.search_runs(
+            [experiment_id],
+            filter_string=f"tags.`{MLFLOW_PARENT}` = '{parent_id}' and attributes.status = 'RUNNING'",
+            max_results=10000,
+        )
+        for r in stale:
+            self.client.set_tag(r.info.run_id, TAG_ERROR, "left RUNNING by a driver that stopped; rerun")
+            self.client.set_terminated(r.info.run_id, status="KILLED")
+        return len(stale)
+
+    # ------------------------------------------------------------------ trials
+
+    def experiment_ids(self) -> list[str]:
+        return [e.experiment_id for e in self.client.search_experiments(view_type=ViewType.ACTIVE_ONLY)]
+
+    def finished_run(self, key: str, *, experiment_ids: list[str] | None = None) -> Run | None:
+        """The newest FINISHED run with trial key ``key``, in any experiment."""
+        ids = experiment_ids or self.experiment_ids()
+        runs = self.client.search_runs(
+            ids,
+            filter_string=f"tags.`{TAG_KEY}` = '{_q(key)}' and attributes.status = 'FINISHED'",
+            order_by=["attributes.start_time DESC"],
+            max_results=1,
+        )
+        return runs[0] if runs else None
+
+    def create_trial_run(
+        self,
+        *,
+        experiment_id: str,
+        parent_id: str,
+        record: TrialRecord,
+        params: Mapping[str, Any],
+        tags: Mapping[str, str],
+        upstream: Mapping[str, str],
+        upstream_runs: Mapping[str, str],
+    ) -> str:
+        all_tags = {
+            MLFLOW_PARENT: parent_id,
+            TAG_ROLE: "trial",
+            TAG_STAGE: record.stage,
+            TAG_KEY: record.key,
+            TAG_LABELS: json.dumps(dict(record.labels)),
+            TAG_UPSTREAM: json.dumps(dict(upstream)),
+            TAG_UPSTREAM_RUNS: json.dumps(dict(upstream_runs)),
+            **tags,
+        }
+        run = self.client.create_run(experiment_id, tags=all_tags, run_name=record.name)
+        log_params(self.client, run.info.run_id, params)
+        return run.info.run_id
+
+    def finish_trial(self, run_id: str, *, result: Mapping[str, Any]) -> None:
+        # Key order is kept: it is the step's column order in the summary table.
+        self.client.log_text(run_id, json.dumps(result, indent=1), RESULT_ARTIFACT)
+        self.client.set_terminated(run_id, status="FINISHED")
+
+    def fail_trial(self, run_id: str, *, error: str, status: str = "FAILED") -> None:
+        self.client.log_text(run_id, error, ERROR_ARTIFACT)
+        first = next((line for line in error.strip().splitlines()[::-1] if line.strip()), "failed")
+        self.client.set_tag(run_id, TAG_ERROR, first[:4000])
+        self.client.set_terminated(run_id, status=status)
+
+    def skip_trial(self, run_id: str, *, because: str) -> None:
+        self.client.set_tag(run_id, TAG_SKIPPED, because)
+        self.client.set_terminated(run_id, status="KILLED")
+
+    def read_result(self, run_id: str) -> dict[str, Any]:
+        with tempfile.TemporaryDirectory(prefix="ablations-result-") as tmp:
+            local = self.client.download_artifacts(run_id, RESULT_ARTIFACT, tmp)
+            return json.loads(Path(local).read_text())
+
+    # ------------------------------------------------------------------ reading a sweep back
+
+    def read_sweep(self, sweep: str) -> tuple[Run, list[TrialRecord]] | None:
+        """The most recently opened parent run of ``sweep`` and its trials (results re-read)."""
+        exp_id = self.experiment_id(sweep, create=False)
+        if exp_id is None:
+            return None
+        parents = self.parents(sweep, exp_id)
+        if not parents:
+            return None
+        parent = parents[0]
+        try:
+            with tempfile.TemporaryDirectory(prefix="ablations-trials-") as tmp:
+                listed = json.loads(Path(self.client.download_artifacts(parent.info.run_id, TRIALS_ARTIFACT, tmp)).read_text())
+        except (MlflowException, OSError, ValueError):
+            listed = None
+        if listed is None:
+            children = self.client.search_runs(
+                [exp_id], filter_string=f"tags.`{MLFLOW_PARENT}` = '{parent.info.run_id}'", max_results=10000
+            )
+            listed = [
+                {
+                    "key": r.data.tags.get(TAG_KEY, ""),
+                    "stage": r.data.tags.get(TAG_STAGE, ""),
+                    "name": r.info.run_name,
+                    "labels": json.loads(r.data.tags.get(TAG_LABELS, "{}")),
+                    "run_id": r.info.run_id,
+                }
+                for r in sorted(children, key=lambda r: r.info.start_time or 0)
+            ]
+        records = []
+        for item in listed:
+            rec = TrialRecord(key=item["key"], stage=item["stage"], name=item["name"], labels=item["labels"])
+            rec.run_id = item.get("run_id")
+            if rec.run_id:
+                run = self.client.get_run(rec.run_id)
+                rec.status = {"FINISHED": FINISHED, "FAILED": FAILED, "RUNNING": RUNNING}.get(run.info.status, SKIPPED)
+                rec.episodes = int(run.data.tags.get(TAG_EPISODES, "0"))
+                rec.error = run.data.tags.get(TAG_ERROR)
+                if rec.status == FINISHED:
+                    rec.result = self.read_result(rec.run_id)
+            records.append(rec)
+        return parent, records
+
+    def _set_tags(self, run_id: str, tags: Mapping[str, str]) -> None:
+        self.client.log_batch(run_id, tags=[RunTag(k, v) for k, v in tags.items()])
+
+
+def _q(value: str) -> str:
+    """Escape a value for an MLflow filter string literal."""
+    return value.replace("\\", "\\\\").replace("'", "\\'")

@@ -1,0 +1,245 @@
+"""The slot book on a real SQLite file: windows, bookings, roles, progress across slots, and concurrency.
+
+Concurrency is tested with real threads and real processes booking on one file at the same moment.
+"""
+
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from datetime import datetime, timedelta, timezone
+
+import pytest
+
+from ablations.slotbook import BookingRefused, NotFound, PermissionDenied, SlotBook, SlotBookError
+
+T0 = datetime(2030, 5, 6, 8, 0, tzinfo=timezone.utc)
+H = timedelta(hours=1)
+
+
+class Clock:
+    def __init__(self, t):
+        self.t = t
+
+    def __call__(self):
+        return self.t
+
+
+@pytest.fixture
+def clock():
+    return Clock(T0 - timedelta(days=1))
+
+
+@pytest.fixture
+def book(tmp_path, clock):
+    b = SlotBook(tmp_path / "slots.sqlite", clock=clock)
+    b.grant_operator("olga", by="olga")
+    b.open_window(by="olga", start=T0, end=T0 + 8 * H, note="Tuesday")
+    return b
+
+
+def _book(b, who="ann", study="real_eval", start=T0, length=H, **kw):
+    kw.setdefault("picks", 100)
+    return b.book(who=who, study=study, models=["teacher", "student"], start=start, length=length, **kw)
+
+
+def test_book_and_refusals_name_their_reason(book):
+    a = _book(book, start=T0 + H, length=2 * H)
+    assert a.state == "booked" and a.length == 2 * H and a.models == ("teacher", "student") and a.picks == 100
+    with pytest.raises(BookingRefused, match=rf"overlap: .*overlaps booking {a.id} of 'ann'") as info:
+        _book(book, who="bob", start=T0 + 2 * H, length=2 * H)
+    assert info.value.reason == "overlap"
+    with pytest.raises(BookingRefused, match="outside_window: .*not inside an availability window") as info:
+        _book(book, who="bob", start=T0 + 7 * H, length=2 * H)  # runs past the window's end
+    assert info.value.reason == "outside_window"
+    with pytest.raises(BookingRefused, match=r"bad_quantity: picks=0: must be a whole number of at least 1"):
+        _book(book, who="bob", start=T0 + 4 * H, picks=0)
+    with pytest.raises(BookingRefused, match="bad_quantity: give picks or epochs"):
+        _book(book, who="bob", start=T0 + 4 * H, picks=None)
+    with pytest.raises(BookingRefused, match="bad_time: start=.*must be timezone-aware"):
+        _book(book, who="bob", start=datetime(2030, 5, 6, 12, 0))
+    with pytest.raises(BookingRefused, match=r"bad_time: the slot's length 0:00:00 must be positive"):
+        _book(book, who="bob", start=T0 + 4 * H, length=timedelta(0))
+    with pytest.raises(BookingRefused, match="bad_request: models"):
+        book.book(who="bob", study="s", models=[], start=T0 + 4 * H, length=H, picks=5)
+    # adjoining slots are fine: [1h, 3h) and [3h, 4h) do not overlap
+    b = _book(book, who="bob", start=T0 + 3 * H, length=H, epochs=2, picks=None)
+    assert b.epochs == 2 and b.picks is None
+    assert [x.id for x in book.bookings()] == [a.id, b.id]
+
+
+def test_windows_adjoin_and_only_operators_open_them(book):
+    book.open_window(by="olga", start=T0 + 8 * H, end=T0 + 12 * H)
+    spanning = _book(book, start=T0 + 7 * H, length=2 * H)  # across two adjoining windows
+    assert spanning.end == T0 + 9 * H
+    with pytest.raises(PermissionDenied, match="only an operator"):
+        book.open_window(by="ann", start=T0 + 20 * H, end=T0 + 22 * H)
+    book.open_window(by="olga", start=T0 + 14 * H, end=T0 + 16 * H)
+    with pytest.raises(BookingRefused, match=r"outside_window: .*uncovered from 2030-05-06T20:00"):
+        _book(book, who="bob", start=T0 + 11 * H, length=4 * H)  # the gap 12h..14h
+    w = book.windows()[-1]
+    slot = _book(book, who="bob", start=T0 + 14 * H, length=H)
+    with pytest.raises(BookingRefused, match=f"window_in_use: .*booking {slot.id}"):
+        book.close_window(w.id, by="olga")
+    book.cancel(slot.id, by="bob")
+    book.close_window(w.id, by="olga")
+    assert len(book.windows()) == 2
+
+
+def test_only_the_owner_or_an_operator_changes_or_cancels(book):
+    a = _book(book, start=T0, length=H)
+    with pytest.raises(PermissionDenied, match="belongs to 'ann'"):
+        book.cancel(a.id, by="bob")
+    with pytest.raises(PermissionDenied, match="belongs to 'ann'"):
+        book.change(a.id, by="bob", start=T0 + 5 * H)
+    moved = book.change(a.id, by="ann", start=T0 + 30 * timedelta(minutes=1))  # overlaps only itself: fine
+    assert moved.start == T0 + timedelta(minutes=30) and moved.end == T0 + timedelta(minutes=90)
+    assert book.get(a.id).picks == 100
+    other = _book(book, who="bob", start=T0 + 3 * H)
+    with pytest.raises(BookingRefused, match=f"overlap: .*booking {other.id}"):
+        book.change(a.id, by="ann", start=T0 + 3 * H)
+    cancelled = book.cancel(other.id, by="olga", reason="maintenance")  # operators may cancel anyone's
+    assert cancelled.state == "cancelled"
+    assert book.change(a.id, by="ann", start=T0 + 3 * H).start == T0 + 3 * H  # the freed time can be taken
+    with pytest.raises(BookingRefused, match="already cancelled"):
+        book.cancel(other.id, by="bob")
+    with pytest.raises(NotFound):
+        book.cancel(9999, by="olga")
+    assert [e["what"] for e in book.events(booking_id=other.id)] == ["book", "cancel"]
+
+
+def test_a_job_stops_at_its_slot_end_and_resumes_in_the_next_slot(book, clock):
+    first = _book(book, start=T0, length=H, picks=300)
+    second = _book(book, start=T0 + 4 * H, length=H, picks=300)
+    bob = _book(book, who="bob", start=T0 + 2 * H, length=H)
+    assert first.job_id == second.job_id != bob.job_id
+    # before the slot: nothing active, and the job may not start
+    clock.t = T0 - timedelta(minutes=10)
+    assert book.active() is None
+    with pytest.raises(BookingRefused, match="outside_slot"):
+        book.start_run(first.id, by="ann")
+    # inside it
+    clock.t = T0 + timedelta(minutes=15)
+    assert book.active().id == first.id
+    assert book.time_left(first.id) == timedelta(minutes=45)
+    with pytest.raises(PermissionDenied):
+        book.start_run(first.id, by="bob")
+    book.start_run(first.id, by="ann")
+    book.record_progress(first.id, picks_done=120)
+    with pytest.raises(BookingRefused, match="must be a whole number >= the recorded 120"):
+        book.record_progress(first.id, picks_done=100)
+    assert not book.should_stop(first.id)
+    clock.t = T0 + timedelta(minutes=58)
+    assert book.should_stop(first.id, margin=timedelta(minutes=5))  # wind down before the end
+    ended = book.end_run(first.id, finished=False, picks_done=140)
+    assert ended.state == "interrupted" and ended.picks_done == 140
+    job = book.job(first.job_id)
+    assert (job.picks_done, job.picks_left, job.finished) == (140, 160, False)
+    # the next slot of the same owner+study continues the job
+    clock.t = T0 + 4 * H
+    assert book.active().id == second.id
+    book.start_run(second.id, by="olga")  # the cell service, as an operator
+    book.end_run(second.id, finished=True, picks_done=160)
+    job = book.job(first.job_id)
+    assert job.finished and job.picks_done == 300 and job.picks_left == 0 and job.booking_ids == (first.id, second.id)
+    # a new booking after the job is done starts a new job
+    third = _book(book, start=T0 + 6 * H, length=H)
+    assert third.job_id != first.job_id
+
+
+def test_finishing_a_job_releases_its_later_slots_and_a_dead_runner_expires(book, clock):
+    a = _book(book, start=T0, length=H, epochs=10, picks=None)
+    b = _book(book, start=T0 + 2 * H, length=H, epochs=10, picks=None)
+    c = _book(book, start=T0 + 4 * H, length=H, epochs=10, picks=None)
+    clock.t = T0 + timedelta(minutes=5)
+    book.start_run(a.id, by="ann")
+    clock.t = T0 + timedelta(minutes=70)  # the runner died and never ended its slot
+    assert book.expire() == [a.id] and book.get(a.id).state == "interrupted"
+    clock.t = T0 + 2 * H + timedelta(minutes=1)
+    book.start_run(b.id, by="ann")
+    book.end_run(b.id, finished=True, epochs_done=10)
+    assert book.get(c.id).state == "cancelled"  # no longer needed: the cell is free for others
+    assert _book(book, who="bob", start=T0 + 4 * H).state == "booked"
+
+
+def test_corrupt_file_is_refused(tmp_path):
+    bad = tmp_path / "slots.sqlite"
+    bad.write_bytes(b"this is not a database" * 100)
+    with pytest.raises(SlotBookError, match="not a usable slot book"):
+        SlotBook(bad)
+
+
+def test_the_first_operator_grants_itself(tmp_path):
+    b = SlotBook(tmp_path / "s.sqlite")
+    with pytest.raises(PermissionDenied, match="first one must grant itself"):
+        b.grant_operator("mallory", by="eve")
+    b.grant_operator("olga", by="olga")
+    with pytest.raises(PermissionDenied):
+        b.grant_operator("eve", by="eve")
+    b.grant_operator("pat", by="olga")
+    assert b.is_operator("pat") and not b.is_operator("eve")
+
+
+def test_two_threads_booking_at_once_get_non_overlapping_slots(book):
+    barrier = threading.Barrier(2)
+    results = {}
+
+    def worker(name, start):
+        other = SlotBook(book.path, clock=book._clock)  # each user has its own handle on the file
+        barrier.wait()
+        try:
+            results[name] = _book(other, who=name, start=start, length=2 * H)
+        except BookingRefused as exc:
+            results[name] = exc
+
+    threads = [threading.Thread(target=worker, args=("ann", T0 + H)), threading.Thread(target=worker, args=("bob", T0 + 2 * H))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    won = [r for r in results.values() if not isinstance(r, Exception)]
+    lost = [r for r in results.values() if isinstance(r, Exception)]
+    assert len(won) == 1 and len(lost) == 1 and lost[0].reason == "overlap"
+    assert [b.owner for b in book.bookings()] == [won[0].owner]
+
+
+_CHILD = textwrap.dedent("""
+    import random, sys, time
+    from datetime import datetime, timedelta, timezone
+    from ablations.slotbook import BookingRefused, SlotBook
+    path, who, go_at = sys.argv[1], sys.argv[2], float(sys.argv[3])
+    t0 = datetime(2030, 5, 6, 8, 0, tzinfo=timezone.utc)
+    book = SlotBook(path, clock=lambda: t0 - timedelta(days=1))
+    rng = random.Random(who)
+    while time.time() < go_at:
+        time.sleep(0.001)
+    won = lost = 0
+    for i in range(25):
+        start = t0 + timedelta(minutes=15 * rng.randrange(0, 28)) if i else t0  # everyone first tries the same slot
+        try:
+            book.book(who=who, study="s", models=["m"], start=start, length=timedelta(minutes=15 * rng.randint(1, 4)), picks=10)
+            won += 1
+        except BookingRefused as exc:
+            assert exc.reason == "overlap", exc
+            lost += 1
+    print(won, lost)
+""")
+
+
+def test_processes_booking_at_once_get_non_overlapping_slots(book, tmp_path):
+    script = tmp_path / "child.py"
+    script.write_text(_CHILD)
+    go_at = time.time() + 1.5  # after every child has started and opened the book
+    procs = [subprocess.Popen([sys.executable, str(script), str(book.path), who, str(go_at)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for who in ("ann", "bob", "cyd")]
+    outs = [p.communicate(timeout=60) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
+    counts = [tuple(map(int, o[0].split())) for o in outs]
+    print("\nprocess (won, refused):", counts)
+    assert all(w + l == 25 for w, l in counts)
+    slots = sorted((b.start, b.end, b.owner) for b in book.bookings(states=["booked"]))
+    assert sum(w for w, _ in counts) == len(slots) >= 3
+    assert sum(1 for s in slots if s[0] == T0) == 1  # the slot all three wanted went to exactly one
+    for (s1, e1, _), (s2, e2, _) in zip(slots, slots[1:]):
+        assert e1 <= s2, f"overlap: {s1}..{e1} and {s2}..{e2}"

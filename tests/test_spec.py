@@ -1,0 +1,278 @@
+"""Study-file validation: every bad input is one line naming file, line and field; nothing starts."""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from ablations.cli import main
+from ablations.spec import SpecError, load_study
+
+GOOD = """\
+name: spec-good
+description: fine
+scale: cpu
+seeds: [0, 1]
+stages:
+  data:
+    step: toy_steps:make_data
+    params: {n: 3}
+    resources: {cpus: 1, custom: {robot_cell: 1}}
+  train:
+    step: toy_steps:train
+    needs: [data]
+    grid: {lr: [0.1, 1]}
+    retries: 1
+    retry_exceptions: [ValueError, json.JSONDecodeError]
+    max_concurrent: 2
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "study.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def test_good_study_loads_with_defaults(tmp_path: Path) -> None:
+    study = load_study(write(tmp_path, GOOD))
+    assert study.name == "spec-good" and study.scale == "cpu" and study.seeds == (0, 1)
+    assert list(study.stages) == ["data", "train"]
+    train = study.stages["train"]
+    assert train.grid == {"lr": (0.1, 1)} and train.needs == ("data",)
+    assert train.retries == 1 and train.retry_exceptions == ("ValueError", "json.JSONDecodeError")
+    assert study.stages["data"].resources.custom == {"robot_cell": 1}
+    assert study.stages["data"].resources.gpus == 0
+    assert study.summary == ("train",)  # default: the stages nothing depends on
+    assert study.downstream("data") == {"data", "train"}
+
+
+# (description, text, field path in the message, line, words that must be in the message)
+BAD = [
+    (
+        "unknown stage in needs",
+        GOOD.replace("needs: [data]", "needs: [dta]"),
+        "stages.train.needs[0]",
+        12,
+        ["unknown stage 'dta'", "data, train"],
+    ),
+    (
+        "cycle",
+        GOOD.replace("    params: {n: 3}", "    needs: [train]\n    params: {n: 3}"),
+        "stages.data.needs",
+        8,
+        ["cycle", "data -> train -> data"],
+    ),
+    (
+        "unimportable module",
+        GOOD.replace("toy_steps:train", "toy_stepz:train"),
+        "stages.train.step",
+        11,
+        ["cannot import", "ModuleNotFoundError"],
+    ),
+    (
+        "missing function",
+        GOOD.replace("toy_steps:train", "toy_steps:trane"),
+        "stages.train.step",
+        11,
+        ["no attribute 'trane'"],
+    ),
+    (
+        "not callable",
+        GOOD.replace("toy_steps:train", "toy_steps:NOT_CALLABLE"),
+        "stages.train.step",
+        11,
+        ["not a function"],
+    ),
+    (
+        "grid value of the wrong type",
+        GOOD.replace("grid: {lr: [0.1, 1]}", "grid: {lr: [0.1, fast]}"),
+        "stages.train.grid.lr[1]",
+        13,
+        ["'fast'", "lr: float", "valid number"],
+    ),
+    (
+        "param of the wrong type",
+        GOOD.replace("params: {n: 3}", "params: {n: 3.5}"),
+        "stages.data.params.n",
+        8,
+        ["3.5", "n: int"],
+    ),
+    (
+        "unknown param",
+        GOOD.replace("params: {n: 3}", "params: {n: 3, size: 2}"),
+        "stages.data.params.size",
+        8,
+        ["no parameter 'size'", "n, offset, salt"],
+    ),
+    (
+        "missing required param",
+        GOOD.replace("    grid: {lr: [0.1, 1]}\n", ""),
+        "stages.train",
+        10,
+        ["requires parameter 'lr'"],
+    ),
+    (
+        "missing required field",
+        GOOD.replace("    step: toy_steps:make_data\n", ""),
+        "stages.data.step",
+        6,
+        ["required field 'step' is missing"],
+    ),
+    (
+        "missing stages",
+        "name: x\n",
+        "stages",
+        1,
+        ["required field 'stages' is missing"],
+    ),
+    (
+        "unknown stage key",
+        GOOD.replace("    max_concurrent: 2", "    max_concurency: 2"),
+        "stages.train.max_concurency",
+        16,
+        ["unknown key 'max_concurency'", "max_concurrent"],
+    ),
+    (
+        "unknown top-level key",
+        GOOD + "sumary: [train]\n",
+        "sumary",
+        17,
+        ["unknown key 'sumary'", "summary"],
+    ),
+    (
+        "unknown scale",
+        GOOD.replace("scale: cpu", "scale: huge"),
+        "scale",
+        3,
+        ["'huge'", "smoke, cpu, paper"],
+    ),
+    (
+        "negative retries",
+        GOOD.replace("retries: 1", "retries: -1"),
+        "stages.train.retries",
+        14,
+        ["greater than or equal to 0"],
+    ),
+    (
+        "unknown exception name",
+        GOOD.replace("[ValueError, json.JSONDecodeError]", "[ValueEror]"),
+        "stages.train.retry_exceptions[0]",
+        15,
+        ["not an exception class"],
+    ),
+    (
+        "reserved param",
+        GOOD.replace("params: {n: 3}", "params: {n: 3, seed: 4}"),
+        "stages.data.params.seed",
+        8,
+        ["reserved", "ctx.seed"],
+    ),
+    (
+        "grid entry not a list",
+        GOOD.replace("grid: {lr: [0.1, 1]}", "grid: {lr: 0.1}"),
+        "stages.train.grid.lr",
+        13,
+        ["valid list"],
+    ),
+    (
+        "unknown summary stage",
+        GOOD + "summary: [evaluate]\n",
+        "summary[0]",
+        17,
+        ["unknown stage 'evaluate'"],
+    ),
+    (
+        "duplicate key",
+        GOOD.replace("    params: {n: 3}\n", "    params: {n: 3}\n    params: {n: 4}\n"),
+        "stages.data.params",
+        9,
+        ["duplicate key"],
+    ),
+    (
+        "step taking seed",
+        GOOD.replace("toy_steps:train", "toy_steps:wants_seed").replace("    grid: {lr: [0.1, 1]}\n", ""),
+        "stages.train.step",
+        11,
+        ["ctx.seed"],
+    ),
+]
+
+
+@pytest.mark.parametrize(("text", "field", "line", "words"), [b[1:] for b in BAD], ids=[b[0] for b in BAD])
+def test_bad_study_names_file_line_field(tmp_path: Path, text: str, field: str, line: int, words: list[str]) -> None:
+    path = write(tmp_path, text)
+    with pytest.raises(SpecError) as info:
+        load_study(path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert message.startswith(f"{path}:{line}: {field}: "), message
+    for word in words:
+        assert word in message, message
+
+
+def test_type_hints_literal_path_optional_and_kwargs(tmp_path: Path) -> None:
+    ok = """\
+    name: typed
+    stages:
+      a:
+        step: toy_steps:typed
+        params: {rate: 1, count: 2, mode: b, path: /tmp/x}
+      b:
+        step: toy_steps:open_kwargs
+        params: {anything: [1, 2], goes: {x: 1}}
+    """
+    study = load_study(write(tmp_path, ok))
+    assert study.stages["a"].params["rate"] == 1  # float accepts an int
+    bad_literal = ok.replace("mode: b", "mode: c")
+    with pytest.raises(SpecError, match=r"stages\.a\.params\.mode: 'c' does not fit mode: .*'a' or 'b'"):
+        load_study(write(tmp_path, bad_literal))
+    bad_int = ok.replace("count: 2", "count: '2'")
+    with pytest.raises(SpecError, match=r"stages\.a\.params\.count: '2' does not fit count: int"):
+        load_study(write(tmp_path, bad_int))
+
+
+def test_unreadable_and_invalid_yaml(tmp_path: Path) -> None:
+    with pytest.raises(SpecError, match="cannot read study file"):
+        load_study(tmp_path / "missing.yaml")
+    with pytest.raises(SpecError, match=r"study\.yaml:2: not valid YAML"):
+        load_study(write(tmp_path, "name: x\nstages: a: b\n"))
+    with pytest.raises(SpecError, match="a study file is a mapping"):
+        load_study(write(tmp_path, "- just\n- a list\n"))
+
+
+def test_cli_exits_2_and_starts_nothing(
+    tmp_path: Path, mlflow_server: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import ray
+    from mlflow import MlflowClient
+
+    import ablations.server
+
+    started: list[str] = []
+    monkeypatch.setattr(ray, "init", lambda *a, **k: started.append("ray.init"))
+    monkeypatch.setattr(ablations.server, "start_server", lambda *a, **k: started.append("mlflow server"))
+    client = MlflowClient(mlflow_server)
+    before = [(e.experiment_id, len(client.search_runs([e.experiment_id]))) for e in client.search_experiments()]
+
+    bad = write(tmp_path, GOOD.replace("grid: {lr: [0.1, 1]}", "grid: {lr: [0.1, fast]}"))
+    runs = tmp_path / "runs"
+    assert main(["sweep", str(bad), "--runs-dir", str(runs)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{bad}:13: stages.train.grid.lr[1]" in err
+
+    # Without a tracking URI the embedded server would start: it must not, and no runs dir appears.
+    monkeypatch.delenv("MLFLOW_TRACKING_URI")
+    assert main(["sweep", str(bad), "--runs-dir", str(runs)]) == 2
+    good = write(tmp_path, GOOD, "good.yaml")
+    assert main(["sweep", str(good), "--runs-dir", str(runs), "--scale", "huge"]) == 2
+    assert "--scale: scale 'huge' is unknown; allowed: smoke, cpu, paper" in capsys.readouterr().err
+    assert main(["sweep", str(good), "--runs-dir", str(runs), "--force", "nope"]) == 2
+    assert "--force 'nope': no such stage" in capsys.readouterr().err
+
+    assert started == []
+    assert not runs.exists()
+    after = [(e.experiment_id, len(client.search_runs([e.experiment_id]))) for e in client.search_experiments()]
+    assert sorted(after) == sorted(before)

@@ -1,0 +1,83 @@
+"""The step functions of the paper's pipeline, run in-process with a tiny ctx at smoke scale."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from grasping import studies
+from grasping.data import read_dataset
+from tests.inline_ctx import InlineContext
+
+RERUN = Path(sys.executable).with_name("rerun")
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("pipeline")
+    out = {}
+
+    data = InlineContext(root / "data")
+    out["data"] = studies.collect_sim_dataset(data, n_human=40, n_robot=40)
+    up = {"data": data.as_upstream("data", out["data"])}
+
+    proxy = InlineContext(root / "proxy", upstreams=dict(up))
+    out["proxy"] = studies.train_affordance(proxy, epochs=1)
+    up["proxy"] = proxy.as_upstream("proxy", out["proxy"])
+
+    teacher = InlineContext(root / "teacher", upstreams=dict(up))
+    out["teacher"] = studies.train_teacher(teacher, label_fraction=0.5, epochs=1)
+    up["teacher"] = teacher.as_upstream("teacher", out["teacher"])
+
+    labels = InlineContext(root / "labels", upstreams=dict(up))
+    out["pseudo_labels"] = studies.pseudo_label(labels, angles_sampled=4, top_n=2)
+    up["pseudo_labels"] = labels.as_upstream("pseudo_labels", out["pseudo_labels"])
+
+    student = InlineContext(root / "student", upstreams=dict(up))
+    out["student"] = studies.train_student(student, epochs=1)
+    up["student"] = student.as_upstream("student", out["student"])
+
+    evaluate = InlineContext(root / "evaluate", upstreams=dict(up))
+    out["evaluate"] = studies.evaluate_in_sim(evaluate, picks=6, record_episodes=1)
+    return out, {"data": data, "teacher": teacher, "labels": labels, "evaluate": evaluate}
+
+
+def test_collected_dataset_has_both_sources_and_disjoint_splits(pipeline):
+    out, ctxs = pipeline
+    assert out["data"]["n_human"] == 40 and out["data"]["n_robot"] == 40
+    table = read_dataset(ctxs["data"].artifact_root / "dataset")
+    assert len(table) == 80 and set(table.source) == {"human", "robot"}
+    import json
+
+    splits = json.loads((ctxs["data"].artifact_root / "splits.json").read_text())
+    seen = [set(v) for v in splits.values()]
+    assert sum(len(s) for s in seen) == len(set().union(*seen)) == len(table.scenes())
+
+
+def test_teacher_uses_its_label_fraction(pipeline):
+    out, _ = pipeline
+    assert 0 < out["teacher"]["n_labels"] < 40
+    assert 0.0 <= out["teacher"]["proxy_success_rate"] <= 1.0
+
+
+def test_pseudo_labels_are_teacher_successes_top_n(pipeline):
+    out, ctxs = pipeline
+    labels = read_dataset(ctxs["labels"].artifact_root / "labels")
+    assert set(labels.source) == {"teacher"} and labels.success.all()
+    assert out["pseudo_labels"]["n_scenes"] < len(labels) <= 2 * out["pseudo_labels"]["n_scenes"]
+
+
+def test_evaluation_counts_picks_and_records_an_episode(pipeline):
+    out, ctxs = pipeline
+    result = out["evaluate"]
+    for name in ("teacher", "student"):
+        assert result[f"{name}_attempts"] == 6
+        assert 0.0 <= result[f"{name}_success_rate"] <= 1.0
+    assert ctxs["evaluate"].episodes, "no episode recorded"
+    for rrd in ctxs["evaluate"].episodes:
+        subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], check=True, capture_output=True)
