@@ -8,7 +8,7 @@ Softmax3D BCE, Adam step) at the cpu preset, and the process's peak resident mem
 
 Progress goes to stderr; the last line on stdout is one JSON object.
 
-    .venv/bin/python benchmarks/policy_latency.py [--repeats 3] [--paper-repeats 1] [--threads N] [--device cpu|cuda]
+    .venv/bin/python benchmarks/policy_latency.py [--repeats 5] [--paper-repeats 2] [--threads N] [--device cpu|cuda]
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import statistics
 import sys
 import time
 
@@ -63,15 +62,26 @@ def per_angle_loop(policy: GraspPolicy, depth: np.ndarray) -> tuple[int, int, in
 
 
 def time_ms(fn, *, repeats: int, device: torch.device) -> float:
-    fn()  # warm-up: allocator, kernels, lazy init
+    """Fastest of ``repeats`` timed runs after a warm-up (the minimum is the least noisy estimate on
+    a machine shared with other work)."""
+    return time_pair_ms(fn, None, repeats=repeats, device=device)[0]
+
+
+def time_pair_ms(fn_a, fn_b, *, repeats: int, device: torch.device) -> tuple[float, float]:
+    """Fastest run of each of two functions, timed alternately so that load from other processes hits
+    both alike (these machines are shared: compare the two within one run, never across runs)."""
+    fns = [f for f in (fn_a, fn_b) if f is not None]
+    for fn in fns:
+        fn()  # warm-up: allocator, kernels, lazy init
     sync(device)
-    times = []
+    best = [float("inf")] * len(fns)
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        times.append((time.perf_counter() - t0) * 1000)
-    return statistics.median(times)
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            sync(device)
+            best[i] = min(best[i], (time.perf_counter() - t0) * 1000)
+    return (best[0], best[1] if len(best) > 1 else float("nan"))
 
 
 def deployment(preset: str, size: int, *, repeats: int, device: torch.device) -> dict[str, float]:
@@ -86,8 +96,8 @@ def deployment(preset: str, size: int, *, repeats: int, device: torch.device) ->
     if (grasp.angle_index, grasp.row, grasp.col) != loop_grasp:
         # Equal maths, different batch shapes: only a near-tie may flip the argmax.
         log(f"  note: wrapper chose {(grasp.angle_index, grasp.row, grasp.col)}, loop chose {loop_grasp}")
-    wrapper_ms = time_ms(lambda: policy(obs), repeats=repeats, device=device)
-    loop_ms = time_ms(lambda: per_angle_loop(policy, depth), repeats=repeats, device=device)
+    wrapper_ms, loop_ms = time_pair_ms(lambda: policy(obs), lambda: per_angle_loop(policy, depth),
+                                       repeats=repeats, device=device)
     log(f"  {preset}: {size} px, {count_parameters(model) / 1e6:.1f} M params: wrapper {wrapper_ms:.0f} ms, "
         f"loop {loop_ms:.0f} ms per scene (16 angles)")
     return {"wrapper": wrapper_ms, "loop": loop_ms}
@@ -125,10 +135,10 @@ def main(argv: list[str] | None = None) -> dict[str, float | int | str]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cpu-size", type=int, default=96, help="heightmap side at the cpu preset (px)")
     parser.add_argument("--paper-size", type=int, default=338, help="heightmap side at the paper preset (px)")
-    parser.add_argument("--repeats", type=int, default=3, help="timed runs per cpu-preset measurement (median)")
-    parser.add_argument("--paper-repeats", type=int, default=1,
+    parser.add_argument("--repeats", type=int, default=5, help="timed runs per cpu-preset measurement (fastest kept)")
+    parser.add_argument("--paper-repeats", type=int, default=2,
                         help="timed runs per paper-preset measurement (tens of seconds each on 2 CPU cores)")
-    parser.add_argument("--train-steps", type=int, default=3, help="timed training steps")
+    parser.add_argument("--train-steps", type=int, default=5, help="timed training steps (fastest kept)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     args = parser.parse_args(argv)

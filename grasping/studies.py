@@ -83,8 +83,13 @@ def collect_sim_dataset(ctx: StepContext, *, n_human: int = 2000, n_robot: int =
     out = ctx.workdir / "dataset"
     write_dataset(out, attempts, workspace=scale.sim.workspace, n_angles=scale.n_angles)
     table = read_dataset(out, load_rgb=False)
-    parts = split_by_scene(table, fractions=SPLITS, seed=_seed(ctx, 3), group_of=episode_id)
-    splits = {name: sorted(set(part.scene_id.astype(str))) for name, part in parts.items()}
+    # Split each source on its own, by whole epochs: every split gets human-labelled scenes to judge on,
+    # and near-identical picks of one bin-clearing epoch never straddle train and validation.
+    splits: dict[str, list[str]] = {name: [] for name in SPLITS}
+    for source in ("human", "robot"):
+        parts = split_by_scene(table.select(source=source), fractions=SPLITS, seed=_seed(ctx, 3), group_of=episode_id)
+        for name, part in parts.items():
+            splits[name].extend(sorted(set(part.scene_id.astype(str))))
     (ctx.workdir / "splits.json").write_text(json.dumps(splits))
     ctx.log_artifact(out, "dataset")
     ctx.log_artifact(ctx.workdir / "splits.json")

@@ -3,7 +3,9 @@
 - ``mlflow_server``: an ``mlflow server`` subprocess on 127.0.0.1 (free port, SQLite and proxied
   artifacts in a temp dir); yields its URI and sets ``MLFLOW_TRACKING_URI`` for the session.
 - ``ray_session``: ``ray.init(num_cpus=2, include_dashboard=False)`` once, shut down at the end. Its
-  workers have ``tests/`` on PYTHONPATH, so toy steps (``toy_steps:make_data``) import there too.
+  workers have the checkout on PYTHONPATH, so toy steps (``tests.toy_steps:make_data``) import there
+  too, whatever their working directory.
+- ``subprocess_env``: the environment for a CLI subprocess that must import the toy steps.
 """
 
 from __future__ import annotations
@@ -19,13 +21,19 @@ REPO_ROOT = TESTS_DIR.parent
 
 
 def worker_env() -> dict[str, str]:
-    """The environment a subprocess or Ray worker needs to import the toy steps."""
+    """The environment a subprocess or Ray worker needs to import the toy steps (``tests`` package)."""
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(TESTS_DIR), env.get("PYTHONPATH", "")) if p)
+    paths = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), *(p for p in paths if p != str(REPO_ROOT))])
     env["RAY_USAGE_STATS_ENABLED"] = "0"
     env["MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT"] = "true"
     env["MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"] = "false"
     return env
+
+
+@pytest.fixture(scope="session")
+def subprocess_env() -> dict[str, str]:
+    return worker_env()
 
 
 @pytest.fixture(scope="session")

@@ -15,8 +15,6 @@ import uuid
 from pathlib import Path
 
 import pytest
-from conftest import worker_env
-
 from ablations.cli import main
 from ablations.record import verify_rrd, viewer_launch
 from ablations.server import free_port, healthy, port_is_free
@@ -25,7 +23,7 @@ EPISODES = """\
 name: {name}
 stages:
   record:
-    step: toy_steps:record_episode
+    step: tests.toy_steps:record_episode
     params: {{n: 2, salt: {salt}}}
 """
 
@@ -61,8 +59,8 @@ def http_status(url: str) -> int:
         return r.status
 
 
-def spawn(args: list[str]) -> subprocess.Popen:
-    env = worker_env()
+def spawn(args: list[str], env: dict[str, str]) -> subprocess.Popen:
+    env = dict(env)
     env.pop("MLFLOW_TRACKING_URI", None)
     return subprocess.Popen(
         [sys.executable, "-m", "ablations.cli", *args],
@@ -92,12 +90,16 @@ def write_study(tmp_path: Path) -> tuple[Path, str]:
 
 
 def test_ui_serves_runs_dir_and_sweeps_and_replay_reuse_it(
-    tmp_path: Path, ray_session: None, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path,
+    ray_session: None,
+    subprocess_env: dict[str, str],
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     runs = tmp_path / "runs"
     port = free_port()
-    ui = spawn(["ui", "--runs-dir", str(runs), "--port", str(port)])
+    ui = spawn(["ui", "--runs-dir", str(runs), "--port", str(port)], subprocess_env)
     try:
         url = Lines(ui).wait_for(r"MLflow UI of .*: (http://127\.0\.0\.1:\d+)").group(1)
         assert url == f"http://127.0.0.1:{port}"
@@ -135,7 +137,7 @@ def test_ui_serves_runs_dir_and_sweeps_and_replay_reuse_it(
         web_port, grpc_port = free_port(), free_port()
         launch = viewer_launch(path, web=True, port=web_port, grpc_port=grpc_port)
         assert launch.command[-1] == str(path) and "127.0.0.1" in launch.command
-        viewer = spawn(["replay", run_id, "--web", "--port", str(web_port), "--runs-dir", str(runs)])
+        viewer = spawn(["replay", run_id, "--web", "--port", str(web_port), "--runs-dir", str(runs)], subprocess_env)
         try:
             viewer_url = Lines(viewer).wait_for(r"rerun web viewer for .*: (http://127\.0\.0\.1:\S+)").group(1)
             assert viewer_url.startswith(f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp")

@@ -13,18 +13,18 @@ name: plan-test
 seeds: [0, 1]
 stages:
   data:
-    step: toy_steps:make_data
+    step: tests.toy_steps:make_data
     grid: {n: [3, 4]}
   train:
-    step: toy_steps:train
+    step: tests.toy_steps:train
     needs: [data]
     grid: {lr: [0.1, 0.5]}
   distill:
-    step: toy_steps:distill
+    step: tests.toy_steps:distill
     needs: [train]
     grid: {k: [1, 2, 3]}
   evaluate:
-    step: toy_steps:evaluate
+    step: tests.toy_steps:evaluate
     needs: [train, distill]
 """
 
@@ -77,11 +77,11 @@ def test_clashing_grid_names_are_qualified(tmp_path: Path) -> None:
     name: clash
     stages:
       data:
-        step: toy_steps:make_data
+        step: tests.toy_steps:make_data
         grid: {salt: [a, b]}
         params: {n: 2}
       train:
-        step: toy_steps:train
+        step: tests.toy_steps:train
         needs: [data]
         grid: {salt: [x]}
         params: {lr: 0.1}

@@ -17,11 +17,11 @@ scale: cpu
 seeds: [0, 1]
 stages:
   data:
-    step: toy_steps:make_data
+    step: tests.toy_steps:make_data
     params: {n: 3}
     resources: {cpus: 1, custom: {robot_cell: 1}}
   train:
-    step: toy_steps:train
+    step: tests.toy_steps:train
     needs: [data]
     grid: {lr: [0.1, 1]}
     retries: 1
@@ -67,21 +67,21 @@ BAD = [
     ),
     (
         "unimportable module",
-        GOOD.replace("toy_steps:train", "toy_stepz:train"),
+        GOOD.replace("tests.toy_steps:train", "toy_stepz:train"),
         "stages.train.step",
         11,
         ["cannot import", "ModuleNotFoundError"],
     ),
     (
         "missing function",
-        GOOD.replace("toy_steps:train", "toy_steps:trane"),
+        GOOD.replace("tests.toy_steps:train", "tests.toy_steps:trane"),
         "stages.train.step",
         11,
         ["no attribute 'trane'"],
     ),
     (
         "not callable",
-        GOOD.replace("toy_steps:train", "toy_steps:NOT_CALLABLE"),
+        GOOD.replace("tests.toy_steps:train", "tests.toy_steps:NOT_CALLABLE"),
         "stages.train.step",
         11,
         ["not a function"],
@@ -116,7 +116,7 @@ BAD = [
     ),
     (
         "missing required field",
-        GOOD.replace("    step: toy_steps:make_data\n", ""),
+        GOOD.replace("    step: tests.toy_steps:make_data\n", ""),
         "stages.data.step",
         6,
         ["required field 'step' is missing"],
@@ -193,7 +193,7 @@ BAD = [
     ),
     (
         "step taking seed",
-        GOOD.replace("toy_steps:train", "toy_steps:wants_seed").replace("    grid: {lr: [0.1, 1]}\n", ""),
+        GOOD.replace("tests.toy_steps:train", "tests.toy_steps:wants_seed").replace("    grid: {lr: [0.1, 1]}\n", ""),
         "stages.train.step",
         11,
         ["ctx.seed"],
@@ -218,10 +218,10 @@ def test_type_hints_literal_path_optional_and_kwargs(tmp_path: Path) -> None:
     name: typed
     stages:
       a:
-        step: toy_steps:typed
+        step: tests.toy_steps:typed
         params: {rate: 1, count: 2, mode: b, path: /tmp/x}
       b:
-        step: toy_steps:open_kwargs
+        step: tests.toy_steps:open_kwargs
         params: {anything: [1, 2], goes: {x: 1}}
     """
     study = load_study(write(tmp_path, ok))

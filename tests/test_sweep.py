@@ -22,20 +22,20 @@ name: {name}
 description: toy main sweep
 stages:
   data:
-    step: toy_steps:make_data
+    step: tests.toy_steps:make_data
     params: {{n: 5, salt: {salt}}}
   train:
-    step: toy_steps:train
+    step: tests.toy_steps:train
     needs: [data]
     params: {{salt: {salt}}}
     grid: {{lr: [0.1, 0.5]}}
     max_concurrent: 1
   distill:
-    step: toy_steps:distill
+    step: tests.toy_steps:distill
     needs: [train]
     params: {{salt: {salt}}}
   evaluate:
-    step: toy_steps:evaluate
+    step: tests.toy_steps:evaluate
     needs: [train, distill]
     params: {{episodes: 2, salt: {salt}}}
 summary: [evaluate, train]
@@ -114,6 +114,9 @@ def test_first_run_tracks_parent_children_params_metrics_artifacts(main_sweep, m
     assert table.value_columns == ("score", "method")  # nested table; "lr" repeats the param; no _private
     assert [r.name for r in table.rows] == ["evaluate[lr=0.1,seed=0]", "evaluate[lr=0.5,seed=0]"]
     assert all(r.status == FINISHED for r in table.rows)
+    # max_concurrent: 1 on train: its two trials never overlapped.
+    spans = sorted((r.result["_started"], r.result["_ended"]) for r in outcome.records if r.stage == "train")
+    assert spans[0][1] <= spans[1][0]
     train_table = outcome.summary.table("train")
     assert train_table.value_columns == ("loss", "lr_used", "epochs", "seed", "scale")
     assert outcome.summary.replay_run_id in {kids[n].info.run_id for n in kids if n.startswith("evaluate")}
@@ -188,31 +191,31 @@ FAILING = """\
 name: {name}
 stages:
   data:
-    step: toy_steps:make_data
+    step: tests.toy_steps:make_data
     params: {{n: 3, salt: {salt}}}
   train:
-    step: toy_steps:train
+    step: tests.toy_steps:train
     needs: [data]
     params: {{fail_at: 0.5, salt: {salt}}}
     grid: {{lr: [0.1, 0.5]}}
   distill:
-    step: toy_steps:distill
+    step: tests.toy_steps:distill
     needs: [train]
     params: {{salt: {salt}}}
   side:
-    step: toy_steps:summarize
+    step: tests.toy_steps:summarize
     params: {{salt: {salt}}}
   crash:
-    step: toy_steps:flaky_crash
+    step: tests.toy_steps:flaky_crash
     params: {{salt: {salt}}}
     retries: 1
   raise_once:
-    step: toy_steps:flaky_raise
+    step: tests.toy_steps:flaky_raise
     params: {{salt: {salt}}}
     retries: 1
     retry_exceptions: [ValueError]
   broken:
-    step: toy_steps:not_a_dict
+    step: tests.toy_steps:not_a_dict
     params: {{salt: {salt}}}
 summary: [distill, side, crash]
 """
@@ -273,7 +276,7 @@ def test_trial_context_satisfies_the_step_protocol(tmp_path: Path, mlflow_server
 
     up = UpstreamInfo(stage="data", key="k0", run_id="r0", params={"n": 1, "seed": 0}, result={"n": 1})
     task = TrialTask(
-        key="k1", stage="train", step="toy_steps:train", params={"lr": 0.1}, seed=3, scale="cpu", cpus=2,
+        key="k1", stage="train", step="tests.toy_steps:train", params={"lr": 0.1}, seed=3, scale="cpu", cpus=2,
         run_id="r1", tracking_uri=mlflow_server, runs_root=str(tmp_path), upstream={"data": up},
     )  # fmt: skip
     ctx = TrialContext(task)

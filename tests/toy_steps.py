@@ -1,7 +1,7 @@
 """Toy step functions for the platform's tests: small, real (files, artifacts, metrics, .rrd), no grasping.
 
-Steps are referenced as ``toy_steps:NAME``; the test session puts ``tests/`` on the Ray workers'
-PYTHONPATH (see conftest.py). Every step takes a ``salt`` so that each test's trials get their own
+Steps are referenced as ``tests.toy_steps:NAME``; the test session puts the checkout on the Ray
+workers' PYTHONPATH (see conftest.py). Every step takes a ``salt`` so that each test's trials get their own
 content keys and are not reused from another test's sweep in the shared MLflow server.
 """
 
@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import time
 from pathlib import Path
 from typing import Any, Literal
 
@@ -31,6 +32,7 @@ def train(ctx: Any, lr: float, epochs: int = 2, fail_at: float | None = None, sa
     """Read the data artifact, 'train' for a few epochs (metrics per step), keep a checkpoint file."""
     if fail_at is not None and lr == fail_at:
         raise ValueError(f"toy training diverged at lr={lr}")
+    started = time.time()
     data = ctx.upstream("data")
     values = json.loads((data.artifact("data") / "values.json").read_text())
     assert len(values) == data.result["n"] == data.params["n"]
@@ -39,7 +41,9 @@ def train(ctx: Any, lr: float, epochs: int = 2, fail_at: float | None = None, sa
         loss *= 1.0 - lr
         ctx.log_metrics({"loss": loss}, step=epoch)
     (ctx.checkpoint_dir / "last.json").write_text(json.dumps({"loss": loss}))
-    return {"loss": loss, "lr_used": lr, "epochs": epochs, "seed": ctx.seed, "scale": ctx.scale}
+    time.sleep(0.2)  # long enough that overlapping trials would show in _started/_ended
+    return {"loss": loss, "lr_used": lr, "epochs": epochs, "seed": ctx.seed, "scale": ctx.scale,
+            "_started": started, "_ended": time.time()}  # fmt: skip
 
 
 def distill(ctx: Any, k: int = 1, salt: str = "") -> dict[str, Any]:

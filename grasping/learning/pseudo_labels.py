@@ -116,7 +116,7 @@ def pseudo_label(
         with torch.inference_mode():
             for start in range(0, n, batch_size):
                 stop = min(n, start + batch_size)
-                depth = torch.from_numpy(depths[start:stop]).to(device)[:, None]
+                depth = torch.from_numpy(np.array(depths[start:stop])).to(device)[:, None]
                 angles = torch.from_numpy(angle_sets[start:stop]).to(device)
                 scores = model(depth, angles, n_angles).float()
                 if banned is not None:

@@ -3,8 +3,12 @@
 A pick follows the paper's procedure: the grasp pixel gives (x, y), the grasp height is the mean of the
 3x3 depth patch around it, the fingers open to the full 85 mm stroke, the gripper descends (fingertips
 ``grasp_depth_m`` below that surface, never into the table), closes under a force limit, lifts, holds,
-and succeeds only when a block rose with it and touches both fingers. A block so lifted goes to the
-output box (it leaves the scene). The cell accepts grasps on any angle grid (``Grasp.n_angles``).
+and succeeds only when a block rose with it and still hangs on the fingers after the hold. A block so
+lifted goes to the output box (it leaves the scene). The cell accepts grasps on any angle grid
+(``Grasp.n_angles``); ``grasp_at`` turns a continuous pose into a grasp on whichever grid is wanted.
+
+Speed comes from never simulating what cannot matter (see ``SimConfig.active_radius_m`` and
+``SimWorld.settle``), from teleporting through free space, and from rendering only when the scene changed.
 """
 
 from __future__ import annotations
@@ -180,6 +184,7 @@ class SimCell:
         down = g.descend(tip_target)
         t1 = time.perf_counter()
         tip_reached = g.tip_height()
+        fingers = g.finger_positions()
         # holding light blocks needs a converged solver, or pybullet lets them squirt out of the fingers
         w.set_solver_iterations(cfg.solver_iterations)
         closed = g.close()
@@ -209,6 +214,7 @@ class SimCell:
             "success": bool(held),
             "lifted_types": [b.geometry.block_type for b in w.output_box[len(w.output_box) - len(held) :]],
             "tip_reached_m": tip_reached,
+            "fingers_m": fingers.round(5).tolist(),
             "descend_blocked": not down.reached,
             "opening_closed_m": opening_closed,
             "steps": steps,

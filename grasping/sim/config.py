@@ -68,8 +68,9 @@ class SimConfig:
     """Finger thickness along the closing axis."""
     finger_length_m: float = 0.05
     """Finger length below the palm."""
-    finger_force_n: float = 8.0
-    """Force limit of each finger's position controller (light toy blocks; stronger squeezes them out in pybullet)."""
+    finger_force_n: float = 15.0
+    """Force limit of each finger's position controller (2F-85: 20-235 N; above about 15 N pybullet's
+    contacts let the lightest blocks squirt out of the fingers)."""
     finger_friction: float = 1.0
     """Lateral friction of the finger pads (rubber)."""
     close_speed_m_s: float = 0.2

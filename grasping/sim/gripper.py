@@ -24,8 +24,6 @@ from grasping.sim.assets import (
 )
 from grasping.sim.config import SimConfig
 
-import os
-COUPLED = bool(int(os.environ.get("COUPLED", "0")))
 _AXES = (JOINT_X, JOINT_Y, JOINT_YAW)
 _FINGERS = (JOINT_FINGER_LEFT, JOINT_FINGER_RIGHT)
 
@@ -49,12 +47,12 @@ class Gripper:
         for j in _FINGERS:
             client.changeDynamics(self.body, j, lateralFriction=config.finger_friction, spinningFriction=1e-3,
                                   frictionAnchor=True)
-        if COUPLED:
-            # the 2F-85's fingers are linked to one actuator and always open symmetrically
-            gear = client.createConstraint(self.body, JOINT_FINGER_LEFT, self.body, JOINT_FINGER_RIGHT,
-                                           jointType=p.JOINT_GEAR, jointAxis=[1, 0, 0],
-                                           parentFramePosition=[0, 0, 0], childFramePosition=[0, 0, 0])
-            client.changeConstraint(gear, gearRatio=-1, erp=0.2, maxForce=200)
+        # the 2F-85's fingers hang on one actuator through a linkage and always move symmetrically: when
+        # one finger meets a neighbouring block, the other stops too
+        gear = client.createConstraint(self.body, JOINT_FINGER_LEFT, self.body, JOINT_FINGER_RIGHT,
+                                       jointType=p.JOINT_GEAR, jointAxis=[1, 0, 0],
+                                       parentFramePosition=[0, 0, 0], childFramePosition=[0, 0, 0])
+        client.changeConstraint(gear, gearRatio=-1, erp=0.2, maxForce=200)
         self._targets = {JOINT_X: home[0], JOINT_Y: home[1], JOINT_Z: home[2], JOINT_YAW: 0.0}
         self.teleport(x=home[0], y=home[1], z=home[2], yaw=0.0, opening=1.0)
 

@@ -59,17 +59,27 @@ def _hull_area(points: np.ndarray) -> float:
     return float(0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
 
-def narrow_side(points_xy: np.ndarray) -> tuple[float, float, float, float]:
-    """(centre x, centre y, closing-axis world yaw, width) of the narrowest horizontal extent of a block."""
+def grasp_axes(points_xy: np.ndarray) -> list[tuple[float, float, float, float]]:
+    """Ways to grasp a block from above, narrowest first: (centre x, centre y, closing-axis yaw, width).
+
+    The width is the block's horizontal extent along the closing axis, the centre the middle of its
+    extents along and across that axis.
+    """
     dirs = np.stack([np.cos(_WIDTH_ANGLES), np.sin(_WIDTH_ANGLES)], axis=1)
     proj = points_xy @ dirs.T  # (N, A)
     widths = proj.max(axis=0) - proj.min(axis=0)
-    k = int(np.argmin(widths))
-    u = dirs[k]
-    v = np.array([-u[1], u[0]])
-    pu, pv = points_xy @ u, points_xy @ v
-    centre = u * (pu.max() + pu.min()) / 2 + v * (pv.max() + pv.min()) / 2
-    return float(centre[0]), float(centre[1]), float(_WIDTH_ANGLES[k]), float(widths[k])
+    across = points_xy @ np.stack([-dirs[:, 1], dirs[:, 0]], axis=1).T
+    axes = []
+    for k in np.argsort(widths, kind="stable"):
+        u, v = dirs[k], np.array([-dirs[k, 1], dirs[k, 0]])
+        centre = u * (proj[:, k].max() + proj[:, k].min()) / 2 + v * (across[:, k].max() + across[:, k].min()) / 2
+        axes.append((float(centre[0]), float(centre[1]), float(_WIDTH_ANGLES[k]), float(widths[k])))
+    return axes
+
+
+def narrow_side(points_xy: np.ndarray) -> tuple[float, float, float, float]:
+    """(centre x, centre y, closing-axis world yaw, width) of the narrowest horizontal extent of a block."""
+    return grasp_axes(points_xy)[0]
 
 
 def image_angle_of_yaw(yaw: float) -> float:
@@ -99,6 +109,7 @@ class HumanLikeOracle:
         self.min_exposure = min_exposure
         self.max_width_m = max_width_m
         self.room_tolerance_m = room_tolerance_m
+        self.angle_search_step = 6  # of the 90 directions, narrowest first, try every 6th
         self._last: tuple[int, int, tuple[float, float, float]] | None = None
         self._given_up: set[tuple[int, int]] = set()
 
@@ -138,14 +149,22 @@ class HumanLikeOracle:
             if body not in self.world.blocks or (scene, body) in self._given_up:
                 continue
             hull = self.world.block_state(body).hull_world()
-            cx, cy, yaw, width = narrow_side(hull[:, :2])
-            if width > self.max_width_m or not ws.in_graspable(*ws.metre_to_pixel(cx, cy)):
+            axes = [a for a in grasp_axes(hull[:, :2]) if a[3] <= self.max_width_m]
+            if not axes or not ws.in_graspable(*ws.metre_to_pixel(axes[0][0], axes[0][1])):
                 continue
             exposure = n_px * px_area / max(_hull_area(hull[:, :2]), 1e-9)
             if exposure < self.min_exposure:
                 continue
             top = float(hull[:, 2].max())
-            room = self._fingers_have_room(obs, cx, cy, yaw, width, top)
+            # the narrow side first; if a neighbour is in the way, a person turns the grasp to where the
+            # fingers fit (a cube or an upright cylinder can be taken from any side)
+            cx, cy, yaw, width = axes[0]
+            room = False
+            for ax in axes[:: self.angle_search_step]:
+                if self._fingers_have_room(obs, ax[0], ax[1], ax[2], ax[3], top):
+                    cx, cy, yaw, width = ax
+                    room = True
+                    break
             found.append((room, top + 0.02 * min(exposure, 1.0), body, cx, cy, yaw))
         # a person goes for blocks on top whose sides are free, and only then for the rest
         found.sort(reverse=True)

@@ -3,8 +3,10 @@
 Each command group registers its own subparser and handler (``handler(args) -> exit code``); another
 group (``report``, ``cell``) plugs in by adding its module to ``COMMAND_MODULES``, a module with
 ``register(subparsers)``. Handlers import heavy libraries (ray, mlflow) lazily, and a sweep validates
-its study file before anything is started. Exit codes: 0 ok, 1 some trial failed, 2 bad input, 130
-interrupted.
+its study file before anything is started.
+
+Exit codes: 0 ok, 1 some trial failed (or the tracking server would not start), 2 bad input,
+130 interrupted.
 """
 
 from __future__ import annotations
@@ -310,6 +312,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if _is_bad_input(e):
             print(f"error: {e}", file=sys.stderr, flush=True)
             return 2
+        server = sys.modules.get("ablations.server")
+        if server is not None and isinstance(e, server.ServerError):
+            print(f"error: {e}", file=sys.stderr, flush=True)
+            return 1
         raise
 
 

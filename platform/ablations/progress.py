@@ -116,19 +116,19 @@ def build_summary(stages: Sequence[str], records: Iterable[TrialRecord]) -> Summ
 
 
 def render_table(table: SummaryTable) -> Table:
-    out = Table(title=f"[bold]{table.stage}[/]", title_justify="left")
+    out = Table(title=f"[bold]{escape(table.stage)}[/]", title_justify="left")
     out.add_column("trial", style="cyan", no_wrap=True)
     for c in table.param_columns:
-        out.add_column(c, justify="right")
+        out.add_column(escape(c), justify="right")
     for c in table.value_columns:
-        out.add_column(c, justify="right", style="green")
+        out.add_column(escape(str(c)), justify="right", style="green")
     out.add_column("status")
     for row in table.rows:
         style = {FAILED: "red", SKIPPED: "yellow"}.get(row.status, "")
         out.add_row(
             escape(row.name),
-            *(format_cell(row.params.get(c)) for c in table.param_columns),
-            *(format_cell(row.values[c]) if c in row.values else "" for c in table.value_columns),
+            *(escape(format_cell(row.params.get(c))) for c in table.param_columns),
+            *(escape(format_cell(row.values[c])) if c in row.values else "" for c in table.value_columns),
             f"[{style}]{row.status}[/]" if style else row.status,
         )
     return out

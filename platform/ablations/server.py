@@ -29,6 +29,10 @@ HOST = "127.0.0.1"
 START_TIMEOUT_S = 120.0
 
 
+class ServerError(RuntimeError):
+    """The tracking server could not be started (the message says why and where its log is)."""
+
+
 @dataclass(frozen=True)
 class ServerInfo:
     """A running tracking server, as recorded in ``server.json``."""
@@ -126,7 +130,7 @@ def _server_env() -> dict[str, str]:
 
 
 def start_server(root: Path, *, host: str = HOST, port: int | None = None) -> tuple[subprocess.Popen, ServerInfo]:
-    """Start an ``mlflow server`` for ``root`` and wait until /health answers; raise RuntimeError if not."""
+    """Start an ``mlflow server`` for ``root`` and wait until /health answers; ``ServerError`` if not."""
     root.mkdir(parents=True, exist_ok=True)
     (root / "artifacts").mkdir(exist_ok=True)
     port = port or free_port(host)
@@ -147,14 +151,14 @@ def start_server(root: Path, *, host: str = HOST, port: int | None = None) -> tu
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             tail = log_path.read_text(errors="replace").splitlines()[-15:]
-            raise RuntimeError(
+            raise ServerError(
                 f"mlflow server exited with code {proc.returncode}; see {log_path}:\n" + "\n".join(tail)
             )
         if healthy(info.uri, timeout_s=1.0):
             return proc, info
         time.sleep(0.2)
     stop_server(proc)
-    raise RuntimeError(f"mlflow server did not answer {info.uri}/health within {START_TIMEOUT_S:.0f} s; see {log_path}")
+    raise ServerError(f"mlflow server did not answer {info.uri}/health within {START_TIMEOUT_S:.0f} s; see {log_path}")
 
 
 def stop_server(proc: subprocess.Popen, *, timeout_s: float = 15.0) -> None:
