@@ -12,7 +12,7 @@ STAMP := $(VENV)/.installed-$(shell (cat pyproject.toml; echo $(CURDIR)) | cksum
 export RAY_USAGE_STATS_ENABLED := 0
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install quickstart test bench clean
+.PHONY: install sysdeps quickstart test bench clean
 
 install: $(STAMP)
 
@@ -29,7 +29,18 @@ $(STAMP): pyproject.toml
 quickstart: install
 	$(BIN)/ablations sweep experiments/quickstart.yaml
 
-test: install
+# The tests use a real PostgreSQL (the cluster's tracking store) and a real headless Chromium (the report):
+# Debian's packages, installed here when missing (as root, as on CI), or named for the user to install.
+sysdeps:
+	@if [ -x /usr/bin/chromium ] && ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then :; \
+	elif [ "$$(id -u)" = 0 ]; then \
+		echo "installing Debian packages the tests need: chromium postgresql"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium postgresql >/dev/null; \
+	else \
+		echo "make: the tests need Debian's chromium and postgresql: sudo apt-get install chromium postgresql"; exit 2; \
+	fi
+
+test: install sysdeps
 	$(BIN)/python -m pytest -q
 
 bench: install

@@ -228,7 +228,7 @@ def evaluate_in_sim(
         for path in score.episodes:
             ctx.log_episode(path)
         table[f"{name}_success"] = score.rate
-        table[f"{name}_95ci"] = f"[{score.ci[0]:.3f}, {score.ci[1]:.3f}]"
+        table[f"{name}_95ci"] = f"{score.ci[0]:.3f}-{score.ci[1]:.3f}"
         table[f"{name}_picks"] = score.attempts
     return {"table": table, **{f"{n}_success_rate": s.rate for n, s in scores.items()},
             **{f"{n}_attempts": s.attempts for n, s in scores.items()},

@@ -67,8 +67,7 @@ class SimCell:
         self.seed = int(seed)
         self._world: SimWorld | None = None
         self._render: Render | None = None
-        self._version = 0
-        self._render_version = -1
+        self._render_key: tuple[int, int] | None = None
         self.picks = 0
         self.successes = 0
         self.picks_in_scene = 0
@@ -87,6 +86,7 @@ class SimCell:
         if self._world is not None:
             self._world.close()
             self._world = None
+            self._render = None
 
     def __enter__(self) -> "SimCell":
         return self.open()
@@ -105,9 +105,6 @@ class SimCell:
     def workspace(self) -> Workspace:
         return self.config.workspace
 
-    def _touched(self) -> None:
-        self._version += 1
-
     # -- Cell protocol ---------------------------------------------------------------------------------
     def reset_scene(self) -> None:
         t = time.perf_counter()
@@ -116,13 +113,14 @@ class SimCell:
         self.counts["reset_steps"] += steps
         self.counts["resets"] += 1
         self.picks_in_scene = 0
-        self._touched()
 
     def _current_render(self) -> Render:
-        if self._render is None or self._render_version != self._version:
+        w = self.world
+        key = (id(w), w.version)
+        if self._render is None or self._render_key != key:
             t = time.perf_counter()
-            self._render = self.world.render()
-            self._render_version = self._version
+            self._render = w.render()
+            self._render_key = key
             self.timings["render"] += time.perf_counter() - t
             self.counts["renders"] += 1
         return self._render
@@ -165,7 +163,6 @@ class SimCell:
         self.picks += 1
         self.picks_in_scene += 1
         self.successes += int(outcome_info["success"])
-        self._touched()
         return PickOutcome(grasp=grasp, success=bool(outcome_info.pop("success")), pose=(x, y, tip_target, yaw),
                            info=outcome_info)
 
@@ -193,8 +190,7 @@ class SimCell:
         up = g.lift(cfg.lift_m)
         t3 = time.perf_counter()
         hold_steps = int(round(cfg.hold_s / cfg.time_step_s))
-        for _ in range(hold_steps):
-            w.client.stepSimulation()
+        w.step(hold_steps)
         t4 = time.perf_counter()
         held = self._held_blocks(bottoms)
         for body in held:
@@ -241,7 +237,6 @@ class SimCell:
         g = self.world.gripper
         assert g is not None
         g.go_home()
-        self._touched()
 
     def stop(self) -> None:
         g = self.world.gripper

@@ -84,7 +84,8 @@ def narrow_side(points_xy: np.ndarray) -> tuple[float, float, float, float]:
 
 def image_angle_of_yaw(yaw: float) -> float:
     """The image-convention grasp angle in [0, pi) whose closing axis has world yaw ``yaw``."""
-    return math.atan2(-math.cos(yaw), math.sin(yaw)) % math.pi
+    phi = math.atan2(-math.cos(yaw), math.sin(yaw)) % math.pi
+    return 0.0 if phi > math.pi - 1e-12 else phi  # -0.0 rounding up to pi is the same grasp as 0
 
 
 class HumanLikeOracle:

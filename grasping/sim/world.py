@@ -102,12 +102,15 @@ class SimWorld:
         self.camera: OrthoCamera | None = None
         self._frozen: list[int] = []
         self._closed = False
+        self.version = 0
+        """Bumped by every change to the scene, so that a cached render can tell whether it is stale."""
 
     # -- scene -----------------------------------------------------------------------------------------
     def _build_static(self) -> None:
         c, cfg = self.client, self.config
         c.resetSimulation()
         self._frozen = []
+        self.version += 1
         c.setGravity(0, 0, -9.81)
         c.setPhysicsEngineParameter(fixedTimeStep=cfg.time_step_s, numSolverIterations=cfg.solver_iterations,
                                     deterministicOverlappingPairs=1)
@@ -180,6 +183,7 @@ class SimWorld:
         body = create_body(self.client, geom, position=tuple(com), orientation=quat, mass_kg=mass,
                            friction=friction, rgba=rgba)
         self.blocks[body] = Block(body, geom, rgba, mass, friction)
+        self.version += 1
         return body
 
     def clear_blocks(self) -> None:
@@ -187,6 +191,7 @@ class SimWorld:
         for body in list(self.blocks):
             self.client.removeBody(body)
         self.blocks = {}
+        self.version += 1
 
     def empty_scene(self, scene_index: int | None = None) -> None:
         """A fresh world with no blocks (for placing blocks by hand)."""
@@ -213,6 +218,7 @@ class SimWorld:
         what keeps a 50-block scene cheap while the gripper works on one corner of it.
         """
         max_steps = int(round(max_s / self.config.time_step_s))
+        self.version += 1
         self.release()
         self.client.setPhysicsEngineParameter(numSolverIterations=self.config.settle_solver_iterations)
         self.set_sleeping(False)
@@ -275,6 +281,12 @@ class SimWorld:
                 top = max(top, hi[2])
         return top
 
+    def step(self, n: int = 1) -> None:
+        """Advance the physics by ``n`` steps."""
+        for _ in range(n):
+            self.client.stepSimulation()
+        self.version += 1
+
     def set_solver_iterations(self, n: int) -> None:
         self.client.setPhysicsEngineParameter(numSolverIterations=n)
 
@@ -282,6 +294,7 @@ class SimWorld:
         """Take a block out of the bin into the output box."""
         self.client.removeBody(body)
         self.output_box.append(self.blocks.pop(body))
+        self.version += 1
 
     def render(self) -> Render:
         self._check_open()
