@@ -31,6 +31,8 @@ from grasping.presets import Scale, scale as scale_named
 
 SPLITS = {"train": 0.8, "val": 0.1, "test": 0.1}
 MODEL_FILE = "model/model.pt"
+LABEL_SCORES = "label_scores.npy"
+WEIGHTINGS = ("uniform", "teacher_score")
 
 
 def _begin(ctx: StepContext) -> Scale:
@@ -179,6 +181,9 @@ def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1) 
     write_dataset(out, labelled, workspace=scenes.workspace, n_angles=scale.n_angles)
     ctx.log_artifact(out, "labels")
     scores = np.array([label.score for label in labels], dtype=np.float64)
+    # The teacher's confidence per label, in the labels' row order: a student may weight by it.
+    np.save(ctx.workdir / LABEL_SCORES, scores)
+    ctx.log_artifact(ctx.workdir / LABEL_SCORES)
     return {
         "n_scenes": len(scenes),
         "n_labels": len(labels),
@@ -186,12 +191,23 @@ def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1) 
     }
 
 
-def train_student(ctx: StepContext, *, epochs: int | None = None) -> dict[str, Any]:
+def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str = "uniform") -> dict[str, Any]:
     """Algorithm 2, second half: a fresh network trained exactly as the teacher on the pseudo-labels,
-    judged by the proxy on the same validation scenes as the teacher."""
+    judged by the proxy on the same validation scenes as the teacher.
+
+    ``weighting="teacher_score"`` resamples the labels in proportion to the teacher's confidence in each
+    (the paper's open question for top-n labels); the paper's own recipe is ``uniform``."""
     scale = _begin(ctx)
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"train_student weighting={weighting!r}: must be one of {', '.join(WEIGHTINGS)}")
     table, splits = _dataset(ctx)
-    labels = read_dataset(ctx.upstream("pseudo_labels").artifact("labels"), load_rgb=False)
+    upstream = ctx.upstream("pseudo_labels")
+    labels = read_dataset(upstream.artifact("labels"), load_rgb=False)
+    weights = None
+    if weighting == "teacher_score":
+        weights = np.load(upstream.artifact(LABEL_SCORES))
+        if len(weights) != len(labels):
+            raise ValueError(f"train_student: {len(weights)} label scores for {len(labels)} labels in {upstream.stage}")
     train = GraspDataset(labels, n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 40))
     val = GraspDataset(_part(table, splits, "val", source="human"), n_angles=scale.n_angles, augment=None, seed=0)
     proxy = load_model(ctx.upstream("proxy").artifact(MODEL_FILE))
@@ -199,9 +215,10 @@ def train_student(ctx: StepContext, *, epochs: int | None = None) -> dict[str, A
         train, val_ds=val, proxy=proxy, net_config=scale.grasp_net,
         train_config=_train_config(scale.grasp_train, epochs), seed=_seed(ctx, 41),
         checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
+        sample_weights=weights,
     )
     _log_history(ctx, history)
-    _save(ctx, model, role="student", meta={"scale": scale.name})
+    _save(ctx, model, role="student", meta={"scale": scale.name, "weighting": weighting})
     return _grasp_result(history, len(train))
 
 

@@ -44,7 +44,7 @@ def pipeline(tmp_path_factory):
 
     evaluate = InlineContext(root / "evaluate", upstreams=dict(up))
     out["evaluate"] = studies.evaluate_in_sim(evaluate, picks=6, record_episodes=1)
-    return out, {"data": data, "teacher": teacher, "labels": labels, "evaluate": evaluate}
+    return out, {"data": data, "proxy": proxy, "teacher": teacher, "labels": labels, "evaluate": evaluate}
 
 
 def test_collected_dataset_has_both_sources_and_disjoint_splits(pipeline):
@@ -81,3 +81,21 @@ def test_evaluation_counts_picks_and_records_an_episode(pipeline):
     assert ctxs["evaluate"].episodes, "no episode recorded"
     for rrd in ctxs["evaluate"].episodes:
         subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], check=True, capture_output=True)
+
+
+def test_student_can_weight_labels_by_teacher_score(pipeline, tmp_path):
+    """The top-n variant beyond the paper: labels resampled by the teacher's confidence in each."""
+    import numpy as np
+
+    _, ctxs = pipeline
+    scores = np.load(ctxs["labels"].artifact_root / studies.LABEL_SCORES)
+    labels = read_dataset(ctxs["labels"].artifact_root / "labels")
+    assert len(scores) == len(labels) and np.all((scores > 0) & (scores <= 1))
+    up = {name: ctxs[name].as_upstream(name, {}) for name in ("data",)}
+    up["pseudo_labels"] = ctxs["labels"].as_upstream("pseudo_labels", {})
+    up["proxy"] = ctxs["proxy"].as_upstream("proxy", {})
+    ctx = InlineContext(tmp_path / "student", upstreams=up)
+    result = studies.train_student(ctx, epochs=1, weighting="teacher_score")
+    assert result["n_train"] == len(labels)
+    with pytest.raises(ValueError, match="weighting='loudest'.*uniform, teacher_score"):
+        studies.train_student(ctx, epochs=1, weighting="loudest")

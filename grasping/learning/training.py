@@ -232,6 +232,7 @@ def _train_grasp_net(
     train_ds: Dataset, *, val_ds: Dataset | None, proxy: nn.Module | None, net_config: NetConfig,
     train_config: TrainConfig, seed: int, checkpoint_dir: Path | str | None, progress: bool,
     on_epoch: Callable[[dict[str, float]], None] | None, allowed_mask: np.ndarray | None,
+    sample_weights: Sequence[float] | np.ndarray | None = None,
 ) -> tuple[RotationNet, list[dict[str, float]]]:
     _seed_all(seed)
     model = RotationNet.from_config(net_config)
@@ -239,7 +240,7 @@ def _train_grasp_net(
     history = fit(
         model, train_ds, loss_fn=loss_fn, config=train_config, seed=seed, checkpoint_dir=checkpoint_dir,
         val_fn=_grasp_val_fn(val_ds, proxy, loss_fn, train_config, seed, allowed_mask), on_epoch=on_epoch,
-        progress=progress, ema_keys=("proxy_success_rate",),
+        progress=progress, ema_keys=("proxy_success_rate",), sample_weights=sample_weights,
     )
     return model, history
 
@@ -277,16 +278,20 @@ def train_student(
     progress: bool = True,
     on_epoch: Callable[[dict[str, float]], None] | None = None,
     allowed_mask: np.ndarray | None = None,
+    sample_weights: Sequence[float] | np.ndarray | None = None,
 ) -> tuple[RotationNet, list[dict[str, float]]]:
     """Algorithm 2's second half: a fresh net trained exactly as the teacher on pseudo-labelled scenes
     (a ``PseudoLabelDataset`` of labelled and unlabelled scenes). ``val_ds`` holds validation scenes
-    with the teacher's angles, which is where the paper conditions the student's proxy metric."""
+    with the teacher's angles, which is where the paper conditions the student's proxy metric.
+    ``sample_weights`` (e.g. the teacher's score of each label, the paper's open question for top-n)
+    turn uniform shuffling into weighted resampling; the paper trains with uniform weights."""
     labels = success_labels(train_ds)
     if not np.all(labels == 1):
         raise ValueError(f"train_student: pseudo-labels are successes; train_ds has {int((labels != 1).sum())} others")
     return _train_grasp_net(
         train_ds, val_ds=val_ds, proxy=proxy, net_config=net_config, train_config=train_config, seed=seed,
         checkpoint_dir=checkpoint_dir, progress=progress, on_epoch=on_epoch, allowed_mask=allowed_mask,
+        sample_weights=sample_weights,
     )
 
 
