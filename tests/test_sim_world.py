@@ -12,7 +12,7 @@ from grasping.sim.labellers import ExploringPolicy
 
 def test_presets_and_their_errors():
     assert SimConfig.preset("smoke").image_px == 64
-    assert SimConfig.preset("cpu").image_px == 96
+    assert SimConfig.preset("cpu").image_px == 64
     paper = SimConfig.preset("paper")
     assert paper.image_px == 338 and paper.n_blocks == 50 and paper.margin_m == 0.06
     assert paper.workspace.size_px - 2 * paper.workspace.margin_px == 248
@@ -49,23 +49,34 @@ def test_block_geometry_is_consistent(block_type):
         build_geometry("pyramid", unit_m=0.035, scale=1.0)
 
 
-def test_scene_has_the_configured_blocks_at_rest_in_the_bin():
-    cfg = SimConfig.preset("smoke")
+@pytest.mark.parametrize("preset", ["smoke", "cpu"])
+def test_scene_has_the_configured_blocks_at_rest_in_the_bin(preset):
+    cfg = SimConfig.preset(preset)
     with SimCell(cfg, seed=4) as cell:
         w = cell.world
-        assert len(w.blocks) == cfg.n_blocks
+        assert len(w.blocks) == cfg.n_blocks == (50 if preset == "cpu" else 12)
         assert w.max_block_speed() < cfg.settle_speed_m_s
-        assert {b.geometry.block_type for b in w.blocks.values()} <= set(BLOCK_TYPES)
-        half = cfg.workspace_m / 2 + 0.012 + 0.003  # bin walls, plus the AABB's collision margin
-        for body in w.blocks:
-            lo, hi = w.client.getAABB(body)
-            assert -half <= min(lo[0], lo[1]) and max(hi[0], hi[1]) <= half and lo[2] > -0.003
+        types = {b.geometry.block_type for b in w.blocks.values()}
+        assert types <= set(BLOCK_TYPES) and (preset == "smoke" or types == set(BLOCK_TYPES))
+        half = cfg.workspace_m / 2 + 0.012 + 0.001  # the bin's inner walls
+        hulls = [w.block_state(body).hull_world() for body in w.blocks]
+        for hull in hulls:
+            assert np.abs(hull[:, :2]).max() <= half and hull[:, 2].min() > -0.002
+        # a pile, not a layer: some blocks rest on others
+        assert sum(h[:, 2].min() > 0.01 for h in hulls) >= cfg.n_blocks // 10
+        # at rest means at rest: woken and left alone for a while, the pile hardly moves
+        before = np.array([w.block_state(b).position for b in w.blocks])
+        w.set_sleeping(False)
+        w.step(60)
+        after = np.array([w.block_state(b).position for b in w.blocks])
+        assert np.median(np.linalg.norm(after - before, axis=1)) < 0.001
+        cell.reset_scene()
         masses = [b.mass_kg for b in w.blocks.values()]
         frictions = [b.friction for b in w.blocks.values()]
         assert len(set(np.round(masses, 6))) > 1 and len(set(np.round(frictions, 6))) > 1
         scene0 = cell.observe().depth_m
         cell.reset_scene()
-        assert w.scene_index == 1 and not np.array_equal(scene0, cell.observe().depth_m)
+        assert w.scene_index == 2 and not np.array_equal(scene0, cell.observe().depth_m)
 
 
 def _run(cell, policy, n):

@@ -80,7 +80,9 @@ class NetConfig:
         if name == "paper":
             return cls(architecture=arch, encoder_name="resnet50", encoder_depth=5, decoder_channels=256)
         if name == "cpu":
-            return cls(architecture=arch, encoder_name="resnet18", encoder_depth=5, decoder_channels=128)
+            # Sized so the paper's simulated studies (~20 students) fit in about two hours on 2 cores:
+            # a ResNet-18 trains at ~16 samples/s at 64 px, this MobileNetV3 at ~40 (one thread each).
+            return cls(architecture=arch, encoder_name="tu-mobilenetv3_small_100", encoder_depth=5, decoder_channels=64)
         # smoke: timm's tiny test EfficientNet (~0.15 M parameters); seconds per training on two cores.
         if role == "grasp":
             return cls(architecture="fpn", encoder_name="tu-test_efficientnet", encoder_depth=5, decoder_channels=32)
@@ -167,7 +169,7 @@ class TrainConfig:
         if name == "paper":
             return cls(epochs=30, batch_size=batch)
         if name == "cpu":
-            return cls(epochs=10, batch_size=batch, eval_batch_size=8)
+            return cls(epochs=4, batch_size=batch, eval_batch_size=16)
         return cls(epochs=3, batch_size=batch, eval_batch_size=16)
 
     def ban_radius_px(self, image_side_px: int) -> int:

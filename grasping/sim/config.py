@@ -13,9 +13,13 @@ from typing import Any
 from grasping.geometry import Workspace
 from grasping.sim.blocks import BLOCK_TYPES, mean_volume_units
 
+BIN_CLEARANCE_M = 0.012
+"""Gap between the camera's view and the bin's inner walls (blocks there are out of sight)."""
+
 _PRESETS: dict[str, dict[str, Any]] = {
     "smoke": {"image_px": 64, "n_blocks": 12},
-    "cpu": {"image_px": 96, "n_blocks": 50},
+    # 64 px (7 mm per pixel) keeps the cpu studies' networks within a 2-core budget; blocks stay 4-7 px wide.
+    "cpu": {"image_px": 64, "n_blocks": 50},
     "paper": {"image_px": 338, "n_blocks": 50},
 }
 
@@ -156,12 +160,13 @@ class SimConfig:
         reach = self.stroke_m / 2 + self.pad_thickness_m + self.pad_width_m
         _check_range("active_radius_m", self.active_radius_m, reach, 10.0)
         # the blocks must fit in the bin: at half packing, no higher than 10 cm over its whole floor
-        volume = self.n_blocks * mean_volume_units(self.block_types) * (self.block_unit_m * self.block_scale[1]) ** 3
-        capacity = 0.5 * 0.10 * (self.workspace_m + 0.024) ** 2
-        if volume > capacity:
+        per_block = mean_volume_units(self.block_types) * (self.block_unit_m * self.block_scale[1]) ** 3
+        capacity = 0.5 * 0.10 * (self.workspace_m + 2 * BIN_CLEARANCE_M) ** 2
+        if self.n_blocks * per_block > capacity:
             raise ValueError(
-                f"SimConfig.n_blocks={self.n_blocks}: {volume * 1e3:.2f} L of blocks (at the largest scale) cannot "
-                f"fit in the bin ({capacity * 1e3:.2f} L); use fewer blocks, a smaller block_unit_m or block_scale"
+                f"SimConfig.n_blocks={self.n_blocks}: {self.n_blocks * per_block * 1e3:.2f} L of blocks (at the "
+                f"largest scale) cannot fit in the bin ({capacity * 1e3:.2f} L); with these block_types, "
+                f"block_unit_m and block_scale n_blocks must be in [0, {int(capacity // per_block)}]"
             )
 
     @classmethod
