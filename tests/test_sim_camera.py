@@ -6,7 +6,7 @@ import pytest
 from grasping.sim import SimCell, SimConfig
 
 
-@pytest.mark.parametrize("preset", ["smoke", "cpu"])
+@pytest.mark.parametrize("preset", ["smoke", "paper"])
 def test_known_block_appears_at_the_right_pixels_and_height(preset):
     cfg = SimConfig.preset(preset)
     with SimCell(cfg, seed=0) as cell:

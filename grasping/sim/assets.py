@@ -14,7 +14,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from grasping.sim.config import SimConfig
+from grasping.sim.config import BIN_CLEARANCE_M, SimConfig
 
 JOINT_X, JOINT_Y, JOINT_Z, JOINT_YAW, JOINT_FINGER_LEFT, JOINT_FINGER_RIGHT = range(6)
 """Joint (and child link) indices of the gripper, in URDF order."""
@@ -88,7 +88,8 @@ def gripper_urdf(config: SimConfig) -> str:
     return "\n".join(parts)
 
 
-def bin_urdf(config: SimConfig, *, clearance_m: float = 0.012, wall_m: float = 0.01, height_m: float = 0.12) -> str:
+def bin_urdf(config: SimConfig, *, clearance_m: float = BIN_CLEARANCE_M, wall_m: float = 0.01,
+             height_m: float = 0.12) -> str:
     """URDF text of the bin: four walls just outside the camera's view, so they never show in the heightmap."""
     inner = config.workspace_m / 2 + clearance_m
     walls = []

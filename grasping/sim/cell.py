@@ -34,18 +34,26 @@ def check_grasp(grasp: Grasp, workspace: Workspace) -> None:
     """Raise ValueError naming the bad field unless ``grasp`` is executable in ``workspace``."""
     if not isinstance(grasp, Grasp):
         raise ValueError(f"pick: expected a grasping.types.Grasp, got {type(grasp).__name__}")
-    for name in ("row", "col", "angle_index", "n_angles"):
+    n, m = workspace.size_px, workspace.margin_px
+    n_angles = grasp.n_angles if isinstance(grasp.n_angles, (int, np.integer)) else None
+    allowed = {
+        "row": f"in [{m}, {n - m - 1}]",
+        "col": f"in [{m}, {n - m - 1}]",
+        "angle_index": f"in [0, {n_angles - 1}]" if n_angles and n_angles >= 1 else "in [0, n_angles - 1]",
+        "n_angles": ">= 1",
+    }
+    for name in ("n_angles", "row", "col", "angle_index"):
         v = getattr(grasp, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-            raise ValueError(f"Grasp.{name}={v!r}: must be an integer")
+            raise ValueError(f"Grasp.{name}={v!r}: must be an integer {allowed[name]}")
     if grasp.n_angles < 1:
-        raise ValueError(f"Grasp.n_angles={grasp.n_angles}: must be at least 1")
+        raise ValueError(f"Grasp.n_angles={grasp.n_angles}: must be an integer >= 1")
     AngleGrid(int(grasp.n_angles)).check(grasp.angle_index)
-    n, m = workspace.size_px, workspace.margin_px
     for name in ("row", "col"):
         v = int(getattr(grasp, name))
         if not 0 <= v < n:
-            raise ValueError(f"Grasp.{name}={v}: outside the {n}x{n} image; must be in [0, {n - 1}]")
+            raise ValueError(f"Grasp.{name}={v}: outside the {n}x{n} image [0, {n - 1}]; grasps must lie in "
+                             f"[{m}, {n - m - 1}] (inside the margins)")
         if not m <= v < n - m:
             raise ValueError(
                 f"Grasp.{name}={v}: inside the {workspace.margin_m * 100:.0f} cm margin where grasping is not "

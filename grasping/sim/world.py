@@ -15,12 +15,18 @@ import pybullet as p
 from pybullet_utils import bullet_client
 
 from grasping.sim.assets import bin_path
-from grasping.sim.blocks import TOY_COLOURS, BlockGeometry, build_geometry, create_body
+from grasping.sim.blocks import TOY_COLOURS, BlockGeometry, build_geometry, check_block_type, create_body
 from grasping.sim.camera import OrthoCamera, Render
-from grasping.sim.config import SimConfig
+from grasping.sim.config import BIN_CLEARANCE_M, SimConfig
 from grasping.sim.gripper import Gripper
 
 _SETTLE_CHECK_EVERY = 8
+_MAX_PLACE_HEIGHT_M = 0.5
+
+
+def _finite_in(v: object, lo: float, hi: float) -> bool:
+    return isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and math.isfinite(float(v)) \
+        and lo <= float(v) <= hi
 
 
 @dataclass
@@ -172,9 +178,19 @@ class SimWorld:
                   rgba: tuple[float, float, float, float] = (0.85, 0.15, 0.12, 1.0)) -> int:
         """Place one block by hand (tests and demos); ``position`` is its bounding-box centre."""
         self._check_open()
-        for name, v in (("position", position), ("yaw", (yaw,)), ("scale", (scale,))):
-            if not all(math.isfinite(float(x)) for x in v):
-                raise ValueError(f"add_block {name}={v!r}: must be finite")
+        check_block_type(block_type)
+        inner = self.config.workspace_m / 2 + BIN_CLEARANCE_M
+        ranges = {"x": (-inner, inner), "y": (-inner, inner), "z": (0.0, _MAX_PLACE_HEIGHT_M)}
+        if not isinstance(position, (tuple, list)) or len(position) != 3:
+            raise ValueError(f"add_block position={position!r}: must be an (x, y, z) tuple in metres")
+        for (axis, (lo, hi)), v in zip(ranges.items(), position):
+            if not _finite_in(v, lo, hi):
+                raise ValueError(f"add_block position {axis}={v!r}: must be a finite number in [{lo:.3f}, {hi:.3f}] "
+                                 "(inside the bin)")
+        for name, v, lo, hi in (("yaw", yaw, -100.0, 100.0), ("scale", scale, 0.2, 5.0),
+                                ("friction", friction, 0.0, 3.0), ("density_kg_m3", density_kg_m3, 10.0, 20000.0)):
+            if not _finite_in(v, lo, hi):
+                raise ValueError(f"add_block {name}={v!r}: must be a finite number in [{lo}, {hi}]")
         geom = build_geometry(block_type, unit_m=self.config.block_unit_m, scale=scale)
         quat = tuple(self.client.getQuaternionFromEuler([0.0, 0.0, yaw]))
         rot = np.array(self.client.getMatrixFromQuaternion(quat)).reshape(3, 3)
