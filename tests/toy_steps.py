@@ -138,3 +138,123 @@ def wants_seed(ctx: Any, seed: int) -> dict:
 
 
 NOT_CALLABLE = 3
+
+
+# Steps and work functions for the fault, pool, cluster and PostgreSQL tests. Synchronisation with the test
+# goes through files: a step writes where it is (pid) and waits for a file the test writes, never a sleep.
+
+
+def wait_for(path: Path, timeout_s: float = 120.0) -> None:
+    """Block until ``path`` exists (the test's go-ahead), polling; fails loudly rather than hanging."""
+    deadline = time.monotonic() + timeout_s
+    while not path.exists():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"waited {timeout_s:g} s for {path}")
+        time.sleep(0.02)
+
+
+def checkpointed(ctx: Any, epochs: int, hold_at: int, signal_dir: str, salt: str = "") -> dict[str, Any]:
+    """Train ``epochs`` toy epochs, checkpointing each; the first attempt parks after ``hold_at`` epochs.
+
+    Parking writes ``<signal_dir>/<trial>.pid`` (the test SIGKILLs that pid). A retry resumes from the
+    checkpoint, so every epoch's metric is logged exactly once across attempts.
+    """
+    sig = Path(signal_dir)
+    state_file = ctx.checkpoint_dir / "state.json"
+    state = json.loads(state_file.read_text()) if state_file.exists() else {"epoch": 0, "attempts": 0}
+    resumed_from = state["epoch"]
+    state["attempts"] += 1
+    state_file.write_text(json.dumps(state))
+    for epoch in range(state["epoch"], epochs):
+        ctx.log_metrics({"epoch_loss": 1.0 / (epoch + 1)}, step=epoch)
+        state["epoch"] = epoch + 1
+        state_file.write_text(json.dumps(state))
+        if state["attempts"] == 1 and epoch + 1 == hold_at:
+            (sig / f"{salt}-{ctx.seed}.pid").write_text(str(os.getpid()))
+            wait_for(sig / "never")  # the test kills this process while it waits here
+    with open(sig / "completions.txt", "a") as f:
+        f.write(f"{salt}-{ctx.seed}\n")
+    return {"epochs": state["epoch"], "attempts": state["attempts"], "resumed_from": resumed_from}
+
+
+def gated(ctx: Any, i: int, signal_dir: str, hold: int = -1, salt: str = "") -> dict[str, Any]:
+    """Trial ``i``; trial ``hold`` announces itself (``started-<i>``) and waits for ``<signal_dir>/go``."""
+    sig = Path(signal_dir)
+    (sig / f"started-{i}").write_text(str(os.getpid()))
+    if i == hold:
+        wait_for(sig / "go")
+    with open(sig / "completions.txt", "a") as f:
+        f.write(f"{i}\n")
+    return {"i": i}
+
+
+def where(ctx: Any, salt: str = "") -> dict[str, Any]:
+    """Which node ran this trial, and from where its code was imported (the shipped working_dir?)."""
+    import ray
+
+    return {
+        "node_id": ray.get_runtime_context().get_node_id(),
+        "marker": os.environ.get("TOY_NODE_MARKER", ""),
+        "toy_steps_file": __file__,
+        "cwd": os.getcwd(),
+    }
+
+
+def chatty(ctx: Any, n_steps: int, width: int, salt: str = "", i: int = 0) -> dict[str, Any]:
+    """Log ``n_steps`` x ``width`` metrics, one batch per step (a trial that talks to the server a lot)."""
+    for step in range(n_steps):
+        ctx.log_metrics({f"m{j}": float(step * width + j) for j in range(width)}, step=step)
+    return {"logged": n_steps * width}
+
+
+def noop(ctx: Any, i: int = 0, salt: str = "") -> dict[str, Any]:
+    return {"i": i}
+
+
+def pooled_eval(ctx: Any, n: int, num_workers: int = 2, salt: str = "") -> dict[str, Any]:
+    """Spread ``n`` items over ``ctx.map``'s actor pool; report which processes did them."""
+    out = ctx.map(pool_item, list(range(n)), num_workers=num_workers)
+    return {"values": [v for v, _ in out], "pids": sorted({p for _, p in out})}
+
+
+def pool_item(x: int) -> tuple[int, int]:
+    return x * x, os.getpid()
+
+
+class KillableItem:
+    """A pool work function: item ``victim``'s first attempt parks (writing its pid) until killed.
+
+    Every attempt and every completion is appended to files, so the test can count them.
+    """
+
+    def __init__(self, signal_dir: str, victim: int) -> None:
+        self.sig = Path(signal_dir)
+        self.victim = victim
+
+    def __call__(self, x: int) -> dict[str, Any]:
+        first = not (self.sig / f"attempted-{x}").exists()
+        (self.sig / f"attempted-{x}").write_text(str(os.getpid()))
+        with open(self.sig / "attempts.txt", "a") as f:
+            f.write(f"{x} {os.getpid()} {os.environ.get('ABLATIONS_POOL_WORKER', '')}\n")
+        if x == self.victim and first:
+            (self.sig / "victim.pid").write_text(str(os.getpid()))
+            wait_for(self.sig / "never")
+        with open(self.sig / "completions.txt", "a") as f:
+            f.write(f"{x}\n")
+        return {"x": x, "square": x * x, "pid": os.getpid(), "env": os.environ.get("TOY_POOL_ENV", "")}
+
+
+def fails_on(x: int) -> int:
+    if x == 3:
+        raise KeyError(f"item {x} is bad")
+    return x
+
+
+def log_tiny_model(ctx: Any, salt: str = "") -> dict[str, Any]:
+    """Log a real (tiny) torch model through ``ctx.log_model``."""
+    import torch
+
+    torch.manual_seed(ctx.seed)
+    model = torch.nn.Linear(3, 2)
+    uri = ctx.log_model(model, name="tiny")
+    return {"model_uri": uri, "weight_sum": float(model.weight.sum())}

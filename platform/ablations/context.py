@@ -23,6 +23,7 @@ from typing import Any, Protocol, TypeVar
 import mlflow.artifacts
 from mlflow import MlflowClient
 
+from ablations.pool import PoolConfig, PoolStats, run_pool
 from ablations.spec import import_step
 from ablations.track import EPISODES_DIR, TAG_EPISODES, log_metrics, log_params, quiet_mlflow
 
@@ -56,6 +57,10 @@ class TrialTask:
     tracking_uri: str
     runs_root: str
     upstream: Mapping[str, UpstreamInfo] = field(default_factory=dict)
+    reserved_cpus: float = 1.0
+    """The stage's ``resources.cpus`` (``cpus`` is it rounded down): what ``ctx.map``'s pool may use."""
+    gpus: float = 0.0
+    """The stage's ``resources.gpus``."""
 
 
 class Mapper(Protocol):
@@ -65,11 +70,37 @@ class Mapper(Protocol):
 
 
 class InProcessMapper:
-    """Runs ``fn`` over the items here, in order. An actor-pool mapper (restartable actors, each item
-    counted once) replaces this without changing any step: steps only ever call ``ctx.map``."""
+    """Runs ``fn`` over the items here, in order (no Ray: a ctx built outside a worker)."""
 
     def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None) -> list[R]:
         return [fn(item) for item in items]
+
+
+class PoolMapper:
+    """``ctx.map`` inside a trial: an actor pool (``ablations.pool``) sized to the trial's reservation.
+
+    The trial's task is blocked while the pool works, so Ray lends its CPUs to the pool's actors: each
+    actor reserves ``cpus / num_workers`` and ``gpus / num_workers`` of the trial's share (never its
+    custom resources, which name things like a robot cell that only the trial holds). One worker, or
+    one item, runs in process: an actor would only add its start-up time.
+    """
+
+    def __init__(self, *, cpus: float, gpus: float, on_stats: Callable[[PoolStats], None]) -> None:
+        self._cpus, self._gpus, self._on_stats = cpus, gpus, on_stats
+
+    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None) -> list[R]:
+        work = list(items)
+        n = min(num_workers or max(1, math.floor(self._cpus)), len(work))
+        if n <= 1:
+            return [fn(item) for item in work]
+        threads = max(1, math.floor(self._cpus / n))
+        config = PoolConfig(
+            num_workers=n, num_cpus=self._cpus / n, num_gpus=self._gpus / n,
+            env_vars={"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)},
+        )  # fmt: skip
+        out = run_pool(fn, work, config=config)
+        self._on_stats(out.stats)
+        return out.ordered()
 
 
 class UpstreamRun:
@@ -133,7 +164,8 @@ class UpstreamRun:
 class TrialContext:
     """The ``ctx`` of one trial attempt."""
 
-    def __init__(self, task: TrialTask, *, mapper: Mapper | None = None) -> None:
+    def __init__(self, task: TrialTask, *, mapper: Mapper | None = None, pooled: bool = False) -> None:
+        """``pooled``: ``map`` runs on an actor pool (in a Ray worker); else ``mapper``, else in process."""
         quiet_mlflow()
         self._task = task
         self._client = MlflowClient(tracking_uri=task.tracking_uri)
@@ -147,8 +179,13 @@ class TrialContext:
             stage: UpstreamRun(info, tracking_uri=task.tracking_uri, cache_root=root / "cache")
             for stage, info in task.upstream.items()
         }
+        if pooled:
+            mapper = PoolMapper(cpus=task.reserved_cpus, gpus=task.gpus, on_stats=self.record_pool)
         self._mapper = mapper or InProcessMapper()
         self.episodes = 0
+        self._maps = 0
+        self.pool_stats: list[PoolStats] = []
+        """Stats of every pool ``ctx.map`` ran in this attempt (also logged as ``pool_*`` metrics)."""
 
     @property
     def scale(self) -> str:
@@ -208,6 +245,25 @@ class TrialContext:
     def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None = None) -> list[R]:
         return self._mapper.map(fn, items, num_workers=num_workers)
 
+    def record_pool(self, stats: PoolStats) -> None:
+        """Log one pool's throughput and utilisation, stepped by the pool's number in this attempt."""
+        self.pool_stats.append(stats)
+        self.log_metrics(stats.metrics(), step=self._maps)
+        self._maps += 1
+
+    def log_model(self, model: Any, *, name: str, **kwargs: Any) -> str:
+        """Log a torch model to this trial's run (``mlflow.pytorch.log_model(..., name=name)``); its URI.
+
+        ``pip_requirements`` defaults to this torch version: inferring them would load the model again
+        in a subprocess, seconds per model on a small machine.
+        """
+        import mlflow.pytorch  # lazily: only steps that log models pay for importing the flavour
+        import torch
+
+        kwargs.setdefault("pip_requirements", [f"torch=={torch.__version__.split('+')[0]}"])
+        info = mlflow.pytorch.log_model(model, name=name, run_id=self.run_id, **kwargs)
+        return str(info.model_uri)
+
     def close(self) -> None:
         shutil.rmtree(self._workdir, ignore_errors=True)
 
@@ -222,7 +278,7 @@ def run_trial(task: TrialTask) -> dict[str, Any]:
     fn = import_step(task.step)
     # A reused worker may have served another sweep: MLflow's fluent API, if a step uses it, goes here.
     os.environ["MLFLOW_TRACKING_URI"] = task.tracking_uri
-    ctx = TrialContext(task)
+    ctx = TrialContext(task, pooled=True)
     try:
         result = fn(ctx, **task.params)
     finally:

@@ -33,6 +33,10 @@ class ServerError(RuntimeError):
     """The tracking server could not be started (the message says why and where its log is)."""
 
 
+class Unreachable(ServerError):
+    """A tracking server or Ray cluster given by address does not answer (the message says what was tried)."""
+
+
 @dataclass(frozen=True)
 class ServerInfo:
     """A running tracking server, as recorded in ``server.json``."""
@@ -109,14 +113,17 @@ def running_server(root: Path) -> ServerInfo | None:
     return info
 
 
-def server_command(root: Path, *, host: str, port: int) -> list[str]:
-    """The ``mlflow server`` command line for ``root`` (one worker: this is a 2-core laptop default)."""
+def server_command(root: Path, *, host: str, port: int, backend_store_uri: str | None = None) -> list[str]:
+    """The ``mlflow server`` command line for ``root`` (one worker: this is a 2-core laptop default).
+
+    ``backend_store_uri`` replaces the SQLite file under ``root`` (e.g. a PostgreSQL URI, as on a cluster).
+    """
     return [
         sys.executable, "-m", "mlflow", "server",
         "--host", host,
         "--port", str(port),
         "--workers", "1",
-        "--backend-store-uri", f"sqlite:///{root / 'mlflow.db'}",
+        "--backend-store-uri", backend_store_uri or f"sqlite:///{root / 'mlflow.db'}",
         "--artifacts-destination", str(root / "artifacts"),
     ]  # fmt: skip
 
@@ -129,7 +136,9 @@ def _server_env() -> dict[str, str]:
     return env
 
 
-def start_server(root: Path, *, host: str = HOST, port: int | None = None) -> tuple[subprocess.Popen, ServerInfo]:
+def start_server(
+    root: Path, *, host: str = HOST, port: int | None = None, backend_store_uri: str | None = None
+) -> tuple[subprocess.Popen, ServerInfo]:
     """Start an ``mlflow server`` for ``root`` and wait until /health answers; ``ServerError`` if not."""
     root.mkdir(parents=True, exist_ok=True)
     (root / "artifacts").mkdir(exist_ok=True)
@@ -137,7 +146,7 @@ def start_server(root: Path, *, host: str = HOST, port: int | None = None) -> tu
     log_path = root / "server.log"
     with open(log_path, "ab") as log:
         proc = subprocess.Popen(
-            server_command(root, host=host, port=port),
+            server_command(root, host=host, port=port, backend_store_uri=backend_store_uri),
             stdout=log,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,

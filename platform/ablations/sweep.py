@@ -6,9 +6,12 @@ task, and writes ``result.json`` and the terminal status when the task returns. 
 the step and logs into its run. Trials start as soon as their upstreams are done (``ray.wait``), within
 each stage's ``max_concurrent``; a failed trial skips its dependants and nothing else.
 
-Seams for the cluster version: ``ray_runtime`` already ships the checkout to a remote cluster and
-passes the tracking URI; retries use Ray's ``max_retries`` (lost workers) and ``retry_exceptions``; a
-trial's ``checkpoint_dir`` is keyed by trial key so that a retry resumes.
+Faults: a lost worker is retried by Ray (``max_retries``), as are the exceptions a stage lists
+(``retry_exceptions``); a retry finds the attempt's ``checkpoint_dir`` (keyed by trial key) and resumes.
+A driver that is killed leaves child runs RUNNING: the next run of the same command marks them KILLED
+(tag ``ablations.error`` says why) and runs those trials again, so no run stays RUNNING and every trial
+ends with exactly one FINISHED run. Where trials run (local Ray, or a cluster that gets this checkout
+shipped to it) is ``ablations.runtime``.
 """
 
 from __future__ import annotations
@@ -17,8 +20,7 @@ import contextlib
 import json
 import os
 import re
-import urllib.parse
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,6 +33,7 @@ from ablations.context import TrialTask, UpstreamInfo, cpus_for, run_trial
 from ablations.gitinfo import GitInfo, git_info
 from ablations.plan import Plan, Trial, build_plan
 from ablations.progress import Summary, SweepProgress, build_summary, print_summary
+from ablations.runtime import check_ray_address, check_tracking, infeasible, needs_of, ray_runtime
 from ablations.spec import Study, resolve_exception
 from ablations.track import (
     FAILED,
@@ -44,13 +47,12 @@ from ablations.track import (
     TAG_GIT_DIRTY,
     TAG_SCALE,
     TAG_SUMMARY,
+    TAG_SWEEP,
     Tracker,
     TrialRecord,
     quiet_mlflow,
 )
 
-WORKING_DIR_EXCLUDES = [".venv", "runs", ".git", "mlruns", "**/__pycache__", "*.rrd", ".pytest_cache", "*.egg-info"]
-_LOOPBACK = {"127.0.0.1", "localhost", "::1", ""}
 
 
 class SweepError(RuntimeError):
@@ -88,73 +90,14 @@ def forced_stages(study: Study, force: Iterable[str]) -> set[str]:
     return out
 
 
-def _host(uri_or_address: str) -> str:
-    if "://" not in uri_or_address:
-        uri_or_address = f"x://{uri_or_address}"
-    return urllib.parse.urlparse(uri_or_address).hostname or ""
-
-
-@contextlib.contextmanager
-def ray_runtime(*, address: str | None, tracking_uri: str, project_root: Path) -> Iterator[bool]:
-    """Use the running Ray, or start a local one, or connect to ``address``; yield True if started here."""
-    if ray.is_initialized():
-        yield False
-        return
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    address = address or os.environ.get("RAY_ADDRESS") or None
-    env_vars = {
-        "MLFLOW_TRACKING_URI": tracking_uri,
-        "RAY_USAGE_STATS_ENABLED": "0",
-        "MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT": "true",
-        "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false",
-    }
-    if address in (None, "local"):
-        # Local workers inherit the driver's environment; no runtime_env needed (it costs startup).
-        os.environ.update({k: v for k, v in env_vars.items() if k not in os.environ})
-        ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, logging_level="WARNING")
-    else:
-        if _host(tracking_uri) in _LOOPBACK and _host(address) not in _LOOPBACK | {"auto"}:
-            raise SweepError(
-                f"Ray cluster {address} cannot reach the tracking server {tracking_uri} on loopback; "
-                "pass --tracking-uri (or MLFLOW_TRACKING_URI) with a server the cluster can reach"
-            )
-        import ablations
-
-        ray.init(
-            address=address,
-            logging_level="WARNING",
-            runtime_env={
-                "working_dir": str(project_root),
-                "excludes": WORKING_DIR_EXCLUDES,
-                # The platform lives in platform/ablations, not at the checkout's top level.
-                "py_modules": [str(Path(ablations.__file__).parent)],
-                "env_vars": env_vars,
-            },
-        )
-    try:
-        yield True
-    finally:
-        ray.shutdown()
-
-
 def _needs_of(study: Study, stage: str) -> dict[str, float]:
     r = study.stages[stage].resources
-    need = {"CPU": r.cpus, **dict(r.custom)}
-    if r.gpus:
-        need["GPU"] = r.gpus
-    return need
+    return needs_of(cpus=r.cpus, gpus=r.gpus, custom=r.custom)
 
 
 def infeasible_stages(study: Study, stages: Iterable[str]) -> list[str]:
     """Stages whose per-trial resources no alive Ray node has (one line each)."""
-    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
-    problems = []
-    for stage in stages:
-        need = _needs_of(study, stage)
-        if not any(all(node.get(k, 0) >= v for k, v in need.items()) for node in nodes):
-            have = [{k: v for k, v in node.items() if not k.startswith("node:") and "memory" not in k} for node in nodes]
-            problems.append(f"stage {stage!r} needs {need} per trial; no Ray node has that (nodes: {have})")
-    return problems
+    return infeasible({f"stage {s!r} (per trial)": _needs_of(study, s) for s in stages})
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
@@ -204,8 +147,8 @@ class _Driver:
             parent_id=self.parent,
             record=self.records[trial.key],
             params=trial.logged_params,
-            tags={TAG_SCALE: trial.scale, MLFLOW_GIT: self.git.commit_tag, TAG_GIT: self.git.commit_tag,
-                  TAG_GIT_DIRTY: str(self.git.dirty).lower()},
+            tags={TAG_SWEEP: self.plan.study.name, TAG_SCALE: trial.scale, MLFLOW_GIT: self.git.commit_tag,
+                  TAG_GIT: self.git.commit_tag, TAG_GIT_DIRTY: str(self.git.dirty).lower()},
             upstream=dict(trial.upstream),
             upstream_runs={s: self.records[k].run_id or "" for s, k in trial.upstream.items()},
         )  # fmt: skip
@@ -226,6 +169,8 @@ class _Driver:
             tracking_uri=self.tracker.uri,
             runs_root=str(self.runs_root),
             upstream=self._upstream_info(trial),
+            reserved_cpus=stage.resources.cpus,
+            gpus=stage.resources.gpus,
         )
         retry_exc = [resolve_exception(n) for n in stage.retry_exceptions]
         ref = _trial_task.options(
@@ -338,6 +283,9 @@ def run_sweep(
     has to run (a fully finished sweep just reads its results back)."""
     quiet_mlflow()
     console = console or Console()
+    # Before any run exists or Ray starts: an unreachable server or cluster is one clear line.
+    check_tracking(tracking_uri)
+    check_ray_address(address or os.environ.get("RAY_ADDRESS"))
     plan = build_plan(study, scale=scale)
     forced = forced_stages(study, force)
     git = git_info(study.path)

@@ -1,0 +1,155 @@
+"""Where a sweep's trials run: a local Ray, or a cluster that gets this checkout's code shipped to it.
+
+Both the tracking server and the Ray address are checked before any run is created or trial started:
+one TCP connect or HTTP request with a short timeout, so that a typo in an address is one clear line
+naming the address and what was tried, not minutes of client retries.
+
+On a cluster (``--address`` / ``RAY_ADDRESS``) the driver's checkout travels with the job's runtime
+environment: ``working_dir`` is the checkout (so ``tests.toy_steps`` or ``grasping.studies`` import on
+any worker) and ``py_modules`` adds ``ablations``, which lives under ``platform/`` and is not importable
+from the checkout's top level. Workers get the tracking URI in their environment.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import urllib.error
+import urllib.parse
+import urllib.request
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+
+import ray
+
+from ablations.server import Unreachable
+
+WORKING_DIR_EXCLUDES = [".venv", "runs", ".git", "mlruns", "**/__pycache__", "*.rrd", ".pytest_cache", "*.egg-info"]
+CONNECT_TIMEOUT_S = 5.0
+RAY_DEFAULT_PORT = 6379
+RAY_CLIENT_DEFAULT_PORT = 10001
+_LOOPBACK = {"127.0.0.1", "localhost", "::1", ""}
+
+
+def _host(uri_or_address: str) -> str:
+    if "://" not in uri_or_address:
+        uri_or_address = f"x://{uri_or_address}"
+    return urllib.parse.urlparse(uri_or_address).hostname or ""
+
+
+def check_tracking(uri: str, *, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """Raise ``Unreachable`` unless the tracking server at an http(s) ``uri`` answers ``/health``."""
+    if urllib.parse.urlparse(uri).scheme not in ("http", "https"):
+        return  # a local store (file:, sqlite:, postgresql:) has no server to ask
+    url = f"{uri.rstrip('/')}/health"
+    try:
+        with urllib.request.urlopen(url, timeout=timeout_s) as r:
+            if r.status == 200:
+                return
+            problem = f"HTTP {r.status}"
+    except urllib.error.HTTPError as e:
+        problem = f"HTTP {e.code} {e.reason}"
+    except (urllib.error.URLError, OSError, ValueError) as e:
+        problem = str(getattr(e, "reason", e))
+    raise Unreachable(
+        f"tracking server {uri} is unreachable: tried GET {url} (timeout {timeout_s:g} s): {problem}. "
+        "Check --tracking-uri / MLFLOW_TRACKING_URI; nothing was started"
+    )
+
+
+def check_ray_address(address: str | None, *, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """Raise ``Unreachable`` unless a TCP connection to the Ray head at ``address`` opens."""
+    if address in (None, "", "auto", "local"):
+        return  # resolved by ray.init itself, whose ConnectionError ray_runtime rewords
+    client = address.startswith("ray://")
+    parsed = urllib.parse.urlparse(address if "://" in address else f"x://{address}")
+    host = parsed.hostname or ""
+    port = parsed.port or (RAY_CLIENT_DEFAULT_PORT if client else RAY_DEFAULT_PORT)
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return
+    except OSError as e:
+        problem = e.strerror or str(e) or type(e).__name__
+    raise Unreachable(
+        f"Ray cluster {address} is unreachable: tried a TCP connection to {host}:{port} "
+        f"(timeout {timeout_s:g} s): {problem}. Check --address / RAY_ADDRESS; no trial was started"
+    )
+
+
+def _worker_env(tracking_uri: str) -> dict[str, str]:
+    return {
+        "MLFLOW_TRACKING_URI": tracking_uri,
+        "RAY_USAGE_STATS_ENABLED": "0",
+        "MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT": "true",
+        "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false",
+    }
+
+
+def shipped_runtime_env(*, project_root: Path, tracking_uri: str) -> dict[str, object]:
+    """The runtime environment a cluster job gets: this checkout, the platform, the tracking URI."""
+    import ablations
+
+    return {
+        "working_dir": str(project_root),
+        "excludes": WORKING_DIR_EXCLUDES,
+        # The platform lives in platform/ablations, not at the checkout's top level.
+        "py_modules": [str(Path(ablations.__file__).parent)],
+        "env_vars": _worker_env(tracking_uri),
+    }
+
+
+@contextlib.contextmanager
+def ray_runtime(*, address: str | None, tracking_uri: str, project_root: Path) -> Iterator[bool]:
+    """Use the running Ray, or start a local one, or connect to ``address``.
+
+    Yields True for a local Ray started here: its resources are fixed, so a stage no node can host is an
+    error. On a cluster (or a Ray someone else started) nodes may still join, so the sweep waits.
+    """
+    if ray.is_initialized():
+        yield False
+        return
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address in (None, "local"):
+        # Local workers inherit the driver's environment; no runtime_env needed (it costs startup).
+        os.environ.update({k: v for k, v in _worker_env(tracking_uri).items() if k not in os.environ})
+        ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, logging_level="WARNING")
+    else:
+        if _host(tracking_uri) in _LOOPBACK and _host(address) not in _LOOPBACK | {"auto"}:
+            raise Unreachable(
+                f"Ray cluster {address} cannot reach the tracking server {tracking_uri} on loopback; "
+                "pass --tracking-uri (or MLFLOW_TRACKING_URI) with a server the cluster can reach"
+            )
+        check_ray_address(address)
+        try:
+            ray.init(
+                address=address,
+                logging_level="WARNING",
+                runtime_env=shipped_runtime_env(project_root=project_root, tracking_uri=tracking_uri),
+            )
+        except ConnectionError as e:
+            raise Unreachable(f"Ray cluster {address}: ray.init could not connect: {e}") from e
+    try:
+        yield address in (None, "local")
+    finally:
+        ray.shutdown()
+
+
+def infeasible(needs: Mapping[str, Mapping[str, float]]) -> list[str]:
+    """Of ``needs`` (what, e.g. "stage 'x'" -> its resources), those no alive Ray node can host, one line each."""
+    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+    problems = []
+    for what, need in needs.items():
+        if not any(all(node.get(k, 0) >= v for k, v in need.items()) for node in nodes):
+            have = [{k: v for k, v in node.items() if not k.startswith("node:") and "memory" not in k} for node in nodes]
+            problems.append(f"{what} needs {dict(need)}; no Ray node has that (nodes: {have})")
+    return problems
+
+
+def needs_of(*, cpus: float, gpus: float, custom: Mapping[str, float]) -> dict[str, float]:
+    """A reservation as a Ray resource dict (only what is asked for)."""
+    need = {"CPU": cpus, **dict(custom)}
+    if gpus:
+        need["GPU"] = gpus
+    return {k: v for k, v in need.items() if v > 0}
