@@ -1,0 +1,31 @@
+# Student success by the number of teacher labels taken per scene, top-n with a proximity ban (the
+# paper's table "student-topn", n = 1 ... 4), plus the paper's open question: the same labels
+# resampled by the teacher's score of each (weighting: teacher_score) instead of uniformly.
+#   ablations sweep experiments/top_n.yaml
+name: top_n
+description: >
+  One teacher (all human labels); pseudo-labels top-n for n = 1 ... 4 (16 of 64 angles); students
+  trained on them with uniform sampling (the paper) and with sampling weighted by teacher score.
+scale: cpu
+seeds: [0]
+stages:
+  data:
+    step: grasping.studies:collect_sim_dataset
+    params: {n_human: 2000, n_robot: 3000}
+  proxy:
+    step: grasping.studies:train_affordance
+    needs: [data]
+  teacher:
+    step: grasping.studies:train_teacher
+    needs: [data, proxy]
+    params: {label_fraction: 1.0}
+  pseudo_labels:
+    step: grasping.studies:pseudo_label
+    needs: [data, teacher]
+    params: {angles_sampled: 16}
+    grid: {top_n: [1, 2, 3, 4]}
+  student:
+    step: grasping.studies:train_student
+    needs: [data, proxy, teacher, pseudo_labels]
+    grid: {weighting: [uniform, teacher_score]}
+summary: [pseudo_labels, student]
