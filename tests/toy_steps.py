@@ -188,12 +188,15 @@ def gated(ctx: Any, i: int, signal_dir: str, hold: int = -1, salt: str = "") -> 
     return {"i": i}
 
 
-def where(ctx: Any, salt: str = "") -> dict[str, Any]:
-    """Which node ran this trial, and from where its code was imported (the shipped working_dir?)."""
+def where(ctx: Any, i: int = 0, salt: str = "") -> dict[str, Any]:
+    """Which node ran this trial, what that node offers, and from where this code was imported."""
     import ray
 
+    node_id = ray.get_runtime_context().get_node_id()
+    node = next(n for n in ray.nodes() if n["NodeID"] == node_id)
     return {
-        "node_id": ray.get_runtime_context().get_node_id(),
+        "node_id": node_id,
+        "node_has_robot_cell": node["Resources"].get("robot_cell", 0) >= 1,
         "marker": os.environ.get("TOY_NODE_MARKER", ""),
         "toy_steps_file": __file__,
         "cwd": os.getcwd(),

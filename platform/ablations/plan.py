@@ -19,7 +19,7 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from ablations.spec import Stage, Study, check_scale
+from ablations.spec import SpecError, Stage, Study, check_scale
 
 KEY_HEX = 16
 
@@ -171,6 +171,14 @@ def build_plan(study: Study, *, scale: str | None = None) -> Plan:
                 key = trial_key(
                     step=stage.step, params=params, seed=seed, scale=scale, upstream_keys=list(upstream.values())
                 )
+                if key in points_of:
+                    # Same step, params, seed and inputs as another trial: the two would share one run.
+                    other = next(t.name for t in [*trials, *made] if t.key == key)
+                    raise SpecError(
+                        file=study.path, path=f"stages.{stage_name}",
+                        message=f"its trial with {point or 'no grid values'} computes exactly what {other} "
+                        "computes (same step, params, seed and inputs); make their params differ",
+                    )  # fmt: skip
                 full_lineage = {**lineage, stage_name: key}
                 points_of[key] = point
                 by_stage_points = {s: points_of[k] for s, k in full_lineage.items()}
