@@ -83,3 +83,19 @@ class StepContext(Protocol):
     def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None = None) -> list[R]:
         """Apply a picklable ``fn`` to every item, possibly in parallel on a pool; results in item order."""
         ...
+
+    def map_batches(
+        self,
+        fn_class: type,
+        *,
+        dataset: Path,
+        fn_kwargs: Mapping[str, Any],
+        columns: list[str],
+        rows_per_batch: int = 64,
+        num_workers: int | None = None,
+    ) -> list[dict[str, Any]]:
+        """Stream the rows of the Parquet dataset directory ``dataset`` (only ``columns``) in batches
+        through workers that each build ``fn_class(**fn_kwargs)`` once and call it on every batch (a dict
+        of columns); returns the dicts of columns the calls returned, in no particular order. The
+        platform runs it on Ray Data, so a large set is labelled by a pool without loading it whole."""
+        ...

@@ -25,7 +25,7 @@ from grasping.episode import collect_attempts, episode_id
 from grasping.evaluation import evaluate_models
 from grasping.learning.config import TrainConfig
 from grasping.learning.persist import load_model, save_model
-from grasping.learning.pseudo_labels import pseudo_label as teacher_labels
+from grasping.learning.batch_labeller import INPUT_COLUMNS, TeacherBatchLabeller, concat_columns, label_dataset_inline
 from grasping.learning.training import train_proxy, train_student as fit_student, train_teacher as fit_teacher
 from grasping.presets import Scale, scale as scale_named
 
@@ -33,6 +33,9 @@ SPLITS = {"train": 0.8, "val": 0.1, "test": 0.1}
 MODEL_FILE = "model/model.pt"
 LABEL_SCORES = "label_scores.npy"
 WEIGHTINGS = ("uniform", "teacher_score")
+ENGINES = ("auto", "inline", "ray_data")
+RAY_DATA_MIN_SCENES = 2000
+"""``pseudo_label(engine="auto")`` streams sets at least this large through Ray Data (the paper's 5 000)."""
 
 
 def _begin(ctx: StepContext) -> Scale:
@@ -160,34 +163,54 @@ def train_teacher(ctx: StepContext, *, label_fraction: float, epochs: int | None
     return {**_grasp_result(history, len(train)), "n_labels": len(labelled)}
 
 
-def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1) -> dict[str, Any]:
+def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1, engine: str = "auto") -> dict[str, Any]:
     """Algorithm 2, first half: the teacher labels every training scene (labelled and unlabelled alike)
-    with its argmax over ``angles_sampled`` angles of the 64 grid, ``top_n`` grasps per scene."""
+    with its argmax over ``angles_sampled`` angles of the 64 grid, ``top_n`` grasps per scene.
+
+    ``engine``: ``inline`` labels in this trial's process; ``ray_data`` streams the dataset's Parquet
+    shards through a pool of labelling workers (``ctx.map_batches``, Ray Data on the platform);
+    ``auto`` takes Ray Data for sets of at least ``RAY_DATA_MIN_SCENES`` scenes. Both give the same labels:
+    each scene's angles are drawn from (seed, scene id)."""
     scale = _begin(ctx)
+    if engine not in ENGINES:
+        raise ValueError(f"pseudo_label engine={engine!r}: must be one of {', '.join(ENGINES)}")
     table, splits = _dataset(ctx)
     scenes = _part(table, splits, "train")
-    teacher = load_model(ctx.upstream("teacher").artifact(MODEL_FILE))
-    labels = teacher_labels(
-        teacher, scenes.depth, angles_sampled=angles_sampled, top_n=top_n, n_angles=scale.n_angles,
-        ban_radius_px=scale.grasp_train.ban_radius_px(scenes.width), rng=np.random.default_rng(_seed(ctx, 30)),
-        batch_size=scale.grasp_train.eval_batch_size, allowed_mask=scale.sim.workspace.graspable_mask(),
-    )
-    index = np.array([label.scene_index for label in labels], dtype=np.int64)
+    labeller = {
+        "model_path": str(ctx.upstream("teacher").artifact(MODEL_FILE)),
+        "height": scenes.height, "width": scenes.width, "angles_sampled": angles_sampled, "top_n": top_n,
+        "n_angles": scale.n_angles, "ban_radius_px": scale.grasp_train.ban_radius_px(scenes.width),
+        "seed": _seed(ctx, 30), "batch_size": scale.grasp_train.eval_batch_size,
+        "scene_ids": sorted(splits["train"]), "allowed_mask": scale.sim.workspace.graspable_mask().tolist(),
+        "threads": max(1, int(ctx.cpus)),
+    }
+    dataset_dir = ctx.upstream("data").artifact("dataset")
+    use_ray = engine == "ray_data" or (engine == "auto" and len(scenes) >= RAY_DATA_MIN_SCENES)
+    if use_ray:
+        labeller["threads"] = 1
+        parts = ctx.map_batches(TeacherBatchLabeller, dataset=dataset_dir, fn_kwargs=labeller,
+                                columns=list(INPUT_COLUMNS), rows_per_batch=64)
+    else:
+        parts = label_dataset_inline(dataset_dir, **labeller)
+    cols = concat_columns(parts)
+    row_of = {str(scene): i for i, scene in enumerate(scenes.scene_id)}
+    index = np.array([row_of[str(scene)] for scene in cols["scene_id"]], dtype=np.int64)
     labelled = scenes.subset(index).with_labels(
-        rows=np.array([label.row for label in labels]), cols=np.array([label.col for label in labels]),
-        angles=np.array([label.angle_index for label in labels]), success=True, source="teacher",
+        rows=cols["row"].astype(np.int64), cols=cols["col"].astype(np.int64),
+        angles=cols["angle_index"].astype(np.int64), success=True, source="teacher",
     )
     out = ctx.workdir / "labels"
     write_dataset(out, labelled, workspace=scenes.workspace, n_angles=scale.n_angles)
     ctx.log_artifact(out, "labels")
-    scores = np.array([label.score for label in labels], dtype=np.float64)
+    scores = cols["score"].astype(np.float64)
     # The teacher's confidence per label, in the labels' row order: a student may weight by it.
     np.save(ctx.workdir / LABEL_SCORES, scores)
     ctx.log_artifact(ctx.workdir / LABEL_SCORES)
     return {
         "n_scenes": len(scenes),
-        "n_labels": len(labels),
+        "n_labels": len(index),
         "mean_teacher_score": float(scores.mean()) if len(scores) else float("nan"),
+        "engine": "ray_data" if use_ray else "inline",
     }
 
 

@@ -75,6 +75,13 @@ class InlineContext:
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any], *, num_workers: int | None = None) -> list[Any]:
         return [fn(item) for item in items]
 
+    def map_batches(self, fn_class: type, *, dataset: Path, fn_kwargs: Mapping[str, Any], columns: list[str],
+                    rows_per_batch: int = 64, num_workers: int | None = None) -> list[dict[str, Any]]:
+        from grasping.data import iter_row_batches
+
+        fn = fn_class(**fn_kwargs)
+        return [fn(batch) for batch in iter_row_batches(dataset, columns=columns, rows_per_batch=rows_per_batch)]
+
     def as_upstream(self, stage: str, result: Mapping[str, Any]) -> InlineUpstream:
         """This trial, seen by a downstream trial."""
         return InlineUpstream(stage=stage, params=dict(self.params), result=result, artifact_root=self.artifact_root)

@@ -99,3 +99,23 @@ def test_student_can_weight_labels_by_teacher_score(pipeline, tmp_path):
     assert result["n_train"] == len(labels)
     with pytest.raises(ValueError, match="weighting='loudest'.*uniform, teacher_score"):
         studies.train_student(ctx, epochs=1, weighting="loudest")
+
+
+def test_pseudo_labels_do_not_depend_on_the_engine_or_batching(pipeline, tmp_path):
+    """Inline and streamed (map_batches, as Ray Data runs it) labelling give the same labels."""
+    import numpy as np
+
+    _, ctxs = pipeline
+    up = {"data": ctxs["data"].as_upstream("data", {}), "teacher": ctxs["teacher"].as_upstream("teacher", {})}
+    tables = {}
+    for engine in ("inline", "ray_data"):
+        ctx = InlineContext(tmp_path / engine, upstreams=dict(up))
+        result = studies.pseudo_label(ctx, angles_sampled=4, top_n=2, engine=engine)
+        assert result["engine"] == engine
+        tables[engine] = (read_dataset(ctx.artifact_root / "labels"), np.load(ctx.artifact_root / studies.LABEL_SCORES))
+    (a, sa), (b, sb) = tables["inline"], tables["ray_data"]
+    assert list(a.scene_id) == list(b.scene_id)
+    assert (a.row == b.row).all() and (a.col == b.col).all() and (a.angle_index == b.angle_index).all()
+    np.testing.assert_allclose(sa, sb, rtol=1e-6)
+    with pytest.raises(ValueError, match="engine='spark'.*auto, inline, ray_data"):
+        studies.pseudo_label(ctx, engine="spark")

@@ -1,7 +1,15 @@
 """Grasp datasets: the on-disk Parquet format, importers of the paper's formats, splits, augmentation, torch datasets."""
 
 from grasping.data.augment import AugmentConfig, GraspImage, add_depth_noise, augment, rigid_transform, rotate, translate
-from grasping.data.format import DatasetError, DatasetInfo, dataset_info, read_dataset, shard_paths, write_dataset
+from grasping.data.format import (
+    DatasetError,
+    DatasetInfo,
+    dataset_info,
+    iter_row_batches,
+    read_dataset,
+    shard_paths,
+    write_dataset,
+)
 from grasping.data.importers import ImportFormatError, import_pickles, import_triples
 from grasping.data.safe_pickle import UnreadablePickleError, UnsafePickleError, safe_load_pickle
 from grasping.data.splits import label_subset, split_by_scene
@@ -23,6 +31,7 @@ __all__ = [
     "dataset_info",
     "import_pickles",
     "import_triples",
+    "iter_row_batches",
     "label_subset",
     "read_dataset",
     "rigid_transform",

@@ -387,3 +387,16 @@ def read_dataset(path: Path, *, load_rgb: bool = True) -> GraspTable:
     joined = {k: np.concatenate([p[k] for p in labels]) if labels else np.zeros(0, dtype=object if k in ("scene_id", "source")
               else bool if k == "success" else np.int64) for k in ("row", "col", "angle_index", "success", "scene_id", "source")}
     return GraspTable._unchecked(depth=depth, rgb=rgb, **joined, workspace=info.workspace, n_angles=info.n_angles)
+
+
+def iter_row_batches(path: Path, *, columns: list[str], rows_per_batch: int = 64) -> Iterator[dict[str, list[Any]]]:
+    """Rows of the dataset at ``path`` as column dicts of at most ``rows_per_batch`` rows, in shard order:
+    the same batches, column for column, that ``ray.data.read_parquet(path).iter_batches`` would hand a
+    worker, read here without loading the whole dataset."""
+    unknown = sorted(set(columns) - {f.name for f in SCHEMA})
+    if unknown:
+        raise ValueError(f"iter_row_batches: unknown columns {unknown}; allowed: {[f.name for f in SCHEMA]}")
+    dataset_info(Path(path))
+    for shard in shard_paths(Path(path)):
+        for batch in pq.ParquetFile(shard).iter_batches(batch_size=rows_per_batch, columns=columns):
+            yield batch.to_pydict()

@@ -13,6 +13,7 @@ the K sampled maps, the teacher's confidence in it.
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -45,6 +46,18 @@ def sample_angle_sets(n_scenes: int, k: int, *, n_angles: int, rng: np.random.Ge
     if not 1 <= k <= n_angles:
         raise ValueError(f"angles_sampled={k}: must be in [1, {n_angles}]")
     return np.sort(np.argsort(rng.random((n_scenes, n_angles)), axis=1)[:, :k], axis=1)
+
+
+def scene_angle_sets(scene_ids: Sequence[str], k: int, *, n_angles: int, seed: int) -> np.ndarray:
+    """(n_scenes, k) angle sets drawn per scene from ``(seed, scene id)``: the same scene gets the same
+    angles however the scenes are batched or spread over workers (in-process and Ray Data agree)."""
+    if not 1 <= k <= n_angles:
+        raise ValueError(f"angles_sampled={k}: must be in [1, {n_angles}]")
+    out = np.empty((len(scene_ids), k), dtype=np.int64)
+    for i, scene in enumerate(scene_ids):
+        rng = np.random.default_rng([int(seed), zlib.crc32(str(scene).encode())])
+        out[i] = np.sort(rng.permutation(n_angles)[:k])
+    return out
 
 
 def top_n_with_ban(scores: Tensor, *, top_n: int, ban_radius_px: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -88,15 +101,18 @@ def pseudo_label(
     top_n: int,
     n_angles: int = 64,
     ban_radius_px: int,
-    rng: np.random.Generator,
+    rng: np.random.Generator | None = None,
     batch_size: int,
     allowed_mask: np.ndarray | None = None,
+    angle_sets: np.ndarray | None = None,
 ) -> list[PseudoLabel]:
     """Teacher labels for scenes ``depths`` (N, H, W) metres; up to ``top_n`` labels per scene, in
     (scene, rank) order. ``allowed_mask`` (H, W) bool, when given, keeps labels off other pixels.
 
     ``batch_size`` is scenes per wrapper call: batch_size * angles_sampled images go through the
     backbone at once, so size it to memory (paper scale, K = 64: a few scenes per GPU call).
+    The K angles of each scene are drawn from ``rng``, or given as ``angle_sets`` (N, K) (see
+    ``scene_angle_sets``); exactly one of the two.
     """
     depths = np.asarray(depths, dtype=np.float32)
     if depths.ndim != 3:
@@ -106,7 +122,15 @@ def pseudo_label(
     n, height, width = depths.shape
     if allowed_mask is not None and np.asarray(allowed_mask).shape != (height, width):
         raise ValueError(f"pseudo_label: allowed_mask shape {np.asarray(allowed_mask).shape} != {(height, width)}")
-    angle_sets = sample_angle_sets(n, angles_sampled, n_angles=n_angles, rng=rng)
+    if (rng is None) == (angle_sets is None):
+        raise ValueError("pseudo_label: give exactly one of rng and angle_sets")
+    if angle_sets is None:
+        angle_sets = sample_angle_sets(n, angles_sampled, n_angles=n_angles, rng=rng)
+    angle_sets = np.asarray(angle_sets, dtype=np.int64)
+    if angle_sets.shape != (n, angles_sampled):
+        raise ValueError(f"pseudo_label: angle_sets shape {angle_sets.shape} != {(n, angles_sampled)}")
+    if angle_sets.size and (angle_sets.min() < 0 or angle_sets.max() >= n_angles):
+        raise ValueError(f"pseudo_label: angle_sets must lie in [0, {n_angles - 1}]")
     device = _model_device(model)
     banned = None if allowed_mask is None else torch.from_numpy(~np.asarray(allowed_mask, dtype=bool)).to(device)
     labels: list[PseudoLabel] = []
