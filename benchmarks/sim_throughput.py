@@ -3,8 +3,11 @@
 Each worker is a fresh process (spawned, so its memory is its own) that runs epochs with the human-like
 oracle and times only the simulator: ``observe`` (render), ``pick`` (physics) and ``reset_scene`` (new
 scene, drop and settle); the policy's own time is excluded. Scene resets are included, amortised over
-the epochs as they happen. One and two workers run in the same invocation, so the scaling ratio is
-measured under the same machine load. The last line printed is one JSON object.
+the epochs as they happen. One and two workers run in the same invocation (the two start together at a
+barrier), so the scaling ratio is measured under the same machine load. On a shared machine that ratio
+mostly measures the other tenants: the picks per CPU second (``*_per_cpu_s``) are printed beside the
+wall-clock figures to tell the simulator's own cost from the load (``uptime`` is printed before and
+after). The last line printed is one JSON object.
 
     python benchmarks/sim_throughput.py [--picks 150] [--paper-picks 80] [--seed 0]
 """
@@ -16,10 +19,12 @@ import json
 import multiprocessing as mp
 import os
 import resource
+import subprocess
 import time
 
 
-def worker(preset: str, n_picks: int, seed: int) -> dict:
+def worker(preset: str, n_picks: int, seed: int, barrier: object, results: object) -> None:
+    """One process: build a cell and pick ``n_picks`` times, timing the simulator only (wall and CPU)."""
     import numpy as np
 
     from grasping.episode import is_empty
@@ -27,49 +32,82 @@ def worker(preset: str, n_picks: int, seed: int) -> dict:
     from grasping.sim.labellers import HumanLikeOracle
 
     cfg = SimConfig.preset(preset)
-    sim_s = 0.0
-    successes = 0
+    sim_s = sim_cpu_s = 0.0
+    successes = picks = failures = 0
+
+    def timed(fn):  # noqa: ANN001, ANN202
+        nonlocal sim_s, sim_cpu_s
+        t, c = time.perf_counter(), time.process_time()
+        out = fn()
+        sim_s += time.perf_counter() - t
+        sim_cpu_s += time.process_time() - c
+        return out
+
+    barrier.wait()  # the processes of one run start their timed work together
     t0 = time.perf_counter()
-    with SimCell(cfg, seed=seed) as cell:
-        sim_s += time.perf_counter() - t0  # the first scene
-        oracle = HumanLikeOracle(cell, rng=np.random.default_rng(seed))
-        picks = failures = 0
-        while picks < n_picks:
-            t = time.perf_counter()
-            obs = cell.observe()
-            sim_s += time.perf_counter() - t
-            if is_empty(obs) or failures >= 5:
-                t = time.perf_counter()
-                cell.reset_scene()
-                sim_s += time.perf_counter() - t
-                failures = 0
-                continue
-            grasp = oracle(obs)
-            t = time.perf_counter()
-            outcome = cell.pick(grasp)
-            sim_s += time.perf_counter() - t
-            picks += 1
-            successes += outcome.success
-            failures = 0 if outcome.success else failures + 1
-        timings = dict(cell.timings)
-        counts = dict(cell.counts)
-    return {
+    cell = timed(lambda: SimCell(cfg, seed=seed).open())  # the first scene counts like any reset
+    oracle = HumanLikeOracle(cell, rng=np.random.default_rng(seed))
+    while picks < n_picks:
+        obs = timed(cell.observe)
+        if is_empty(obs) or failures >= 5:
+            timed(cell.reset_scene)
+            failures = 0
+            continue
+        grasp = oracle(obs)
+        outcome = timed(lambda: cell.pick(grasp))
+        picks += 1
+        successes += outcome.success
+        failures = 0 if outcome.success else failures + 1
+    timings, counts = dict(cell.timings), dict(cell.counts)
+    cell.close()
+    results.put({
         "preset": preset,
         "picks": picks,
         "successes": successes,
         "sim_s": sim_s,
+        "sim_cpu_s": sim_cpu_s,
         "wall_s": time.perf_counter() - t0,
         "picks_per_s": picks / sim_s,
+        "picks_per_cpu_s": picks / sim_cpu_s,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "timings_s": timings,
         "counts": counts,
-    }
+    })
 
 
 def run(preset: str, n_picks: int, n_procs: int, seed: int) -> list[dict]:
+    """``n_procs`` fresh processes (spawned: each one's memory is its own), one worker each, at once."""
     ctx = mp.get_context("spawn")
-    with ctx.Pool(n_procs) as pool:
-        return pool.starmap(worker, [(preset, n_picks, seed + 1000 * i) for i in range(n_procs)])
+    barrier, results = ctx.Barrier(n_procs), ctx.Queue()
+    procs = [ctx.Process(target=worker, args=(preset, n_picks, seed + 1000 * i, barrier, results))
+             for i in range(n_procs)]
+    for p in procs:
+        p.start()
+    out = [results.get() for _ in procs]
+    for p in procs:
+        p.join()
+        if p.exitcode:
+            raise RuntimeError(f"sim_throughput: a {preset} worker exited with code {p.exitcode}")
+    return sorted(out, key=lambda r: r["wall_s"])
+
+
+def per_step_ms(results: list[dict]) -> dict[str, float]:
+    """Milliseconds per physics step in each stepped phase: where solver iterations and awake blocks cost."""
+    out = {}
+    for phase in ("descend", "close", "lift", "hold", "settle", "reset"):
+        t = sum(r["timings_s"].get(phase, 0.0) for r in results)
+        n = sum(r["counts"].get(f"{phase}_steps", 0) for r in results)
+        if n:
+            out[phase] = round(1e3 * t / n, 3)
+    return out
+
+
+def render_ms(r: dict) -> float:
+    return round(1e3 * r["timings_s"].get("render", 0.0) / max(1, r["counts"].get("renders", 0)), 2)
+
+
+def success_rate(results: list[dict]) -> float:
+    return round(sum(r["successes"] for r in results) / sum(r["picks"] for r in results), 3)
 
 
 def breakdown(results: list[dict]) -> dict[str, float]:
@@ -91,16 +129,20 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     load_before = os.getloadavg()[0]
+    print("uptime before:", subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
     cpu1 = run("cpu", args.picks, 1, args.seed)
     cpu2 = run("cpu", args.picks, 2, args.seed)
     paper1 = run("paper", args.paper_picks, 1, args.seed)
     paper2 = run("paper", args.paper_picks, 2, args.seed)
     for name, res in (("cpu x1", cpu1), ("cpu x2", cpu2), ("paper x1", paper1), ("paper x2", paper2)):
         for r in res:
-            print(f"{name}: {r['picks']} picks, {r['picks_per_s']:.2f} picks/s (sim {r['sim_s']:.1f} s, wall "
+            print(f"{name}: {r['picks']} picks, {r['picks_per_s']:.2f} picks/s, {r['picks_per_cpu_s']:.2f} per CPU s "
+                  f"(sim {r['sim_s']:.1f} s, wall "
                   f"{r['wall_s']:.1f} s), success {r['successes'] / r['picks']:.2f}, rss {r['peak_rss_mb']:.0f} MB")
     cpu_1 = cpu1[0]["picks_per_s"]
     cpu_2 = sum(r["picks_per_s"] for r in cpu2)
+    cpu_1_cpu = cpu1[0]["picks_per_cpu_s"]
+    cpu_2_cpu = sum(r["picks_per_cpu_s"] for r in cpu2)
     paper_1 = paper1[0]["picks_per_s"]
     paper_2 = sum(r["picks_per_s"] for r in paper2)
     rss = max(r["peak_rss_mb"] for r in cpu1 + cpu2 + paper1 + paper2)
@@ -112,12 +154,20 @@ def main() -> None:
         "paper_picks_per_s_2proc": round(paper_2, 2),
         "paper_scaling_2proc": round(paper_2 / paper_1, 2),
         "peak_rss_mb": round(rss, 1),
-        "success_rate_oracle_cpu": round(sum(r["successes"] for r in cpu1 + cpu2) / sum(r["picks"] for r in cpu1 + cpu2), 3),
-        "success_rate_oracle_paper": round(
-            sum(r["successes"] for r in paper1 + paper2) / sum(r["picks"] for r in paper1 + paper2), 3),
+        "success_rate_oracle_cpu": success_rate(cpu1 + cpu2),
+        "success_rate_oracle_paper": success_rate(paper1 + paper2),
         "time_share_cpu": breakdown(cpu1 + cpu2),
         "time_share_paper": breakdown(paper1 + paper2),
+        "cpu_picks_per_cpu_s_1proc": round(cpu_1_cpu, 2),
+        "cpu_picks_per_cpu_s_2proc": round(cpu_2_cpu, 2),
         "steps_per_pick_cpu": round(sum(r["counts"].get("pick_steps", 0) for r in cpu1) / cpu1[0]["picks"], 1),
+        "steps_per_reset_cpu": round(sum(r["counts"].get("reset_steps", 0) for r in cpu1)
+                                     / max(1, sum(r["counts"].get("resets", 0) for r in cpu1)), 1),
+        "frozen_blocks_per_pick_cpu": round(
+            sum(r["counts"].get("frozen_blocks", 0) for r in cpu1) / cpu1[0]["picks"], 1),
+        "ms_per_step_cpu": per_step_ms(cpu1),
+        "render_ms_cpu": render_ms(cpu1[0]),
+        "render_ms_paper": render_ms(paper1[0]),
         "targets_met": {
             "cpu_ge_4_per_proc": cpu_1 >= 4.0,
             "paper_ge_1_5_per_proc": paper_1 >= 1.5,
@@ -128,6 +178,7 @@ def main() -> None:
         "load_avg_1min_after": round(os.getloadavg()[0], 2),
         "cpus": os.cpu_count(),
     }
+    print("uptime after:", subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
     print(json.dumps(result))
 
 

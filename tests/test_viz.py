@@ -1,6 +1,8 @@
 """Episode recordings: a sim episode and a real-cell-like one (no scene state) make valid .rrd files."""
 
+import re
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +15,7 @@ from grasping.sim.labellers import HumanLikeOracle
 from grasping.types import Grasp, Observation, PickOutcome
 from grasping.viz import EpisodeRecorder, grasp_strips_px
 
-RERUN = Path("/work/main/.venv/bin/rerun")
+RERUN = Path(sys.executable).parent / "rerun"  # the CLI installed with the rerun-sdk of this venv
 
 
 def _verify(path: Path) -> str:
@@ -22,6 +24,18 @@ def _verify(path: Path) -> str:
     printed = subprocess.run([str(RERUN), "rrd", "print", str(path)], capture_output=True, text=True, timeout=60)
     assert printed.returncode == 0, printed.stderr
     return printed.stdout + printed.stderr
+
+
+def _success_on_pick_timeline(path: Path) -> dict[int, float]:
+    """The ``pick/success`` scalar at each step of the ``pick`` timeline, read back from the file by rerun."""
+    done = subprocess.run([str(RERUN), "rrd", "print", "-vvv", str(path)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    values = {}
+    for chunk in done.stdout.split("Chunk(")[1:]:
+        if chunk.splitlines()[0].rstrip().endswith("/pick/success -"):
+            for pick, value in re.findall(r"row_\w+\s*┆[^┆]+┆\s*(\d+)\s*┆\s*\[([-\d.]+)\]", chunk):
+                values[int(pick)] = float(value)
+    return values
 
 
 def test_sim_episode_recording(tmp_path):
@@ -40,6 +54,8 @@ def test_sim_episode_recording(tmp_path):
     for entity in ("image/depth", "image/rgb", "image/rgb/grasp", "image/affordance", "world/blocks",
                    "world/gripper", "pick/success"):
         assert f"/{entity}" in text, entity
+    assert _success_on_pick_timeline(path) == {o.info["pick_index"]: float(o.success) for o in outcomes}
+    assert 0 < sum(o.success for o in outcomes) < 4  # both colours of grasp drawing are exercised
 
 
 def test_real_cell_episode_without_scene_state(tmp_path):
@@ -58,6 +74,7 @@ def test_real_cell_episode_without_scene_state(tmp_path):
         rec.log_pick(index=2, obs=obs, grasp=g, outcome=PickOutcome(grasp=g, success=True, pose=(0, 0, 0, 0)))
     text = _verify(path)
     assert "/image/depth" in text and "/world/blocks" not in text
+    assert _success_on_pick_timeline(path) == {0: 0.0, 1: 1.0}
 
 
 def test_grasp_drawing_geometry():

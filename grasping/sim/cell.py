@@ -82,6 +82,7 @@ class SimCell:
         self.timings: dict[str, float] = defaultdict(float)
         """Seconds spent per phase (render, reset, descend, close, lift, hold, settle): where time goes."""
         self.counts: dict[str, int] = defaultdict(int)
+        """Physics steps per phase (``<phase>_steps``), renders, resets and frozen blocks summed over picks."""
 
     # -- lifecycle -------------------------------------------------------------------------------------
     def open(self) -> "SimCell":
@@ -214,6 +215,10 @@ class SimCell:
         tm["settle"] += t5 - t4
         steps = down.steps + closed.steps + up.steps + hold_steps + settle_steps
         self.counts["pick_steps"] += steps
+        for phase, n in (("descend", down.steps), ("close", closed.steps), ("lift", up.steps), ("hold", hold_steps),
+                         ("settle", settle_steps)):
+            self.counts[f"{phase}_steps"] += n
+        self.counts["frozen_blocks"] += frozen
         return {
             "success": bool(held),
             "lifted_types": [b.geometry.block_type for b in w.output_box[len(w.output_box) - len(held) :]],
