@@ -103,3 +103,20 @@ def test_collect_attempts(labeller, n_angles):
 def test_collect_attempts_bad_labeller():
     with pytest.raises(ValueError, match="labeller='teacher'"):
         collect_attempts(config=SimConfig.preset("smoke"), seed=0, n_attempts=1, labeller="teacher")
+
+
+def test_collected_attempts_round_trip_through_the_dataset_format(tmp_path):
+    from grasping.data.format import read_dataset, write_dataset
+
+    cfg = SimConfig.preset("smoke")
+    human = collect_attempts(config=cfg, seed=5, n_attempts=6, labeller="human", scene_prefix="h")
+    robot = collect_attempts(config=cfg, seed=6, n_attempts=6, labeller="robot", scene_prefix="r")
+    write_dataset(tmp_path / "ds", human + robot, workspace=cfg.workspace, n_angles=64)
+    table = read_dataset(tmp_path / "ds")
+    assert len(table) == 12 and table.n_angles == 64 and table.workspace == cfg.workspace
+    for i, a in enumerate(human + robot):
+        assert (table.scene_id[i], table.source[i]) == (a.scene_id, a.source)
+        assert (table.row[i], table.col[i], table.angle_index[i], bool(table.success[i])) == \
+            (a.row, a.col, a.angle_index, a.success)
+        np.testing.assert_array_equal(table.depth[i], a.depth_m)
+        np.testing.assert_array_equal(table.rgb[i], a.rgb)

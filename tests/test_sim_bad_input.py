@@ -1,7 +1,5 @@
 """Bad input to the simulated cell: a clear error naming the value and what is allowed, and a usable cell after."""
 
-import math
-
 import numpy as np
 import pytest
 
@@ -23,8 +21,8 @@ def _still_picks(cell) -> None:
     w.settle(0.3)
     obs = cell.observe()
     assert obs.depth_m[cell.workspace.metre_to_pixel(0.0, 0.0)] == pytest.approx(0.035, abs=0.002)
-    # the cuboid's long side runs along x (rows): close along it turned by 90 degrees, i.e. along y
-    out = cell.pick(cell.grasp_at(0.0, 0.0, math.pi / 2, n_angles=16))
+    # the cuboid's long side runs along x (rows); at angle 0 the fingers close along y, across its narrow side
+    out = cell.pick(cell.grasp_at(0.0, 0.0, 0.0, n_angles=16))
     assert out.success and body not in w.blocks
 
 

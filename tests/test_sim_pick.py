@@ -70,6 +70,20 @@ def test_centred_grasp_succeeds_and_one_beside_fails(cell, block_type, yaw):
     assert body in w.blocks
 
 
+@pytest.mark.parametrize("density, friction, held", [(600.0, 0.05, True), (5000.0, 0.05, False),
+                                                     (5000.0, 0.8, True), (20000.0, 0.8, False)])
+def test_heavy_slippery_blocks_slide_out_of_the_fingers(cell, density, friction, held):
+    """Grasps fail for physical reasons: friction against weight, under the fingers' force limit."""
+    w = cell.world
+    w.empty_scene()
+    body = w.add_block("cuboid", position=(0.0, 0.0, 0.0175), friction=friction, density_kg_m3=density)
+    w.settle(0.3)
+    out = cell.pick(cell.grasp_at(0.0, 0.0, 0.0, n_angles=16))  # centred, closing across the 3.5 cm side
+    # the fingers closed on the block every time: a failure here is a slip, not a miss
+    assert out.info["opening_closed_m"] == pytest.approx(0.035, abs=0.002)
+    assert out.success is held and (body in w.blocks) is not held
+
+
 @pytest.mark.parametrize(
     "grasp, message",
     [
