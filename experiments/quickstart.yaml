@@ -23,7 +23,8 @@ stages:
   pseudo_labels:
     step: grasping.studies:pseudo_label
     needs: [data, teacher]
-    params: {angles_sampled: 16, top_n: 1}
+    # ray_data: stream the scenes through a pool of labelling workers, as `auto` does for large sets.
+    params: {angles_sampled: 16, top_n: 1, engine: ray_data}
   student:
     step: grasping.studies:train_student
     needs: [data, proxy, teacher, pseudo_labels]

@@ -80,3 +80,45 @@ def test_second_run_reuses_every_trial_and_prints_the_same_table(first_run, mlfl
     assert main(["sweep", str(STUDY), "--runs-dir", str(runs), "--scale", "smoke"]) == 0
     out = capsys.readouterr().out
     assert "reused 10 finished trials" in out and "evaluate" in out and "ablations replay" in out
+
+
+def _download(client: MlflowClient, run_id: str, path: str, dest: Path) -> Path:
+    return Path(client.download_artifacts(run_id, path, str(dest)))
+
+
+def test_ray_data_pseudo_labels_equal_inline_labelling(first_run, mlflow_server, tmp_path):
+    """The quickstart labels its scenes through Ray Data; the same teacher, inline, gives the same labels."""
+    import json
+
+    import numpy as np
+
+    from grasping import studies
+    from grasping.data import read_dataset
+    from tests.inline_ctx import InlineContext, InlineUpstream
+
+    outcome, _ = first_run
+    client = MlflowClient(mlflow_server)
+    rec = next(r for r in outcome.records if r.stage == "pseudo_labels")
+    run = client.get_run(rec.run_id)
+    assert run.data.params["engine"] == "ray_data"
+    keys = json.loads(run.data.tags["ablations.upstream_runs"])
+    assert set(keys) >= {"data", "teacher"}, keys
+    up = {}
+    for stage in ("data", "teacher"):
+        root = tmp_path / stage
+        root.mkdir()
+        up_run = client.get_run(keys[stage])
+        for path in ("dataset", "splits.json", "model"):
+            if any(a.path == path for a in client.list_artifacts(up_run.info.run_id)):
+                _download(client, up_run.info.run_id, path, root)
+        up[stage] = InlineUpstream(stage=stage, params={}, result={}, artifact_root=root)
+    ctx = InlineContext(tmp_path / "inline", upstreams=up)
+    assert studies.pseudo_label(ctx, angles_sampled=16, top_n=1, engine="inline")["engine"] == "inline"
+    mine = read_dataset(ctx.artifact_root / "labels")
+    theirs = read_dataset(_download(client, rec.run_id, "labels", tmp_path / "ray"))
+    assert len(mine) == len(theirs) > 0
+    assert list(mine.scene_id) == list(theirs.scene_id)
+    assert (mine.row == theirs.row).all() and (mine.col == theirs.col).all()
+    assert (mine.angle_index == theirs.angle_index).all()
+    np.testing.assert_allclose(np.load(ctx.artifact_root / studies.LABEL_SCORES),
+                               np.load(_download(client, rec.run_id, studies.LABEL_SCORES, tmp_path / "scores")), rtol=1e-5)

@@ -245,6 +245,15 @@ class TrialContext:
     def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None = None) -> list[R]:
         return self._mapper.map(fn, items, num_workers=num_workers)
 
+    def map_batches(self, fn_class: type, *, dataset: Path, fn_kwargs: Mapping[str, Any], columns: list[str],
+                    rows_per_batch: int = 64, num_workers: int | None = None) -> list[dict[str, Any]]:
+        """Stream a Parquet dataset directory through a pool of ``fn_class`` workers (Ray Data)."""
+        from ablations.batches import map_batches
+
+        return map_batches(fn_class, dataset=dataset, fn_kwargs=fn_kwargs, columns=columns,
+                           reserved_cpus=self._task.reserved_cpus, rows_per_batch=rows_per_batch,
+                           num_workers=num_workers)
+
     def record_pool(self, stats: PoolStats) -> None:
         """Log one pool's throughput and utilisation, stepped by the pool's number in this attempt."""
         self.pool_stats.append(stats)
@@ -255,12 +264,15 @@ class TrialContext:
         """Log a torch model to this trial's run (``mlflow.pytorch.log_model(..., name=name)``); its URI.
 
         ``pip_requirements`` defaults to this torch version: inferring them would load the model again
-        in a subprocess, seconds per model on a small machine.
+        in a subprocess, seconds per model on a small machine. Without an ``input_example`` the model is
+        pickled (MLflow's traced ``pt2`` format needs one to trace ``forward``).
         """
         import mlflow.pytorch  # lazily: only steps that log models pay for importing the flavour
         import torch
 
         kwargs.setdefault("pip_requirements", [f"torch=={torch.__version__.split('+')[0]}"])
+        if kwargs.get("input_example") is None:
+            kwargs.setdefault("serialization_format", "pickle")
         info = mlflow.pytorch.log_model(model, name=name, run_id=self.run_id, **kwargs)
         return str(info.model_uri)
 
