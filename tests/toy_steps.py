@@ -203,8 +203,20 @@ def where(ctx: Any, i: int = 0, salt: str = "") -> dict[str, Any]:
     }
 
 
-def chatty(ctx: Any, n_steps: int, width: int, salt: str = "", i: int = 0) -> dict[str, Any]:
-    """Log ``n_steps`` x ``width`` metrics, one batch per step (a trial that talks to the server a lot)."""
+def chatty(ctx: Any, n_steps: int, width: int, i: int = 0, barrier_dir: str = "", parties: int = 0,
+           salt: str = "") -> dict[str, Any]:  # fmt: skip
+    """Log ``n_steps`` x ``width`` metrics, one batch per step (a trial that talks to the server a lot).
+
+    With a ``barrier_dir``, first wait until ``parties`` trials have arrived: they then all log at once.
+    """
+    if barrier_dir:
+        here = Path(barrier_dir)
+        (here / f"arrived-{i}").write_text("")
+        deadline = time.monotonic() + 180
+        while len(list(here.glob("arrived-*"))) < parties:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"only {len(list(here.glob('arrived-*')))} of {parties} trials arrived")
+            time.sleep(0.02)
     for step in range(n_steps):
         ctx.log_metrics({f"m{j}": float(step * width + j) for j in range(width)}, step=step)
     return {"logged": n_steps * width}
@@ -260,4 +272,4 @@ def log_tiny_model(ctx: Any, salt: str = "") -> dict[str, Any]:
     torch.manual_seed(ctx.seed)
     model = torch.nn.Linear(3, 2)
     uri = ctx.log_model(model, name="tiny")
-    return {"model_uri": uri, "weight_sum": float(model.weight.sum())}
+    return {"model_uri": uri, "weight_sum": float(model.weight.detach().sum())}
