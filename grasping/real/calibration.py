@@ -48,7 +48,16 @@ class CalibrationError(ValueError):
     def __init__(self, *, file: str | os.PathLike[str], field: str, message: str) -> None:
         self.file = str(file)
         self.field = field
+        self.message = message
         super().__init__(f"{self.file}: field {field!r}: {message}")
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # keyword-only arguments: pickled by hand, so the error crosses from the cell's process intact
+        return (_calibration_error, (self.file, self.field, self.message))
+
+
+def _calibration_error(file: str, field: str, message: str) -> CalibrationError:
+    return CalibrationError(file=file, field=field, message=message)
 
 
 @dataclass(frozen=True)

@@ -192,6 +192,12 @@ class RealCell:
         self.successes = 0
         self.last_fault: str | None = None
 
+    @classmethod
+    def from_file(cls, path: str, *, scale: str | None = None) -> "RealCell":
+        """The cell of a config file (the form a cell service config names: ``grasping.real.cell:RealCell.from_file``);
+        the calibration is loaded and checked here, before anything connects or moves."""
+        return cls(RealCellConfig.from_file(path, scale=scale))
+
     def _check_reachable(self) -> None:
         cfg, lim, ws = self.config, self.config.limits, self._workspace
         for name in ("home_pose", "drop_pose"):

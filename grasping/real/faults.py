@@ -47,7 +47,16 @@ class CellFault(RuntimeError):
         self.detail = dict(detail or {})
         super().__init__(f"{self.kind.value}: {message}")
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # keyword-only ``detail`` and the two-part message need their own pickling: a fault raised in the
+        # hardware actor's process reaches the job in another one as the same CellFault
+        return (_restore, (self.kind.value, self.message, self.detail))
+
     @property
     def recoverable(self) -> bool:
         """True when the loop may home the arm and go on without a person."""
         return self.kind in _RECOVERABLE
+
+
+def _restore(kind: str, message: str, detail: dict[str, Any]) -> CellFault:
+    return CellFault(FaultKind(kind), message, detail=detail)

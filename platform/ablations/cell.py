@@ -1,0 +1,283 @@
+"""The hardware actor: one named Ray actor on the node with the ``robot_cell`` resource, hosting the cell.
+
+The platform does not know the science: the cell is built inside the actor from an import path and
+keyword arguments given in config (``grasping.sim.cell:SimCell``, ``grasping.real.cell:RealCell.from_file``).
+Rules the actor enforces, because a robot is not a function to call again:
+
+- One motion at a time. The actor is threaded (``max_concurrency``) so that ``status()`` and ``stop()``
+  are answered while a motion runs; motions take a lock without waiting and a second one is refused
+  (``CellBusy``) instead of queueing behind the first.
+- A motion is never retried: the actor is created with ``max_restarts=0`` and ``max_task_retries=0``;
+  a lost actor surfaces as ``CellUnavailable`` and the job that used it stops.
+- A fault (any exception from a motion; the cell's own ``CellFault`` carries ``kind``/``recoverable``) is
+  latched in ``status()``. A non-recoverable one (e-stop, safety fault, lost link) refuses further
+  motions until an operator clears it; a recoverable one is cleared by the next job before it starts.
+- The cell is built and entered in ``start()``, so a bad config (a corrupt calibration file) is refused
+  when the actor starts, before any motion.
+
+``RemoteCell`` is the cell protocol over the actor, for the job that runs in a booked slot: an exception
+raised by the cell inside the actor is re-raised as itself (a ``CellFault`` stays a ``CellFault``).
+"""
+
+from __future__ import annotations
+
+import pickle
+import pkgutil
+import threading
+import time
+import traceback
+from collections.abc import Mapping
+from typing import Any
+
+import ray
+
+NAMESPACE = "ablations"
+DEFAULT_NAME = "robot-cell"
+RESOURCE = "robot_cell"
+MOTIONS = ("observe", "pick", "reset_scene", "home")
+
+
+class CellBusy(RuntimeError):
+    """A motion was asked for while another one runs."""
+
+
+class CellFaulted(RuntimeError):
+    """The cell latched a fault that a person must clear before it moves again."""
+
+
+class CellUnavailable(RuntimeError):
+    """The hardware actor is gone (its process or node died) or never started."""
+
+
+class CellError(RuntimeError):
+    """An error of the cell whose own class could not cross process boundaries (not picklable)."""
+
+
+def _portable(exc: Exception) -> Exception:
+    """``exc`` if it survives pickling (Ray ships it to the caller), else a ``CellError`` with its words."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+        return exc
+    except Exception:  # noqa: BLE001 - any pickling failure means: send the words instead
+        return CellError(f"{type(exc).__module__}.{type(exc).__name__}: {exc}")
+
+
+def _fault_of(exc: BaseException, motion: str) -> dict[str, Any]:
+    kind = getattr(exc, "kind", None)
+    return {"motion": motion, "kind": getattr(kind, "value", kind) or type(exc).__name__, "message": str(exc),
+            "recoverable": bool(getattr(exc, "recoverable", False)), "at": time.time()}
+
+
+class CellHost:
+    """The actor's body (also usable in-process); wrap with ``ray.remote`` through ``start_cell_actor``."""
+
+    def __init__(self, *, factory: str, kwargs: Mapping[str, Any] | None = None) -> None:
+        self.factory, self.kwargs = factory, dict(kwargs or {})
+        self._cell: Any = None
+        self._motion_lock = threading.Lock()
+        self._state_lock = threading.Lock()
+        self._busy: tuple[str, float] | None = None
+        self._fault: dict[str, Any] | None = None
+        self._motions = 0
+        self._started = time.time()
+
+    def start(self) -> dict[str, Any]:
+        """Build and enter the cell (validating its config); returns the status."""
+        if self._cell is None:
+            if ":" not in self.factory:
+                raise ValueError(f"cell factory {self.factory!r}: write 'package.module:Callable'")
+            try:
+                cell = pkgutil.resolve_name(self.factory)(**self.kwargs)
+                cell.__enter__()
+            except Exception as exc:
+                portable = _portable(exc)
+                if portable is exc:
+                    raise
+                raise portable from None
+            self._cell = cell
+        return self.status()
+
+    def _require(self) -> Any:
+        if self._cell is None:
+            raise CellUnavailable("the cell is not started (call start())")
+        return self._cell
+
+    # ------------------------------------------------------------------ answered at any time
+
+    def status(self) -> dict[str, Any]:
+        with self._state_lock:
+            busy, fault, motions = self._busy, self._fault, self._motions
+        cell_status: Any = None
+        if self._cell is not None:
+            try:
+                cell_status = self._cell.status()
+            except Exception as exc:  # noqa: BLE001 - a status call must answer even when the cell cannot
+                cell_status = {"error": f"{type(exc).__name__}: {exc}"}
+        return {"started": self._cell is not None, "factory": self.factory,
+                "busy": None if busy is None else {"motion": busy[0], "for_s": round(time.time() - busy[1], 3)},
+                "fault": fault, "motions": motions, "up_s": round(time.time() - self._started, 1), "cell": cell_status}
+
+    def workspace(self) -> Any:
+        return self._require().workspace
+
+    def stop(self) -> None:
+        """Stop any motion now (not under the motion lock: it must interrupt the one that holds it)."""
+        if self._cell is not None:
+            self._cell.stop()
+
+    def clear_fault(self, *, only_recoverable: bool = True) -> dict[str, Any] | None:
+        """Clear the latched fault (a recoverable one only, unless an operator asks for all); returns what was cleared."""
+        with self._state_lock:
+            fault = self._fault
+            if fault is None or (only_recoverable and not fault["recoverable"]):
+                return None
+            self._fault = None
+            return fault
+
+    # ------------------------------------------------------------------ motions, one at a time
+
+    def motion(self, name: str, *args: Any) -> Any:
+        if name not in MOTIONS:
+            raise ValueError(f"unknown motion {name!r}; allowed: {MOTIONS}")
+        cell = self._require()
+        if not self._motion_lock.acquire(blocking=False):
+            busy = self._busy
+            raise CellBusy(f"the cell is busy with {busy[0] if busy else 'a motion'}; one motion at a time")
+        try:
+            with self._state_lock:
+                fault = self._fault
+                if fault is not None and not fault["recoverable"]:
+                    raise CellFaulted(f"the cell latched a {fault['kind']} fault ({fault['message']}); "
+                                      "an operator must clear it first")
+                self._busy = (name, time.time())
+            try:
+                out = getattr(cell, name)(*args)
+            except Exception as exc:
+                with self._state_lock:
+                    self._fault = _fault_of(exc, name)
+                portable = _portable(exc)
+                if portable is exc:
+                    raise
+                raise portable from None
+            with self._state_lock:
+                self._motions += 1
+            return out
+        finally:
+            with self._state_lock:
+                self._busy = None
+            self._motion_lock.release()
+
+    def close(self) -> None:
+        if self._cell is not None:
+            cell, self._cell = self._cell, None
+            cell.__exit__(None, None, None)
+
+
+def start_cell_actor(
+    *,
+    factory: str,
+    kwargs: Mapping[str, Any] | None = None,
+    name: str = DEFAULT_NAME,
+    resource: str | None = RESOURCE,
+    max_concurrency: int = 4,
+) -> Any:
+    """Create the named hardware actor and start its cell; a bad cell config raises its own error here.
+
+    ``resource``: the custom resource that marks the robot's node (None only for a machine without one)."""
+    try:
+        ray.get_actor(name, namespace=NAMESPACE)
+        raise RuntimeError(f"a hardware actor named {name!r} already runs in namespace {NAMESPACE!r}; "
+                           "one cell, one actor: stop the other service first")
+    except ValueError:
+        pass  # no such actor: the normal case
+    options: dict[str, Any] = {"name": name, "namespace": NAMESPACE, "max_concurrency": max_concurrency,
+                               "max_restarts": 0, "max_task_retries": 0, "num_cpus": 0}
+    if resource:
+        options["resources"] = {resource: 1}
+    actor = ray.remote(CellHost).options(**options).remote(factory=factory, kwargs=dict(kwargs or {}))
+    try:
+        ray.get(actor.start.remote())
+    except BaseException as exc:
+        ray.kill(actor, no_restart=True)
+        raise _unwrap(exc) from None
+    return actor
+
+
+def stop_cell_actor(actor: Any) -> None:
+    """Leave the cell (``__exit__``) and end the actor."""
+    try:
+        ray.get(actor.close.remote(), timeout=60)
+    except Exception:  # noqa: BLE001 - the actor may already be gone; it is killed either way
+        pass
+    ray.kill(actor, no_restart=True)
+
+
+def _unwrap(exc: BaseException) -> BaseException:
+    """The cell's own exception out of Ray's wrapper; a dead actor becomes ``CellUnavailable``."""
+    if isinstance(exc, ray.exceptions.RayTaskError):
+        cause = exc.cause
+        if isinstance(cause, BaseException):
+            return cause
+        return RuntimeError(str(exc))
+    if isinstance(exc, ray.exceptions.UnserializableException):
+        return CellError(str(exc))
+    if isinstance(exc, (ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError)):
+        return CellUnavailable(f"the hardware actor is gone: {exc}")
+    return exc
+
+
+class RemoteCell:
+    """The cell protocol over the hardware actor (``with RemoteCell(actor) as cell``: entering does nothing,
+    the actor owns the cell's lifetime)."""
+
+    def __init__(self, actor: Any, *, timeout_s: float | None = None) -> None:
+        self._actor = actor
+        self._timeout = timeout_s
+        self._workspace: Any = None
+
+    def _call(self, method: str, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return ray.get(getattr(self._actor, method).remote(*args, **kwargs), timeout=self._timeout)
+        except ray.exceptions.GetTimeoutError:
+            raise CellUnavailable(f"the hardware actor did not answer {method} within {self._timeout} s") from None
+        except (ray.exceptions.RayTaskError, ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError,
+                ray.exceptions.UnserializableException) as exc:
+            raise _unwrap(exc) from None
+
+    @property
+    def workspace(self) -> Any:
+        if self._workspace is None:
+            self._workspace = self._call("workspace")
+        return self._workspace
+
+    def __enter__(self) -> "RemoteCell":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def observe(self) -> Any:
+        return self._call("motion", "observe")
+
+    def pick(self, grasp: Any) -> Any:
+        return self._call("motion", "pick", grasp)
+
+    def reset_scene(self) -> None:
+        self._call("motion", "reset_scene")
+
+    def home(self) -> None:
+        self._call("motion", "home")
+
+    def stop(self) -> None:
+        self._call("stop")
+
+    def status(self) -> dict[str, Any]:
+        return self._call("status")
+
+    def clear_fault(self, *, only_recoverable: bool = True) -> dict[str, Any] | None:
+        return self._call("clear_fault", only_recoverable=only_recoverable)
+
+
+def describe_error(exc: BaseException) -> str:
+    """One line for logs and the slot book: the exception's class and message."""
+    return f"{type(exc).__name__}: {exc}" if str(exc) else "".join(traceback.format_exception_only(exc)).strip()

@@ -1,0 +1,216 @@
+"""Booked slots become jobs: the scheduler that runs each booking in its slot, and the job's ``ctx``.
+
+A booking names a study the cell service knows (a study file with one stage whose step drives the
+cell), the models to judge (MLflow run ids, ``name=RUN_ID`` or bare) and how much work the job wants in
+all. When its slot begins the scheduler marks it running, fetches the model files from MLflow, reopens
+the job's one MLflow run (tag ``ablations.cell_job``; a job spans its owner's slots) and calls the step
+with a ``CellJobContext``: a trial context plus ``cell`` (the hardware actor) and ``keep_going``, which
+records progress in the slot book and answers False once the slot is about to end or was cancelled.
+The step stops between picks, returns, and the booking ends ``done`` or ``interrupted`` (resumable).
+A step that raises (a cell fault it did not handle, a lost actor) also leaves the booking interrupted;
+what it measured stays in its ledger under the job's checkpoint directory.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+from mlflow import MlflowClient
+from mlflow.exceptions import MlflowException
+
+from ablations.cell import RemoteCell, describe_error
+from ablations.context import TrialContext, TrialTask, UpstreamInfo, UpstreamRun
+from ablations.slotbook import Booking, BookingRefused, SlotBook
+from ablations.spec import Study, import_step
+from ablations.track import RESULT_ARTIFACT, TAG_ERROR, TAG_ROLE, TAG_STAGE, Tracker, log_params
+
+TAG_JOB = "ablations.cell_job"
+TAG_OWNER = "ablations.cell_owner"
+TAG_STATE = "ablations.cell_state"
+DEFAULT_MODEL_ARTIFACT = "model/model.pt"
+log = logging.getLogger("ablations.cell")
+
+
+def parse_model_ref(ref: str) -> tuple[str | None, str]:
+    """``name=RUN_ID`` -> (name, run id); a bare run id -> (None, run id)."""
+    name, sep, run_id = ref.partition("=")
+    return (name.strip(), run_id.strip()) if sep else (None, ref.strip())
+
+
+def resolve_models(client: MlflowClient, models: Sequence[str], *, artifact: str) -> dict[str, str]:
+    """Model name -> run id, each run checked on the tracking server to exist and hold ``artifact``;
+    refused with reason ``unknown_model`` otherwise. A bare run id is named by its run's stage tag."""
+    out: dict[str, str] = {}
+    folder, _, file = artifact.rpartition("/")
+    for ref in models:
+        name, run_id = parse_model_ref(ref)
+        try:
+            run = client.get_run(run_id)
+        except MlflowException:
+            raise BookingRefused("unknown_model", f"model {ref!r}: no MLflow run {run_id!r} on the tracking server") from None
+        listed = {f.path for f in client.list_artifacts(run_id, folder or None)}
+        if artifact not in listed:
+            raise BookingRefused("unknown_model", f"model {ref!r}: run {run_id} has no model file {artifact!r} "
+                                 f"(it has {sorted(listed) or 'nothing'} there)")
+        name = name or run.data.tags.get(TAG_STAGE) or run.info.run_name or run_id[:8]
+        if name in out:
+            raise BookingRefused("bad_request", f"model name {name!r} is given twice; write name=RUN_ID to tell them apart")
+        out[name] = run_id
+    return out
+
+
+class CellJobContext(TrialContext):
+    """A trial context that also lends the cell and knows when its slot ends."""
+
+    def __init__(self, task: TrialTask, *, cell: RemoteCell, keep_going: Callable[[int, int], bool]) -> None:
+        super().__init__(task)
+        self._cell = cell
+        self._keep_going = keep_going
+
+    @property
+    def cell(self) -> RemoteCell:
+        return self._cell
+
+    def keep_going(self, *, picks_done: int, epochs_done: int) -> bool:
+        return self._keep_going(picks_done, epochs_done)
+
+
+@dataclass
+class JobOutcome:
+    """What one slot of a job did."""
+
+    booking_id: int
+    job_id: str
+    state: str
+    """The booking's state afterwards: ``done``, ``interrupted`` or ``cancelled``."""
+    result: Mapping[str, Any] | None
+    error: str | None
+    run_id: str | None
+
+
+class JobRunner:
+    """Runs bookings on the cell: ``run(booking)`` for one, ``serve(stop_event)`` for every slot as it comes."""
+
+    def __init__(
+        self,
+        *,
+        book: SlotBook,
+        cell: RemoteCell,
+        studies: Mapping[str, Study],
+        tracking_uri: str,
+        runs_root: Path,
+        model_artifact: str = DEFAULT_MODEL_ARTIFACT,
+        stop_margin: timedelta = timedelta(seconds=30),
+        cpus: int = 1,
+    ) -> None:
+        self.book, self.cell, self.studies = book, cell, dict(studies)
+        self.tracking_uri, self.runs_root = tracking_uri, Path(runs_root)
+        self.model_artifact, self.stop_margin, self.cpus = model_artifact, stop_margin, cpus
+        self.tracker = Tracker(tracking_uri)
+        self.current: Booking | None = None
+        self.outcomes: list[JobOutcome] = []
+        self._stopping = threading.Event()
+
+    # ------------------------------------------------------------------ the scheduler
+
+    def serve(self, stop: threading.Event, *, poll_s: float = 0.5) -> None:
+        """Until ``stop`` is set: start the booking whose slot has begun; between jobs, expire stale ones."""
+        while not stop.is_set():
+            try:
+                self.book.expire()  # a slot left running by a service that died is interrupted, resumable
+                active = self.book.active()
+                if active is not None and active.state == "booked":
+                    self.run(active, stop=stop)
+                    continue
+            except Exception:  # noqa: BLE001 - the scheduler outlives one bad booking; the error is logged
+                log.exception("cell scheduler")
+            stop.wait(poll_s)
+
+    # ------------------------------------------------------------------ one slot of a job
+
+    def run(self, booking: Booking, *, stop: threading.Event | None = None) -> JobOutcome:
+        stop = stop or self._stopping
+        study = self.studies.get(booking.study)
+        if study is None:
+            raise BookingRefused("unknown_study", f"booking {booking.id} names study {booking.study!r}; "
+                                 f"this cell runs: {sorted(self.studies)}")
+        stage = next(iter(study.stages.values()))
+        booking = self.book.start_run(booking.id, by=booking.owner)
+        self.current = booking
+        job = self.book.job(booking.job_id)
+        # progress of this slot = the job's totals (the step's ledger) less what the other slots recorded
+        base_picks, base_epochs = job.picks_done - booking.picks_done, job.epochs_done - booking.epochs_done
+        mine = {"picks": 0, "epochs": 0}
+        run_id: str | None = None
+        result: Mapping[str, Any] | None = None
+        error: str | None = None
+
+        def keep_going(picks_done: int, epochs_done: int) -> bool:
+            mine.update(picks=max(picks_done - base_picks, 0), epochs=max(epochs_done - base_epochs, 0))
+            self.book.record_progress(booking.id, picks_done=mine["picks"], epochs_done=mine["epochs"])
+            return not stop.is_set() and not self.book.should_stop(booking.id, margin=self.stop_margin)
+
+        try:
+            models = resolve_models(self.tracker.client, booking.models, artifact=self.model_artifact)
+            run_id = self._job_run(study.name, stage.name, booking, models)
+            paths = {name: str(UpstreamRun(UpstreamInfo(stage=name, key=rid, run_id=rid, params={}, result={}),
+                                           tracking_uri=self.tracking_uri, cache_root=self.runs_root / "cache")
+                               .artifact(self.model_artifact)) for name, rid in models.items()}
+            self.cell.clear_fault(only_recoverable=True)  # a protective stop of an earlier slot is over by now
+            params = {**stage.params, "model_paths": paths, "picks": booking.picks, "epochs": booking.epochs}
+            task = TrialTask(key=booking.job_id, stage=stage.name, step=stage.step, params=params, seed=study.seeds[0],
+                             scale=study.scale, cpus=self.cpus, run_id=run_id, tracking_uri=self.tracking_uri,
+                             runs_root=str(self.runs_root))
+            ctx = CellJobContext(task, cell=self.cell, keep_going=keep_going)
+            try:
+                result = import_step(stage.step)(ctx, **params)
+            finally:
+                ctx.close()
+        except Exception as exc:  # noqa: BLE001 - any failure ends the slot interrupted; the job stays resumable
+            error = describe_error(exc)
+            log.warning("booking %s (job %s) stopped: %s", booking.id, booking.job_id, error)
+        finished = error is None and result is not None and result.get("status") == "done"
+        if result is not None:
+            mine.update(picks=max(int(result.get("picks_done", 0)) - base_picks, mine["picks"]),
+                        epochs=max(int(result.get("epochs_done", 0)) - base_epochs, mine["epochs"]))
+        ended = self.book.end_run(booking.id, finished=finished, picks_done=mine["picks"], epochs_done=mine["epochs"])
+        if run_id is not None:
+            self._close_run(run_id, state=ended.state, result=result, error=error)
+        if error is None and result is not None and result.get("fault"):
+            error = json.dumps(result["fault"])
+        outcome = JobOutcome(booking_id=booking.id, job_id=booking.job_id, state=ended.state, result=result,
+                             error=error, run_id=run_id)
+        self.outcomes.append(outcome)
+        self.current = None
+        return outcome
+
+    def _job_run(self, experiment: str, stage: str, booking: Booking, models: Mapping[str, str]) -> str:
+        client = self.tracker.client
+        exp_id = self.tracker.experiment_id(experiment)
+        found = client.search_runs([exp_id], filter_string=f"tags.`{TAG_JOB}` = '{booking.job_id}'", max_results=1)
+        if found:
+            run_id = found[0].info.run_id
+            client.update_run(run_id, status="RUNNING")
+        else:
+            tags = {TAG_JOB: booking.job_id, TAG_OWNER: booking.owner, TAG_ROLE: "cell_job", TAG_STAGE: stage}
+            run_id = client.create_run(exp_id, tags=tags, run_name=f"{booking.study}-{booking.job_id}").info.run_id
+            log_params(client, run_id, {"job_id": booking.job_id, "owner": booking.owner, "model_runs": dict(models)})
+        client.set_tag(run_id, TAG_STATE, "running")
+        return run_id
+
+    def _close_run(self, run_id: str, *, state: str, result: Mapping[str, Any] | None, error: str | None) -> None:
+        client = self.tracker.client
+        client.set_tag(run_id, TAG_STATE, state)
+        if error:
+            client.set_tag(run_id, TAG_ERROR, error[:4000])
+        if result is not None:
+            client.log_text(run_id, json.dumps(result, indent=1, default=str), RESULT_ARTIFACT)
+        # an interrupted job is reopened (RUNNING) by its next slot
+        client.set_terminated(run_id, status="FINISHED" if state == "done" else "KILLED")
