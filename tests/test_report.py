@@ -1,0 +1,249 @@
+"""``ablations report``: sweeps logged to a real MLflow server -> an HTML page that a real headless
+Chromium renders with every figure; missing data is named on the page; unknown sweeps exit 2.
+
+The sweeps are laid out by the platform's own planner (``build_plan``) and logged by its own tracker
+(parent run, child runs, tags, ``result.json``, ``trials.json``) with metrics of known values, so the
+pooled numbers can be checked; the models and the dataset behind the affordance maps are real (an
+untrained smoke-scale network, pybullet scenes).
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import io
+import json
+import re
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+import torch
+from ablations.cli import main
+from ablations.plan import build_plan
+from ablations.spec import load_study
+from ablations.track import FINISHED, TrialRecord, Tracker, log_metrics
+from mlflow import MlflowClient
+
+from dashboards.browser import check_page
+from grasping.stats import wilson_interval
+
+FULL = """\
+name: {name}
+scale: smoke
+stages:
+  data: {{step: "grasping.studies:collect_sim_dataset", params: {{n_human: 4, n_robot: 2}}}}
+  proxy: {{step: "grasping.studies:train_affordance", needs: [data]}}
+  teacher: {{step: "grasping.studies:train_teacher", needs: [data, proxy], grid: {{label_fraction: [0.1, 1.0]}}}}
+  pseudo_labels:
+    step: grasping.studies:pseudo_label
+    needs: [data, teacher]
+    grid: {{angles_sampled: [4, 16], top_n: [1, 2]}}
+  student: {{step: "grasping.studies:train_student", needs: [data, proxy, teacher, pseudo_labels]}}
+  evaluate: {{step: "grasping.studies:evaluate_in_sim", needs: [teacher, student], params: {{picks: 40}}}}
+"""
+# Two seeds; no evaluation, one angles_sampled value, no top_n, students without entropy, no models.
+PARTIAL = """\
+name: {name}
+scale: smoke
+seeds: [0, 1]
+stages:
+  data: {{step: "grasping.studies:collect_sim_dataset"}}
+  teacher: {{step: "grasping.studies:train_teacher", needs: [data], grid: {{label_fraction: [0.25, 1.0]}}}}
+  pseudo_labels: {{step: "grasping.studies:pseudo_label", needs: [data, teacher], params: {{angles_sampled: 16}}}}
+  student: {{step: "grasping.studies:train_student", needs: [data, teacher, pseudo_labels]}}
+"""
+TITLES = [
+    "Proxy success vs label fraction",
+    "Proxy success vs angles sampled",
+    "Proxy success vs labels per scene (top-n)",
+    "Simulated evaluation: teacher vs student",
+    "Entropy of teacher and student maps",
+    "Affordance maps: teacher vs student on the same scenes",
+]
+
+
+def teacher_successes(label_fraction: float, seed: int) -> int:
+    return int(6 + 8 * label_fraction) + seed  # of 20 validation scenes
+
+
+def student_successes(labels: dict) -> int:
+    bonus = (2 if labels.get("angles_sampled", 16) == 16 else 0) - (labels.get("top_n", 1) - 1)
+    return teacher_successes(labels["label_fraction"], labels["seed"]) + 1 + bonus
+
+
+def _grasp_metrics(successes: int, *, entropy: float | None) -> dict[str, float]:
+    low, high = wilson_interval(successes, 20)
+    out = {"proxy_success_rate": successes / 20, "proxy_successes": successes, "n_scenes": 20,
+           "proxy_success_ci_low": low, "proxy_success_ci_high": high, "proxy_success_rate_ema": successes / 20 - 0.05}
+    return out | ({"entropy": entropy} if entropy is not None else {})
+
+
+@pytest.fixture(scope="module")
+def artifacts(tmp_path_factory) -> dict[str, Path]:
+    """A real dataset of pybullet picks and two real (untrained) smoke-scale grasp networks."""
+    from grasping.data import write_dataset
+    from grasping.episode import collect_attempts
+    from grasping.learning.persist import save_model
+    from grasping.nets.rotation import RotationNet
+    from grasping.presets import scale
+
+    root = tmp_path_factory.mktemp("report-artifacts")
+    smoke = scale("smoke")
+    attempts = collect_attempts(config=smoke.sim, seed=0, n_attempts=4, labeller="human", scene_prefix="h")
+    write_dataset(root / "dataset", attempts, workspace=smoke.sim.workspace, n_angles=smoke.n_angles)
+    ids = sorted({a.scene_id for a in attempts})
+    (root / "splits.json").write_text(json.dumps({"train": ids[1:], "val": ids[:1], "test": []}))
+    for i, role in enumerate(("teacher", "student")):
+        torch.manual_seed(i)
+        save_model(RotationNet.from_config(smoke.grasp_net), root / role / "model.pt", meta={"role": role, "scale": "smoke"})
+    return {"dataset": root / "dataset", "splits": root / "splits.json", "teacher": root / "teacher" / "model.pt",
+            "student": root / "student" / "model.pt"}  # fmt: skip
+
+
+def log_sweep(uri: str, study_file: Path, *, artifacts: dict[str, Path] | None, student_entropy: bool = True) -> str:
+    """Log the study's plan as a finished sweep, as ``run_sweep`` would; returns the parent run id."""
+    plan = build_plan(load_study(study_file))
+    tracker = Tracker(uri)
+    exp = tracker.experiment_id(plan.study.name) or ""
+    parent, _ = tracker.open_parent(experiment_id=exp, sweep=plan.study.name, spec_hash=plan.spec_hash,
+                                    tags={"ablations.scale": plan.scale})  # fmt: skip
+    records: dict[str, TrialRecord] = {}
+
+    def log_trial(trial) -> TrialRecord:  # noqa: ANN001
+        rec = TrialRecord(key=trial.key, stage=trial.stage, name=trial.name, labels=dict(trial.labels))
+        ups = {s: records[k].run_id or "" for s, k in trial.upstream.items()}
+        rec.run_id = tracker.create_trial_run(experiment_id=exp, parent_id=parent, record=rec, params=trial.logged_params,
+                                              tags={}, upstream=dict(trial.upstream), upstream_runs=ups)  # fmt: skip
+        labels, metrics, result = trial.labels, {}, {}
+        if trial.stage == "teacher":
+            metrics = _grasp_metrics(teacher_successes(labels["label_fraction"], labels["seed"]), entropy=6.0 - labels["label_fraction"])
+        elif trial.stage == "student":
+            metrics = _grasp_metrics(student_successes(labels), entropy=2.0 if student_entropy else None)
+        elif trial.stage == "proxy":
+            result = {"balanced_accuracy": 0.8}
+        elif trial.stage == "evaluate":
+            for name, k in (("teacher", 20 + labels["seed"]), ("student", 30 + labels["seed"])):
+                low, high = wilson_interval(k, 40)
+                metrics |= {f"{name}_success_rate": k / 40, f"{name}_ci_low": low, f"{name}_ci_high": high}
+                result |= {f"{name}_success_rate": k / 40, f"{name}_attempts": 40}
+        log_metrics(tracker.client, rec.run_id, metrics)
+        if artifacts and trial.stage == "data":
+            tracker.client.log_artifact(rec.run_id, str(artifacts["dataset"]))
+            tracker.client.log_artifact(rec.run_id, str(artifacts["splits"]))
+        if artifacts and trial.stage in ("teacher", "student") and labels["seed"] == 0:
+            tracker.client.log_artifact(rec.run_id, str(artifacts[trial.stage]), "model")
+        tracker.finish_trial(rec.run_id, result=result or {k: v for k, v in metrics.items() if k == "proxy_success_rate"})
+        rec.status = FINISHED
+        return rec
+
+    # Stage by stage (upstream runs first), the trials of a stage in parallel: a sweep of 56 trials
+    # logged one call at a time takes most of a minute on a busy machine.
+    with ThreadPoolExecutor(max_workers=8) as pool:
+        for stage in plan.study.topological():
+            for rec in pool.map(log_trial, plan.of_stage(stage)):
+                records[rec.key] = rec
+    tracker.close_parent(parent, status="FINISHED", records=records.values())
+    return parent
+
+
+def _study(tmp_path: Path, template: str) -> tuple[str, Path]:
+    name = f"report-{uuid.uuid4().hex[:8]}"
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(template.format(name=name))
+    return name, path
+
+
+def _report(uri: str, name: str, out: Path, capsys) -> tuple[int, Path | None, str]:
+    code = main(["report", name, "--tracking-uri", uri, "--out", str(out)])
+    captured = capsys.readouterr()
+    found = re.search(r"^report: (.+\.html)$", captured.out, re.M)
+    return code, Path(found.group(1)) if found else None, captured.err
+
+
+@pytest.fixture(scope="module")
+def full_report(mlflow_server, artifacts, tmp_path_factory) -> tuple[str, Path, str, str]:
+    """(parent run id, page, stdout, stderr) of ``ablations report`` on a sweep with every stage."""
+    tmp = tmp_path_factory.mktemp("full-report")
+    name, study = _study(tmp, FULL)
+    parent = log_sweep(mlflow_server, study, artifacts=artifacts)
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(["report", name, "--tracking-uri", mlflow_server, "--out", str(tmp / "out")])
+    assert code == 0, err.getvalue()
+    found = re.search(r"^report: (.+\.html)$", out.getvalue(), re.M)
+    assert found, out.getvalue()
+    return parent, Path(found.group(1)), out.getvalue(), err.getvalue()
+
+
+def test_full_sweep_report_renders_every_figure_in_chromium(full_report, mlflow_server):
+    parent, page, out, err = full_report
+    assert page.is_file() and "warning" not in err
+    for title in TITLES:
+        assert title in out  # the command's table of what it drew
+    shown = check_page(page)
+    assert (shown.total, shown.loaded, shown.failed) == (6, 6, []), shown.text
+    assert shown.titles == TITLES
+    assert "Not drawn" not in shown.text
+    low, high = wilson_interval(6, 20)
+    assert f"teacher 0.1 0.300 {low:.3f}-{high:.3f} 6 / 20 1 0.250" in shown.text
+    assert "student [angles_sampled=16, top_n=1] 1 0.850" in shown.text  # 14 + 1 + 2 of 20
+    assert "teacher label_fraction=1, angles_sampled=16, top_n=2 0.500" in shown.text  # 20 of 40 picks
+    assert "6 of 6 figures loaded" in shown.text
+    logged = [a.path for a in MlflowClient(mlflow_server).list_artifacts(parent, "report")]
+    assert logged == [f"report/{page.name}"]
+
+
+def test_a_figure_that_does_not_decode_is_reported_by_the_page(full_report, tmp_path):
+    html = full_report[1].read_text()
+    first = re.search(r'src="data:image/png;base64,([^"]+)"', html)
+    broken = base64.b64encode(b"\x89PNG not an image").decode()
+    page = tmp_path / "broken.html"
+    page.write_text(html.replace(first.group(1), broken, 1))
+    shown = check_page(page)
+    assert shown.total == 6 and shown.loaded == 5 and shown.failed == [TITLES[0]]
+    assert "5 of 6 figures loaded (not loaded: Proxy success vs label fraction)" in shown.text
+
+
+def test_missing_metrics_are_named_and_the_rest_still_renders(mlflow_server, tmp_path, capsys):
+    name, study = _study(tmp_path, PARTIAL)
+    log_sweep(mlflow_server, study, artifacts=None, student_entropy=False)
+    code, page, err = _report(mlflow_server, name, tmp_path, capsys)
+    assert code == 0 and page is not None, err
+    shown = check_page(page)
+    assert (shown.total, shown.loaded, shown.titles) == (1, 1, [TITLES[0]])
+    text = shown.text
+    # seeds pooled by counts: teacher at label fraction 0.25 is 8 + 9 of 40, with the Wilson interval of that
+    low, high = wilson_interval(17, 40)
+    assert f"teacher 0.25 0.425 {low:.3f}-{high:.3f} 17 / 40 2 0.375" in text
+    assert "Not drawn: angles_sampled takes one value in this sweep (16)" in text
+    assert "Not drawn: no teacher or student run has parameter top_n" in text
+    assert "Not drawn: no finished runs of a simulated evaluation stage" in text
+    assert "Not drawn: no finished runs of stage student with metric entropy" in text
+    assert "Not drawn: no student run with a teacher ancestor, both with a model/model.pt artifact" in text
+    assert "stage teacher (teacher)" in text and "stage student (student)" in text
+
+
+def test_a_sweep_without_runs_renders_a_page_that_says_so(mlflow_server, tmp_path, capsys):
+    tracker = Tracker(mlflow_server)
+    name = f"empty-{uuid.uuid4().hex[:8]}"
+    exp = tracker.experiment_id(name) or ""
+    parent, _ = tracker.open_parent(experiment_id=exp, sweep=name, spec_hash="0" * 16, tags={})
+    code, page, err = _report(mlflow_server, name, tmp_path, capsys)
+    assert code == 0 and page is not None
+    assert f"warning: sweep {name!r} has no trial runs (parent run {parent})" in err
+    shown = check_page(page)
+    assert (shown.total, shown.loaded) == (0, 0)
+    assert "has no trial runs" in shown.text and "No trials." in shown.text
+    assert "Not drawn: no finished runs of stage teacher/student with metric proxy_success_rate" in shown.text
+
+
+def test_unknown_sweep_exits_2_with_the_names_there_are(mlflow_server, tmp_path, capsys):
+    tracker = Tracker(mlflow_server)
+    known = f"known-{uuid.uuid4().hex[:8]}"
+    tracker.open_parent(experiment_id=tracker.experiment_id(known) or "", sweep=known, spec_hash="1" * 16, tags={})
+    assert main(["report", "no-such-sweep", "--tracking-uri", mlflow_server, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "no sweep named 'no-such-sweep'" in err and known in err
+    assert not list(tmp_path.iterdir())
