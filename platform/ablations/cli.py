@@ -25,7 +25,7 @@ from typing import Any
 from rich.console import Console
 
 # Modules that add command groups: each defines ``register(subparsers: argparse._SubParsersAction)``.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("dashboards.cli", "ablations.cli_cell")
 UI_DEFAULT_PORT = 5000
 
 Handler = Callable[[argparse.Namespace], int]
