@@ -73,3 +73,16 @@ def test_labeller_errors():
             HumanLikeOracle(object(), rng=np.random.default_rng(0))
         g = ExploringPolicy(rng=np.random.default_rng(0), n_angles=16, mode="random")(cell.observe())
         assert cell.workspace.in_graspable(g.row, g.col) and 0 <= g.angle_index < 16
+
+
+def test_labeller_rates_count_every_attempt_and_say_why_failures_failed():
+    from grasping.sim.labeller_rates import measure
+
+    r = measure(config=SimConfig.preset("smoke"), labeller="robot", attempts=12, seed=2)
+    assert r.attempts == 12 and r.epochs >= 1
+    assert sum(r.failures.values()) == r.attempts - r.successes > 0
+    assert set(r.failures) <= {"blocked", "closed_empty", "slipped"}
+    lo, hi = r.interval
+    assert lo <= r.rate <= hi and r.as_dict()["wilson95"] == [round(lo, 4), round(hi, 4)]
+    with pytest.raises(ValueError, match="labeller='teacher'"):
+        measure(config=SimConfig.preset("smoke"), labeller="teacher", attempts=1, seed=0)

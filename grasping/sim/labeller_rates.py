@@ -54,6 +54,12 @@ class Rate:
         if not outcome.success:
             self.failures[failure_kind(outcome)] += 1
 
+    def merge(self, other: "Rate") -> None:
+        self.attempts += other.attempts
+        self.successes += other.successes
+        self.epochs += other.epochs
+        self.failures.update(other.failures)
+
     def as_dict(self) -> dict:
         lo, hi = self.interval
         return {"labeller": self.labeller, "attempts": self.attempts, "successes": self.successes,
@@ -97,17 +103,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--scale", default="cpu", choices=("smoke", "cpu", "paper"))
     ap.add_argument("--attempts", type=int, default=400, help="attempts per labeller and seed")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--labellers", nargs="+", default=list(LABELLERS), choices=LABELLERS)
     args = ap.parse_args(argv)
     config = SimConfig.preset(args.scale)
-    totals = {name: Rate(name) for name in LABELLERS}
+    totals = {name: Rate(name) for name in args.labellers}
     with Progress() as progress:
-        task = progress.add_task("labeller picks", total=len(LABELLERS) * len(args.seeds))
-        for name in LABELLERS:
+        task = progress.add_task("labeller picks", total=len(totals) * len(args.seeds))
+        for name in totals:
             for seed in args.seeds:
                 r = measure(config=config, labeller=name, attempts=args.attempts, seed=seed)
-                t = totals[name]
-                t.attempts, t.successes, t.epochs = t.attempts + r.attempts, t.successes + r.successes, t.epochs + r.epochs
-                t.failures.update(r.failures)
+                totals[name].merge(r)
                 progress.advance(task)
     table = Table(title=f"labeller success at the {args.scale} scale (seeds {args.seeds})")
     for col in ("labeller", "attempts", "success", "95% Wilson", "epochs", "failures"):

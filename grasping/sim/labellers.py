@@ -65,16 +65,14 @@ def grasp_axes(points_xy: np.ndarray) -> list[tuple[float, float, float, float]]
     The width is the block's horizontal extent along the closing axis, the centre the middle of its
     extents along and across that axis.
     """
-    dirs = np.stack([np.cos(_WIDTH_ANGLES), np.sin(_WIDTH_ANGLES)], axis=1)
-    proj = points_xy @ dirs.T  # (N, A)
-    widths = proj.max(axis=0) - proj.min(axis=0)
-    across = points_xy @ np.stack([-dirs[:, 1], dirs[:, 0]], axis=1).T
-    axes = []
-    for k in np.argsort(widths, kind="stable"):
-        u, v = dirs[k], np.array([-dirs[k, 1], dirs[k, 0]])
-        centre = u * (proj[:, k].max() + proj[:, k].min()) / 2 + v * (across[:, k].max() + across[:, k].min()) / 2
-        axes.append((float(centre[0]), float(centre[1]), float(_WIDTH_ANGLES[k]), float(widths[k])))
-    return axes
+    u = np.stack([np.cos(_WIDTH_ANGLES), np.sin(_WIDTH_ANGLES)], axis=1)  # (A, 2) closing axes
+    v = np.stack([-u[:, 1], u[:, 0]], axis=1)  # and the axes across them
+    proj, across = points_xy @ u.T, points_xy @ v.T  # (N, A)
+    p_hi, p_lo, a_hi, a_lo = proj.max(axis=0), proj.min(axis=0), across.max(axis=0), across.min(axis=0)
+    widths = p_hi - p_lo
+    centres = u * ((p_hi + p_lo) / 2)[:, None] + v * ((a_hi + a_lo) / 2)[:, None]
+    return [(float(centres[k, 0]), float(centres[k, 1]), float(_WIDTH_ANGLES[k]), float(widths[k]))
+            for k in np.argsort(widths, kind="stable")]
 
 
 def narrow_side(points_xy: np.ndarray) -> tuple[float, float, float, float]:
