@@ -151,14 +151,18 @@ def simulated_evaluation(data: SweepData) -> Panel | Missing:
                        "<model>_ci_low, as evaluate_in_sim logs them)")  # fmt: skip
     groups: dict[tuple[str, str], list[tuple[int, int]]] = {}
     notes = []
+    several = len({t.stage for t in runs}) > 1
     for t in runs:
+        label = setting(t.labels)
+        x = f"{t.stage}: {label}" if several and label else label or t.stage
         for name in model_names(t):
-            attempts = t.result.get(f"{name}_attempts")
+            # evaluate_in_sim returns the pick counts; the cell's evaluation logs them as metrics
+            attempts = t.result.get(f"{name}_attempts", t.metrics.get(f"{name}_attempts"))
             if not isinstance(attempts, (int, float)):
-                notes.append(f"{t.name}: result has no {name}_attempts, left out")
+                notes.append(f"{t.name}: no {name}_attempts in its result or metrics, left out")
                 continue
             n = int(attempts)
-            groups.setdefault((name, setting(t.labels) or t.stage), []).append((int(round(t.metrics[f"{name}_success_rate"] * n)), n))
+            groups.setdefault((name, x), []).append((int(round(t.metrics[f"{name}_success_rate"] * n)), n))
     if not groups:
         return Missing("simulated evaluation runs lack the pick counts (<model>_attempts in result.json)")
     points = [pooled(series=name, x=x, counts=counts) for (name, x), counts in groups.items()]
