@@ -1,6 +1,6 @@
 """Deployment latency of the rotation wrapper versus the released code's per-angle loop, and training speed.
 
-For the ``cpu`` and ``paper`` presets (FPN teacher/student nets at 96 px and 338 px by default), one
+For the ``cpu`` and ``paper`` presets (teacher/student nets at the cells' resolutions of those presets by default), one
 scene's 16 deployed angles are scored (a) by the project's ``GraspPolicy``, one wrapper call of 16
 images, and (b) by a plain Python loop of 16 one-angle calls, as the released code does it; both pick
 the argmax outside the margins and must agree. Also: teacher training samples per second (forward_pair,
@@ -27,6 +27,7 @@ from grasping.learning.config import NetConfig, TrainConfig
 from grasping.learning.teacher import ImitationLoss
 from grasping.nets import RotationNet, count_parameters
 from grasping.policy import GraspPolicy
+from grasping.sim.config import SimConfig
 from grasping.types import Observation
 
 
@@ -133,8 +134,10 @@ def training_speed(preset: str, size: int, *, steps: int, device: torch.device) 
 
 def main(argv: list[str] | None = None) -> dict[str, float | int | str]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cpu-size", type=int, default=96, help="heightmap side at the cpu preset (px)")
-    parser.add_argument("--paper-size", type=int, default=338, help="heightmap side at the paper preset (px)")
+    parser.add_argument("--cpu-size", type=int, default=SimConfig.preset("cpu").image_px,
+                        help="heightmap side at the cpu preset (px; default: the cpu cell's)")
+    parser.add_argument("--paper-size", type=int, default=SimConfig.preset("paper").image_px,
+                        help="heightmap side at the paper preset (px; default: the paper cell's)")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per cpu-preset measurement (fastest kept)")
     parser.add_argument("--paper-repeats", type=int, default=2,
                         help="timed runs per paper-preset measurement (tens of seconds each on 2 CPU cores)")
