@@ -116,7 +116,7 @@ def affordance_figure(data: SweepData, *, workdir: Path, scenes: int = 3) -> Ren
     for role, trial in ((TEACHER, teacher), (STUDENT, student)):
         local = client.download_artifacts(trial.run_id or "", MODEL_FILE, str(workdir / role))
         policies[role] = _policy(Path(local), table)
-    fig = Figure(figsize=(9.0, 3.0 * len(rows)))
+    fig = Figure(figsize=(9.0, 3.0 * len(rows) + 0.4), layout="constrained")
     axes = fig.subplots(len(rows), 3, squeeze=False)
     for r, i in enumerate(rows):
         depth = np.array(table.depth[i], dtype=np.float32)  # a writable copy: torch warns on read-only arrays

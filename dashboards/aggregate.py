@@ -133,7 +133,7 @@ def proxy_success_vs(data: SweepData, param: str) -> Panel | Missing:
         x = members[0].lineage_params.get(param)
         ema = [t.metrics["proxy_success_rate_ema"] for t in members if "proxy_success_rate_ema" in t.metrics]
         points.append(pooled(series=series, x=x, counts=[_proxy_counts(t) for t in members], ema=ema))  # type: ignore[misc]
-    points.sort(key=lambda p: (p.series, sort_key(p.x)))
+    points.sort(key=lambda p: (not p.series.startswith(TEACHER), p.series, sort_key(p.x)))  # teacher first
     return Panel(points, notes)
 
 
