@@ -25,7 +25,7 @@ from mlflow import MlflowClient
 
 from ablations.pool import PoolConfig, PoolStats, run_pool
 from ablations.spec import import_step
-from ablations.track import EPISODES_DIR, TAG_EPISODES, log_metrics, log_params, quiet_mlflow
+from ablations.track import EPISODES_DIR, TAG_EPISODES, log_metrics, log_params, log_result, quiet_mlflow
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -57,6 +57,8 @@ class TrialTask:
     tracking_uri: str
     runs_root: str
     upstream: Mapping[str, UpstreamInfo] = field(default_factory=dict)
+    logged_params: Mapping[str, Any] = field(default_factory=dict)
+    """The run's params (step params with ``seed``), logged by the worker when the attempt starts."""
     reserved_cpus: float = 1.0
     """The stage's ``resources.cpus`` (``cpus`` is it rounded down): what ``ctx.map``'s pool may use."""
     gpus: float = 0.0
@@ -286,11 +288,13 @@ def cpus_for(reserved: float) -> int:
 
 
 def run_trial(task: TrialTask) -> dict[str, Any]:
-    """Worker side of a trial: build the ctx, call the step, return its (JSON-checked) result."""
+    """Worker side of a trial: log its params, call the step, log and return its (JSON-checked) result."""
     fn = import_step(task.step)
     # A reused worker may have served another sweep: MLflow's fluent API, if a step uses it, goes here.
     os.environ["MLFLOW_TRACKING_URI"] = task.tracking_uri
     ctx = TrialContext(task, pooled=True)
+    if task.logged_params:
+        ctx.log_params(task.logged_params)
     try:
         result = fn(ctx, **task.params)
     finally:
@@ -301,4 +305,6 @@ def run_trial(task: TrialTask) -> dict[str, Any]:
         clean = json.loads(json.dumps(dict(result), allow_nan=True))
     except (TypeError, ValueError) as e:
         raise TypeError(f"{task.step} returned a result that is not JSON-able: {e}") from None
+    # Before the driver marks the run FINISHED: a FINISHED run always has its result.json.
+    log_result(ctx._client, task.run_id, clean)
     return {"result": clean, "episodes": ctx.episodes}

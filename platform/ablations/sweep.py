@@ -21,6 +21,7 @@ import json
 import os
 import re
 from collections.abc import Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -141,12 +142,12 @@ class _Driver:
             )
         return out
 
-    def _child(self, trial: Trial) -> str:
+    def _child(self, trial: Trial, *, worker_logs_params: bool = False) -> str:
         return self.tracker.create_trial_run(
             experiment_id=self.exp,
             parent_id=self.parent,
             record=self.records[trial.key],
-            params=trial.logged_params,
+            params=None if worker_logs_params else trial.logged_params,
             tags={TAG_SWEEP: self.plan.study.name, TAG_SCALE: trial.scale, MLFLOW_GIT: self.git.commit_tag,
                   TAG_GIT: self.git.commit_tag, TAG_GIT_DIRTY: str(self.git.dirty).lower()},
             upstream=dict(trial.upstream),
@@ -156,7 +157,8 @@ class _Driver:
     def _launch(self, trial: Trial) -> None:
         stage = self.plan.study.stages[trial.stage]
         rec = self.records[trial.key]
-        rec.run_id = self._child(trial)
+        # The worker logs the params and result.json: the driver's serial part is two requests a trial.
+        rec.run_id = self._child(trial, worker_logs_params=True)
         task = TrialTask(
             key=trial.key,
             stage=trial.stage,
@@ -169,6 +171,7 @@ class _Driver:
             tracking_uri=self.tracker.uri,
             runs_root=str(self.runs_root),
             upstream=self._upstream_info(trial),
+            logged_params=trial.logged_params,
             reserved_cpus=stage.resources.cpus,
             gpus=stage.resources.gpus,
         )
@@ -204,7 +207,7 @@ class _Driver:
             self.tracker.fail_trial(rec.run_id or "", error=f"{rec.name} failed (trial key {key})\n\n{text}")
         else:
             rec.status, rec.result, rec.episodes = FINISHED, out["result"], int(out["episodes"])
-            self.tracker.finish_trial(rec.run_id or "", result=out["result"])
+            self.tracker.finish_trial(rec.run_id or "", result=None)  # the worker logged result.json
         self.progress.ended(key)
 
     def _ready(self) -> list[Trial]:
@@ -251,20 +254,31 @@ class _Driver:
             raise
 
 
+LOOKUP_THREADS = 8
+
+
 def _reuse_finished(plan: Plan, tracker: Tracker, records: dict[str, TrialRecord], forced: set[str]) -> None:
-    """Mark every trial that has a FINISHED run (any experiment) as reused, with its result read back."""
+    """Mark every trial that has a FINISHED run (any experiment) as reused, with its result read back.
+
+    One search (and one result download) per trial, several at once: a 2 000-trial sweep resumes in
+    seconds rather than minutes of one-by-one requests.
+    """
     exp_ids = tracker.experiment_ids()
-    for trial in plan:
-        if trial.stage in forced:
-            continue
+
+    def lookup(trial: Trial) -> tuple[str, Any, dict[str, Any]] | None:
         run = tracker.finished_run(trial.key, experiment_ids=exp_ids)
         if run is None:
-            continue
+            return None
         try:
-            result = tracker.read_result(run.info.run_id)
+            return trial.key, run, tracker.read_result(run.info.run_id)
         except Exception:  # noqa: BLE001 - a finished run whose result is gone is simply rerun
-            continue
-        rec = records[trial.key]
+            return None
+
+    wanted = [t for t in plan if t.stage not in forced]
+    with ThreadPoolExecutor(max_workers=LOOKUP_THREADS, thread_name_prefix="ablations-reuse") as pool:
+        found = [f for f in pool.map(lookup, wanted) if f is not None]
+    for key, run, result in found:
+        rec = records[key]
         rec.status, rec.run_id, rec.result = REUSED, run.info.run_id, result
         rec.episodes = int(run.data.tags.get(TAG_EPISODES, "0"))
 

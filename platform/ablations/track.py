@@ -83,6 +83,11 @@ def log_metrics(client: MlflowClient, run_id: str, metrics: Mapping[str, float],
         client.log_batch(run_id, metrics=items[i : i + _BATCH])
 
 
+def log_result(client: MlflowClient, run_id: str, result: Mapping[str, Any]) -> None:
+    """A step's result as the run's ``result.json`` (key order kept: the summary table's column order)."""
+    client.log_text(run_id, json.dumps(result, indent=1), RESULT_ARTIFACT)
+
+
 @dataclass
 class TrialRecord:
     """A trial as the sweep (or ``ablations runs``) knows it: where it ran and what it returned."""
@@ -197,7 +202,7 @@ class Tracker:
         experiment_id: str,
         parent_id: str,
         record: TrialRecord,
-        params: Mapping[str, Any],
+        params: Mapping[str, Any] | None,
         tags: Mapping[str, str],
         upstream: Mapping[str, str],
         upstream_runs: Mapping[str, str],
@@ -213,12 +218,14 @@ class Tracker:
             **tags,
         }
         run = self.client.create_run(experiment_id, tags=all_tags, run_name=record.name)
-        log_params(self.client, run.info.run_id, params)
+        if params is not None:  # None: the trial's worker logs them (one request less for the driver)
+            log_params(self.client, run.info.run_id, params)
         return run.info.run_id
 
-    def finish_trial(self, run_id: str, *, result: Mapping[str, Any]) -> None:
-        # Key order is kept: it is the step's column order in the summary table.
-        self.client.log_text(run_id, json.dumps(result, indent=1), RESULT_ARTIFACT)
+    def finish_trial(self, run_id: str, *, result: Mapping[str, Any] | None = None) -> None:
+        """Log ``result.json`` (unless the worker already did: ``result=None``), then mark FINISHED."""
+        if result is not None:
+            log_result(self.client, run_id, result)
         self.client.set_terminated(run_id, status="FINISHED")
 
     def fail_trial(self, run_id: str, *, error: str, status: str = "FAILED") -> None:
