@@ -29,6 +29,8 @@ stages:
     needs: [data, proxy, teacher, pseudo_labels]
   evaluate:
     step: grasping.studies:evaluate_in_sim
-    needs: [teacher, student]
-    params: {picks: 2000, models: [teacher, student], record_episodes: 2}
+    needs: [teacher, student, proxy]
+    # score_with_proxy: also ask the affordance proxy about every executed pick (beyond the paper:
+    # how well does the proxy that scores the other studies agree with simulated outcomes?)
+    params: {picks: 2000, models: [teacher, student], record_episodes: 2, score_with_proxy: true}
 summary: [teacher, student, evaluate]

@@ -22,7 +22,7 @@ from grasping.context import StepContext
 from grasping.data import GraspTable, label_subset, read_dataset, split_by_scene, write_dataset
 from grasping.data.torch_dataset import GraspDataset
 from grasping.episode import collect_attempts, episode_id
-from grasping.evaluation import evaluate_models
+from grasping.evaluation import evaluate_models, proxy_agreement
 from grasping.learning.config import TrainConfig
 from grasping.learning.persist import load_model, save_model
 from grasping.learning.batch_labeller import INPUT_COLUMNS, TeacherBatchLabeller, concat_columns, label_dataset_inline
@@ -136,7 +136,7 @@ def train_affordance(ctx: StepContext, *, epochs: int | None = None) -> dict[str
 
 def _grasp_result(history: list[dict[str, float]], n_train: int) -> dict[str, Any]:
     last = history[-1]
-    keys = ("proxy_success_rate_ema", "proxy_success_rate", "entropy", "top5_success_rate", "val_loss")
+    keys = ("proxy_success_rate_ema", "proxy_success_rate", "entropy", "top5_rate", "val_loss")
     out = {k: float(last[k]) for k in keys if k in last}
     out["n_train"] = n_train
     return out
@@ -251,16 +251,22 @@ def evaluate_in_sim(
     picks: int = 25000,
     models: tuple[str, ...] = ("teacher", "student"),
     record_episodes: int = 1,
+    score_with_proxy: bool = False,
 ) -> dict[str, Any]:
     """Judge each upstream model by picks in the pybullet cell (the paper's epochs, 16 angles, argmax),
-    every model on the same sequence of scenes; success rates with 95% Wilson intervals."""
+    every model on the same sequence of scenes; success rates with 95% Wilson intervals.
+
+    ``score_with_proxy`` (needs the ``proxy`` stage) also asks the affordance proxy about every executed
+    pick and reports how well it agrees with the simulated outcomes (beyond the paper, which trusted it)."""
     scale = _begin(ctx)
     if picks < 1:
         raise ValueError(f"evaluate_in_sim picks={picks}: must be at least 1")
     model_paths = {name: ctx.upstream(name).artifact(MODEL_FILE) for name in models}
+    proxy_path = ctx.upstream("proxy").artifact(MODEL_FILE) if score_with_proxy else None
     scores = evaluate_models(
         model_paths=model_paths, scale=scale, seed=_seed(ctx, 50), picks=picks,
         record_episodes=record_episodes, record_dir=ctx.workdir / "episodes", map_fn=ctx.map,
+        proxy_path=proxy_path,
     )
     table: dict[str, Any] = {}
     for name, score in scores.items():
@@ -270,6 +276,14 @@ def evaluate_in_sim(
         table[f"{name}_success"] = score.rate
         table[f"{name}_95ci"] = f"{score.ci[0]:.3f}-{score.ci[1]:.3f}"
         table[f"{name}_picks"] = score.attempts
-    return {"table": table, **{f"{n}_success_rate": s.rate for n, s in scores.items()},
+    agreement: dict[str, Any] = {}
+    if score_with_proxy:
+        agreement = proxy_agreement(scores.values())
+        ctx.log_metrics({k: float(v) for k, v in agreement.items()})
+        for name, score in scores.items():
+            ctx.log_metrics({f"{name}_{k}": float(v) for k, v in proxy_agreement([score]).items()})
+        if "proxy_balanced_accuracy" in agreement:
+            table["proxy_bal_acc"] = round(agreement["proxy_balanced_accuracy"], 3)
+    return {"table": table, **agreement, **{f"{n}_success_rate": s.rate for n, s in scores.items()},
             **{f"{n}_attempts": s.attempts for n, s in scores.items()},
             **{f"{n}_epochs": s.epochs for n, s in scores.items()}}

@@ -43,7 +43,7 @@ def pipeline(tmp_path_factory):
     up["student"] = student.as_upstream("student", out["student"])
 
     evaluate = InlineContext(root / "evaluate", upstreams=dict(up))
-    out["evaluate"] = studies.evaluate_in_sim(evaluate, picks=6, record_episodes=1)
+    out["evaluate"] = studies.evaluate_in_sim(evaluate, picks=6, record_episodes=1, score_with_proxy=True)
     return out, {"data": data, "proxy": proxy, "teacher": teacher, "labels": labels, "evaluate": evaluate}
 
 
@@ -78,6 +78,9 @@ def test_evaluation_counts_picks_and_records_an_episode(pipeline):
     for name in ("teacher", "student"):
         assert result[f"{name}_attempts"] == 6
         assert 0.0 <= result[f"{name}_success_rate"] <= 1.0
+    # the proxy's verdict on every executed pick, against the simulated outcome
+    assert result["proxy_picks"] == 12
+    assert 0.0 <= result["proxy_accuracy"] <= 1.0 and 0.0 <= result["proxy_balanced_accuracy"] <= 1.0
     assert ctxs["evaluate"].episodes, "no episode recorded"
     for rrd in ctxs["evaluate"].episodes:
         subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], check=True, capture_output=True)
