@@ -122,3 +122,14 @@ def test_ray_data_pseudo_labels_equal_inline_labelling(first_run, mlflow_server,
     assert (mine.angle_index == theirs.angle_index).all()
     np.testing.assert_allclose(np.load(ctx.artifact_root / studies.LABEL_SCORES),
                                np.load(_download(client, rec.run_id, studies.LABEL_SCORES, tmp_path / "scores")), rtol=1e-5)
+
+
+def test_report_of_the_quickstart_renders_in_chromium(first_run, mlflow_server, tmp_path):
+    """`ablations report` on the real sweep: every figure it drew loads in a real headless browser."""
+    from dashboards.browser import check_page
+    from dashboards.report import build_report
+
+    out = build_report(tracking_uri=mlflow_server, sweep="quickstart", out_dir=tmp_path)
+    shown = check_page(out.path)
+    assert len(out.drawn) >= 3, out
+    assert shown.loaded == shown.total == len(out.drawn) and not shown.failed
