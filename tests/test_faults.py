@@ -175,3 +175,30 @@ def test_unreachable_tracking_server_or_ray_address_is_reported_before_anything_
     assert f"Ray cluster {dead} is unreachable: tried a TCP connection to {dead}" in err
     assert "no trial was started" in err
     assert MlflowClient(mlflow_server).get_experiment_by_name(name) is None  # not even the sweep's run
+
+
+NEEDY = """\
+name: toy-needy
+stages:
+  fits:
+    step: tests.toy_steps:summarize
+  gpu:
+    step: tests.toy_steps:summarize
+    params: {salt: gpu}
+    resources: {gpus: 1}
+  arm2:
+    step: tests.toy_steps:summarize
+    params: {salt: arm2}
+    resources: {cpus: 0.5, custom: {second_arm: 1}}
+"""
+
+
+def test_stages_that_no_node_can_host_are_named_with_what_they_need(tmp_path: Path) -> None:
+    from ablations.sweep import infeasible_stages
+
+    study_file = tmp_path / "needy.yaml"
+    study_file.write_text(NEEDY)
+    problems = infeasible_stages(load_study(study_file), ["fits", "gpu", "arm2"])
+    assert len(problems) == 2
+    assert problems[0].startswith("stage 'gpu' (per trial) needs {'CPU': 1.0, 'GPU': 1.0}; no Ray node has that")
+    assert problems[1].startswith("stage 'arm2' (per trial) needs {'CPU': 0.5, 'second_arm': 1.0}")
