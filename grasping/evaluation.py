@@ -130,7 +130,7 @@ def _evaluate(job: _Job) -> ModelScore:
                 if recorder is not None:
                     recorder.log_pick(index=picked[0], obs=obs, grasp=grasp, outcome=outcome,
                                       affordance=policy.scores(obs.depth_m)[grasp.angle_index],
-                                      scene=cell.world.snapshot())
+                                      scene=obs.info.get("scene"))  # the scene the images show, before the pick
                 picked[0] += 1
 
             try:
