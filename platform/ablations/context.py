@@ -23,7 +23,7 @@ from typing import Any, Protocol, TypeVar
 import mlflow.artifacts
 from mlflow import MlflowClient
 
-from ablations.pool import PoolConfig, PoolStats, run_pool
+from ablations.pool import PoolMapper, PoolStats
 from ablations.spec import import_step
 from ablations.track import EPISODES_DIR, TAG_EPISODES, log_metrics, log_params, log_result, quiet_mlflow
 
@@ -76,33 +76,6 @@ class InProcessMapper:
 
     def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None) -> list[R]:
         return [fn(item) for item in items]
-
-
-class PoolMapper:
-    """``ctx.map`` inside a trial: an actor pool (``ablations.pool``) sized to the trial's reservation.
-
-    The trial's task is blocked while the pool works, so Ray lends its CPUs to the pool's actors: each
-    actor reserves ``cpus / num_workers`` and ``gpus / num_workers`` of the trial's share (never its
-    custom resources, which name things like a robot cell that only the trial holds). One worker, or
-    one item, runs in process: an actor would only add its start-up time.
-    """
-
-    def __init__(self, *, cpus: float, gpus: float, on_stats: Callable[[PoolStats], None]) -> None:
-        self._cpus, self._gpus, self._on_stats = cpus, gpus, on_stats
-
-    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None) -> list[R]:
-        work = list(items)
-        n = min(num_workers or max(1, math.floor(self._cpus)), len(work))
-        if n <= 1:
-            return [fn(item) for item in work]
-        threads = max(1, math.floor(self._cpus / n))
-        config = PoolConfig(
-            num_workers=n, num_cpus=self._cpus / n, num_gpus=self._gpus / n,
-            env_vars={"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)},
-        )  # fmt: skip
-        out = run_pool(fn, work, config=config)
-        self._on_stats(out.stats)
-        return out.ordered()
 
 
 class UpstreamRun:

@@ -10,14 +10,16 @@ the pool and propagates, naming the item.
 Every actor is its own process with its own reservation (CPUs, GPUs, custom resources) and its own
 environment variables, so per-process state (a simulator client, torch's thread count) never leaks
 between actors. The pool reports throughput and utilisation (busy time / (actors x wall time)).
+``PoolMapper`` is how a trial's ``ctx.map`` uses a pool.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from collections import deque
-from collections.abc import Callable, Hashable, Mapping, Sequence
+from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
@@ -155,7 +157,7 @@ def run_pool(
     done: dict[Hashable, R] = {}
     attempts: dict[Hashable, int] = {}
     inflight: dict[ray.ObjectRef, tuple[int, Hashable]] = {}
-    actors: list[Any] = []
+    actors: list[Any] = []  # None: retired (no work left for it)
     restarts = requeued = duplicates = 0
     busy = 0.0
 
@@ -196,12 +198,45 @@ def run_pool(
                     busy += item_busy
             if queue:
                 submit(slot)
+            else:
+                # Nothing left for it: free its reservation now. An idle actor holding CPUs while another
+                # pool's actor waits for them could deadlock a small machine (each pool waiting on the other).
+                ray.kill(actors[slot], no_restart=True)
+                actors[slot] = None
     finally:
         for actor in actors:
-            ray.kill(actor, no_restart=True)
+            if actor is not None:
+                ray.kill(actor, no_restart=True)
     wall = time.perf_counter() - started
     stats = PoolStats(
         items=len(done), workers=n, restarts=restarts, requeued=requeued,
         duplicates_dropped=duplicates, wall_s=wall, busy_s=busy,
     )  # fmt: skip
     return PoolResult({k: done[k] for k in work}, stats)
+
+
+class PoolMapper:
+    """``ctx.map`` inside a trial: an actor pool (``run_pool``) sized to the trial's reservation.
+
+    The trial's task is blocked while the pool works, so Ray lends its CPUs to the pool's actors: each
+    actor reserves ``cpus / num_workers`` and ``gpus / num_workers`` of the trial's share (never its
+    custom resources, which name things like a robot cell that only the trial holds). One worker, or
+    one item, runs in process: an actor would only add its start-up time.
+    """
+
+    def __init__(self, *, cpus: float, gpus: float, on_stats: Callable[[PoolStats], None]) -> None:
+        self._cpus, self._gpus, self._on_stats = cpus, gpus, on_stats
+
+    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None) -> list[R]:
+        work = list(items)
+        n = min(num_workers or max(1, math.floor(self._cpus)), len(work))
+        if n <= 1:
+            return [fn(item) for item in work]
+        threads = max(1, math.floor(self._cpus / n))
+        config = PoolConfig(
+            num_workers=n, num_cpus=self._cpus / n, num_gpus=self._gpus / n,
+            env_vars={"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)},
+        )  # fmt: skip
+        out = run_pool(fn, work, config=config)
+        self._on_stats(out.stats)
+        return out.ordered()

@@ -1,0 +1,195 @@
+"""The sweep driver's launch/wait loop over one plan: Ray tasks in, MLflow statuses out.
+
+Each ready trial (upstreams done, under its stage's ``max_concurrent``) gets its child run and then its
+Ray task, with the stage's resources and retry policy. The worker logs the run's params and
+``result.json``; the driver sets the terminal status when the task returns, so a run's status is the
+truth about its trial. A failed trial skips its dependants (KILLED, tag ``ablations.skipped_because``).
+If the loop itself is interrupted, running tasks are cancelled and their runs marked KILLED.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import re
+from pathlib import Path
+from typing import Any
+
+import ray
+
+from ablations.context import TrialTask, UpstreamInfo, cpus_for, run_trial
+from ablations.gitinfo import GitInfo
+from ablations.plan import Plan, Trial
+from ablations.progress import SweepProgress
+from ablations.spec import resolve_exception
+from ablations.track import (
+    FAILED,
+    FINISHED,
+    MLFLOW_GIT,
+    PENDING,
+    REUSED,
+    SKIPPED,
+    TAG_GIT,
+    TAG_GIT_DIRTY,
+    TAG_SCALE,
+    TAG_SWEEP,
+    Tracker,
+    TrialRecord,
+)
+
+
+@ray.remote
+def _trial_task(task: TrialTask) -> dict[str, Any]:
+    return run_trial(task)
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def failure_text(error: BaseException) -> str:
+    """Plain text of a failed task: the worker-side traceback for a step's exception, Ray's account else."""
+    text = _ANSI.sub("", str(error)).strip()
+    if isinstance(error, ray.exceptions.RayTaskError):
+        # Ray renders the worker traceback with its own "ray::task() (pid, ip)" header line.
+        return f"Traceback (most recent call last), in the Ray worker:\n{text}"
+    return f"{type(error).__name__}: {text}"
+
+
+class Driver:
+    """The launch/wait loop over one plan."""
+
+    def __init__(
+        self,
+        *,
+        plan: Plan,
+        tracker: Tracker,
+        experiment_id: str,
+        parent_id: str,
+        records: dict[str, TrialRecord],
+        progress: SweepProgress,
+        git: GitInfo,
+        runs_root: Path,
+    ) -> None:
+        self.plan, self.tracker, self.exp, self.parent = plan, tracker, experiment_id, parent_id
+        self.records, self.progress, self.git, self.runs_root = records, progress, git, runs_root
+        self.running: dict[ray.ObjectRef, str] = {}
+        self.ran = 0
+
+    def _upstream_info(self, trial: Trial) -> dict[str, UpstreamInfo]:
+        out = {}
+        for stage, key in trial.upstream.items():
+            rec, up = self.records[key], self.plan[key]
+            out[stage] = UpstreamInfo(
+                stage=stage, key=key, run_id=rec.run_id or "", params=up.logged_params, result=rec.result or {}
+            )
+        return out
+
+    def _child(self, trial: Trial, *, worker_logs_params: bool = False) -> str:
+        return self.tracker.create_trial_run(
+            experiment_id=self.exp,
+            parent_id=self.parent,
+            record=self.records[trial.key],
+            params=None if worker_logs_params else trial.logged_params,
+            tags={TAG_SWEEP: self.plan.study.name, TAG_SCALE: trial.scale, MLFLOW_GIT: self.git.commit_tag,
+                  TAG_GIT: self.git.commit_tag, TAG_GIT_DIRTY: str(self.git.dirty).lower()},
+            upstream=dict(trial.upstream),
+            upstream_runs={s: self.records[k].run_id or "" for s, k in trial.upstream.items()},
+        )  # fmt: skip
+
+    def _launch(self, trial: Trial) -> None:
+        stage = self.plan.study.stages[trial.stage]
+        rec = self.records[trial.key]
+        # The worker logs the params and result.json: the driver's serial part is two requests a trial.
+        rec.run_id = self._child(trial, worker_logs_params=True)
+        task = TrialTask(
+            key=trial.key,
+            stage=trial.stage,
+            step=trial.step,
+            params=dict(trial.params),
+            seed=trial.seed,
+            scale=trial.scale,
+            cpus=cpus_for(stage.resources.cpus),
+            run_id=rec.run_id,
+            tracking_uri=self.tracker.uri,
+            runs_root=str(self.runs_root),
+            upstream=self._upstream_info(trial),
+            logged_params=trial.logged_params,
+            reserved_cpus=stage.resources.cpus,
+            gpus=stage.resources.gpus,
+        )
+        retry_exc = [resolve_exception(n) for n in stage.retry_exceptions]
+        ref = _trial_task.options(
+            num_cpus=stage.resources.cpus,
+            num_gpus=stage.resources.gpus,
+            resources=dict(stage.resources.custom) or None,
+            max_retries=stage.retries,
+            retry_exceptions=retry_exc or False,
+            name=trial.name,
+        ).remote(task)
+        self.running[ref] = trial.key
+        self.ran += 1
+        self.progress.started(trial.key)
+
+    def _skip(self, trial: Trial, because: str) -> None:
+        rec = self.records[trial.key]
+        rec.status, rec.skipped_because = SKIPPED, because
+        rec.run_id = self._child(trial)
+        self.tracker.skip_trial(rec.run_id, because=because)
+        self.progress.ended(trial.key)
+
+    def _settle(self, ref: ray.ObjectRef) -> None:
+        key = self.running.pop(ref)
+        rec = self.records[key]
+        try:
+            out = ray.get(ref)
+        except Exception as e:  # noqa: BLE001 - any failure of a trial is recorded, not raised
+            text = failure_text(e)
+            rec.status = FAILED
+            rec.error = next((ln for ln in text.strip().splitlines()[::-1] if ln.strip()), type(e).__name__)
+            self.tracker.fail_trial(rec.run_id or "", error=f"{rec.name} failed (trial key {key})\n\n{text}")
+        else:
+            rec.status, rec.result, rec.episodes = FINISHED, out["result"], int(out["episodes"])
+            self.tracker.finish_trial(rec.run_id or "", result=None)  # the worker logged result.json
+        self.progress.ended(key)
+
+    def _ready(self) -> list[Trial]:
+        busy: dict[str, int] = {}
+        for key in self.running.values():
+            busy[self.plan[key].stage] = busy.get(self.plan[key].stage, 0) + 1
+        ready = []
+        for trial in self.plan:
+            if self.records[trial.key].status != PENDING:
+                continue
+            ups = [self.records[k] for k in trial.upstream.values()]
+            bad = [u.name for u in ups if u.status in (FAILED, SKIPPED)]
+            if bad:
+                self._skip(trial, because=", ".join(bad))
+                continue
+            if all(u.status in (FINISHED, REUSED) for u in ups):
+                limit = self.plan.study.stages[trial.stage].max_concurrent
+                if limit is None or busy.get(trial.stage, 0) < limit:
+                    busy[trial.stage] = busy.get(trial.stage, 0) + 1
+                    ready.append(trial)
+        return ready
+
+    def run(self) -> None:
+        try:
+            while True:
+                for trial in self._ready():
+                    self._launch(trial)
+                if not self.running:
+                    return
+                done, _ = ray.wait(list(self.running), num_returns=1, timeout=1.0)
+                for ref in done:
+                    self._settle(ref)
+                self.progress.refresh()
+        except BaseException:
+            # Interrupted (Ctrl-C) or the driver broke: stop the work and leave no run RUNNING.
+            for ref, key in list(self.running.items()):
+                with contextlib.suppress(Exception):
+                    ray.cancel(ref, force=True)
+                rec = self.records[key]
+                rec.status = FAILED
+                if rec.run_id:
+                    with contextlib.suppress(Exception):
+                        self.tracker.fail_trial(rec.run_id, error="interrupted: the sweep driver stopped", status="KILLED")
+            raise
