@@ -38,8 +38,14 @@ class GatedCell(FaultDrill):
         return super().pick(grasp)
 
 
+_TRAINED: dict[tuple[str, ...], dict[str, Path]] = {}
+
+
 def train_tiny_models(root: Path, *, names: tuple[str, ...] = ("teacher", "student")) -> dict[str, Path]:
-    """Smoke-scale grasp networks trained for one epoch on a few oracle picks (one seed per name)."""
+    """Smoke-scale grasp networks trained for one epoch on a few oracle picks (one seed per name); trained
+    once per test session (the first caller's ``root`` keeps them), as training is the slow part."""
+    if names in _TRAINED and all(p.exists() for p in _TRAINED[names].values()):
+        return dict(_TRAINED[names])
     from dataclasses import replace
 
     import torch
@@ -61,6 +67,7 @@ def train_tiny_models(root: Path, *, names: tuple[str, ...] = ("teacher", "stude
         model, _ = train_teacher(data, net_config=sc.grasp_net, train_config=replace(sc.grasp_train, epochs=1),
                                  seed=i, progress=False)
         out[name] = save_model(model, root / name / "model.pt", meta={"role": name})
+    _TRAINED[names] = dict(out)
     return out
 
 

@@ -180,36 +180,58 @@ def start_cell_actor(
     name: str = DEFAULT_NAME,
     resource: str | None = RESOURCE,
     max_concurrency: int = 4,
+    start_timeout_s: float = 300.0,
+    release_grace_s: float = 2.0,
 ) -> Any:
     """Create the named hardware actor and start its cell; a bad cell config raises its own error here.
 
-    ``resource``: the custom resource that marks the robot's node (None only for a machine without one)."""
+    ``resource``: the custom resource that marks the robot's node (None only for a machine without one).
+    Refused at once when no node has that resource or another actor holds it (one cell, one actor)."""
     try:
         ray.get_actor(name, namespace=NAMESPACE)
         raise RuntimeError(f"a hardware actor named {name!r} already runs in namespace {NAMESPACE!r}; "
                            "one cell, one actor: stop the other service first")
     except ValueError:
         pass  # no such actor: the normal case
+    if resource:
+        if ray.cluster_resources().get(resource, 0) < 1:
+            raise RuntimeError(f"no Ray node has the {resource!r} resource: start the cell service on the robot's "
+                               f"computer, or join it to the cluster with --resources='{{\"{resource}\": 1}}'")
+        # an actor just killed frees its resource a moment later: allow that moment before refusing
+        deadline = time.monotonic() + release_grace_s
+        while ray.available_resources().get(resource, 0) < 1 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        if ray.available_resources().get(resource, 0) < 1:
+            raise RuntimeError(f"the {resource!r} resource is held by another actor (another cell service?); "
+                               "one cell, one actor: stop the other one first")
     options: dict[str, Any] = {"name": name, "namespace": NAMESPACE, "max_concurrency": max_concurrency,
                                "max_restarts": 0, "max_task_retries": 0, "num_cpus": 0}
     if resource:
         options["resources"] = {resource: 1}
     actor = ray.remote(CellHost).options(**options).remote(factory=factory, kwargs=dict(kwargs or {}))
     try:
-        ray.get(actor.start.remote())
+        ray.get(actor.start.remote(), timeout=start_timeout_s)
+    except ray.exceptions.GetTimeoutError:
+        ray.kill(actor, no_restart=True)
+        raise CellUnavailable(f"the hardware actor did not start its cell within {start_timeout_s} s") from None
     except BaseException as exc:
         ray.kill(actor, no_restart=True)
         raise _unwrap(exc) from None
     return actor
 
 
-def stop_cell_actor(actor: Any) -> None:
-    """Leave the cell (``__exit__``) and end the actor."""
+def stop_cell_actor(actor: Any, *, resource: str | None = RESOURCE, wait_s: float = 30.0) -> None:
+    """Leave the cell (``__exit__``), end the actor, and return once its resource is free again (so the
+    next service for this cell can start at once)."""
     try:
         ray.get(actor.close.remote(), timeout=60)
     except Exception:  # noqa: BLE001 - the actor may already be gone; it is killed either way
         pass
     ray.kill(actor, no_restart=True)
+    if resource and ray.cluster_resources().get(resource, 0) >= 1:
+        deadline = time.monotonic() + wait_s
+        while ray.available_resources().get(resource, 0) < 1 and time.monotonic() < deadline:
+            time.sleep(0.1)
 
 
 def _unwrap(exc: BaseException) -> BaseException:

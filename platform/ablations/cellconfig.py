@@ -60,6 +60,8 @@ class CellServiceConfig(BaseModel):
     max_slot_s: float = Field(86400.0, gt=0, description="Longest slot that may be booked, seconds.")
     poll_s: float = Field(1.0, gt=0, description="How often the scheduler looks for a slot that has begun, seconds.")
     cpus: int = Field(1, ge=1, description="Threads the job's step may use (policy inference).")
+    operators: list[str] = Field(default_factory=list, description="Users made operators of the slot book when the "
+                                 "service starts (whoever may edit this file on the robot's host is trusted).")
 
     @model_validator(mode="after")
     def _check(self) -> "CellServiceConfig":

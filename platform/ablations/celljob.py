@@ -181,6 +181,7 @@ class JobRunner:
             mine.update(picks=max(int(result.get("picks_done", 0)) - base_picks, mine["picks"]),
                         epochs=max(int(result.get("epochs_done", 0)) - base_epochs, mine["epochs"]))
         ended = self.book.end_run(booking.id, finished=finished, picks_done=mine["picks"], epochs_done=mine["epochs"])
+        self.current = None
         if run_id is not None:
             self._close_run(run_id, state=ended.state, result=result, error=error)
         if error is None and result is not None and result.get("fault"):
@@ -188,7 +189,6 @@ class JobRunner:
         outcome = JobOutcome(booking_id=booking.id, job_id=booking.job_id, state=ended.state, result=result,
                              error=error, run_id=run_id)
         self.outcomes.append(outcome)
-        self.current = None
         return outcome
 
     def _job_run(self, experiment: str, stage: str, booking: Booking, models: Mapping[str, str]) -> str:

@@ -12,7 +12,7 @@ model file. Refusals answer 409 with ``{"error": reason, "message": ...}`` (403 
 
 API: ``GET /status``, ``GET|POST /windows``, ``GET|POST /bookings``, ``POST /bookings/ID/cancel``,
 ``POST /bookings/ID/change``, ``GET /jobs/JOB_ID``, ``POST /operators``, ``POST /fault/clear``.
-``CellClient`` speaks it (the CLI and the tests use it).
+``ablations.cellclient.CellClient`` speaks it (the CLI and the tests use it).
 """
 
 from __future__ import annotations
@@ -20,9 +20,7 @@ from __future__ import annotations
 import hmac
 import json
 import threading
-import urllib.error
 import urllib.parse
-import urllib.request
 from collections.abc import Callable
 from dataclasses import asdict, is_dataclass
 from datetime import datetime, timedelta
@@ -31,21 +29,11 @@ from pathlib import Path
 from typing import Any
 
 from ablations.cell import RemoteCell, start_cell_actor, stop_cell_actor
+from ablations.cellclient import USER_HEADER, CellServiceError
 from ablations.cellconfig import CellServiceConfig
 from ablations.celljob import JobRunner, resolve_models
 from ablations.slotbook import BookingRefused, NotFound, PermissionDenied, SlotBook, SlotBookError
 from ablations.spec import load_study
-
-USER_HEADER = "X-Cell-User"
-
-
-class CellServiceError(Exception):
-    """A request the service refused: HTTP ``status``, short ``reason``, and the message in words."""
-
-    def __init__(self, status: int, reason: str, message: str) -> None:
-        self.status, self.reason, self.message = status, reason, message
-        super().__init__(f"{reason}: {message}")
-
 
 def _jsonable(value: Any) -> Any:
     if is_dataclass(value) and not isinstance(value, type):
@@ -106,6 +94,10 @@ class CellService:
 
     def start(self) -> str:
         cfg = self.config
+        for name in cfg.operators:
+            if not self.book.is_operator(name):
+                existing = self.book.operators()
+                self.book.grant_operator(name, by=existing[0] if existing else name)
         self.actor = start_cell_actor(factory=cfg.cell_factory, kwargs=cfg.cell_kwargs, name=cfg.actor_name,
                                       resource=cfg.resource)
         try:
@@ -116,7 +108,7 @@ class CellService:
             self._http = ThreadingHTTPServer((cfg.host, cfg.port), _handler(self))
             self._http.daemon_threads = True
         except BaseException:
-            stop_cell_actor(self.actor)
+            stop_cell_actor(self.actor, resource=self.config.resource)
             raise
         for name, target in (("cell-http", self._http.serve_forever),
                              ("cell-scheduler", lambda: self.runner.serve(self._stop, poll_s=cfg.poll_s))):
@@ -134,7 +126,7 @@ class CellService:
         for t in self._threads:
             t.join(timeout=timeout_s)
         if self.actor is not None:
-            stop_cell_actor(self.actor)
+            stop_cell_actor(self.actor, resource=self.config.resource)
             self.actor = None
 
     def __enter__(self) -> "CellService":
@@ -162,9 +154,10 @@ class CellService:
         parts = [p for p in path.split("/") if p]
         b = self.book
         if method == "GET" and parts == ["status"]:
-            runner = self.runner
-            return {"cell": RemoteCell(self.actor).status(), "active": b.active(),
-                    "running": runner.current if runner else None, "studies": sorted(self.studies)}
+            current = self.runner.current if self.runner else None
+            running = None if current is None else {"booking_id": current.id, "job_id": current.job_id}
+            return {"cell": RemoteCell(self.actor).status(), "active": b.active(), "running": running,
+                    "studies": sorted(self.studies)}
         if parts == ["windows"]:
             if method == "GET":
                 return b.windows()
@@ -267,61 +260,3 @@ def _handler(service: CellService) -> type[BaseHTTPRequestHandler]:
             self._serve("POST")
 
     return Handler
-
-
-class CellClient:
-    """``CellClient(url, user=..., token=...)``: one method per request; refusals raise ``CellServiceError``."""
-
-    def __init__(self, url: str, *, user: str, token: str | None = None, timeout_s: float = 30.0) -> None:
-        self.url, self.user, self.token, self.timeout_s = url.rstrip("/"), user, token, timeout_s
-
-    def request(self, method: str, path: str, body: dict[str, Any] | None = None,
-                query: dict[str, str] | None = None) -> Any:
-        url = self.url + path + (("?" + urllib.parse.urlencode(query)) if query else "")
-        data = json.dumps(body).encode() if body is not None else None
-        headers = {USER_HEADER: self.user, "Content-Type": "application/json"}
-        if self.token:
-            headers["Authorization"] = f"Bearer {self.token}"
-        req = urllib.request.Request(url, data=data, method=method, headers=headers)
-        try:
-            with urllib.request.urlopen(req, timeout=self.timeout_s) as resp:
-                return json.loads(resp.read())
-        except urllib.error.HTTPError as e:
-            try:
-                payload = json.loads(e.read())
-            except ValueError:
-                payload = {"error": "http", "message": str(e)}
-            raise CellServiceError(e.code, payload.get("error", "http"), payload.get("message", "")) from None
-        except urllib.error.URLError as e:
-            raise CellServiceError(0, "unreachable", f"no cell service at {self.url} ({e.reason})") from None
-
-    def status(self) -> Any:
-        return self.request("GET", "/status")
-
-    def windows(self) -> Any:
-        return self.request("GET", "/windows")
-
-    def open_window(self, *, start: datetime, end: datetime, note: str = "") -> Any:
-        return self.request("POST", "/windows", {"start": start.isoformat(), "end": end.isoformat(), "note": note})
-
-    def bookings(self, *, owner: str | None = None, states: list[str] | None = None) -> Any:
-        query = {k: v for k, v in (("owner", owner), ("states", ",".join(states) if states else None)) if v}
-        return self.request("GET", "/bookings", query=query)
-
-    def book(self, *, study: str, models: list[str], start: datetime, length_s: float, picks: int | None = None,
-             epochs: int | None = None, note: str = "", new_job: bool = False) -> Any:
-        body = {"study": study, "models": models, "start": start.isoformat(), "length_s": length_s, "picks": picks,
-                "epochs": epochs, "note": note, "new_job": new_job}
-        return self.request("POST", "/bookings", body)
-
-    def cancel(self, booking_id: int, *, reason: str = "") -> Any:
-        return self.request("POST", f"/bookings/{booking_id}/cancel", {"reason": reason})
-
-    def job(self, job_id: str) -> Any:
-        return self.request("GET", f"/jobs/{job_id}")
-
-    def grant_operator(self, name: str) -> Any:
-        return self.request("POST", "/operators", {"name": name})
-
-    def clear_fault(self) -> Any:
-        return self.request("POST", "/fault/clear", {})

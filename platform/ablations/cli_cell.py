@@ -48,7 +48,7 @@ def parse_time(text: str, *, now: datetime | None = None) -> datetime:
 
 
 def _client(args: argparse.Namespace) -> Any:
-    from ablations.cellservice import CellClient
+    from ablations.cellclient import CellClient
 
     return CellClient(args.url, user=args.user, token=args.token)
 
@@ -166,7 +166,7 @@ def _client_options(p: argparse.ArgumentParser) -> None:
 
 def _run(handler: Any) -> Any:
     def run(args: argparse.Namespace) -> int:
-        from ablations.cellservice import CellServiceError
+        from ablations.cellclient import CellServiceError
         from ablations.cli import UsageError
 
         try:

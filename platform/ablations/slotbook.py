@@ -289,6 +289,13 @@ class SlotBook:
             conn.execute("DELETE FROM operators WHERE name = ?", (name,))
             self._log(conn, self._now_us(), by, "revoke_operator", detail=name)
 
+    def operators(self) -> list[str]:
+        conn = self._connect()
+        try:
+            return [r["name"] for r in conn.execute("SELECT name FROM operators ORDER BY granted_us, name")]
+        finally:
+            conn.close()
+
     def is_operator(self, name: str) -> bool:
         conn = self._connect()
         try:

@@ -1,0 +1,114 @@
+"""``ablations cell ...`` as users run it: real subprocesses against a real cell service on loopback."""
+
+import json
+import subprocess
+import sys
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+import pytest
+
+from ablations.cellclient import CellClient
+from ablations.cellconfig import CellServiceConfig
+from ablations.cellservice import CellService
+from ablations.cli import main
+from ablations.cli_cell import parse_length, parse_time
+from tests.cell_rigs import log_model_runs, train_tiny_models
+
+REPO = Path(__file__).resolve().parents[1]
+STUDY = REPO / "experiments" / "real_eval.yaml"
+ABLATIONS = Path(sys.executable).with_name("ablations")
+
+
+# first in the file: it needs the robot_cell resource that the module's service (below) then holds
+def test_serve_refuses_a_corrupt_calibration_and_a_bad_config_before_anything_moves(
+        tmp_path, mlflow_server, ray_session, capsys):
+    (tmp_path / "calibration.json").write_text('{"format": "grasping-student/camera-calibration", "version": 1,')
+    (tmp_path / "real_cell.json").write_text(json.dumps({"image_px": 64, "calibration_path": "calibration.json",
+                                                          "robot_host": "192.0.2.1"}))
+    config = tmp_path / "cell.yaml"
+    config.write_text(f"book: slots.sqlite\ncell_factory: grasping.real.cell:RealCell.from_file\n"
+                      f"cell_kwargs: {{path: {tmp_path / 'real_cell.json'}}}\nstudies: [{STUDY}]\nport: 0\n")
+    code = main(["cell", "serve", "--config", str(config), "--tracking-uri", mlflow_server, "--once"])
+    err = capsys.readouterr().err
+    assert code == 2 and "the cell did not start: CalibrationError" in err
+    assert "calibration.json: field '<file>': is not valid JSON" in err
+    config.write_text(f"book: slots.sqlite\ncell_factory: tests.cell_rigs:sim_cell\nstudies: [{STUDY}]\nlisten: 0.0.0.0\n")
+    assert main(["cell", "serve", "--config", str(config), "--tracking-uri", mlflow_server]) == 2
+    err = capsys.readouterr().err
+    assert f"{config}: field 'listen'" in err and "allowed fields" in err
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory, mlflow_server, ray_session):
+    root = tmp_path_factory.mktemp("cli-cell")
+    runs = log_model_runs(mlflow_server, train_tiny_models(root / "models"))
+    config = CellServiceConfig(book=root / "slots.sqlite", cell_factory="tests.cell_rigs:sim_cell", studies=[STUDY],
+                               port=0, actor_name=f"cell-{uuid.uuid4().hex[:6]}", min_slot_s=1, operators=["olga"])
+    with CellService(config, tracking_uri=mlflow_server, runs_root=root / "runs") as service:
+        assert service.book.operators() == ["olga"]
+        yield service.url, runs
+
+
+def cli(url, user, *args, env):
+    return subprocess.run([str(ABLATIONS), "cell", *args, "--url", url, "--user", user], capture_output=True,
+                          text=True, env=env, timeout=120)
+
+
+def test_two_users_booking_the_same_time_from_two_processes_get_one_slot(cell, subprocess_env):
+    url, runs = cell
+    start = (datetime.now(timezone.utc) + timedelta(hours=1)).isoformat()
+    end = (datetime.now(timezone.utc) + timedelta(hours=3)).isoformat()
+    opened = subprocess.run([str(ABLATIONS), "cell", "windows", "--open", start, end, "--url", url, "--user", "olga"],
+                            capture_output=True, text=True, env=subprocess_env, timeout=120)
+    assert opened.returncode == 0, opened.stderr
+    assert "opened window" in opened.stdout and "availability windows" in opened.stdout
+    models = [f"teacher={runs['teacher']}", f"student={runs['student']}"]
+    at = (datetime.now(timezone.utc) + timedelta(hours=1, minutes=30)).isoformat()
+
+    def book(user):
+        return cli(url, user, "book", "real_eval", "--models", *models, "--start", at, "--length", "30m",
+                   "--picks", "100", env=subprocess_env)
+
+    with ThreadPoolExecutor(2) as pool:
+        results = dict(zip(("ann", "ben"), pool.map(book, ("ann", "ben"))))
+    codes = sorted(r.returncode for r in results.values())
+    assert codes == [0, 2], {u: (r.returncode, r.stdout, r.stderr) for u, r in results.items()}
+    winner = next(u for u, r in results.items() if r.returncode == 0)
+    loser = next(u for u, r in results.items() if r.returncode == 2)
+    assert "error: overlap: " in results[loser].stderr and f"of {winner!r}" in results[loser].stderr
+    assert "booked slot" in results[winner].stdout
+    listed = cli(url, winner, "list", "--mine", env=subprocess_env)
+    assert listed.returncode == 0 and winner in listed.stdout and "booked" in listed.stdout
+    booking_id = CellClient(url, user=winner).bookings(owner=winner)[0]["id"]
+    denied = cli(url, loser, "cancel", str(booking_id), env=subprocess_env)
+    assert denied.returncode == 2 and "forbidden" in denied.stderr and f"belongs to {winner!r}" in denied.stderr
+    done = cli(url, winner, "cancel", str(booking_id), env=subprocess_env)
+    assert done.returncode == 0 and "cancelled" in done.stdout
+    status = cli(url, winner, "status", env=subprocess_env)
+    assert status.returncode == 0 and "tests.cell_rigs:sim_cell" in status.stdout and "idle" in status.stdout
+
+
+def test_a_second_service_for_the_same_cell_is_refused(cell, tmp_path, mlflow_server, capsys):
+    config = tmp_path / "cell.yaml"
+    config.write_text(f"book: slots.sqlite\ncell_factory: tests.cell_rigs:sim_cell\nstudies: [{STUDY}]\nport: 0\n")
+    assert main(["cell", "serve", "--config", str(config), "--tracking-uri", mlflow_server, "--once"]) == 2
+    assert "'robot_cell' resource is held by another actor" in capsys.readouterr().err
+
+
+def test_usage_errors_exit_2_with_the_reason(cell, subprocess_env, capsys):
+    url, runs = cell
+    bad = cli(url, "ann", "book", "real_eval", "--models", runs["teacher"], "--start", "soon", "--length", "1h",
+              "--picks", "5", env=subprocess_env)
+    assert bad.returncode == 2 and "'soon': write an ISO 8601 time" in bad.stderr
+    zero = cli(url, "ann", "book", "real_eval", "--models", runs["teacher"], "--start", "now+2h", "--length", "1h",
+               "--picks", "0", env=subprocess_env)
+    assert zero.returncode == 2 and "bad_quantity" in zero.stderr and "picks=0" in zero.stderr
+    assert main(["cell", "list", "--url", "http://127.0.0.1:9", "--user", "ann"]) == 2
+    assert "unreachable: no cell service at http://127.0.0.1:9" in capsys.readouterr().err
+    now = datetime(2030, 1, 1, tzinfo=timezone.utc)
+    assert parse_time("now+90s", now=now) == now + timedelta(seconds=90)
+    assert parse_time("2030-01-01T08:00", now=now) == datetime(2030, 1, 1, 8, tzinfo=timezone.utc)
+    assert parse_length("4h") == timedelta(hours=4)
