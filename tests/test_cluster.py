@@ -1,5 +1,8 @@
 """A real two-node Ray cluster on this machine, driven through ``ablations sweep --address``.
 
+Also: on a cluster a trial's checkpoint dir is mirrored to its run, so a retry whose node has no local
+copy (here: the first attempt wipes it before dying) still resumes.
+
 ``ray start --head`` (1 CPU) plus a second ``ray start --address`` (1 CPU and the ``robot_cell``
 resource), each with its own temporary dir and ports and a node marker in its environment. The nodes run
 without the checkout on their PYTHONPATH, so the toy steps import only because the driver shipped the
@@ -37,7 +40,8 @@ START_TIMEOUT_S = 120.0
 
 def _node_env(marker: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "RAY_ADDRESS", "MLFLOW_TRACKING_URI")}
-    env.update(RAY_USAGE_STATS_ENABLED="0", TOY_NODE_MARKER=marker)
+    # Checkpoints are mirrored to the runs every 0.2 s here (30 s by default).
+    env.update(RAY_USAGE_STATS_ENABLED="0", TOY_NODE_MARKER=marker, ABLATIONS_CHECKPOINT_SYNC_S="0.2")
     return env
 
 
@@ -119,6 +123,11 @@ stages:
     params: {{salt: {salt}-any}}
     grid: {{i: [0, 1]}}
     resources: {{cpus: 0.5}}
+  resume:
+    step: tests.toy_steps:resume_elsewhere
+    params: {{salt: {salt}}}
+    retries: 1
+    resources: {{cpus: 0.5}}
 """
 
 
@@ -135,7 +144,7 @@ def test_a_robot_cell_stage_runs_only_on_the_node_that_has_the_cell(
                "--tracking-uri", mlflow_server, "--runs-dir", str(tmp_path / "runs")]  # fmt: skip
     done = subprocess.run(command, env=env, cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
-    assert "ran 5, failed 0" in done.stdout
+    assert "ran 6, failed 0" in done.stdout
 
     _, records = Tracker(mlflow_server).read_sweep(name)
     results = {r.name: r.result for r in records}
@@ -151,3 +160,6 @@ def test_a_robot_cell_stage_runs_only_on_the_node_that_has_the_cell(
         assert "working_dir_files" in r["cwd"]
     client = MlflowClient(mlflow_server)
     assert {client.get_run(r.run_id).info.status for r in records} == {"FINISHED"}
+    # The retry found the checkpoint its first attempt wrote, though that attempt wiped its local copy.
+    resumed = results["resume[seed=0]"]
+    assert resumed["resumed_with"]["epoch"] == 3 and resumed["resumed_with"]["pid"] != resumed["pid"]

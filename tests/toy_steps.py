@@ -144,6 +144,13 @@ NOT_CALLABLE = 3
 # goes through files: a step writes where it is (pid) and waits for a file the test writes, never a sleep.
 
 
+def announce(path: Path, text: str) -> None:
+    """Write ``path`` atomically: a test polling for it never reads it empty or half written."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.rename(path)
+
+
 def wait_for(path: Path, timeout_s: float = 120.0) -> None:
     """Block until ``path`` exists (the test's go-ahead), polling; fails loudly rather than hanging."""
     deadline = time.monotonic() + timeout_s
@@ -170,7 +177,7 @@ def checkpointed(ctx: Any, epochs: int, hold_at: int, signal_dir: str, salt: str
         state["epoch"] = epoch + 1
         state_file.write_text(json.dumps(state))
         if state["attempts"] == 1 and epoch + 1 == hold_at:
-            (sig / f"{salt}-{ctx.seed}.pid").write_text(str(os.getpid()))
+            announce(sig / f"{salt}-{ctx.seed}.pid", str(os.getpid()))
             wait_for(sig / "never")  # the test kills this process while it waits here
     with open(sig / "completions.txt", "a") as f:
         f.write(f"{salt}-{ctx.seed}\n")
@@ -180,7 +187,7 @@ def checkpointed(ctx: Any, epochs: int, hold_at: int, signal_dir: str, salt: str
 def gated(ctx: Any, i: int, signal_dir: str, hold: int = -1, salt: str = "") -> dict[str, Any]:
     """Trial ``i``; trial ``hold`` announces itself (``started-<i>``) and waits for ``<signal_dir>/go``."""
     sig = Path(signal_dir)
-    (sig / f"started-{i}").write_text(str(os.getpid()))
+    announce(sig / f"started-{i}", str(os.getpid()))
     if i == hold:
         wait_for(sig / "go")
     with open(sig / "completions.txt", "a") as f:
@@ -252,7 +259,7 @@ class KillableItem:
         with open(self.sig / "attempts.txt", "a") as f:
             f.write(f"{x} {os.getpid()} {os.environ.get('ABLATIONS_POOL_WORKER', '')}\n")
         if x == self.victim and first:
-            (self.sig / "victim.pid").write_text(str(os.getpid()))
+            announce(self.sig / "victim.pid", str(os.getpid()))
             wait_for(self.sig / "never")
         with open(self.sig / "completions.txt", "a") as f:
             f.write(f"{x}\n")
@@ -273,3 +280,25 @@ def log_tiny_model(ctx: Any, salt: str = "") -> dict[str, Any]:
     model = torch.nn.Linear(3, 2)
     uri = ctx.log_model(model, name="tiny")
     return {"model_uri": uri, "weight_sum": float(model.weight.detach().sum())}
+
+
+def resume_elsewhere(ctx: Any, salt: str = "") -> dict[str, Any]:
+    """First attempt: checkpoint, wait until the platform mirrored it to the run, wipe the local copy (as
+    if the retry landed on another node) and die. The retry must find the checkpoint again."""
+    from mlflow import MlflowClient
+
+    state = ctx.checkpoint_dir / "state.json"
+    if state.exists():
+        return {"resumed_with": json.loads(state.read_text()), "pid": os.getpid()}
+    tmp = ctx.checkpoint_dir / "state.json.tmp"
+    tmp.write_text(json.dumps({"epoch": 3, "pid": os.getpid()}))
+    tmp.rename(state)  # atomic, as checkpoints should be written
+    client = MlflowClient()
+    deadline = time.monotonic() + 120
+    while not client.list_artifacts(ctx.run_id, "checkpoint"):
+        if time.monotonic() > deadline:
+            raise TimeoutError("the checkpoint was never mirrored to the run")
+        time.sleep(0.05)
+    for path in ctx.checkpoint_dir.iterdir():
+        path.unlink()
+    os._exit(1)

@@ -9,6 +9,7 @@ the same place and never touch the database behind it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -23,6 +24,7 @@ from typing import Any, Protocol, TypeVar
 import mlflow.artifacts
 from mlflow import MlflowClient
 
+from ablations.checkpoints import CheckpointSync
 from ablations.pool import PoolMapper, PoolStats
 from ablations.spec import import_step
 from ablations.track import EPISODES_DIR, TAG_EPISODES, log_metrics, log_params, log_result, quiet_mlflow
@@ -63,6 +65,8 @@ class TrialTask:
     """The stage's ``resources.cpus`` (``cpus`` is it rounded down): what ``ctx.map``'s pool may use."""
     gpus: float = 0.0
     """The stage's ``resources.gpus``."""
+    sync_checkpoints: bool = False
+    """Mirror ``checkpoint_dir`` to the run (a multi-node cluster: a retry may land on another node)."""
 
 
 class Mapper(Protocol):
@@ -144,9 +148,8 @@ class TrialContext:
         quiet_mlflow()
         self._task = task
         self._client = MlflowClient(tracking_uri=task.tracking_uri)
-        root = Path(task.runs_root)
-        # Local for now; a cluster version syncs this directory to the artifact store so that a retry
-        # on another node resumes from it.
+        root = _writable_root(Path(task.runs_root))
+        # Kept across retries on this node; mirrored to the run when the task asks (ablations.checkpoints).
         self._checkpoint_dir = root / "checkpoints" / task.key
         self._checkpoint_dir.mkdir(parents=True, exist_ok=True)
         self._workdir = Path(tempfile.mkdtemp(prefix=f"ablations-{task.key}-"))
@@ -255,6 +258,18 @@ class TrialContext:
         shutil.rmtree(self._workdir, ignore_errors=True)
 
 
+def _writable_root(root: Path) -> Path:
+    """The driver's runs root if this node can write there (one machine, or a shared mount), else a
+    node-local one: a laptop's path rarely exists on a cluster's workers."""
+    try:
+        (root / "checkpoints").mkdir(parents=True, exist_ok=True)
+        return root
+    except OSError:
+        fallback = Path(tempfile.gettempdir()) / "ablations-runs"
+        (fallback / "checkpoints").mkdir(parents=True, exist_ok=True)
+        return fallback
+
+
 def cpus_for(reserved: float) -> int:
     """``ctx.cpus`` for a reservation: whole CPUs, at least one."""
     return max(1, math.floor(reserved))
@@ -268,9 +283,21 @@ def run_trial(task: TrialTask) -> dict[str, Any]:
     ctx = TrialContext(task, pooled=True)
     if task.logged_params:
         ctx.log_params(task.logged_params)
+    sync = None
+    if task.sync_checkpoints:
+        sync = CheckpointSync(client=ctx._client, run_id=task.run_id, directory=ctx.checkpoint_dir)
+        sync.restore()
+        sync.start()
     try:
         result = fn(ctx, **task.params)
+    except BaseException:
+        if sync is not None:
+            with contextlib.suppress(Exception):  # the step's error matters more than a failed upload
+                sync.push()
+        raise
     finally:
+        if sync is not None:
+            sync.stop()
         ctx.close()
     if not isinstance(result, Mapping):
         raise TypeError(f"{task.step} returned {type(result).__name__}; a step returns a dict (its result)")

@@ -68,9 +68,11 @@ class Driver:
         progress: SweepProgress,
         git: GitInfo,
         runs_root: Path,
+        sync_checkpoints: bool = False,
     ) -> None:
         self.plan, self.tracker, self.exp, self.parent = plan, tracker, experiment_id, parent_id
         self.records, self.progress, self.git, self.runs_root = records, progress, git, runs_root
+        self.sync_checkpoints = sync_checkpoints
         self.running: dict[ray.ObjectRef, str] = {}
         self.ran = 0
 
@@ -115,6 +117,7 @@ class Driver:
             logged_params=trial.logged_params,
             reserved_cpus=stage.resources.cpus,
             gpus=stage.resources.gpus,
+            sync_checkpoints=self.sync_checkpoints,
         )
         retry_exc = [resolve_exception(n) for n in stage.retry_exceptions]
         ref = _trial_task.options(

@@ -136,9 +136,14 @@ def ray_runtime(*, address: str | None, tracking_uri: str, project_root: Path) -
         ray.shutdown()
 
 
+def alive_nodes() -> list[dict[str, float]]:
+    """The resources of every alive node of the connected Ray."""
+    return [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+
+
 def infeasible(needs: Mapping[str, Mapping[str, float]]) -> list[str]:
     """Of ``needs`` (what, e.g. "stage 'x'" -> its resources), those no alive Ray node can host, one line each."""
-    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+    nodes = alive_nodes()
     problems = []
     for what, need in needs.items():
         if not any(all(node.get(k, 0) >= v for k, v in need.items()) for node in nodes):

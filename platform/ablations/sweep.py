@@ -7,7 +7,8 @@ returns. Trials start as soon as their upstreams are done, within each stage's `
 failed trial skips its dependants and nothing else.
 
 Faults: a lost worker is retried by Ray (``max_retries``), as are the exceptions a stage lists
-(``retry_exceptions``); a retry finds the attempt's ``checkpoint_dir`` (keyed by trial key) and resumes.
+(``retry_exceptions``); a retry finds the attempt's ``checkpoint_dir`` (keyed by trial key; on a
+multi-node cluster mirrored to the run by ``ablations.checkpoints``) and resumes.
 A driver that is killed leaves child runs RUNNING: the next run of the same command marks them KILLED
 (tag ``ablations.error`` says why) and runs those trials again, so no run stays RUNNING and every trial
 ends with exactly one FINISHED run. Where trials run (local Ray, or a cluster that gets this checkout
@@ -32,7 +33,7 @@ from ablations.driver import Driver
 from ablations.gitinfo import git_info
 from ablations.plan import Plan, Trial, build_plan
 from ablations.progress import Summary, SweepProgress, build_summary, print_summary
-from ablations.runtime import check_ray_address, check_tracking, infeasible, needs_of, ray_runtime
+from ablations.runtime import alive_nodes, check_ray_address, check_tracking, infeasible, needs_of, ray_runtime
 from ablations.spec import Study
 from ablations.track import (
     FAILED,
@@ -150,12 +151,15 @@ def run_sweep(
 
     with contextlib.ExitStack() as stack:
         problems: list[str] = []
+        sync_checkpoints = False
         if to_run:
             runtime = ray_runtime(address=address, tracking_uri=tracking_uri, project_root=git.root or Path.cwd())
             started_here = stack.enter_context(runtime)
             problems = infeasible_stages(study, to_run)
             if problems and started_here:
                 raise SweepError("; ".join(problems))
+            # A retry may land on another node only on a cluster: mirror checkpoints to the runs there.
+            sync_checkpoints = bool(address or os.environ.get("RAY_ADDRESS")) or len(alive_nodes()) > 1
         experiment_id = tracker.experiment_id(study.name) or ""
         parent_id, reopened = tracker.open_parent(
             experiment_id=experiment_id,
@@ -183,7 +187,7 @@ def run_sweep(
         progress = SweepProgress(list(records.values()), stages=study.topological(), console=console)
         driver = Driver(
             plan=plan, tracker=tracker, experiment_id=experiment_id, parent_id=parent_id,
-            records=records, progress=progress, git=git, runs_root=runs_root,
+            records=records, progress=progress, git=git, runs_root=runs_root, sync_checkpoints=sync_checkpoints,
         )  # fmt: skip
         status = "KILLED"
         try:
