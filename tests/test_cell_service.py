@@ -19,6 +19,7 @@ from ablations.cellclient import CellClient, CellServiceError
 from ablations.cellconfig import CellServiceConfig
 from ablations.celljob import TAG_JOB
 from ablations.cellservice import CellService
+from ablations.slotbook import SlotBook
 from grasping.real_evaluation import LEDGER, Ledger
 from tests.cell_rigs import JumpClock, log_model_runs, train_tiny_models, wait_until
 
@@ -64,9 +65,16 @@ def _refused(call, status, reason):
 
 
 def test_users_booking_at_once_get_slots_that_never_overlap(runs, mlflow_server, ray_session, tmp_path):
+    now = datetime.now(timezone.utc)
+    # a slot left running by a service that died is interrupted (resumable) when the next one starts
+    dead = SlotBook(tmp_path / "slots.sqlite", min_length=timedelta(seconds=1))
+    dead.grant_operator("olga", by="olga")
+    dead.open_window(by="olga", start=now, end=now + timedelta(minutes=5))
+    stale = dead.book(who="carl", study="real_eval", models=["m"], start=now, length=timedelta(minutes=5), picks=3)
+    dead.start_run(stale.id, by="carl")
     with serve(tmp_path, mlflow_server) as (service, c):
         assert service.url.startswith("http://127.0.0.1:")  # loopback unless configured otherwise
-        now = datetime.now(timezone.utc)
+        assert dead.get(stale.id).state == "interrupted"
         c["olga"].open_window(start=now, end=now + timedelta(hours=2))
         base = now + timedelta(minutes=30)
         barrier = threading.Barrier(8)
@@ -86,7 +94,7 @@ def test_users_booking_at_once_get_slots_that_never_overlap(runs, mlflow_server,
         refused = [r for r in results if isinstance(r, CellServiceError)]
         assert granted and refused and len(granted) + len(refused) == 8
         assert {(e.status, e.reason) for e in refused} == {(409, "overlap")}
-        listed = sorted(c["bob"].bookings(), key=lambda b: b["start"])
+        listed = sorted(c["bob"].bookings(states=["booked"]), key=lambda b: b["start"])
         assert {b["id"] for b in listed} == {b["id"] for b in granted}
         for a, b in zip(listed, listed[1:]):
             assert a["end"] <= b["start"], f"bookings {a['id']} and {b['id']} overlap"

@@ -160,5 +160,6 @@ def test_the_study_runs_end_to_end_from_booked_slots(models, mlflow_server, ray_
     assert {"teacher_success_rate", "student_success_rate", "teacher_ci_low"} <= set(run.data.metrics)
     episodes = [f.path for f in client.list_artifacts(run.info.run_id, "episodes")]
     assert any("-s000" in p for p in episodes) and any("-s001" in p for p in episodes)
+    assert run.data.tags["ablations.episodes"] == str(len(episodes))  # counted over both slots
     local = client.download_artifacts(run.info.run_id, episodes[0], str(tmp_path / "dl"))
     subprocess.run([str(RERUN), "rrd", "verify", local], check=True, capture_output=True)

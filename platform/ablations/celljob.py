@@ -29,7 +29,7 @@ from ablations.cell import RemoteCell, describe_error
 from ablations.context import TrialContext, TrialTask, UpstreamInfo, UpstreamRun
 from ablations.slotbook import Booking, BookingRefused, SlotBook
 from ablations.spec import Study, import_step
-from ablations.track import RESULT_ARTIFACT, TAG_ERROR, TAG_ROLE, TAG_STAGE, Tracker, log_params
+from ablations.track import RESULT_ARTIFACT, TAG_EPISODES, TAG_ERROR, TAG_ROLE, TAG_STAGE, Tracker, log_params
 
 TAG_JOB = "ablations.cell_job"
 TAG_OWNER = "ablations.cell_owner"
@@ -73,6 +73,8 @@ class CellJobContext(TrialContext):
         super().__init__(task)
         self._cell = cell
         self._keep_going = keep_going
+        # the job's run collects episodes over several slots: count on from what earlier slots logged
+        self.episodes = int(self._client.get_run(task.run_id).data.tags.get(TAG_EPISODES, "0"))
 
     @property
     def cell(self) -> RemoteCell:
@@ -137,11 +139,6 @@ class JobRunner:
 
     def run(self, booking: Booking, *, stop: threading.Event | None = None) -> JobOutcome:
         stop = stop or self._stopping
-        study = self.studies.get(booking.study)
-        if study is None:
-            raise BookingRefused("unknown_study", f"booking {booking.id} names study {booking.study!r}; "
-                                 f"this cell runs: {sorted(self.studies)}")
-        stage = next(iter(study.stages.values()))
         booking = self.book.start_run(booking.id, by=booking.owner)
         self.current = booking
         job = self.book.job(booking.job_id)
@@ -158,6 +155,11 @@ class JobRunner:
             return not stop.is_set() and not self.book.should_stop(booking.id, margin=self.stop_margin)
 
         try:
+            study = self.studies.get(booking.study)
+            if study is None:  # booked while the service ran another config: the slot ends, the job waits
+                raise BookingRefused("unknown_study", f"booking {booking.id} names study {booking.study!r}; "
+                                     f"this cell runs: {sorted(self.studies)}")
+            stage = next(iter(study.stages.values()))
             models = resolve_models(self.tracker.client, booking.models, artifact=self.model_artifact)
             run_id = self._job_run(study.name, stage.name, booking, models)
             paths = {name: str(UpstreamRun(UpstreamInfo(stage=name, key=rid, run_id=rid, params={}, result={}),

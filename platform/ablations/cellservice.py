@@ -98,6 +98,9 @@ class CellService:
             if not self.book.is_operator(name):
                 existing = self.book.operators()
                 self.book.grant_operator(name, by=existing[0] if existing else name)
+        # one service per book: a slot still marked running was left so by a service that died
+        for stale in self.book.bookings(states=["running"]):
+            self.book.end_run(stale.id, finished=False)
         self.actor = start_cell_actor(factory=cfg.cell_factory, kwargs=cfg.cell_kwargs, name=cfg.actor_name,
                                       resource=cfg.resource)
         try:
