@@ -4,7 +4,8 @@
 ``result.json`` artifact and a terminal status), after a warm-up sweep so that worker start-up is not
 counted. ``overhead_s_per_trial`` is the sweep's wall time over the number of trials; the driver's own
 phases are reported too. ``metrics_per_s`` is what ``ctx.log_metrics`` sustains (10 metrics per step,
-one request per step) from one client; ``metrics_per_s_single`` is one metric per request.
+one request per step) from one client; ``metrics_per_s_single`` is one metric per request, and
+``metrics_per_s_4_clients`` four such writers at once (as concurrent trials are).
 
 Run: ``.venv/bin/python benchmarks/platform_overhead.py [--trials 100]``; the last line is one JSON object.
 """
@@ -54,20 +55,28 @@ def _sweep(root: Path, uri: str, tag: str, n: int) -> tuple[float, Any]:
     return wall, out
 
 
-def _metrics_rate(uri: str, *, steps: int, width: int) -> float:
+def _metrics_rate(uri: str, *, steps: int, width: int, clients: int = 1) -> float:
+    """Metrics per second that ``clients`` concurrent writers (one run each) get through the server."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from mlflow import MlflowClient
 
     from ablations.track import log_metrics
 
     client = MlflowClient(uri)
     exp = client.create_experiment(f"metrics-{time.time_ns()}")
-    run_id = client.create_run(exp).info.run_id
+    runs = [client.create_run(exp).info.run_id for _ in range(clients)]
+
+    def write(run_id: str) -> None:
+        for step in range(steps):
+            log_metrics(client, run_id, {f"m{j}": float(step + j) for j in range(width)}, step=step)
+
     started = time.perf_counter()
-    for step in range(steps):
-        log_metrics(client, run_id, {f"m{j}": float(step + j) for j in range(width)}, step=step)
+    with ThreadPoolExecutor(max_workers=clients) as pool:
+        list(pool.map(write, runs))
     elapsed = time.perf_counter() - started
-    assert len(client.get_metric_history(run_id, "m0")) == steps  # every value arrived
-    return steps * width / elapsed
+    assert all(len(client.get_metric_history(r, "m0")) == steps for r in runs)  # every value arrived
+    return clients * steps * width / elapsed
 
 
 def main() -> None:
@@ -95,6 +104,7 @@ def main() -> None:
             wall, _ = _sweep(root, info.uri, f"main-{tag}", args.trials)
             rate = _metrics_rate(info.uri, steps=200, width=10)
             rate_single = _metrics_rate(info.uri, steps=200, width=1)
+            rate_4 = _metrics_rate(info.uri, steps=100, width=10, clients=4)
         finally:
             ray.shutdown()
             stop_server(proc)
@@ -108,6 +118,7 @@ def main() -> None:
         "target_s_per_trial": 0.5,
         "metrics_per_s": round(rate, 1),
         "metrics_per_s_single": round(rate_single, 1),
+        "metrics_per_s_4_clients": round(rate_4, 1),
         "load_average_1min": round(os.getloadavg()[0], 2),
     }
     print(json.dumps(result))
