@@ -180,3 +180,26 @@ def test_a_protective_stop_interrupts_the_job_keeps_its_picks_and_a_later_slot_r
     (run,) = client.search_runs([exp.experiment_id], filter_string=f"tags.`{TAG_JOB}` = '{first['job_id']}'")
     assert run.info.status == "FINISHED"
     assert sorted(m.step for m in client.get_metric_history(run.info.run_id, "pick_success")) == list(range(8))
+
+
+def test_cancelling_a_running_slot_stops_its_job_between_picks_and_keeps_them(runs, mlflow_server, ray_session,
+                                                                              tmp_path):
+    with serve(tmp_path, mlflow_server, cell_kwargs={"n_blocks": 20}) as (service, c):
+        now = datetime.now(timezone.utc)
+        c["olga"].open_window(start=now, end=now + timedelta(hours=1))
+        b = c["alice"].book(study="real_eval", models=_models(runs), start=now + timedelta(seconds=1), length_s=600,
+                            picks=500)
+        wait_until(lambda: c["alice"].job(b["job_id"])["picks_done"] >= 2, timeout_s=300, what="two picks")
+        _refused(lambda: c["bob"].cancel(b["id"]), 403, "forbidden")
+        assert c["olga"].cancel(b["id"], reason="gripper pads worn")["state"] == "cancelled"
+        wait_until(lambda: service.runner.current is None and service.runner.outcomes, timeout_s=300,
+                   what="the job to stop")
+        job = c["alice"].job(b["job_id"])
+        (outcome,) = service.runner.outcomes
+        again = c["alice"].book(study="real_eval", models=_models(runs), start=now + timedelta(minutes=20),
+                                length_s=600, picks=500, job_id=b["job_id"])
+        assert again["job_id"] == b["job_id"]
+    assert outcome.state == "cancelled" and outcome.result["status"] == "paused"
+    ledger = Ledger(tmp_path / "runs" / "checkpoints" / b["job_id"] / LEDGER)
+    assert not job["finished"] and job["picks_done"] == len(ledger.picks) >= 2
+    assert [p["i"] for p in ledger.picks] == list(range(len(ledger.picks)))

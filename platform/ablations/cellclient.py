@@ -61,9 +61,9 @@ class CellClient:
         return self.request("GET", "/bookings", query=query)
 
     def book(self, *, study: str, models: list[str], start: datetime, length_s: float, picks: int | None = None,
-             epochs: int | None = None, note: str = "", new_job: bool = False) -> Any:
+             epochs: int | None = None, note: str = "", new_job: bool = False, job_id: str | None = None) -> Any:
         body = {"study": study, "models": models, "start": start.isoformat(), "length_s": length_s, "picks": picks,
-                "epochs": epochs, "note": note, "new_job": new_job}
+                "epochs": epochs, "note": note, "new_job": new_job, "job_id": job_id}
         return self.request("POST", "/bookings", body)
 
     def cancel(self, booking_id: int, *, reason: str = "") -> Any:

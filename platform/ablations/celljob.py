@@ -151,7 +151,10 @@ class JobRunner:
 
         def keep_going(picks_done: int, epochs_done: int) -> bool:
             mine.update(picks=max(picks_done - base_picks, 0), epochs=max(epochs_done - base_epochs, 0))
-            self.book.record_progress(booking.id, picks_done=mine["picks"], epochs_done=mine["epochs"])
+            try:
+                self.book.record_progress(booking.id, picks_done=mine["picks"], epochs_done=mine["epochs"])
+            except BookingRefused:  # cancelled while running: stop here; end_run keeps what was done
+                return False
             return not stop.is_set() and not self.book.should_stop(booking.id, margin=self.stop_margin)
 
         try:

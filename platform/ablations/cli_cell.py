@@ -83,7 +83,7 @@ def _book(args: argparse.Namespace) -> int:
     client, console = _client(args), Console(highlight=False)
     b = client.book(study=args.study, models=args.models, start=parse_time(args.start),
                     length_s=args.length.total_seconds(), picks=args.picks, epochs=args.epochs, note=args.note,
-                    new_job=args.new_job)
+                    new_job=args.new_job, job_id=args.job)
     console.print(_bookings_table([b], f"booked slot {b['id']} (job {b['job_id']})"))
     return 0
 
@@ -196,6 +196,7 @@ def register(sub: Any) -> None:
     p.add_argument("--picks", type=int, help="picks the job wants in all (over all its slots)")
     p.add_argument("--epochs", type=int, help="epochs the job wants in all")
     p.add_argument("--new-job", action="store_true", help="start a new job instead of continuing your unfinished one")
+    p.add_argument("--job", help="continue this job (e.g. one whose slot was cancelled) instead of your latest")
     p.add_argument("--note", default="")
     p.set_defaults(handler=_run(_book))
     clients.append(p)
