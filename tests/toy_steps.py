@@ -14,8 +14,11 @@ import time
 from pathlib import Path
 from typing import Any, Literal
 
+# A test's salt is a random hex string written unquoted into YAML: all digits, it reads back as an int.
+Salt = str | int
 
-def make_data(ctx: Any, n: int, offset: float = 0.0, salt: str = "") -> dict[str, Any]:
+
+def make_data(ctx: Any, n: int, offset: float = 0.0, salt: Salt = "") -> dict[str, Any]:
     """Write ``n`` seeded numbers to data/values.json and log it as an artifact directory."""
     rng = random.Random(ctx.seed)
     values = [offset + rng.random() for _ in range(n)]
@@ -28,7 +31,7 @@ def make_data(ctx: Any, n: int, offset: float = 0.0, salt: str = "") -> dict[str
     return {"n": n, "mean": sum(values) / n, "cpus": ctx.cpus, "pid": os.getpid()}
 
 
-def train(ctx: Any, lr: float, epochs: int = 2, fail_at: float | None = None, salt: str = "") -> dict[str, Any]:
+def train(ctx: Any, lr: float, epochs: int = 2, fail_at: float | None = None, salt: Salt = "") -> dict[str, Any]:
     """Read the data artifact, 'train' for a few epochs (metrics per step), keep a checkpoint file."""
     if fail_at is not None and lr == fail_at:
         raise ValueError(f"toy training diverged at lr={lr}")
@@ -46,12 +49,12 @@ def train(ctx: Any, lr: float, epochs: int = 2, fail_at: float | None = None, sa
             "_started": started, "_ended": time.time()}  # fmt: skip
 
 
-def distill(ctx: Any, k: int = 1, salt: str = "") -> dict[str, Any]:
+def distill(ctx: Any, k: int = 1, salt: Salt = "") -> dict[str, Any]:
     teacher = ctx.upstream("train")
     return {"student_loss": teacher.result["loss"] / (k + 1), "teacher_lr": teacher.params["lr"]}
 
 
-def evaluate(ctx: Any, episodes: int = 1, salt: str = "") -> dict[str, Any]:
+def evaluate(ctx: Any, episodes: int = 1, salt: Salt = "") -> dict[str, Any]:
     """Check lineage (the student's teacher is our teacher), log real .rrd episodes, return a table."""
     import rerun as rr
 
@@ -77,7 +80,7 @@ def evaluate(ctx: Any, episodes: int = 1, salt: str = "") -> dict[str, Any]:
     }
 
 
-def record_episode(ctx: Any, n: int = 1, salt: str = "") -> dict[str, Any]:
+def record_episode(ctx: Any, n: int = 1, salt: Salt = "") -> dict[str, Any]:
     """Log ``n`` real rerun recordings as episodes, no upstream needed."""
     import rerun as rr
 
@@ -97,11 +100,11 @@ def _square(x: int) -> int:
     return x * x
 
 
-def summarize(ctx: Any, salt: str = "") -> dict[str, Any]:
+def summarize(ctx: Any, salt: Salt = "") -> dict[str, Any]:
     return {"ok": True, "long_float": 3.14159265, "big": 123456, "_hidden": 0}
 
 
-def flaky_crash(ctx: Any, salt: str = "") -> dict[str, Any]:
+def flaky_crash(ctx: Any, salt: Salt = "") -> dict[str, Any]:
     """Kill its own worker on the first attempt; the checkpoint dir tells the retry it was tried."""
     marker = ctx.checkpoint_dir / "attempted"
     if not marker.exists():
@@ -110,7 +113,7 @@ def flaky_crash(ctx: Any, salt: str = "") -> dict[str, Any]:
     return {"attempts": 2}
 
 
-def flaky_raise(ctx: Any, salt: str = "") -> dict[str, Any]:
+def flaky_raise(ctx: Any, salt: Salt = "") -> dict[str, Any]:
     marker = ctx.checkpoint_dir / "raised"
     if not marker.exists():
         marker.write_text("1")
@@ -118,7 +121,7 @@ def flaky_raise(ctx: Any, salt: str = "") -> dict[str, Any]:
     return {"attempts": 2}
 
 
-def not_a_dict(ctx: Any, salt: str = "") -> list[int]:
+def not_a_dict(ctx: Any, salt: Salt = "") -> list[int]:
     return [1, 2, 3]
 
 
@@ -160,7 +163,7 @@ def wait_for(path: Path, timeout_s: float = 120.0) -> None:
         time.sleep(0.02)
 
 
-def checkpointed(ctx: Any, epochs: int, hold_at: int, signal_dir: str, salt: str = "") -> dict[str, Any]:
+def checkpointed(ctx: Any, epochs: int, hold_at: int, signal_dir: str, salt: Salt = "") -> dict[str, Any]:
     """Train ``epochs`` toy epochs, checkpointing each; the first attempt parks after ``hold_at`` epochs.
 
     Parking writes ``<signal_dir>/<trial>.pid`` (the test SIGKILLs that pid). A retry resumes from the
@@ -184,7 +187,7 @@ def checkpointed(ctx: Any, epochs: int, hold_at: int, signal_dir: str, salt: str
     return {"epochs": state["epoch"], "attempts": state["attempts"], "resumed_from": resumed_from}
 
 
-def gated(ctx: Any, i: int, signal_dir: str, hold: int = -1, salt: str = "") -> dict[str, Any]:
+def gated(ctx: Any, i: int, signal_dir: str, hold: int = -1, salt: Salt = "") -> dict[str, Any]:
     """Trial ``i``; trial ``hold`` announces itself (``started-<i>``) and waits for ``<signal_dir>/go``."""
     sig = Path(signal_dir)
     announce(sig / f"started-{i}", str(os.getpid()))
@@ -195,7 +198,7 @@ def gated(ctx: Any, i: int, signal_dir: str, hold: int = -1, salt: str = "") -> 
     return {"i": i}
 
 
-def where(ctx: Any, i: int = 0, salt: str = "") -> dict[str, Any]:
+def where(ctx: Any, i: int = 0, salt: Salt = "") -> dict[str, Any]:
     """Which node ran this trial, what that node offers, and from where this code was imported."""
     import ray
 
@@ -211,7 +214,7 @@ def where(ctx: Any, i: int = 0, salt: str = "") -> dict[str, Any]:
 
 
 def chatty(ctx: Any, n_steps: int, width: int, i: int = 0, barrier_dir: str = "", parties: int = 0,
-           salt: str = "") -> dict[str, Any]:  # fmt: skip
+           salt: Salt = "") -> dict[str, Any]:  # fmt: skip
     """Log ``n_steps`` x ``width`` metrics, one batch per step (a trial that talks to the server a lot).
 
     With a ``barrier_dir``, first wait until ``parties`` trials have arrived: they then all log at once.
@@ -229,11 +232,11 @@ def chatty(ctx: Any, n_steps: int, width: int, i: int = 0, barrier_dir: str = ""
     return {"logged": n_steps * width}
 
 
-def noop(ctx: Any, i: int = 0, salt: str = "") -> dict[str, Any]:
+def noop(ctx: Any, i: int = 0, salt: Salt = "") -> dict[str, Any]:
     return {"i": i}
 
 
-def pooled_eval(ctx: Any, n: int, num_workers: int = 2, salt: str = "") -> dict[str, Any]:
+def pooled_eval(ctx: Any, n: int, num_workers: int = 2, salt: Salt = "") -> dict[str, Any]:
     """Spread ``n`` items over ``ctx.map``'s actor pool; report which processes did them."""
     out = ctx.map(pool_item, list(range(n)), num_workers=num_workers)
     return {"values": [v for v, _ in out], "pids": sorted({p for _, p in out})}
@@ -272,7 +275,7 @@ def fails_on(x: int) -> int:
     return x
 
 
-def log_tiny_model(ctx: Any, salt: str = "") -> dict[str, Any]:
+def log_tiny_model(ctx: Any, salt: Salt = "") -> dict[str, Any]:
     """Log a real (tiny) torch model through ``ctx.log_model``."""
     import torch
 
@@ -282,7 +285,7 @@ def log_tiny_model(ctx: Any, salt: str = "") -> dict[str, Any]:
     return {"model_uri": uri, "weight_sum": float(model.weight.detach().sum())}
 
 
-def resume_elsewhere(ctx: Any, salt: str = "") -> dict[str, Any]:
+def resume_elsewhere(ctx: Any, salt: Salt = "") -> dict[str, Any]:
     """First attempt: checkpoint, wait until the platform mirrored it to the run, wipe the local copy (as
     if the retry landed on another node) and die. The retry must find the checkpoint again."""
     from mlflow import MlflowClient
