@@ -217,7 +217,10 @@ def _replay(args: argparse.Namespace) -> int:
         return 0
     web = args.web or not has_display()
     grpc_port = DEFAULT_GRPC_PORT if port_is_free(DEFAULT_GRPC_PORT) else free_port()
-    launch = viewer_launch(path, web=web, port=args.port, grpc_port=grpc_port)
+    # The episode layout (heightmap, RGB, affordances, 3D scene, success over time) opens with it.
+    from dashboards.blueprint import replay_files
+
+    launch = viewer_launch(path, web=web, port=args.port, grpc_port=grpc_port, also=replay_files(path)[1:])
     if launch.url:
         print(f"rerun web viewer for {path}: {launch.url}  (Ctrl-C to stop)", flush=True)
     else:

@@ -13,6 +13,7 @@ import subprocess
 import sys
 import tempfile
 import urllib.parse
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,16 +92,19 @@ class ViewerLaunch:
 
 
 def viewer_launch(
-    path: Path, *, web: bool, port: int = DEFAULT_WEB_PORT, grpc_port: int = DEFAULT_GRPC_PORT
+    path: Path, *, web: bool, port: int = DEFAULT_WEB_PORT, grpc_port: int = DEFAULT_GRPC_PORT,
+    also: Sequence[Path] = (),
 ) -> ViewerLaunch:
-    """Native ``rerun FILE``, or the web viewer on 127.0.0.1:``port`` streaming from ``grpc_port``."""
+    """Native ``rerun FILE``, or the web viewer on 127.0.0.1:``port`` streaming from ``grpc_port``;
+    ``also``: more files opened with it (a blueprint ``.rbl`` that lays the recording out)."""
     exe = rerun_executable()
+    files = [str(path), *(str(p) for p in also)]
     if not web:
-        return ViewerLaunch([exe, str(path)], None)
+        return ViewerLaunch([exe, *files], None)
     # rerun binds 0.0.0.0 unless told otherwise; its web viewer connects to the gRPC proxy it hosts.
     command = [
         exe, "--web-viewer", "--bind", "127.0.0.1",
-        "--web-viewer-port", str(port), "--port", str(grpc_port), str(path),
+        "--web-viewer-port", str(port), "--port", str(grpc_port), *files,
     ]  # fmt: skip
     proxy = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
     return ViewerLaunch(command, f"http://127.0.0.1:{port}/?url={proxy}")
