@@ -112,7 +112,12 @@ def test_sigkill_of_the_driver_then_the_same_command_finishes_only_what_is_missi
         driver = subprocess.Popen(command, env=subprocess_env, stdout=log, stderr=subprocess.STDOUT,
                                   start_new_session=True)  # fmt: skip
     try:
-        wait_for(sig / "started-2", timeout_s=240)
+        deadline = time.monotonic() + 240
+        while not (sig / "started-2").exists():
+            # A driver that stopped on its own (an error) would leave us waiting: say why instead.
+            assert driver.poll() is None, (tmp_path / "first.log").read_text()
+            assert time.monotonic() < deadline, "trial 2 never started"
+            time.sleep(0.05)
         parked = int((sig / "started-2").read_text())
         driver.send_signal(signal.SIGKILL)
         driver.wait(timeout=30)
