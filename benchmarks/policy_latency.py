@@ -50,16 +50,42 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def per_angle_loop(policy: GraspPolicy, depth: np.ndarray) -> tuple[int, int, int]:
-    """The released code's way: one backbone call per angle, then the argmax outside the margins."""
+def loop_scores(policy: GraspPolicy, depth: np.ndarray) -> torch.Tensor:
+    """The released code's way: one backbone call per angle; the (16, H, W) raw maps."""
     x = torch.from_numpy(depth).to(policy._device)[None, None]
-    maps = []
     with torch.inference_mode():
-        for k in policy.model_indices:
-            maps.append(policy.model(x, torch.tensor([[k]], device=policy._device), policy.n_angles_model)[0, 0])
-        scores = torch.stack(maps).masked_fill(policy._banned, float("-inf"))
-        k, r, c = np.unravel_index(int(scores.argmax()), tuple(scores.shape))
+        maps = [policy.model(x, torch.tensor([[k]], device=policy._device), policy.n_angles_model)[0, 0]
+                for k in policy.model_indices]
+    return torch.stack(maps)
+
+
+def per_angle_loop(policy: GraspPolicy, depth: np.ndarray) -> tuple[int, int, int]:
+    """The released code's deployment: per-angle maps, then the argmax outside the margins."""
+    scores = loop_scores(policy, depth).masked_fill(policy._banned, float("-inf"))
+    k, r, c = np.unravel_index(int(scores.argmax()), tuple(scores.shape))
     return int(k), int(r), int(c)
+
+
+def agreement(preset: str, size: int, *, scenes: int, device: torch.device) -> dict[str, float]:
+    """Wrapper vs loop on ``scenes`` random scenes: the largest error of the raw score maps relative
+    to the map's largest magnitude (float32), and on how many scenes the argmax grasp is the same."""
+    torch.manual_seed(1)
+    model = RotationNet.from_config(NetConfig.preset(preset)).to(device).eval()
+    policy = GraspPolicy(model, workspace=Workspace(size_px=size))
+    rng = np.random.default_rng(1)
+    worst, same = 0.0, 0
+    for _ in range(scenes):
+        depth = scene(size, rng)
+        with torch.inference_mode():
+            x = torch.from_numpy(depth).to(policy._device)[None, None]
+            wrapped = policy.model(x, policy._angles, policy.n_angles_model)[0].float()
+        looped = loop_scores(policy, depth).float()
+        worst = max(worst, float((wrapped - looped).abs().max() / looped.abs().max().clamp_min(1e-12)))
+        best = wrapped.masked_fill(policy._banned, float("-inf"))
+        k, r, c = np.unravel_index(int(best.argmax()), tuple(best.shape))
+        same += (int(k), int(r), int(c)) == per_angle_loop(policy, depth)
+    log(f"  {preset}: wrapper vs loop on {scenes} scenes: max relative error {worst:.2e}, same argmax on {same}")
+    return {"max_rel_err": worst, "same": same, "scenes": scenes}
 
 
 def time_ms(fn, *, repeats: int, device: torch.device) -> float:
@@ -143,6 +169,8 @@ def main(argv: list[str] | None = None) -> dict[str, float | int | str]:
                         help="timed runs per paper-preset measurement (tens of seconds each on 2 CPU cores)")
     parser.add_argument("--train-steps", type=int, default=5, help="timed training steps (fastest kept)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    parser.add_argument("--agreement-scenes", type=int, default=100,
+                        help="random scenes on which wrapper and loop are compared (cpu preset)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     args = parser.parse_args(argv)
     if args.threads:
@@ -151,6 +179,7 @@ def main(argv: list[str] | None = None) -> dict[str, float | int | str]:
     log(f"device {device}, {torch.get_num_threads()} threads")
     cpu = deployment("cpu", args.cpu_size, repeats=args.repeats, device=device)
     paper = deployment("paper", args.paper_size, repeats=args.paper_repeats, device=device)
+    agree = agreement("cpu", args.cpu_size, scenes=args.agreement_scenes, device=device)
     train_rate = training_speed("cpu", args.cpu_size, steps=args.train_steps, device=device)
     result = {
         "cpu_ms_wrapper": round(cpu["wrapper"], 1),
@@ -159,6 +188,8 @@ def main(argv: list[str] | None = None) -> dict[str, float | int | str]:
         "paper_ms_loop": round(paper["loop"], 1),
         "cpu_loop_over_wrapper": round(cpu["loop"] / cpu["wrapper"], 3),
         "paper_loop_over_wrapper": round(paper["loop"] / paper["wrapper"], 3),
+        "cpu_max_rel_err": float(f"{agree['max_rel_err']:.3e}"),
+        "cpu_same_argmax": f"{agree['same']}/{agree['scenes']}",
         "train_samples_per_s": round(train_rate, 2),
         "train_preset": "cpu",
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
