@@ -40,23 +40,23 @@ def map_batches(
 ) -> list[dict[str, Any]]:
     """Run ``fn_class(**fn_kwargs)`` over the rows of ``dataset`` on Ray Data; the returned batches."""
     import ray
-    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
     path = Path(dataset)
     if not path.is_dir():
         raise FileNotFoundError(f"map_batches: {path} is not a dataset directory")
-    here = ray.get_runtime_context().get_node_id()
-    ds = ray.data.read_parquet(
-        str(path),
-        columns=list(columns),
-        ray_remote_args={"num_cpus": 0, "scheduling_strategy": NodeAffinitySchedulingStrategy(here, soft=False)},
-    )
+    # The sweep's own display shows the trial running; Ray Data's bars would flood the driver's terminal.
+    context = ray.data.DataContext.get_current()
+    context.enable_progress_bars = False
+    context.print_on_execution_start = False
+    # Every Ray node carries its id as the label ray.io/node-id: the reads go to this one.
+    here = {"ray.io/node-id": ray.get_runtime_context().get_node_id()}
+    ds = ray.data.read_parquet(str(path), columns=list(columns), num_cpus=0, label_selector=here)
     out = ds.map_batches(
         fn_class,
         fn_constructor_kwargs=dict(fn_kwargs),
         batch_size=rows_per_batch,
         batch_format="numpy",
-        concurrency=pool_size(num_workers, reserved_cpus=reserved_cpus),
+        compute=ray.data.ActorPoolStrategy(size=pool_size(num_workers, reserved_cpus=reserved_cpus)),
         num_cpus=0,
     )
     return [dict(batch) for batch in out.iter_batches(batch_size=None, batch_format="numpy")]
