@@ -162,7 +162,9 @@ def test_sweep_starts_and_stops_its_own_server(
     study, name = write_study(tmp_path)
     assert main(["sweep", str(study), "--runs-dir", str(runs)]) == 0
     out = capsys.readouterr().out
-    assert f"ablations ui --runs-dir {runs}" in out and f"ablations runs {name}" in out
+    # every hint names the runs dir, so that pasting it finds these runs
+    assert f"ablations ui --runs-dir {runs}" in out and f"ablations runs {name} --runs-dir {runs}" in out
+    assert re.search(rf"ablations replay [0-9a-f]{{32}} --runs-dir {re.escape(str(runs))}", out), out
     assert (runs / "mlflow.db").is_file() and list((runs / "artifacts").rglob("ep0.rrd"))
     assert not (runs / "server.json").exists()
     port = int(re.findall(r"Uvicorn running on http://127\.0\.0\.1:(\d+)", (runs / "server.log").read_text())[-1])

@@ -94,7 +94,9 @@ def _sweep(args: argparse.Namespace) -> int:
             address=args.address,
             console=console,
         )
-    report(console, outcome, sweep=study.name, browse=browse)
+    where = f" --tracking-uri {args.tracking_uri}" if args.tracking_uri else (
+        f" --runs-dir {args.runs_dir}" if args.runs_dir else "")
+    report(console, outcome, sweep=study.name, browse=browse, where=where)
     return outcome.exit_code
 
 

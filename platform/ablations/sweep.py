@@ -212,8 +212,9 @@ def run_sweep(
     )
 
 
-def report(console: Console, outcome: SweepOutcome, *, sweep: str, browse: str = "ablations ui") -> None:
-    """The end-of-sweep text: tables, counts, failures, and how to browse and replay."""
+def report(console: Console, outcome: SweepOutcome, *, sweep: str, browse: str = "ablations ui", where: str = "") -> None:
+    """The end-of-sweep text: tables, counts, failures, and how to browse and replay; ``where`` (e.g.
+    `` --runs-dir X``) is added to the commands so that they find these runs."""
     print_summary(console, outcome.summary)
     console.print(
         f"reused {outcome.reused} finished trials, ran {outcome.ran}, "
@@ -225,7 +226,7 @@ def report(console: Console, outcome: SweepOutcome, *, sweep: str, browse: str =
         console.print(f"[yellow]skipped:[/] {escape(r.name)} because {escape(r.skipped_because or '')} failed")
     console.print(f"parent run: {outcome.parent_run_id}  (experiment {sweep})")
     console.print(f"browse:  {browse}")
-    console.print(f"compare: ablations runs {sweep}")
+    console.print(f"compare: ablations runs {sweep}{where}")
     if outcome.summary.replay_run_id:
-        console.print(f"replay:  ablations replay {outcome.summary.replay_run_id}")
+        console.print(f"replay:  ablations replay {outcome.summary.replay_run_id}{where}")
 
