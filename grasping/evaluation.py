@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from grasping.episode import run_epoch
+from grasping.geometry import AngleGrid
 from grasping.learning.persist import load_model
 from grasping.policy import GraspPolicy
 from grasping.stats import wilson_interval
@@ -149,9 +150,9 @@ def _evaluate(job: _Job) -> ModelScore:
 
 def proxy_probability(proxy: Any, depth_m: np.ndarray, grasp: Any, *, n_angles: int) -> float:
     """The affordance proxy's sigmoid at ``grasp`` (its angle rescaled to the proxy's ``n_angles`` grid)."""
-    k = grasp.angle_index * (n_angles // grasp.n_angles) if n_angles % grasp.n_angles == 0 else None
-    if k is None:
+    if n_angles % grasp.n_angles:
         raise ValueError(f"proxy_probability: a {grasp.n_angles}-angle grasp does not lie on the {n_angles} grid")
+    k = AngleGrid(n_angles).rescale_from(grasp.angle_index, grasp.n_angles)
     with torch.inference_mode():
         depth = torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32))[None, None]
         logits = proxy(depth, torch.tensor([[k]], dtype=torch.int64), n_angles)

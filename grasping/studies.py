@@ -176,18 +176,18 @@ def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1, 
         raise ValueError(f"pseudo_label engine={engine!r}: must be one of {', '.join(ENGINES)}")
     table, splits = _dataset(ctx)
     scenes = _part(table, splits, "train")
+    use_ray = engine == "ray_data" or (engine == "auto" and len(scenes) >= RAY_DATA_MIN_SCENES)
     labeller = {
         "model_path": str(ctx.upstream("teacher").artifact(MODEL_FILE)),
         "height": scenes.height, "width": scenes.width, "angles_sampled": angles_sampled, "top_n": top_n,
         "n_angles": scale.n_angles, "ban_radius_px": scale.grasp_train.ban_radius_px(scenes.width),
         "seed": _seed(ctx, 30), "batch_size": scale.grasp_train.eval_batch_size,
         "scene_ids": sorted(splits["train"]), "allowed_mask": scale.sim.workspace.graspable_mask().tolist(),
-        "threads": max(1, int(ctx.cpus)),
+        # A pool's workers share the trial's CPUs one each; inline, the trial's process takes them all.
+        "threads": 1 if use_ray else max(1, int(ctx.cpus)),
     }
     dataset_dir = ctx.upstream("data").artifact("dataset")
-    use_ray = engine == "ray_data" or (engine == "auto" and len(scenes) >= RAY_DATA_MIN_SCENES)
     if use_ray:
-        labeller["threads"] = 1
         parts = ctx.map_batches(TeacherBatchLabeller, dataset=dataset_dir, fn_kwargs=labeller,
                                 columns=list(INPUT_COLUMNS), rows_per_batch=64)
     else:

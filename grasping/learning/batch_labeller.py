@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from grasping.data.format import dataset_info, iter_row_batches
+from grasping.data.format import iter_row_batches
 from grasping.learning.persist import load_model
 from grasping.learning.pseudo_labels import PseudoLabel, pseudo_label, scene_angle_sets
 
@@ -98,8 +98,3 @@ def concat_columns(parts: list[Mapping[str, np.ndarray]]) -> dict[str, np.ndarra
     order = np.lexsort((cols["rank"].astype(np.int64), cols["scene_id"].astype(str)))
     return {name: values[order] for name, values in cols.items()}
 
-
-def dataset_shape(dataset_dir: Path) -> tuple[int, int]:
-    """(height, width) of the heightmaps of the dataset at ``dataset_dir``."""
-    info = dataset_info(Path(dataset_dir))
-    return int(info.height), int(info.width)
