@@ -16,7 +16,7 @@ from pathlib import Path
 from ablations.plan import format_value
 from mlflow.exceptions import MlflowException
 
-from dashboards import aggregate, figures
+from dashboards import aggregate, agreement, figures
 from dashboards.aggregate import Estimate, Missing, Panel, Spread
 from dashboards.collect import SweepData, collect_sweep
 from dashboards.html import Item, TableData, page
@@ -94,6 +94,7 @@ def figure_items(data: SweepData, *, workdir: Path, scenes: int) -> list[Item]:
         lambda p: figures.bars(p, title=TITLE_SIM, ylabel="success rate of simulated picks (95% CI)", caption=CAPTION_SIM),
         lambda p: _rate_rows(sorted(p.points, key=lambda e: (e.x, e.series)), x_name="setting", ema=False),
     ))  # fmt: skip
+    items.append(_item(agreement.TITLE, agreement.proxy_agreement(data), agreement.figure, agreement.rows))
     items.append(_item(
         TITLE_ENTROPY, aggregate.entropy_pairs(data),
         lambda p: figures.bars(p, title=TITLE_ENTROPY, ylabel="entropy of the map at the labelled angle (nats)",

@@ -41,7 +41,10 @@ stages:
     needs: [data, teacher]
     grid: {{angles_sampled: [4, 16], top_n: [1, 2]}}
   student: {{step: "grasping.studies:train_student", needs: [data, proxy, teacher, pseudo_labels]}}
-  evaluate: {{step: "grasping.studies:evaluate_in_sim", needs: [teacher, student], params: {{picks: 40}}}}
+  evaluate:
+    step: grasping.studies:evaluate_in_sim
+    needs: [teacher, student, proxy]
+    params: {{picks: 40, score_with_proxy: true}}
 """
 # Two seeds; no evaluation, one angles_sampled value, no top_n, students without entropy, no models.
 PARTIAL = """\
@@ -59,9 +62,14 @@ TITLES = [
     "Proxy success vs angles sampled",
     "Proxy success vs labels per scene (top-n)",
     "Simulated evaluation: teacher vs student",
+    "Proxy agreement with simulated outcomes",
     "Entropy of teacher and student maps",
     "Affordance maps: teacher vs student on the same scenes",
 ]
+
+
+# metric prefix -> (balanced accuracy, picks called right, mean probability, picks)
+PROXY_VERDICTS = {"teacher_": (0.70, 30, 0.60, 40), "student_": (0.72, 32, 0.65, 40), "": (0.71, 62, 0.625, 80)}
 
 
 def teacher_successes(label_fraction: float, seed: int) -> int:
@@ -122,12 +130,16 @@ def log_sweep(uri: str, study_file: Path, *, artifacts: dict[str, Path] | None, 
         elif trial.stage == "student":
             metrics = _grasp_metrics(student_successes(labels), entropy=2.0 if student_entropy else None)
         elif trial.stage == "proxy":
-            result = {"balanced_accuracy": 0.8}
+            result = {"balanced_accuracy": 0.8, "accuracy": 0.75, "n_val": 20}
         elif trial.stage == "evaluate":
             for name, k in (("teacher", 20 + labels["seed"]), ("student", 30 + labels["seed"])):
                 low, high = wilson_interval(k, 40)
                 metrics |= {f"{name}_success_rate": k / 40, f"{name}_ci_low": low, f"{name}_ci_high": high}
                 result |= {f"{name}_success_rate": k / 40, f"{name}_attempts": 40}
+            # the proxy's verdicts on those picks: right on 30 (teacher) and 32 (student) of 40
+            for prefix, (bal, correct, prob, n) in PROXY_VERDICTS.items():
+                metrics |= {f"{prefix}proxy_balanced_accuracy": bal, f"{prefix}proxy_accuracy": correct / n,
+                            f"{prefix}proxy_mean_prob": prob, f"{prefix}proxy_picks": n}  # fmt: skip
         log_metrics(tracker.client, rec.run_id, metrics)
         if artifacts and trial.stage == "data":
             tracker.client.log_artifact(rec.run_id, str(artifacts["dataset"]))
@@ -183,14 +195,21 @@ def test_full_sweep_report_renders_every_figure_in_chromium(full_report, mlflow_
     for title in TITLES:
         assert title in out  # the command's table of what it drew
     shown = check_page(page)
-    assert (shown.total, shown.loaded, shown.failed) == (6, 6, []), shown.text
+    assert (shown.total, shown.loaded, shown.failed) == (7, 7, []), shown.text
     assert shown.titles == TITLES
     assert "Not drawn" not in shown.text
     low, high = wilson_interval(6, 20)
     assert f"teacher 0.1 0.300 {low:.3f}-{high:.3f} 6 / 20 1 0.250" in shown.text
     assert "student [angles_sampled=16, top_n=1] 1 0.850" in shown.text  # 14 + 1 + 2 of 20
     assert "teacher label_fraction=1, angles_sampled=16, top_n=2 0.500" in shown.text  # 20 of 40 picks
-    assert "6 of 6 figures loaded" in shown.text
+    setting = "[label_fraction=1, angles_sampled=16, top_n=2]"
+    low, high = wilson_interval(62, 80)
+    assert f"all picks {setting} 0.710 0.775 [{low:.3f}, {high:.3f}] 0.625" in shown.text  # teacher 20 + student 30 of 80
+    low, high = wilson_interval(50, 80)
+    assert f"0.625 [{low:.3f}, {high:.3f}] 80 1" in shown.text
+    low, high = wilson_interval(15, 20)
+    assert f"validation picks 0.800 0.750 [{low:.3f}, {high:.3f}]" in shown.text
+    assert "7 of 7 figures loaded" in shown.text
     logged = [a.path for a in MlflowClient(mlflow_server).list_artifacts(parent, "report")]
     assert logged == [f"report/{page.name}"]
 
@@ -202,8 +221,8 @@ def test_a_figure_that_does_not_decode_is_reported_by_the_page(full_report, tmp_
     page = tmp_path / "broken.html"
     page.write_text(html.replace(first.group(1), broken, 1))
     shown = check_page(page)
-    assert shown.total == 6 and shown.loaded == 5 and shown.failed == [TITLES[0]]
-    assert "5 of 6 figures loaded (not loaded: Proxy success vs label fraction)" in shown.text
+    assert shown.total == 7 and shown.loaded == 6 and shown.failed == [TITLES[0]]
+    assert "6 of 7 figures loaded (not loaded: Proxy success vs label fraction)" in shown.text
 
 
 def test_missing_metrics_are_named_and_the_rest_still_renders(mlflow_server, tmp_path, capsys):
@@ -220,6 +239,7 @@ def test_missing_metrics_are_named_and_the_rest_still_renders(mlflow_server, tmp
     assert "Not drawn: angles_sampled takes one value in this sweep (16)" in text
     assert "Not drawn: no teacher or student run has parameter top_n" in text
     assert "Not drawn: no finished runs of a simulated evaluation stage" in text
+    assert "Not drawn: no finished simulated evaluation scored its picks with the proxy" in text
     assert "Not drawn: no finished runs of stage student with metric entropy" in text
     assert "Not drawn: no student run with a teacher ancestor, both with a model/model.pt artifact" in text
     assert "stage teacher (teacher)" in text and "stage student (student)" in text
