@@ -69,8 +69,8 @@ def _matches(key: str, name: str) -> bool:
 
 
 def setting(labels: Mapping[str, Any], *, drop: Iterable[str] = ()) -> str:
-    """A run's labels without its seed (and ``drop``): what its replicates share, as text."""
-    dropped = ["seed", *drop]
+    """A run's labels without its seed, its ``replicate`` (and ``drop``): what its replicates share, as text."""
+    dropped = ["seed", "replicate", *drop]
     parts = [f"{k}={format_value(v)}" for k, v in labels.items() if not any(_matches(k, d) for d in dropped)]
     return ", ".join(parts)
 

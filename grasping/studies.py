@@ -48,6 +48,14 @@ def _seed(ctx: StepContext, *salt: int) -> int:
     return int(np.random.SeedSequence([int(ctx.seed), *salt]).generate_state(1)[0] % 2**31)
 
 
+def _replicate_salt(replicate: int) -> tuple[int, ...]:
+    """Seed salt of a training replicate. Replicate 0 adds nothing, so its trials keep the seeds (and the
+    results) they had before replicates existed."""
+    if isinstance(replicate, bool) or not isinstance(replicate, int) or replicate < 0:
+        raise ValueError(f"replicate={replicate!r}: must be an integer >= 0")
+    return (replicate,) if replicate else ()
+
+
 def _train_config(base: TrainConfig, epochs: int | None) -> TrainConfig:
     if epochs is None:
         return base
@@ -142,20 +150,26 @@ def _grasp_result(history: list[dict[str, float]], n_train: int) -> dict[str, An
     return out
 
 
-def train_teacher(ctx: StepContext, *, label_fraction: float, epochs: int | None = None) -> dict[str, Any]:
+def train_teacher(
+    ctx: StepContext, *, label_fraction: float, epochs: int | None = None, replicate: int = 0
+) -> dict[str, Any]:
     """Algorithm 1: imitation on ``label_fraction`` of the human-labelled training picks; judged every
-    epoch by the proxy on the human-labelled validation scenes."""
+    epoch by the proxy on the human-labelled validation scenes.
+
+    ``replicate`` > 0 draws another labelled subset and another initialisation on the same dataset (and
+    its student inherits the replicate): cheaper than a new ``seed``, which recollects the data."""
     scale = _begin(ctx)
     if not 0 < label_fraction <= 1:
         raise ValueError(f"train_teacher label_fraction={label_fraction}: must be in (0, 1]")
+    salt = _replicate_salt(replicate)
     table, splits = _dataset(ctx)
-    labelled = label_subset(_part(table, splits, "train", source="human"), label_fraction, _seed(ctx, 20))
-    train = GraspDataset(labelled, n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 21))
+    labelled = label_subset(_part(table, splits, "train", source="human"), label_fraction, _seed(ctx, 20, *salt))
+    train = GraspDataset(labelled, n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 21, *salt))
     val = GraspDataset(_part(table, splits, "val", source="human"), n_angles=scale.n_angles, augment=None, seed=0)
     proxy = load_model(ctx.upstream("proxy").artifact(MODEL_FILE))
     model, history = fit_teacher(
         train, val_ds=val, proxy=proxy, net_config=scale.grasp_net,
-        train_config=_train_config(scale.grasp_train, epochs), seed=_seed(ctx, 22),
+        train_config=_train_config(scale.grasp_train, epochs), seed=_seed(ctx, 22, *salt),
         checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
     )
     _log_history(ctx, history)
@@ -219,10 +233,15 @@ def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str
     judged by the proxy on the same validation scenes as the teacher.
 
     ``weighting="teacher_score"`` resamples the labels in proportion to the teacher's confidence in each
-    (the paper's open question for top-n labels); the paper's own recipe is ``uniform``."""
+    (the paper's open question for top-n labels); the paper's own recipe is ``uniform``. The student of a
+    teacher ``replicate`` (when the study's student needs the teacher stage) seeds itself as that replicate."""
     scale = _begin(ctx)
     if weighting not in WEIGHTINGS:
         raise ValueError(f"train_student weighting={weighting!r}: must be one of {', '.join(WEIGHTINGS)}")
+    try:  # a replicate is one whole teacher -> student chain: the student takes its teacher's
+        salt = _replicate_salt(ctx.upstream("teacher").params.get("replicate", 0))
+    except KeyError:  # a study whose student does not need the teacher stage
+        salt = ()
     table, splits = _dataset(ctx)
     upstream = ctx.upstream("pseudo_labels")
     labels = read_dataset(upstream.artifact("labels"), load_rgb=False)
@@ -231,12 +250,12 @@ def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str
         weights = np.load(upstream.artifact(LABEL_SCORES))
         if len(weights) != len(labels):
             raise ValueError(f"train_student: {len(weights)} label scores for {len(labels)} labels in {upstream.stage}")
-    train = GraspDataset(labels, n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 40))
+    train = GraspDataset(labels, n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 40, *salt))
     val = GraspDataset(_part(table, splits, "val", source="human"), n_angles=scale.n_angles, augment=None, seed=0)
     proxy = load_model(ctx.upstream("proxy").artifact(MODEL_FILE))
     model, history = fit_student(
         train, val_ds=val, proxy=proxy, net_config=scale.grasp_net,
-        train_config=_train_config(scale.grasp_train, epochs), seed=_seed(ctx, 41),
+        train_config=_train_config(scale.grasp_train, epochs), seed=_seed(ctx, 41, *salt),
         checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
         sample_weights=weights,
     )

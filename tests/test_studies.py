@@ -122,3 +122,24 @@ def test_pseudo_labels_do_not_depend_on_the_engine_or_batching(pipeline, tmp_pat
     np.testing.assert_allclose(sa, sb, rtol=1e-6)
     with pytest.raises(ValueError, match="engine='spark'.*auto, inline, ray_data"):
         studies.pseudo_label(ctx, engine="spark")
+
+
+def test_a_teacher_replicate_draws_other_labels_and_its_student_follows(pipeline, tmp_path):
+    """``replicate`` re-trains on the same dataset with another labelled subset and initialisation;
+    replicate 0 is the trial as it was before replicates existed."""
+    _, ctxs = pipeline
+    up = {name: ctxs[name].as_upstream(name, {}) for name in ("data", "proxy")}
+    weights = {}
+    for name, replicate in (("r0", 0), ("r1", 1)):
+        ctx = InlineContext(tmp_path / name, upstreams=dict(up))
+        studies.train_teacher(ctx, label_fraction=0.5, epochs=1, replicate=replicate)
+        weights[name] = torch.load(ctx.artifact_root / studies.MODEL_FILE, weights_only=False)
+    base = torch.load(ctxs["teacher"].artifact_root / studies.MODEL_FILE, weights_only=False)
+
+    def same(a, b) -> bool:
+        sa, sb = a["state_dict"], b["state_dict"]
+        return all(torch.equal(sa[k], sb[k]) for k in sa)
+
+    assert same(weights["r0"], base) and not same(weights["r1"], base)
+    with pytest.raises(ValueError, match="replicate=-1: must be an integer >= 0"):
+        studies.train_teacher(InlineContext(tmp_path / "bad", upstreams=dict(up)), label_fraction=0.5, replicate=-1)

@@ -1,0 +1,33 @@
+"""The study files of ``experiments/`` load and plan as shipped, and share what experiments/README.md
+says they share: one dataset, one proxy and the teachers, by content key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from ablations.plan import build_plan
+from ablations.spec import load_study
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+SIMULATED = ("label_fraction", "label_fraction_replicates", "angles_sampled", "top_n", "sim_eval")
+
+
+@pytest.mark.parametrize("path", sorted(EXPERIMENTS.glob("*.yaml")), ids=lambda p: p.stem)
+def test_every_study_file_plans(path: Path):
+    plan = build_plan(load_study(path))
+    assert plan.study.name == path.stem and plan.trials
+
+
+def test_simulated_studies_share_the_dataset_proxy_and_teachers():
+    plans = {name: build_plan(load_study(EXPERIMENTS / f"{name}.yaml")) for name in SIMULATED}
+    for stage in ("data", "proxy"):
+        keys = {t.key for plan in plans.values() for t in plan.of_stage(stage)}
+        assert len(keys) == 1, f"{stage}: {len(keys)} distinct trials across {SIMULATED}"
+    teachers = {t.key: t.labels for t in plans["label_fraction"].of_stage("teacher")}
+    for name in ("angles_sampled", "top_n", "sim_eval"):
+        assert {t.key for t in plans[name].of_stage("teacher")} <= set(teachers), name
+    # the replicates are new teachers (replicate 0 is label_fraction's own)
+    assert not {t.key for t in plans["label_fraction_replicates"].of_stage("teacher")} & set(teachers)
+    distinct = {t.key for plan in plans.values() for t in plan.trials}
+    assert len(distinct) < sum(len(plan.trials) for plan in plans.values())
