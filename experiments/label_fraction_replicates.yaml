@@ -1,4 +1,4 @@
-# More replicates of the label fractions where one seed of label_fraction.yaml left teacher and student
+# Another replicate of the label fractions where one seed of label_fraction.yaml left teacher and student
 # inside each other's intervals (0.02, 0.1) or level (1.0): each replicate draws another labelled subset
 # and another initialisation for the teacher, and its student follows; the dataset and the proxy are the
 # label-fraction study's, reused (a new `seed` would recollect them). Replicate 0 is label_fraction.yaml.
@@ -6,7 +6,7 @@
 #   ablations runs label_fraction_replicates
 name: label_fraction_replicates
 description: >
-  Replicates 1 and 2 of the teacher/student pair at label fractions 0.02, 0.1 and 1.0, on the dataset
+  Replicate 1 of the teacher/student pair at label fractions 0.02, 0.1 and 1.0, on the dataset
   and proxy of the label-fraction study; judged by the proxy on the human-labelled validation scenes.
 scale: cpu
 seeds: [0]
@@ -20,7 +20,7 @@ stages:
   teacher:
     step: grasping.studies:train_teacher
     needs: [data, proxy]
-    grid: {label_fraction: [0.02, 0.1, 1.0], replicate: [1, 2]}
+    grid: {label_fraction: [0.02, 0.1, 1.0], replicate: [1]}
   pseudo_labels:
     step: grasping.studies:pseudo_label
     needs: [data, teacher]
