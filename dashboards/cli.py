@@ -33,7 +33,7 @@ def _report(args: argparse.Namespace) -> int:
         try:
             with console.status(f"building the report of {args.sweep}"):
                 outcome = build_report(tracking_uri=uri, sweep=args.sweep, out_dir=Path(out), scenes=args.scenes,
-                                       log=not args.no_log)  # fmt: skip
+                                       log=not args.no_log, figures_dir=args.figures)  # fmt: skip
         except UnknownSweep as e:
             raise UsageError(str(e)) from None
     for w in outcome.warnings:
@@ -48,6 +48,8 @@ def _report(args: argparse.Namespace) -> int:
     console.print(table)
     if outcome.artifact:
         console.print(f"logged to parent run {outcome.parent_run_id} as {outcome.artifact}")
+    for path in outcome.figure_files:
+        print(f"figure: {path}")
     print(f"report: {outcome.path}", flush=True)
     return 0
 
@@ -60,6 +62,7 @@ def register(sub: Any) -> None:
     p.add_argument("sweep", help="sweep name (the study's name)")
     p.add_argument("--out", type=Path, help="folder for the page (default: <runs dir>/reports)")
     p.add_argument("--scenes", type=int, default=3, help="scenes in the affordance-map figure (default 3; 0: none)")
+    p.add_argument("--figures", type=Path, metavar="DIR", help="also write each drawn figure there as a PNG file")
     p.add_argument("--no-log", action="store_true", help="do not log the page to the sweep's parent run")
     add_tracking_options(p)
     p.set_defaults(handler=_report)

@@ -54,6 +54,8 @@ class ReportOutcome:
     parent_run_id: str = ""
     artifact: str | None = None
     """Artifact path on the parent run, when logged."""
+    figure_files: list[Path] = field(default_factory=list)
+    """PNG files of the drawn figures, when asked for (``figures_dir``)."""
 
 
 def _f(value: float | None, digits: int = 3) -> str:
@@ -135,9 +137,11 @@ def sweep_warnings(data: SweepData) -> list[str]:
     return out
 
 
-def build_report(*, tracking_uri: str, sweep: str, out_dir: Path, scenes: int = 3, log: bool = True) -> ReportOutcome:
-    """Write ``out_dir/<sweep>.html`` and (``log``) log it to the sweep's parent run.
-    ``dashboards.collect.UnknownSweep`` if no such sweep."""
+def build_report(*, tracking_uri: str, sweep: str, out_dir: Path, scenes: int = 3, log: bool = True,
+                 figures_dir: Path | None = None) -> ReportOutcome:  # fmt: skip
+    """Write ``out_dir/<sweep>.html`` and (``log``) log it to the sweep's parent run; with ``figures_dir``
+    also each drawn figure as ``<sweep>-<title>.png`` there. ``dashboards.collect.UnknownSweep`` if no
+    such sweep."""
     data = collect_sweep(tracking_uri=tracking_uri, sweep=sweep)
     with tempfile.TemporaryDirectory(prefix="ablations-report-") as tmp:
         items = figure_items(data, workdir=Path(tmp), scenes=scenes)
@@ -153,6 +157,7 @@ def build_report(*, tracking_uri: str, sweep: str, out_dir: Path, scenes: int = 
     tmp_path = path.with_name(f".{path.name}.tmp")
     tmp_path.write_text(html, encoding="utf-8")
     tmp_path.replace(path)
+    figure_files = [] if figures_dir is None else _write_figures(items, Path(figures_dir), prefix=_safe(sweep))
     artifact = None
     if log:
         from mlflow import MlflowClient
@@ -162,8 +167,22 @@ def build_report(*, tracking_uri: str, sweep: str, out_dir: Path, scenes: int = 
     return ReportOutcome(
         path=path, drawn=[i.title for i in items if i.figure is not None],
         missing={i.title: i.missing or "" for i in items if i.figure is None}, warnings=warnings,
-        parent_run_id=data.parent_run_id, artifact=artifact,
+        parent_run_id=data.parent_run_id, artifact=artifact, figure_files=figure_files,
     )  # fmt: skip
+
+
+def _write_figures(items: list[Item], folder: Path, *, prefix: str) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    for item in items:
+        if item.figure is None:
+            continue
+        path = folder / f"{prefix}-{_safe(item.title.lower())}.png"
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_bytes(item.figure.png)
+        tmp.replace(path)  # a figure already there is replaced whole or not at all
+        out.append(path)
+    return out
 
 
 def _safe(name: str) -> str:

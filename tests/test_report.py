@@ -182,7 +182,7 @@ def full_report(mlflow_server, artifacts, tmp_path_factory) -> tuple[str, Path, 
     parent = log_sweep(mlflow_server, study, artifacts=artifacts)
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(["report", name, "--tracking-uri", mlflow_server, "--out", str(tmp / "out")])
+        code = main(["report", name, "--tracking-uri", mlflow_server, "--out", str(tmp / "out"), "--figures", str(tmp / "png")])
     assert code == 0, err.getvalue()
     found = re.search(r"^report: (.+\.html)$", out.getvalue(), re.M)
     assert found, out.getvalue()
@@ -210,6 +210,10 @@ def test_full_sweep_report_renders_every_figure_in_chromium(full_report, mlflow_
     low, high = wilson_interval(15, 20)
     assert f"validation picks 0.800 0.750 [{low:.3f}, {high:.3f}]" in shown.text
     assert "7 of 7 figures loaded" in shown.text
+    # --figures: the same figures as PNG files, named after the sweep and the figure
+    files = sorted(re.findall(r"^figure: (.+\.png)$", out, re.M))
+    assert len(files) == 7 and all(Path(f).read_bytes().startswith(b"\x89PNG") for f in files)
+    assert any(f.endswith("-proxy_agreement_with_simulated_outcomes.png") for f in files)
     logged = [a.path for a in MlflowClient(mlflow_server).list_artifacts(parent, "report")]
     assert logged == [f"report/{page.name}"]
 
