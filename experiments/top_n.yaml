@@ -24,8 +24,13 @@ stages:
     needs: [data, teacher]
     params: {angles_sampled: 16}
     grid: {top_n: [1, 2, 3, 4]}
+  # The paper's students (uniform sampling): the same trials as the other studies' students, so the
+  # top-1 student is label_fraction's at 1.0, reused rather than retrained.
   student:
     step: grasping.studies:train_student
     needs: [data, proxy, teacher, pseudo_labels]
-    grid: {weighting: [uniform, teacher_score]}
-summary: [pseudo_labels, student]
+  student_weighted:
+    step: grasping.studies:train_student
+    needs: [data, proxy, teacher, pseudo_labels]
+    params: {weighting: teacher_score}
+summary: [pseudo_labels, student, student_weighted]

@@ -27,6 +27,10 @@ def test_simulated_studies_share_the_dataset_proxy_and_teachers():
     teachers = {t.key: t.labels for t in plans["label_fraction"].of_stage("teacher")}
     for name in ("angles_sampled", "top_n", "sim_eval"):
         assert {t.key for t in plans[name].of_stage("teacher")} <= set(teachers), name
+    # the top-1, 16-angle student of the top-n and angles studies is label_fraction's student at 1.0
+    at_one = {t.key for t in plans["label_fraction"].of_stage("student") if t.labels["label_fraction"] == 1.0}
+    for name, param, value in (("top_n", "top_n", 1), ("angles_sampled", "angles_sampled", 16)):
+        assert {t.key for t in plans[name].of_stage("student") if t.labels[param] == value} == at_one, name
     # the replicates are new teachers (replicate 0 is label_fraction's own)
     assert not {t.key for t in plans["label_fraction_replicates"].of_stage("teacher")} & set(teachers)
     distinct = {t.key for plan in plans.values() for t in plan.trials}
