@@ -48,6 +48,11 @@ def map_batches(
     context = ray.data.DataContext.get_current()
     context.enable_progress_bars = False
     context.print_on_execution_start = False
+    # Ray Data fails a dataset that yields no output for a while (10 min by default). A batch on a loaded
+    # 2-core machine, or in a low-priority sweep, can legitimately take that long; a dead worker still
+    # fails the trial, which the platform retries, so the stall guard only kills healthy work here.
+    if hasattr(context, "execution_no_progress_timeout_s"):
+        context.execution_no_progress_timeout_s = -1
     # Every Ray node carries its id as the label ray.io/node-id: the reads go to this one.
     here = {"ray.io/node-id": ray.get_runtime_context().get_node_id()}
     ds = ray.data.read_parquet(str(path), columns=list(columns), num_cpus=0, label_selector=here)
