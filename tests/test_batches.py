@@ -1,36 +1,40 @@
-"""``ctx.map_batches`` on real Ray Data: a slow batch is not a stalled dataset."""
+"""``ctx.map_batches`` on real Ray Data, from inside a trial that holds every CPU of the cluster (as two
+trials on a 2-core machine do): the pool must run inside that reservation, or the dataset never starts."""
 
 from __future__ import annotations
-
-import time
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+import pytest
 import ray
 from ablations.batches import map_batches
 
 
-class SlowDouble:
-    """Sleeps longer than the stall guard the test sets before answering its one batch."""
-
-    def __init__(self, *, pause_s: float) -> None:
-        self.pause_s = pause_s
+class Double:
+    def __init__(self, *, offset: int) -> None:
+        self.offset = offset
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        time.sleep(self.pause_s)
-        return {"x": batch["x"], "twice": batch["x"] * 2}
+        return {"x": batch["x"], "twice": batch["x"] * 2 + self.offset}
 
 
-def test_a_batch_slower_than_ray_datas_stall_guard_still_finishes(ray_session, tmp_path):
-    pq.write_table(pa.table({"x": np.arange(8, dtype=np.int64)}), tmp_path / "part-0.parquet")
-    context = ray.data.DataContext.get_current()
-    before = context.execution_no_progress_timeout_s
-    context.execution_no_progress_timeout_s = 1  # what a loaded machine looks like to the guard, sooner
-    try:
-        out = map_batches(SlowDouble, dataset=tmp_path, fn_kwargs={"pause_s": 6.0}, columns=["x"], reserved_cpus=1,
-                          rows_per_batch=8)  # fmt: skip
-    finally:
-        context.execution_no_progress_timeout_s = before
-    twice = np.concatenate([b["twice"] for b in out])
-    assert sorted(twice.tolist()) == [2 * i for i in range(8)]
+def _trial(folder: str, cpus: float) -> list[int]:
+    out = map_batches(Double, dataset=folder, fn_kwargs={"offset": 1}, columns=["x"], reserved_cpus=cpus,
+                      rows_per_batch=4)  # fmt: skip
+    return sorted(int(v) for b in out for v in b["twice"])
+
+
+def test_a_trial_holding_every_cpu_still_gets_its_batches(ray_session, tmp_path):
+    for i in range(3):  # three shards, as the dataset writer leaves them
+        pq.write_table(pa.table({"x": np.arange(5 * i, 5 * i + 5, dtype=np.int64)}), tmp_path / f"part-{i:05d}.parquet")
+    (tmp_path / "_dataset.json").write_text("{}")  # metadata beside the shards is not a shard
+    cpus = ray.cluster_resources()["CPU"]
+    trial = ray.remote(num_cpus=cpus)(_trial)
+    # Before the shards were read in the trial, Ray Data's file listing waited for a free CPU forever.
+    assert ray.get(trial.remote(str(tmp_path), cpus), timeout=180) == [2 * v + 1 for v in range(15)]
+
+
+def test_a_folder_without_shards_is_named(ray_session, tmp_path):
+    with pytest.raises(FileNotFoundError, match=f"no .parquet shards in {tmp_path}"):
+        map_batches(Double, dataset=tmp_path, fn_kwargs={"offset": 0}, columns=["x"], reserved_cpus=1)

@@ -6,13 +6,14 @@ the step gets back the batches the calls returned. The platform knows nothing of
 
 Two things matter on real clusters and small machines alike:
 
-- The directory is a local copy on the trial's node (an artifact fetched there), so the read tasks are
-  pinned to that node; the workers that call the class may run anywhere, the blocks travel through Ray's
-  object store.
+- The directory is a local copy on the trial's node (an artifact fetched there), so the trial reads its
+  shards itself and puts them in Ray's object store, one block per shard; the workers that call the
+  class may run anywhere, the blocks travel to them.
 - The trial already holds its CPUs and only waits while the pool works, so the pool runs inside that
-  reservation: its read tasks and workers reserve no CPUs of their own, and there are as many workers as
-  the trial has CPUs. Reserving more would deadlock a small machine whose CPUs the trials hold (two
-  trials on two cores, each waiting for a CPU for its pool).
+  reservation: no task of the dataset reserves a CPU of its own, and there are as many workers as the
+  trial has CPUs. Anything that reserves one deadlocks a machine whose CPUs the trials hold (two trials
+  on two cores, each waiting for a CPU for its pool): ``ray.data.read_parquet`` lists the files in a
+  task that takes a CPU whatever ``num_cpus`` says, which is why the shards are not read through it.
 """
 
 from __future__ import annotations
@@ -48,14 +49,12 @@ def map_batches(
     context = ray.data.DataContext.get_current()
     context.enable_progress_bars = False
     context.print_on_execution_start = False
-    # Ray Data fails a dataset that yields no output for a while (10 min by default). A batch on a loaded
-    # 2-core machine, or in a low-priority sweep, can legitimately take that long; a dead worker still
-    # fails the trial, which the platform retries, so the stall guard only kills healthy work here.
-    if hasattr(context, "execution_no_progress_timeout_s"):
-        context.execution_no_progress_timeout_s = -1
-    # Every Ray node carries its id as the label ray.io/node-id: the reads go to this one.
-    here = {"ray.io/node-id": ray.get_runtime_context().get_node_id()}
-    ds = ray.data.read_parquet(str(path), columns=list(columns), num_cpus=0, label_selector=here)
+    shards = sorted(path.glob("*.parquet"))
+    if not shards:
+        raise FileNotFoundError(f"map_batches: no .parquet shards in {path}")
+    import pyarrow.parquet as pq
+
+    ds = ray.data.from_arrow([pq.read_table(shard, columns=list(columns)) for shard in shards])
     out = ds.map_batches(
         fn_class,
         fn_constructor_kwargs=dict(fn_kwargs),
