@@ -112,3 +112,21 @@ def test_usage_errors_exit_2_with_the_reason(cell, subprocess_env, capsys):
     assert parse_time("now+90s", now=now) == now + timedelta(seconds=90)
     assert parse_time("2030-01-01T08:00", now=now) == datetime(2030, 1, 1, 8, tzinfo=timezone.utc)
     assert parse_length("4h") == timedelta(hours=4)
+
+
+def test_only_operators_clear_faults_and_grant_operators(cell, capsys):
+    url, _ = cell
+
+    def run(user, *args):
+        code = main(["cell", *args, "--url", url, "--user", user])
+        out = capsys.readouterr()
+        return code, out.out + out.err
+
+    code, text = run("dora", "clear-fault")
+    assert code == 2 and "'dora' may not clear a cell fault" in text
+    code, text = run("dora", "grant-operator", "dora")
+    assert code == 2 and "dora" in text
+    assert run("olga", "clear-fault") == (0, "no fault was latched; the cell is ready\n")
+    code, text = run("olga", "grant-operator", "dora")
+    assert code == 0 and "dora is an operator" in text
+    assert run("dora", "clear-fault")[0] == 0

@@ -1,4 +1,5 @@
-"""``ablations cell windows|book|list|cancel|status|serve``: robot time from the command line.
+"""``ablations cell windows|book|list|cancel|status|clear-fault|grant-operator|serve``: robot time from the
+command line.
 
 Every command but ``serve`` talks to the cell service over HTTP (``--url``, default
 ``$ABLATIONS_CELL_URL`` or http://127.0.0.1:8765) as ``--user`` (default ``$ABLATIONS_CELL_USER``, else
@@ -118,6 +119,22 @@ def _status(args: argparse.Namespace) -> int:
     return 0
 
 
+def _clear_fault(args: argparse.Namespace) -> int:
+    cleared = _client(args).clear_fault()["cleared"]
+    console = Console(highlight=False)
+    if cleared is None:
+        console.print("no fault was latched; the cell is ready")
+    else:
+        console.print(f"cleared the {cleared['kind']} fault ({cleared['message']}); the cell takes motions again")
+    return 0
+
+
+def _grant_operator(args: argparse.Namespace) -> int:
+    _client(args).grant_operator(args.name)
+    Console(highlight=False).print(f"{args.name} is an operator: may open windows, manage any booking, clear faults")
+    return 0
+
+
 def _serve(args: argparse.Namespace) -> int:
     import ray
 
@@ -213,6 +230,13 @@ def register(sub: Any) -> None:
     clients.append(p)
     p = csub.add_parser("status", help="the cell's state: busy, faults, the active slot")
     p.set_defaults(handler=_run(_status))
+    clients.append(p)
+    p = csub.add_parser("clear-fault", help="clear the cell's latched fault after a person has checked the cell (operators)")
+    p.set_defaults(handler=_run(_clear_fault))
+    clients.append(p)
+    p = csub.add_parser("grant-operator", help="make another user an operator (operators)")
+    p.add_argument("name")
+    p.set_defaults(handler=_run(_grant_operator))
     clients.append(p)
     for q in clients:
         _client_options(q)
