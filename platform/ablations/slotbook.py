@@ -5,13 +5,7 @@ epochs, start, length). Slots never overlap. A job runs only inside its slot: th
 booking is active now and how long it has left, records per-booking progress (picks and epochs done)
 and state (booked -> running -> interrupted | done, or cancelled), and gives every booking a job id
 that spans the bookings of one owner and study, so a job stopped at the end of one slot resumes in its
-owner's next slot.
-
-Concurrency: every call opens its own connection and does its reads and writes inside one
-``BEGIN IMMEDIATE`` transaction (the database's single write lock, taken up front), in WAL mode so that
-readers never block. Two users booking at once, from threads or processes, are serialised by SQLite:
-the second sees the first's slot and is refused. Times are timezone-aware datetimes, stored as integer
-microseconds since the epoch (UTC), so ordering and overlap are integer comparisons.
+owner's next slot. The storage and its concurrency: ``ablations.slotstore``.
 
 Identity: ``who`` / ``by`` are user names as the caller authenticated them (the cell service passes the
 requesting user); the book enforces roles: only an operator opens or closes windows and grants the
@@ -23,254 +17,40 @@ from __future__ import annotations
 import json
 import sqlite3
 import uuid
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from contextlib import contextmanager
-from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
-from pathlib import Path
+from collections.abc import Iterable, Sequence
+from datetime import datetime, timedelta
 from typing import Any
 
-SCHEMA_VERSION = 1
-STATES = ("booked", "running", "interrupted", "done", "cancelled")
-HOLDING = ("booked", "running", "interrupted")  # states whose time is taken
-_EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
+from ablations.slots import (
+    HOLDING,
+    STATES,
+    Booking,
+    BookingRefused,
+    JobProgress,
+    NotFound,
+    PermissionDenied,
+    SlotBookError,
+    Window,
+    check_name,
+    check_quantity,
+    fmt_us,
+    from_us,
+    to_us,
+)
+from ablations.slotstore import SCHEMA_VERSION, SlotStore
 
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS operators (
-    name TEXT PRIMARY KEY, granted_by TEXT NOT NULL, granted_us INTEGER NOT NULL);
-CREATE TABLE IF NOT EXISTS windows (
-    id INTEGER PRIMARY KEY, start_us INTEGER NOT NULL, end_us INTEGER NOT NULL, opened_by TEXT NOT NULL,
-    note TEXT NOT NULL DEFAULT '', created_us INTEGER NOT NULL, CHECK (end_us > start_us));
-CREATE TABLE IF NOT EXISTS bookings (
-    id INTEGER PRIMARY KEY, owner TEXT NOT NULL, study TEXT NOT NULL, models TEXT NOT NULL,
-    picks INTEGER, epochs INTEGER, start_us INTEGER NOT NULL, end_us INTEGER NOT NULL,
-    state TEXT NOT NULL, job_id TEXT NOT NULL, picks_done INTEGER NOT NULL DEFAULT 0,
-    epochs_done INTEGER NOT NULL DEFAULT 0, note TEXT NOT NULL DEFAULT '', created_us INTEGER NOT NULL,
-    updated_us INTEGER NOT NULL, CHECK (end_us > start_us));
-CREATE INDEX IF NOT EXISTS bookings_time ON bookings (start_us, end_us);
-CREATE INDEX IF NOT EXISTS bookings_job ON bookings (job_id);
-CREATE TABLE IF NOT EXISTS events (
-    id INTEGER PRIMARY KEY, at_us INTEGER NOT NULL, who TEXT NOT NULL, what TEXT NOT NULL,
-    booking_id INTEGER, window_id INTEGER, detail TEXT NOT NULL DEFAULT '');
-"""
+__all__ = ["SCHEMA_VERSION", "STATES", "HOLDING", "Booking", "BookingRefused", "JobProgress", "NotFound",
+           "PermissionDenied", "SlotBook", "SlotBookError", "Window"]
 
 
-class SlotBookError(Exception):
-    """Base of the slot book's errors."""
-
-
-class BookingRefused(SlotBookError):
-    """A request cannot be honoured; ``reason`` is a short code, ``str()`` says why in words."""
-
-    def __init__(self, reason: str, message: str) -> None:
-        self.reason = reason
-        super().__init__(f"{reason}: {message}")
-
-
-class PermissionDenied(SlotBookError):
-    """The caller is neither the booking's owner nor an operator (or not an operator where one is needed)."""
-
-
-class NotFound(SlotBookError):
-    """No booking, window or job with that id."""
-
-
-@dataclass(frozen=True)
-class Window:
-    """A span of time in which the cell is open for bookings."""
-
-    id: int
-    start: datetime
-    end: datetime
-    opened_by: str
-    note: str
-
-
-@dataclass(frozen=True)
-class Booking:
-    """One slot of cell time and what it is for."""
-
-    id: int
-    owner: str
-    study: str
-    models: tuple[str, ...]
-    picks: int | None
-    """Picks the job wants in all (None: the job is measured in epochs)."""
-    epochs: int | None
-    """Epochs the job wants in all (None: the job is measured in picks)."""
-    start: datetime
-    end: datetime
-    state: str
-    job_id: str
-    picks_done: int
-    """Picks done in this booking's slot."""
-    epochs_done: int
-    """Epochs done in this booking's slot."""
-    note: str
-    created: datetime
-    updated: datetime
-
-    @property
-    def length(self) -> timedelta:
-        return self.end - self.start
-
-
-@dataclass(frozen=True)
-class JobProgress:
-    """A job across its bookings: what it wants and what all its slots have done so far."""
-
-    job_id: str
-    owner: str
-    study: str
-    picks_target: int | None
-    epochs_target: int | None
-    picks_done: int
-    epochs_done: int
-    booking_ids: tuple[int, ...]
-    finished: bool
-    """True once a booking of the job ended with the job done."""
-
-    @property
-    def picks_left(self) -> int | None:
-        return None if self.picks_target is None else max(self.picks_target - self.picks_done, 0)
-
-    @property
-    def epochs_left(self) -> int | None:
-        return None if self.epochs_target is None else max(self.epochs_target - self.epochs_done, 0)
-
-
-def _us(value: datetime, field: str) -> int:
-    if not isinstance(value, datetime):
-        raise BookingRefused("bad_time", f"{field}={value!r}: must be a datetime")
-    if value.tzinfo is None or value.utcoffset() is None:
-        raise BookingRefused("bad_time", f"{field}={value.isoformat()}: must be timezone-aware (e.g. UTC)")
-    return (value - _EPOCH) // timedelta(microseconds=1)
-
-
-def _dt(us: int) -> datetime:
-    return _EPOCH + timedelta(microseconds=us)
-
-
-def _fmt(us: int) -> str:
-    return _dt(us).isoformat(timespec="minutes")
-
-
-def _name(value: Any, field: str) -> str:
-    if not isinstance(value, str) or not value.strip() or len(value) > 200:
-        raise BookingRefused("bad_request", f"{field}={value!r}: must be a non-empty name of at most 200 characters")
-    return value.strip()
-
-
-def _quantity(value: Any, field: str) -> int | None:
-    if value is None:
-        return None
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise BookingRefused("bad_quantity", f"{field}={value!r}: must be a whole number of at least 1 (or omitted)")
-    return value
-
-
-class SlotBook:
-    """The schedule in the SQLite file at ``path`` (created on first use)."""
-
-    def __init__(
-        self,
-        path: str | Path,
-        *,
-        clock: Callable[[], datetime] | None = None,
-        min_length: timedelta = timedelta(minutes=5),
-        max_length: timedelta = timedelta(hours=24),
-        busy_timeout_s: float = 30.0,
-    ) -> None:
-        self.path = Path(path)
-        self._clock = clock or (lambda: datetime.now(timezone.utc))
-        self.min_length, self.max_length = min_length, max_length
-        self.busy_timeout_s = busy_timeout_s
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            conn = self._connect()
-            try:
-                mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
-                if str(mode).lower() != "wal":
-                    raise SlotBookError(f"{self.path}: cannot switch the slot book to WAL mode (got {mode!r})")
-                conn.execute("BEGIN IMMEDIATE")
-                version = conn.execute("PRAGMA user_version").fetchone()[0]
-                if version > SCHEMA_VERSION:
-                    conn.execute("ROLLBACK")
-                    raise SlotBookError(f"{self.path}: slot book schema {version} is newer than this code's {SCHEMA_VERSION}")
-                for stmt in _SCHEMA.strip().split(";"):
-                    if stmt.strip():
-                        conn.execute(stmt)
-                conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
-                conn.execute("COMMIT")
-            finally:
-                conn.close()
-        except sqlite3.DatabaseError as exc:
-            raise SlotBookError(f"{self.path}: not a usable slot book ({exc})") from None
-
-    # ------------------------------------------------------------------------------ plumbing
-
-    def _connect(self) -> sqlite3.Connection:
-        conn = sqlite3.connect(self.path, timeout=self.busy_timeout_s, isolation_level=None)
-        conn.row_factory = sqlite3.Row
-        conn.execute("PRAGMA synchronous=FULL")  # a booking once confirmed survives a power cut
-        return conn
-
-    @contextmanager
-    def _tx(self) -> Iterator[sqlite3.Connection]:
-        """One write transaction: the lock is taken before the first read, so check-then-insert is atomic."""
-        conn = self._connect()
-        try:
-            conn.execute("BEGIN IMMEDIATE")
-            try:
-                yield conn
-            except BaseException:
-                conn.execute("ROLLBACK")
-                raise
-            conn.execute("COMMIT")
-        finally:
-            conn.close()
-
-    def _now_us(self, now: datetime | None = None) -> int:
-        return _us(now if now is not None else self._clock(), "now")
-
-    @staticmethod
-    def _log(conn: sqlite3.Connection, at_us: int, who: str, what: str, *, booking_id: int | None = None,
-             window_id: int | None = None, detail: str = "") -> None:
-        conn.execute("INSERT INTO events (at_us, who, what, booking_id, window_id, detail) VALUES (?, ?, ?, ?, ?, ?)",
-                     (at_us, who, what, booking_id, window_id, detail))
-
-    @staticmethod
-    def _is_operator(conn: sqlite3.Connection, name: str) -> bool:
-        return conn.execute("SELECT 1 FROM operators WHERE name = ?", (name,)).fetchone() is not None
-
-    def _require_operator(self, conn: sqlite3.Connection, by: str, action: str) -> None:
-        if not self._is_operator(conn, by):
-            raise PermissionDenied(f"{by!r} may not {action}: only an operator may")
-
-    @staticmethod
-    def _booking(row: sqlite3.Row) -> Booking:
-        return Booking(id=row["id"], owner=row["owner"], study=row["study"], models=tuple(json.loads(row["models"])),
-                       picks=row["picks"], epochs=row["epochs"], start=_dt(row["start_us"]), end=_dt(row["end_us"]),
-                       state=row["state"], job_id=row["job_id"], picks_done=row["picks_done"],
-                       epochs_done=row["epochs_done"], note=row["note"], created=_dt(row["created_us"]),
-                       updated=_dt(row["updated_us"]))
-
-    def _get(self, conn: sqlite3.Connection, booking_id: int) -> sqlite3.Row:
-        row = conn.execute("SELECT * FROM bookings WHERE id = ?", (booking_id,)).fetchone()
-        if row is None:
-            raise NotFound(f"no booking {booking_id}")
-        return row
-
-    def _may_manage(self, conn: sqlite3.Connection, row: sqlite3.Row, by: str, action: str) -> None:
-        if by != row["owner"] and not self._is_operator(conn, by):
-            raise PermissionDenied(f"{by!r} may not {action} booking {row['id']}: it belongs to {row['owner']!r}; "
-                                   "only its owner or an operator may")
+class SlotBook(SlotStore):
+    """The schedule: operators, windows, bookings and the runs in them, with the rules of who may do what."""
 
     # ------------------------------------------------------------------------------ operators
 
     def grant_operator(self, name: str, *, by: str) -> None:
         """Make ``name`` an operator. The first operator of a new book grants itself (``by == name``)."""
-        name, by = _name(name, "name"), _name(by, "by")
+        name, by = check_name(name, "name"), check_name(by, "by")
         with self._tx() as conn:
             has_any = conn.execute("SELECT 1 FROM operators LIMIT 1").fetchone() is not None
             if has_any:
@@ -307,19 +87,19 @@ class SlotBook:
 
     def open_window(self, *, by: str, start: datetime, end: datetime, note: str = "") -> Window:
         """Open the cell for bookings from ``start`` to ``end`` (operators only)."""
-        by = _name(by, "by")
-        s, e = _us(start, "start"), _us(end, "end")
+        by = check_name(by, "by")
+        s, e = to_us(start, "start"), to_us(end, "end")
         if e <= s:
-            raise BookingRefused("bad_time", f"window end {_fmt(e)} is not after its start {_fmt(s)}")
+            raise BookingRefused("bad_time", f"window end {fmt_us(e)} is not after its start {fmt_us(s)}")
         with self._tx() as conn:
             self._require_operator(conn, by, "open an availability window")
             now = self._now_us()
             if e <= now:
-                raise BookingRefused("bad_time", f"window end {_fmt(e)} is in the past")
+                raise BookingRefused("bad_time", f"window end {fmt_us(e)} is in the past")
             cur = conn.execute("INSERT INTO windows (start_us, end_us, opened_by, note, created_us) VALUES (?, ?, ?, ?, ?)",
                                (s, e, by, note, now))
-            self._log(conn, now, by, "open_window", window_id=cur.lastrowid, detail=f"{_fmt(s)}..{_fmt(e)}")
-            return Window(id=cur.lastrowid, start=_dt(s), end=_dt(e), opened_by=by, note=note)
+            self._log(conn, now, by, "open_window", window_id=cur.lastrowid, detail=f"{fmt_us(s)}..{fmt_us(e)}")
+            return Window(id=cur.lastrowid, start=from_us(s), end=from_us(e), opened_by=by, note=note)
 
     def close_window(self, window_id: int, *, by: str) -> None:
         """Withdraw a window; refused while a booking still needs it (cancel or move that booking first)."""
@@ -335,18 +115,18 @@ class SlotBook:
                 gap = self._coverage_gap(conn, max(b["start_us"], self._now_us()), b["end_us"])
                 if gap is not None:
                     raise BookingRefused("window_in_use", f"window {window_id} is needed by booking {b['id']} of "
-                                         f"{b['owner']!r} ({_fmt(b['start_us'])}..{_fmt(b['end_us'])}); cancel or move it first")
+                                         f"{b['owner']!r} ({fmt_us(b['start_us'])}..{fmt_us(b['end_us'])}); cancel or move it first")
             self._log(conn, self._now_us(), by, "close_window", window_id=window_id)
 
     def windows(self, *, start: datetime | None = None, end: datetime | None = None) -> list[Window]:
-        s = _us(start, "start") if start else -(2**62)
-        e = _us(end, "end") if end else 2**62
+        s = to_us(start, "start") if start else -(2**62)
+        e = to_us(end, "end") if end else 2**62
         conn = self._connect()
         try:
             rows = conn.execute("SELECT * FROM windows WHERE start_us < ? AND end_us > ? ORDER BY start_us", (e, s)).fetchall()
         finally:
             conn.close()
-        return [Window(id=r["id"], start=_dt(r["start_us"]), end=_dt(r["end_us"]), opened_by=r["opened_by"], note=r["note"])
+        return [Window(id=r["id"], start=from_us(r["start_us"]), end=from_us(r["end_us"]), opened_by=r["opened_by"], note=r["note"])
                 for r in rows]
 
     @staticmethod
@@ -372,17 +152,17 @@ class SlotBook:
             raise BookingRefused("bad_time", f"the slot's length {length} must lie in [{self.min_length}, {self.max_length}]")
         now = self._now_us()
         if s < now - 60_000_000:
-            raise BookingRefused("bad_time", f"the slot starts at {_fmt(s)}, in the past (now {_fmt(now)})")
+            raise BookingRefused("bad_time", f"the slot starts at {fmt_us(s)}, in the past (now {fmt_us(now)})")
         gap = self._coverage_gap(conn, s, e)
         if gap is not None:
-            raise BookingRefused("outside_window", f"the slot {_fmt(s)}..{_fmt(e)} is not inside an availability window "
-                                 f"(uncovered from {_fmt(gap)}); see the open windows")
+            raise BookingRefused("outside_window", f"the slot {fmt_us(s)}..{fmt_us(e)} is not inside an availability window "
+                                 f"(uncovered from {fmt_us(gap)}); see the open windows")
         q = ",".join("?" * len(HOLDING))
         clash = conn.execute(f"SELECT * FROM bookings WHERE state IN ({q}) AND start_us < ? AND end_us > ? AND id != ? "
                              "ORDER BY start_us LIMIT 1", (*HOLDING, e, s, -1 if exclude is None else exclude)).fetchone()
         if clash is not None:
-            raise BookingRefused("overlap", f"the slot {_fmt(s)}..{_fmt(e)} overlaps booking {clash['id']} of "
-                                 f"{clash['owner']!r} ({_fmt(clash['start_us'])}..{_fmt(clash['end_us'])})")
+            raise BookingRefused("overlap", f"the slot {fmt_us(s)}..{fmt_us(e)} overlaps booking {clash['id']} of "
+                                 f"{clash['owner']!r} ({fmt_us(clash['start_us'])}..{fmt_us(clash['end_us'])})")
 
     def book(
         self,
@@ -403,15 +183,15 @@ class SlotBook:
         The booking joins the owner's unfinished job for ``study`` (or ``job_id`` when given), so its
         progress adds to the slots before it; ``new_job=True`` starts a fresh job instead.
         """
-        who, study = _name(who, "who"), _name(study, "study")
+        who, study = check_name(who, "who"), check_name(study, "study")
         if isinstance(models, str) or not models or not all(isinstance(m, str) and m.strip() for m in models):
             raise BookingRefused("bad_request", f"models={models!r}: must be a non-empty list of model names")
-        picks, epochs = _quantity(picks, "picks"), _quantity(epochs, "epochs")
+        picks, epochs = check_quantity(picks, "picks"), check_quantity(epochs, "epochs")
         if picks is None and epochs is None:
             raise BookingRefused("bad_quantity", "give picks or epochs (or both): how much cell work the slot is for")
         if not isinstance(length, timedelta):
             raise BookingRefused("bad_time", f"length={length!r}: must be a timedelta")
-        s = _us(start, "start")
+        s = to_us(start, "start")
         e = s + length // timedelta(microseconds=1)
         with self._tx() as conn:
             self._check_slot(conn, s, e)
@@ -421,7 +201,7 @@ class SlotBook:
                 "INSERT INTO bookings (owner, study, models, picks, epochs, start_us, end_us, state, job_id, note, created_us, "
                 "updated_us) VALUES (?, ?, ?, ?, ?, ?, ?, 'booked', ?, ?, ?, ?)",
                 (who, study, json.dumps([m.strip() for m in models]), picks, epochs, s, e, job, note, now, now))
-            self._log(conn, now, who, "book", booking_id=cur.lastrowid, detail=f"{_fmt(s)}..{_fmt(e)} job {job}")
+            self._log(conn, now, who, "book", booking_id=cur.lastrowid, detail=f"{fmt_us(s)}..{fmt_us(e)} job {job}")
             return self._booking(self._get(conn, cur.lastrowid))
 
     def _job_for(self, conn: sqlite3.Connection, who: str, study: str, *, job_id: str | None, new_job: bool) -> str:
@@ -461,13 +241,13 @@ class SlotBook:
             self._may_manage(conn, row, by, "change")
             if row["state"] != "booked":
                 raise BookingRefused("bad_state", f"booking {booking_id} is {row['state']}; only a booked slot can be changed")
-            s = _us(start, "start") if start is not None else row["start_us"]
+            s = to_us(start, "start") if start is not None else row["start_us"]
             if length is not None and not isinstance(length, timedelta):
                 raise BookingRefused("bad_time", f"length={length!r}: must be a timedelta")
             e = s + (length // timedelta(microseconds=1) if length is not None else row["end_us"] - row["start_us"])
             self._check_slot(conn, s, e, exclude=booking_id)
-            new_picks = _quantity(picks, "picks") if picks is not None else row["picks"]
-            new_epochs = _quantity(epochs, "epochs") if epochs is not None else row["epochs"]
+            new_picks = check_quantity(picks, "picks") if picks is not None else row["picks"]
+            new_epochs = check_quantity(epochs, "epochs") if epochs is not None else row["epochs"]
             new_models = row["models"]
             if models is not None:
                 if isinstance(models, str) or not models or not all(isinstance(m, str) and m.strip() for m in models):
@@ -476,7 +256,7 @@ class SlotBook:
             now = self._now_us()
             conn.execute("UPDATE bookings SET start_us = ?, end_us = ?, picks = ?, epochs = ?, models = ?, updated_us = ? "
                          "WHERE id = ?", (s, e, new_picks, new_epochs, new_models, now, booking_id))
-            self._log(conn, now, by, "change", booking_id=booking_id, detail=f"{_fmt(s)}..{_fmt(e)}")
+            self._log(conn, now, by, "change", booking_id=booking_id, detail=f"{fmt_us(s)}..{fmt_us(e)}")
             return self._booking(self._get(conn, booking_id))
 
     def cancel(self, booking_id: int, *, by: str, reason: str = "") -> Booking:
@@ -510,7 +290,7 @@ class SlotBook:
         end: datetime | None = None,
     ) -> list[Booking]:
         """Bookings in time order, filtered by owner, study, states and the span they touch."""
-        where, args = ["start_us < ?", "end_us > ?"], [_us(end, "end") if end else 2**62, _us(start, "start") if start else -(2**62)]
+        where, args = ["start_us < ?", "end_us > ?"], [to_us(end, "end") if end else 2**62, to_us(start, "start") if start else -(2**62)]
         if owner is not None:
             where.append("owner = ?")
             args.append(owner)
@@ -546,13 +326,13 @@ class SlotBook:
     def time_left(self, booking_id: int, now: datetime | None = None) -> timedelta:
         """Time until the booking's slot ends (zero once it has; the whole slot if it has not begun)."""
         b = self.get(booking_id)
-        t = _dt(self._now_us(now))
+        t = from_us(self._now_us(now))
         return max(b.end - max(t, b.start), timedelta(0))
 
     def should_stop(self, booking_id: int, now: datetime | None = None, *, margin: timedelta = timedelta(0)) -> bool:
         """True when a running job must wind down: its slot ends within ``margin``, or it was cancelled."""
         b = self.get(booking_id)
-        t = _dt(self._now_us(now))
+        t = from_us(self._now_us(now))
         return b.state != "running" or t + margin >= b.end
 
     def job(self, job_id: str) -> JobProgress:
@@ -579,8 +359,8 @@ class SlotBook:
             self._may_manage(conn, row, by, "run")
             t = self._now_us(now)
             if not row["start_us"] <= t < row["end_us"]:
-                raise BookingRefused("outside_slot", f"booking {booking_id} runs only in {_fmt(row['start_us'])}.."
-                                     f"{_fmt(row['end_us'])}; now is {_fmt(t)}")
+                raise BookingRefused("outside_slot", f"booking {booking_id} runs only in {fmt_us(row['start_us'])}.."
+                                     f"{fmt_us(row['end_us'])}; now is {fmt_us(t)}")
             if row["state"] not in ("booked", "interrupted"):
                 raise BookingRefused("bad_state", f"booking {booking_id} is {row['state']}; it cannot start")
             if any(r["state"] == "done" for r in conn.execute("SELECT state FROM bookings WHERE job_id = ?", (row["job_id"],))):
@@ -660,5 +440,5 @@ class SlotBook:
             rows = conn.execute(sql + " ORDER BY id", args).fetchall()
         finally:
             conn.close()
-        return [{"at": _dt(r["at_us"]), "who": r["who"], "what": r["what"], "booking_id": r["booking_id"],
+        return [{"at": from_us(r["at_us"]), "who": r["who"], "what": r["what"], "booking_id": r["booking_id"],
                  "window_id": r["window_id"], "detail": r["detail"]} for r in rows]

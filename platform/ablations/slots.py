@@ -1,0 +1,126 @@
+"""What the slot book holds and how it refuses: availability windows, bookings, jobs across bookings,
+the errors it raises, and the checks of times, names and quantities that every entry point shares."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime, timedelta, timezone
+from typing import Any
+
+STATES = ("booked", "running", "interrupted", "done", "cancelled")
+HOLDING = ("booked", "running", "interrupted")  # states whose time is taken
+_EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
+
+
+class SlotBookError(Exception):
+    """Base of the slot book's errors."""
+
+
+class BookingRefused(SlotBookError):
+    """A request cannot be honoured; ``reason`` is a short code, ``str()`` says why in words."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        self.reason = reason
+        super().__init__(f"{reason}: {message}")
+
+
+class PermissionDenied(SlotBookError):
+    """The caller is neither the booking's owner nor an operator (or not an operator where one is needed)."""
+
+
+class NotFound(SlotBookError):
+    """No booking, window or job with that id."""
+
+
+@dataclass(frozen=True)
+class Window:
+    """A span of time in which the cell is open for bookings."""
+
+    id: int
+    start: datetime
+    end: datetime
+    opened_by: str
+    note: str
+
+
+@dataclass(frozen=True)
+class Booking:
+    """One slot of cell time and what it is for."""
+
+    id: int
+    owner: str
+    study: str
+    models: tuple[str, ...]
+    picks: int | None
+    """Picks the job wants in all (None: the job is measured in epochs)."""
+    epochs: int | None
+    """Epochs the job wants in all (None: the job is measured in picks)."""
+    start: datetime
+    end: datetime
+    state: str
+    job_id: str
+    picks_done: int
+    """Picks done in this booking's slot."""
+    epochs_done: int
+    """Epochs done in this booking's slot."""
+    note: str
+    created: datetime
+    updated: datetime
+
+    @property
+    def length(self) -> timedelta:
+        return self.end - self.start
+
+
+@dataclass(frozen=True)
+class JobProgress:
+    """A job across its bookings: what it wants and what all its slots have done so far."""
+
+    job_id: str
+    owner: str
+    study: str
+    picks_target: int | None
+    epochs_target: int | None
+    picks_done: int
+    epochs_done: int
+    booking_ids: tuple[int, ...]
+    finished: bool
+    """True once a booking of the job ended with the job done."""
+
+    @property
+    def picks_left(self) -> int | None:
+        return None if self.picks_target is None else max(self.picks_target - self.picks_done, 0)
+
+    @property
+    def epochs_left(self) -> int | None:
+        return None if self.epochs_target is None else max(self.epochs_target - self.epochs_done, 0)
+
+
+def to_us(value: datetime, field: str) -> int:
+    if not isinstance(value, datetime):
+        raise BookingRefused("bad_time", f"{field}={value!r}: must be a datetime")
+    if value.tzinfo is None or value.utcoffset() is None:
+        raise BookingRefused("bad_time", f"{field}={value.isoformat()}: must be timezone-aware (e.g. UTC)")
+    return (value - _EPOCH) // timedelta(microseconds=1)
+
+
+def from_us(us: int) -> datetime:
+    return _EPOCH + timedelta(microseconds=us)
+
+
+def fmt_us(us: int) -> str:
+    return from_us(us).isoformat(timespec="minutes")
+
+
+def check_name(value: Any, field: str) -> str:
+    if not isinstance(value, str) or not value.strip() or len(value) > 200:
+        raise BookingRefused("bad_request", f"{field}={value!r}: must be a non-empty name of at most 200 characters")
+    return value.strip()
+
+
+def check_quantity(value: Any, field: str) -> int | None:
+    if value is None:
+        return None
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise BookingRefused("bad_quantity", f"{field}={value!r}: must be a whole number of at least 1 (or omitted)")
+    return value
