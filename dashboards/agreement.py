@@ -51,20 +51,24 @@ class Agreement:
     runs: int
 
 
+def _successes(t: TrialRun, picks: int, prefix: str) -> int | None:
+    """Simulated successes among the ``picks`` the proxy scored in run ``t``; None if they are other picks."""
+    names = [prefix[:-1]] if prefix else model_names(t)
+    attempts = [t.result.get(f"{m}_attempts") for m in names]
+    if not all(isinstance(a, (int, float)) for a in attempts) or sum(attempts) != picks:
+        return None
+    return int(round(sum(t.metrics[f"{m}_success_rate"] * a for m, a in zip(names, attempts))))
+
+
 def _pool(series: str, runs: list[TrialRun], prefix: str) -> Agreement | None:
     rows = [t for t in runs if f"{prefix}proxy_balanced_accuracy" in t.metrics and t.metrics.get(f"{prefix}proxy_picks")]
     if not rows:
         return None
     picks = [int(t.metrics[f"{prefix}proxy_picks"]) for t in rows]
     correct = [(int(round(t.metrics[f"{prefix}proxy_accuracy"] * n)), n) for t, n in zip(rows, picks)]
-    successes: list[tuple[int, int]] | None = []
-    for t, n in zip(rows, picks):
-        names = [prefix[:-1]] if prefix else model_names(t)
-        attempts = [t.result.get(f"{m}_attempts") for m in names]
-        if successes is None or not all(isinstance(a, (int, float)) for a in attempts) or sum(attempts) != n:
-            successes = None  # the picks the proxy saw are not the picks counted: no calibration bar
-            continue
-        successes.append((int(round(sum(t.metrics[f"{m}_success_rate"] * a for m, a in zip(names, attempts)))), n))
+    counted = [_successes(t, n, prefix) for t, n in zip(rows, picks)]
+    # the picks the proxy saw must be the picks counted, in every run, or there is no calibration bar
+    successes = None if None in counted else [(c, n) for c, n in zip(counted, picks)]
     probs = [t.metrics.get(f"{prefix}proxy_mean_prob", math.nan) * n for t, n in zip(rows, picks)]
     return Agreement(
         series=series,
