@@ -10,7 +10,7 @@ from ablations.plan import build_plan
 from ablations.spec import load_study
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
-SIMULATED = ("label_fraction", "label_fraction_replicates", "angles_sampled", "top_n", "sim_eval")
+SIMULATED = ("label_fraction", "label_fraction_replicates", "angles_sampled", "angles_sampled_sim", "top_n", "sim_eval")
 
 
 @pytest.mark.parametrize("path", sorted(EXPERIMENTS.glob("*.yaml")), ids=lambda p: p.stem)
@@ -25,12 +25,16 @@ def test_simulated_studies_share_the_dataset_proxy_and_teachers():
         keys = {t.key for plan in plans.values() for t in plan.of_stage(stage)}
         assert len(keys) == 1, f"{stage}: {len(keys)} distinct trials across {SIMULATED}"
     teachers = {t.key: t.labels for t in plans["label_fraction"].of_stage("teacher")}
-    for name in ("angles_sampled", "top_n", "sim_eval"):
+    for name in ("angles_sampled", "angles_sampled_sim", "top_n", "sim_eval"):
         assert {t.key for t in plans[name].of_stage("teacher")} <= set(teachers), name
     # the top-1, 16-angle student of the top-n and angles studies is label_fraction's student at 1.0
     at_one = {t.key for t in plans["label_fraction"].of_stage("student") if t.labels["label_fraction"] == 1.0}
     for name, param, value in (("top_n", "top_n", 1), ("angles_sampled", "angles_sampled", 16)):
         assert {t.key for t in plans[name].of_stage("student") if t.labels[param] == value} == at_one, name
+    # the simulated check of the angles study judges that study's own students
+    angles = {t.key for t in plans["angles_sampled"].of_stage("student")}
+    checked = {t.key for t in plans["angles_sampled_sim"].of_stage("student")}
+    assert len(checked) == 2 and checked <= angles
     # the replicates are new teachers (replicate 0 is label_fraction's own)
     assert not {t.key for t in plans["label_fraction_replicates"].of_stage("teacher")} & set(teachers)
     distinct = {t.key for plan in plans.values() for t in plan.trials}
