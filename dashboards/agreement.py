@@ -31,6 +31,7 @@ METRICS = ("balanced accuracy", "accuracy", "mean proxy P(success)", "simulated 
 ALL = "all picks"
 VALIDATION = "validation picks"
 _FIXED = {ALL: "#666666", VALIDATION: "#7570b3"}
+_HATCHES = ("", "//", "..", "xx", "\\\\", "++")
 
 
 @dataclass(frozen=True)
@@ -97,8 +98,8 @@ def _validation(data: SweepData) -> Agreement | None:
 
 
 def proxy_agreement(data: SweepData) -> Panel | Missing:
-    """One ``Agreement`` per judged model and for all picks of each evaluation setting, then the proxy's
-    validation figure."""
+    """One ``Agreement`` per judged model and (where it judged several) for all picks of each evaluation
+    setting, then the proxy's validation figure."""
     runs = [t for t in data.of_role(EVALUATION) if "proxy_balanced_accuracy" in t.metrics]
     if not runs:
         return Missing("no finished simulated evaluation scored its picks with the proxy (evaluate_in_sim with "
@@ -114,7 +115,8 @@ def proxy_agreement(data: SweepData) -> Panel | Missing:
             point = _pool(name + suffix, members, f"{name}_")
             if point is not None:
                 points.append(point)
-        point = _pool(ALL + suffix, members, "")
+        # with one model judged, its picks are all the picks: no second, identical bar
+        point = _pool(ALL + suffix, members, "") if len(names) > 1 else None
         if point is not None:
             points.append(point)
     validation = _validation(data)
@@ -137,7 +139,10 @@ def figure(panel: Panel) -> Rendered:
     fig = Figure(figsize=(7.2, 4.0))
     ax = fig.add_subplot()
     width = 0.8 / max(1, len(points))
+    # colour says the model, hatching the evaluation setting, so two settings of one model stay apart
+    settings = list(dict.fromkeys(p.series.partition(" [")[2] for p in points))
     for i, p in enumerate(points):
+        base, _, where = p.series.partition(" [")
         xs, ys, errs = [], [], []
         for g, value in enumerate(_values(p)):
             if value is None:
@@ -146,7 +151,8 @@ def figure(panel: Panel) -> Rendered:
             ys.append(value[0])
             errs.append((max(0.0, value[0] - value[1]), max(0.0, value[2] - value[0])))
         ax.bar(xs, ys, width=width * 0.95, yerr=np.array(errs).T, capsize=3, label=f"{p.series} (n={p.picks})",
-               color=_FIXED.get(p.series.split(" [")[0]) or colour(p.series.split(" [")[0], i))  # fmt: skip
+               color=_FIXED.get(base) or colour(base, i), hatch=_HATCHES[settings.index(where) % len(_HATCHES)],
+               edgecolor="white")  # fmt: skip
     ax.axhline(0.5, xmin=0.0, xmax=0.25, color="black", linestyle="--", linewidth=1)
     ax.set_xticks(np.arange(len(METRICS)), METRICS, fontsize=8)
     ax.set_ylim(0, 1.02)
