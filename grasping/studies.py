@@ -33,6 +33,7 @@ SPLITS = {"train": 0.8, "val": 0.1, "test": 0.1}
 MODEL_FILE = "model/model.pt"
 LABEL_SCORES = "label_scores.npy"
 WEIGHTINGS = ("uniform", "teacher_score")
+LABEL_DRAWS = ("all", "one_per_scene")
 ENGINES = ("auto", "inline", "ray_data")
 RAY_DATA_MIN_SCENES = 2000
 """``pseudo_label(engine="auto")`` streams sets at least this large through Ray Data (the paper's 5 000)."""
@@ -228,16 +229,22 @@ def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1, 
     }
 
 
-def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str = "uniform") -> dict[str, Any]:
+def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str = "uniform",
+                  label_draw: str = "all") -> dict[str, Any]:
     """Algorithm 2, second half: a fresh network trained exactly as the teacher on the pseudo-labels,
     judged by the proxy on the same validation scenes as the teacher.
 
     ``weighting="teacher_score"`` resamples the labels in proportion to the teacher's confidence in each
-    (the paper's open question for top-n labels); the paper's own recipe is ``uniform``. The student of a
+    (the paper's open question for top-n labels); the paper's own recipe is ``uniform``.
+    ``label_draw="all"`` makes an epoch one pass over every label (with top-n, n times the steps of
+    top-1); ``"one_per_scene"`` one label per scene (drawn by ``weighting``), the same steps for every n,
+    as the authors' released code trains top-n. The student of a
     teacher ``replicate`` (when the study's student needs the teacher stage) seeds itself as that replicate."""
     scale = _begin(ctx)
     if weighting not in WEIGHTINGS:
         raise ValueError(f"train_student weighting={weighting!r}: must be one of {', '.join(WEIGHTINGS)}")
+    if label_draw not in LABEL_DRAWS:
+        raise ValueError(f"train_student label_draw={label_draw!r}: must be one of {', '.join(LABEL_DRAWS)}")
     try:  # a replicate is one whole teacher -> student chain: the student takes its teacher's
         salt = _replicate_salt(ctx.upstream("teacher").params.get("replicate", 0))
     except KeyError:  # a study whose student does not need the teacher stage
@@ -257,10 +264,10 @@ def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str
         train, val_ds=val, proxy=proxy, net_config=scale.grasp_net,
         train_config=_train_config(scale.grasp_train, epochs), seed=_seed(ctx, 41, *salt),
         checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
-        sample_weights=weights,
+        sample_weights=weights, groups=list(labels.scene_id) if label_draw == "one_per_scene" else None,
     )
     _log_history(ctx, history)
-    _save(ctx, model, role="student", meta={"scale": scale.name, "weighting": weighting})
+    _save(ctx, model, role="student", meta={"scale": scale.name, "weighting": weighting, "label_draw": label_draw})
     return _grasp_result(history, len(train))
 
 

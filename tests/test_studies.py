@@ -102,6 +102,12 @@ def test_student_can_weight_labels_by_teacher_score(pipeline, tmp_path):
     assert result["n_train"] == len(labels)
     with pytest.raises(ValueError, match="weighting='loudest'.*uniform, teacher_score"):
         studies.train_student(ctx, epochs=1, weighting="loudest")
+    # one label per scene and step (the released code's top-n training), weighted within each scene
+    drawn = studies.train_student(InlineContext(tmp_path / "student-per-scene", upstreams=up), epochs=1,
+                                  weighting="teacher_score", label_draw="one_per_scene")
+    assert drawn["n_train"] == len(labels)
+    with pytest.raises(ValueError, match="label_draw='some'.*all, one_per_scene"):
+        studies.train_student(ctx, epochs=1, label_draw="some")
 
 
 def test_pseudo_labels_do_not_depend_on_the_engine_or_batching(pipeline, tmp_path):

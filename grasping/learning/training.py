@@ -19,12 +19,13 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, Dataset, WeightedRandomSampler
+from torch.utils.data import DataLoader, Dataset, Sampler, WeightedRandomSampler
 from tqdm.auto import tqdm
 
 from grasping.learning.config import NetConfig, TrainConfig
 from grasping.learning.metrics import ema, evaluate_with_proxy
 from grasping.learning.proxy import ProxyLoss, balanced_accuracy_from, balanced_weights, predict_at_labels, success_labels
+from grasping.learning.sampling import OnePerGroup
 from grasping.learning.teacher import ImitationLoss
 from grasping.nets.rotation import RotationNet
 
@@ -71,6 +72,7 @@ def fit(
     on_epoch: Callable[[dict[str, float]], None] | None = None,
     progress: bool = True,
     sample_weights: Sequence[float] | np.ndarray | None = None,
+    groups: Sequence[object] | np.ndarray | None = None,
     ema_keys: Sequence[str] = (),
     ema_alpha: float = 0.8,
 ) -> list[dict[str, float]]:
@@ -79,7 +81,9 @@ def fit(
     ``loss_fn(model, batch)`` gives the batch's scalar loss. ``val_fn(model)`` (optional) returns metrics
     merged into each epoch's record; for every name in ``ema_keys`` the record also gets ``<name>_ema``
     over the epochs so far. ``sample_weights`` switches shuffling to weighted resampling with
-    replacement (the proxy's balanced sampler), ``len(train_ds)`` draws per epoch. ``on_epoch(record)``
+    replacement (the proxy's balanced sampler), ``len(train_ds)`` draws per epoch. ``groups`` (each
+    item's group, e.g. its scene) makes an epoch one item per group instead (``OnePerGroup``, drawn by
+    ``sample_weights`` within a group where given). ``on_epoch(record)``
     runs after each epoch's checkpoint is written (log metrics there).
     """
     n = len(train_ds)
@@ -87,13 +91,16 @@ def fit(
         raise ValueError("fit: train_ds is empty")
     if sample_weights is not None and len(sample_weights) != n:
         raise ValueError(f"fit: {len(sample_weights)} sample_weights for {n} training items")
+    if groups is not None and len(groups) != n:
+        raise ValueError(f"fit: {len(groups)} groups for {n} training items")
+    per_epoch = n if groups is None else len(np.unique(np.asarray(groups, dtype=object).astype(str)))
     device = resolve_device(config.device)
     model.to(device)
     opt_cls = torch.optim.Adam if config.optimizer == "adam" else torch.optim.AdamW
     optimizer = opt_cls(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     # A lone last sample would give batch-norm a batch of one: drop it rather than crash.
-    drop_last = n % config.batch_size == 1 and n > 1
-    steps_per_epoch = n // config.batch_size if drop_last else math.ceil(n / config.batch_size)
+    drop_last = per_epoch % config.batch_size == 1 and per_epoch > 1
+    steps_per_epoch = per_epoch // config.batch_size if drop_last else math.ceil(per_epoch / config.batch_size)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
         optimizer, T_max=config.epochs * steps_per_epoch, eta_min=config.min_lr
     )
@@ -122,8 +129,10 @@ def fit(
     for epoch in range(start_epoch, config.epochs):
         _seed_all(_epoch_seed(seed, epoch))
         gen = torch.Generator().manual_seed(_epoch_seed(seed, epoch))
-        sampler = None
-        if sample_weights is not None:
+        sampler: Sampler[int] | None = None
+        if groups is not None:
+            sampler = OnePerGroup(groups, generator=gen, weights=sample_weights)
+        elif sample_weights is not None:
             weights = torch.as_tensor(np.asarray(sample_weights, dtype=np.float64))
             sampler = WeightedRandomSampler(weights, num_samples=n, replacement=True, generator=gen)
         loader = DataLoader(
@@ -233,6 +242,7 @@ def _train_grasp_net(
     train_config: TrainConfig, seed: int, checkpoint_dir: Path | str | None, progress: bool,
     on_epoch: Callable[[dict[str, float]], None] | None, allowed_mask: np.ndarray | None,
     sample_weights: Sequence[float] | np.ndarray | None = None,
+    groups: Sequence[object] | np.ndarray | None = None,
 ) -> tuple[RotationNet, list[dict[str, float]]]:
     _seed_all(seed)
     model = RotationNet.from_config(net_config)
@@ -241,6 +251,7 @@ def _train_grasp_net(
         model, train_ds, loss_fn=loss_fn, config=train_config, seed=seed, checkpoint_dir=checkpoint_dir,
         val_fn=_grasp_val_fn(val_ds, proxy, loss_fn, train_config, seed, allowed_mask), on_epoch=on_epoch,
         progress=progress, ema_keys=("proxy_success_rate",), sample_weights=sample_weights,
+        groups=groups,
     )
     return model, history
 
@@ -279,19 +290,21 @@ def train_student(
     on_epoch: Callable[[dict[str, float]], None] | None = None,
     allowed_mask: np.ndarray | None = None,
     sample_weights: Sequence[float] | np.ndarray | None = None,
+    groups: Sequence[object] | np.ndarray | None = None,
 ) -> tuple[RotationNet, list[dict[str, float]]]:
     """Algorithm 2's second half: a fresh net trained exactly as the teacher on pseudo-labelled scenes
     (a ``PseudoLabelDataset`` of labelled and unlabelled scenes). ``val_ds`` holds validation scenes
     with the teacher's angles, which is where the paper conditions the student's proxy metric.
     ``sample_weights`` (e.g. the teacher's score of each label, the paper's open question for top-n)
-    turn uniform shuffling into weighted resampling; the paper trains with uniform weights."""
+    turn uniform shuffling into weighted resampling; the paper trains with uniform weights. ``groups``
+    (each label's scene) makes an epoch one label per scene, as the released code trains top-n."""
     labels = success_labels(train_ds)
     if not np.all(labels == 1):
         raise ValueError(f"train_student: pseudo-labels are successes; train_ds has {int((labels != 1).sum())} others")
     return _train_grasp_net(
         train_ds, val_ds=val_ds, proxy=proxy, net_config=net_config, train_config=train_config, seed=seed,
         checkpoint_dir=checkpoint_dir, progress=progress, on_epoch=on_epoch, allowed_mask=allowed_mask,
-        sample_weights=sample_weights,
+        sample_weights=sample_weights, groups=groups,
     )
 
 
