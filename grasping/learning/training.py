@@ -93,7 +93,9 @@ def fit(
         raise ValueError(f"fit: {len(sample_weights)} sample_weights for {n} training items")
     if groups is not None and len(groups) != n:
         raise ValueError(f"fit: {len(groups)} groups for {n} training items")
-    per_epoch = n if groups is None else len(np.unique(np.asarray(groups, dtype=object).astype(str)))
+    # the grouping is built once; each epoch only gives it that epoch's generator
+    grouped = None if groups is None else OnePerGroup(groups, generator=torch.Generator(), weights=sample_weights)
+    per_epoch = n if grouped is None else len(grouped)
     device = resolve_device(config.device)
     model.to(device)
     opt_cls = torch.optim.Adam if config.optimizer == "adam" else torch.optim.AdamW
@@ -130,8 +132,9 @@ def fit(
         _seed_all(_epoch_seed(seed, epoch))
         gen = torch.Generator().manual_seed(_epoch_seed(seed, epoch))
         sampler: Sampler[int] | None = None
-        if groups is not None:
-            sampler = OnePerGroup(groups, generator=gen, weights=sample_weights)
+        if grouped is not None:
+            grouped.generator = gen
+            sampler = grouped
         elif sample_weights is not None:
             weights = torch.as_tensor(np.asarray(sample_weights, dtype=np.float64))
             sampler = WeightedRandomSampler(weights, num_samples=n, replacement=True, generator=gen)
