@@ -11,6 +11,9 @@ labels from the teacher) -> ``train_student`` -> ``evaluate_in_sim`` (picks in t
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -37,6 +40,14 @@ LABEL_DRAWS = ("all", "one_per_scene")
 ENGINES = ("auto", "inline", "ray_data")
 RAY_DATA_MIN_SCENES = 2000
 """``pseudo_label(engine="auto")`` streams sets at least this large through Ray Data (the paper's 5 000)."""
+
+
+@functools.lru_cache(maxsize=None)
+def scale_fingerprint(scale: str) -> str:
+    """Hash of everything the named scale sets (sim, networks, training, augmentation): the platform
+    puts it in every trial key of these steps, so re-sizing a preset never reuses runs of the old one."""
+    blob = json.dumps(dataclasses.asdict(scale_named(scale)), sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
 def _begin(ctx: StepContext) -> Scale:

@@ -134,3 +134,42 @@ def test_spec_hash_tracks_the_plan(tmp_path: Path) -> None:
     assert a.spec_hash == b.spec_hash
     assert plan_of(tmp_path, scale="paper").spec_hash != a.spec_hash
     assert plan_of(tmp_path, STUDY.replace("seeds: [0, 1]", "seeds: [0]"), "s.yaml").spec_hash != a.spec_hash
+
+
+def test_a_step_modules_scale_fingerprint_is_part_of_the_key(tmp_path: Path, monkeypatch) -> None:  # noqa: ANN001
+    """Re-sizing a preset keeps its name; the step module's fingerprint of it still changes every key."""
+    import grasping.studies
+    from ablations.plan import step_scale_fingerprint
+
+    study = """\
+    name: fingerprint-test
+    scale: cpu
+    stages:
+      data:
+        step: grasping.studies:collect_sim_dataset
+        params: {n_human: 10, n_robot: 10}
+      proxy:
+        step: grasping.studies:train_affordance
+        needs: [data]
+    """
+    step_scale_fingerprint.cache_clear()
+    before = {t.stage: t.key for t in plan_of(tmp_path, study)}
+    assert before == {t.stage: t.key for t in plan_of(tmp_path, study, name="again.yaml")}
+    monkeypatch.setattr(grasping.studies, "scale_fingerprint", lambda scale: "a re-sized preset")
+    step_scale_fingerprint.cache_clear()
+    try:
+        after = {t.stage: t.key for t in plan_of(tmp_path, study, name="resized.yaml")}
+    finally:
+        step_scale_fingerprint.cache_clear()
+    assert after["data"] != before["data"] and after["proxy"] != before["proxy"]
+    assert grasping.studies.scale_fingerprint("cpu") == "a re-sized preset"
+    k = trial_key(step="m:f", params={}, seed=0, scale="cpu", upstream_keys=[])
+    assert k == trial_key(step="m:f", params={}, seed=0, scale="cpu", upstream_keys=[], scale_config=None)
+    assert k != trial_key(step="m:f", params={}, seed=0, scale="cpu", upstream_keys=[], scale_config="x")
+
+
+def test_the_grasping_fingerprint_follows_the_preset() -> None:
+    from grasping.studies import scale_fingerprint
+
+    assert scale_fingerprint("cpu") == scale_fingerprint("cpu")
+    assert len({scale_fingerprint(s) for s in ("smoke", "cpu", "paper")}) == 3

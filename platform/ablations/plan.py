@@ -7,12 +7,17 @@ same seed. So ``evaluate`` needing ``[teacher, student]`` gets one trial per (te
 teacher), and each seed is one replicate of the whole pipeline.
 
 The key hashes (step path, params, seed, scale, sorted upstream keys): two trials with equal keys
-compute the same thing, which is what lets a finished one be reused across sweeps.
+compute the same thing, which is what lets a finished one be reused across sweeps. A scale is a name,
+and what it means can change (a preset re-sized): a step module that defines
+``scale_fingerprint(scale: str) -> str`` has that fingerprint hashed into its trials' keys as well, so
+a changed preset gives new keys and no run of the old one is reused for it.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import importlib
 import itertools
 import json
 from collections.abc import Iterator, Mapping
@@ -55,14 +60,26 @@ class Trial:
         return {**self.params, "seed": self.seed}
 
 
-def trial_key(*, step: str, params: Mapping[str, Any], seed: int, scale: str, upstream_keys: list[str]) -> str:
-    """The stable content hash of a trial (short sha256 hex)."""
-    blob = json.dumps(
-        {"step": step, "params": params, "seed": seed, "scale": scale, "upstream": sorted(upstream_keys)},
-        sort_keys=True,
-        separators=(",", ":"),
-    )
+def trial_key(
+    *, step: str, params: Mapping[str, Any], seed: int, scale: str, upstream_keys: list[str],
+    scale_config: str | None = None,
+) -> str:
+    """The stable content hash of a trial (short sha256 hex); ``scale_config`` is the step module's
+    fingerprint of the scale, when it has one (keys of steps without one do not depend on it)."""
+    content: dict[str, Any] = {"step": step, "params": params, "seed": seed, "scale": scale,
+                               "upstream": sorted(upstream_keys)}  # fmt: skip
+    if scale_config is not None:
+        content["scale_config"] = scale_config
+    blob = json.dumps(content, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:KEY_HEX]
+
+
+@functools.lru_cache(maxsize=None)
+def step_scale_fingerprint(step: str, scale: str) -> str | None:
+    """``scale_fingerprint(scale)`` of the step's module, or None where the module has none."""
+    module = importlib.import_module(step.partition(":")[0])
+    fingerprint = getattr(module, "scale_fingerprint", None)
+    return None if fingerprint is None else str(fingerprint(scale))
 
 
 def format_value(value: Any) -> str:
@@ -169,7 +186,8 @@ def build_plan(study: Study, *, scale: str | None = None) -> Plan:
                 params = {**stage.params, **point}
                 upstream = {t.stage: t.key for t in chosen}
                 key = trial_key(
-                    step=stage.step, params=params, seed=seed, scale=scale, upstream_keys=list(upstream.values())
+                    step=stage.step, params=params, seed=seed, scale=scale, upstream_keys=list(upstream.values()),
+                    scale_config=step_scale_fingerprint(stage.step, scale),
                 )
                 if key in points_of:
                     # Same step, params, seed and inputs as another trial: the two would share one run.
