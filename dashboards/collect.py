@@ -11,35 +11,27 @@ is a *student* when it reads a stage with an ``angles_sampled`` parameter (the p
 from __future__ import annotations
 
 import json
-import tempfile
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from ablations.progress import Summary, build_summary
 from ablations.track import (
     FAILED,
     FINISHED,
-    MLFLOW_PARENT,
     PENDING,
     REUSED,
     RUNNING,
     SKIPPED,
-    TAG_KEY,
-    TAG_LABELS,
     TAG_ROLE,
-    TAG_STAGE,
     TAG_SUMMARY,
     TAG_SWEEP,
     TAG_UPSTREAM_RUNS,
-    TRIALS_ARTIFACT,
     TrialRecord,
     Tracker,
 )
 from mlflow.entities import Run, ViewType
-from mlflow.exceptions import MlflowException
 
 TEACHER, STUDENT, PSEUDO, EVALUATION, PROXY, OTHER = "teacher", "student", "pseudo_labels", "evaluation", "proxy", "other"
 GRASP_METRIC = "proxy_success_rate"
@@ -181,17 +173,9 @@ def _read(tracker: Tracker, sweep: str) -> tuple[Run, list[TrialRecord], dict[st
     if not parents:
         raise UnknownSweep(sweep, tracking_uri=tracker.uri, available=sweep_names(tracker))
     parent = parents[0]
-    children = tracker.client.search_runs(
-        [exp_id], filter_string=f"tags.`{MLFLOW_PARENT}` = '{parent.info.run_id}'", max_results=10000
-    )
+    children = tracker.children(parent, exp_id)
     runs = {r.info.run_id: r for r in children}
-    try:
-        with tempfile.TemporaryDirectory(prefix="ablations-trials-") as tmp:
-            listed = json.loads(Path(tracker.client.download_artifacts(parent.info.run_id, TRIALS_ARTIFACT, tmp)).read_text())
-    except (MlflowException, OSError, ValueError):  # a sweep still running (or stopped) has no trial list yet
-        listed = [{"key": r.data.tags.get(TAG_KEY, ""), "stage": r.data.tags.get(TAG_STAGE, ""),
-                   "name": r.info.run_name, "labels": json.loads(r.data.tags.get(TAG_LABELS, "{}")),
-                   "run_id": r.info.run_id} for r in sorted(children, key=lambda r: r.info.start_time or 0)]  # fmt: skip
+    listed = tracker.listed_trials(parent, children)
     records = [TrialRecord(key=i["key"], stage=i["stage"], name=i["name"], labels=i["labels"], run_id=i.get("run_id"))
                for i in listed]  # fmt: skip
     with ThreadPoolExecutor(max_workers=8) as pool:

@@ -176,6 +176,7 @@ def run_sweep(
             },
         )
         stale = tracker.kill_stale_children(parent_id, experiment_id)
+        tracker.write_trials(parent_id, records.values())
         console.print(
             f"[bold]{escape(study.name)}[/] ({plan.scale}): {len(plan)} trials, reused {reused} finished trials"
             + (f", {stale} left running by a stopped driver will rerun" if stale else "")

@@ -158,9 +158,15 @@ class Tracker:
         run = self.client.create_run(experiment_id, tags=all_tags, run_name=sweep)
         return run.info.run_id, False
 
+    def write_trials(self, run_id: str, records: Iterable[TrialRecord]) -> None:
+        """The sweep's trial list on its parent run: written when the sweep opens (reused trials with
+        their runs, the rest to come) and again when it closes, so a report of a running sweep sees
+        every trial, its new runs found among the children by key (``listed_trials``)."""
+        self.client.log_text(run_id, json.dumps([r.to_json() for r in records], indent=1), TRIALS_ARTIFACT)
+
     def close_parent(self, run_id: str, *, status: str, records: Iterable[TrialRecord]) -> None:
         records = list(records)
-        self.client.log_text(run_id, json.dumps([r.to_json() for r in records], indent=1), TRIALS_ARTIFACT)
+        self.write_trials(run_id, records)
         counts: dict[str, float] = {}
         for r in records:
             counts[f"trials_{r.status}"] = counts.get(f"trials_{r.status}", 0) + 1
@@ -254,25 +260,7 @@ class Tracker:
         if not parents:
             return None
         parent = parents[0]
-        try:
-            with tempfile.TemporaryDirectory(prefix="ablations-trials-") as tmp:
-                listed = json.loads(Path(self.client.download_artifacts(parent.info.run_id, TRIALS_ARTIFACT, tmp)).read_text())
-        except (MlflowException, OSError, ValueError):
-            listed = None
-        if listed is None:
-            children = self.client.search_runs(
-                [exp_id], filter_string=f"tags.`{MLFLOW_PARENT}` = '{parent.info.run_id}'", max_results=10000
-            )
-            listed = [
-                {
-                    "key": r.data.tags.get(TAG_KEY, ""),
-                    "stage": r.data.tags.get(TAG_STAGE, ""),
-                    "name": r.info.run_name,
-                    "labels": json.loads(r.data.tags.get(TAG_LABELS, "{}")),
-                    "run_id": r.info.run_id,
-                }
-                for r in sorted(children, key=lambda r: r.info.start_time or 0)
-            ]
+        listed = self.listed_trials(parent, self.children(parent, exp_id))
         records = []
         for item in listed:
             rec = TrialRecord(key=item["key"], stage=item["stage"], name=item["name"], labels=item["labels"])
@@ -286,6 +274,31 @@ class Tracker:
                     rec.result = self.read_result(rec.run_id)
             records.append(rec)
         return parent, records
+
+    def children(self, parent: Run, experiment_id: str) -> list[Run]:
+        """The child runs of a parent run, oldest first."""
+        found = self.client.search_runs(
+            [experiment_id], filter_string=f"tags.`{MLFLOW_PARENT}` = '{parent.info.run_id}'", max_results=10000
+        )
+        return sorted(found, key=lambda r: r.info.start_time or 0)
+
+    def listed_trials(self, parent: Run, children: list[Run]) -> list[dict[str, Any]]:
+        """The sweep's trials as listed on its parent (``write_trials``), each with its run: the listed
+        one, else the newest child run of its key (a trial that ran after the list was written). A
+        parent without a list (a sweep from before lists were written at open) lists its children."""
+        newest = {r.data.tags.get(TAG_KEY, ""): r.info.run_id for r in children}  # oldest first: the last wins
+        try:
+            with tempfile.TemporaryDirectory(prefix="ablations-trials-") as tmp:
+                listed = json.loads(Path(self.client.download_artifacts(parent.info.run_id, TRIALS_ARTIFACT, tmp)).read_text())
+        except (MlflowException, OSError, ValueError):
+            return [
+                {"key": r.data.tags.get(TAG_KEY, ""), "stage": r.data.tags.get(TAG_STAGE, ""), "name": r.info.run_name,
+                 "labels": json.loads(r.data.tags.get(TAG_LABELS, "{}")), "run_id": r.info.run_id}
+                for r in children
+            ]  # fmt: skip
+        for item in listed:
+            item["run_id"] = newest.get(item["key"]) or item.get("run_id")
+        return listed
 
     def _set_tags(self, run_id: str, tags: Mapping[str, str]) -> None:
         self.client.log_batch(run_id, tags=[RunTag(k, v) for k, v in tags.items()])
