@@ -35,4 +35,6 @@ stages:
     step: grasping.studies:train_student
     needs: [data, proxy, teacher, pseudo_labels]
     params: {weighting: teacher_score, label_draw: one_per_scene}
+    # With one label per scene, weighting within the scene changes nothing: it would repeat student's run.
+    exclude: [{top_n: 1}]
 summary: [pseudo_labels, student, student_weighted]

@@ -173,3 +173,18 @@ def test_the_grasping_fingerprint_follows_the_preset() -> None:
 
     assert scale_fingerprint("cpu") == scale_fingerprint("cpu")
     assert len({scale_fingerprint(s) for s in ("smoke", "cpu", "paper")}) == 3
+
+
+def test_exclude_leaves_out_matching_trials_and_what_would_read_them(tmp_path: Path) -> None:
+    base = plan_of(tmp_path)
+    text = STUDY.replace("    grid: {k: [1, 2, 3]}\n", "    grid: {k: [1, 2, 3]}\n    exclude: [{k: 1, lr: 0.5}, {seed: 1, n: 4}]\n")
+    plan = plan_of(tmp_path, text, "exclude.yaml")
+    distill = plan.of_stage("distill")
+    # 2 n x 2 lr x 3 k x 2 seeds = 24, less (k=1, lr=0.5) in 4 (n, seed) and (seed=1, n=4) in 6 (lr, k), one overlap
+    assert len(base.of_stage("distill")) == 24 and len(distill) == 24 - 4 - 6 + 1
+    assert not [t for t in distill if t.labels["k"] == 1 and t.labels["lr"] == 0.5]
+    assert not [t for t in distill if t.labels["seed"] == 1 and t.labels["n"] == 4]
+    # what is kept is the very trial of the full plan; evaluate follows distill
+    assert {t.key for t in distill} <= {t.key for t in base.of_stage("distill")}
+    assert {t.upstream["distill"] for t in plan.of_stage("evaluate")} == {t.key for t in distill}
+    assert len(plan.of_stage("train")) == len(base.of_stage("train"))

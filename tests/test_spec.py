@@ -192,6 +192,27 @@ BAD = [
         ["duplicate key"],
     ),
     (
+        "exclude names no grid parameter",
+        GOOD.replace("max_concurrent: 2", "max_concurrent: 2\n    exclude: [{lr: 1}, {rate: 1}]"),
+        "stages.train.exclude[1].rate",
+        17,
+        ["'rate' is not a grid parameter", "allowed: lr, seed"],
+    ),
+    (
+        "exclude value not in the grid",
+        GOOD.replace("max_concurrent: 2", "max_concurrent: 2\n    exclude: [{lr: 0.5}]"),
+        "stages.train.exclude[0].lr",
+        17,
+        ["0.5 is not among the grid values of 'lr'"],
+    ),
+    (
+        "exclude everything",
+        GOOD.replace("max_concurrent: 2", "max_concurrent: 2\n    exclude: [{}]"),
+        "stages.train.exclude[0]",
+        17,
+        ["empty mapping"],
+    ),
+    (
         "step taking seed",
         GOOD.replace("tests.toy_steps:train", "tests.toy_steps:wants_seed").replace("    grid: {lr: [0.1, 1]}\n", ""),
         "stages.train.step",

@@ -163,6 +163,13 @@ def _labels(study: Study, lineage: Mapping[str, str], points: Mapping[str, Mappi
     return labels
 
 
+def _excluded(stage: Stage, points: Mapping[str, Mapping[str, Any]], seed: int) -> bool:
+    """Whether one of the stage's ``exclude`` items matches this trial (by bare grid parameter names)."""
+    values: dict[str, Any] = {k: v for point in points.values() for k, v in point.items()}
+    values["seed"] = seed
+    return any(all(k in values and values[k] == v for k, v in entry.items()) for entry in stage.exclude)
+
+
 def build_plan(study: Study, *, scale: str | None = None) -> Plan:
     """Expand ``study`` into its trials at ``scale`` (default: the study's own)."""
     scale = check_scale(scale or study.scale)
@@ -198,9 +205,11 @@ def build_plan(study: Study, *, scale: str | None = None) -> Plan:
                         "computes (same step, params, seed and inputs); make their params differ",
                     )  # fmt: skip
                 full_lineage = {**lineage, stage_name: key}
-                points_of[key] = point
-                by_stage_points = {s: points_of[k] for s, k in full_lineage.items()}
+                by_stage_points = {s: points_of[k] for s, k in lineage.items()} | {stage_name: point}
+                if _excluded(stage, by_stage_points, seed):
+                    continue
                 labels = _labels(study, full_lineage, by_stage_points, seed)
+                points_of[key] = point
                 made.append(
                     Trial(
                         key=key,

@@ -65,6 +65,9 @@ class _StageModel(_Strict):
     retries: int = Field(0, ge=0, description="Retries of a trial whose worker was lost.")
     retry_exceptions: list[str] = Field(default_factory=list, description="Exception class names also retried.")
     max_concurrent: int | None = Field(None, ge=1, description="At most this many trials of the stage at once.")
+    exclude: list[dict[str, Any]] = Field(
+        default_factory=list, description="Combinations left out: grid values (own or upstream) or seed."
+    )
 
 
 class _StudyModel(_Strict):
@@ -130,6 +133,9 @@ class Stage:
     """Exception class names (builtin or ``module.Class``) that are retried too."""
     max_concurrent: int | None = None
     """Driver-enforced bound on running trials of this stage."""
+    exclude: tuple[Mapping[str, Any], ...] = ()
+    """Trials left out of the plan: one whose labels (grid values along its lineage, ``seed``) match every
+    item of one of these mappings, e.g. ``{top_n: 1}`` where a variant cannot differ at n = 1."""
 
 
 @dataclass(frozen=True)
@@ -391,11 +397,14 @@ def load_study(path: Path | str) -> Study:
             retries=st.retries,
             retry_exceptions=tuple(st.retry_exceptions),
             max_concurrent=st.max_concurrent,
+            exclude=tuple(dict(entry) for entry in st.exclude),
         )
 
     cycle = _find_cycle(stages)
     if cycle:
         raise fail(("stages", cycle[0], "needs"), f"cycle: {' -> '.join(cycle)}")
+    for name, stage in stages.items():
+        _check_exclude(stages, name, stage.exclude, fail)
     if len(set(raw.seeds)) != len(raw.seeds):
         raise fail(("seeds",), "seeds must be distinct")
     if raw.summary is not None:
@@ -458,6 +467,32 @@ def _check_step(st: _StageModel, sloc: Loc, fail: Callable[..., SpecError]) -> N
             raise fail((*sloc, "step"), f"{st.step}: drop parameter {p.name!r}; the platform gives it as ctx.{p.name}")
         if p.name in by_name and p.default is p.empty and p.name not in given:
             raise fail(sloc, f"{st.step} requires parameter {p.name!r}; give it in params or grid", key=True)
+
+
+def _check_exclude(
+    stages: Mapping[str, Stage], name: str, exclude: tuple[Mapping[str, Any], ...], fail: Callable[..., SpecError]
+) -> None:
+    """Every ``exclude`` item names grid values this stage's trials carry, each one a value its grid has."""
+    values: dict[str, set[str]] = {"seed": set()}
+    pending, seen = [name], set()
+    while pending:
+        current = pending.pop()
+        if current in seen:
+            continue
+        seen.add(current)
+        for key, grid in stages[current].grid.items():
+            values.setdefault(key, set()).update(json.dumps(v, sort_keys=True) for v in grid)
+        pending.extend(stages[current].needs)
+    for i, entry in enumerate(exclude):
+        loc = ("stages", name, "exclude", i)
+        if not entry:
+            raise fail(loc, "an empty mapping would leave out every trial; name grid values, e.g. {top_n: 1}")
+        for key, value in entry.items():
+            if key not in values:
+                allowed = ", ".join(sorted(values))
+                raise fail((*loc, key), f"{key!r} is not a grid parameter of this stage or its upstreams; allowed: {allowed}", key=True)
+            if key != "seed" and json.dumps(value, sort_keys=True) not in values[key]:
+                raise fail((*loc, key), f"{value!r} is not among the grid values of {key!r}, so it excludes nothing")
 
 
 def _find_cycle(stages: Mapping[str, Stage]) -> list[str] | None:
