@@ -14,7 +14,9 @@ for ((i = 0; i < ${#args[@]}; i++)); do
   [ "${args[i]}" = "--runs-dir" ] && runs_dir=${args[i + 1]:-$runs_dir}
 done
 mkdir -p "$runs_dir"
-STUDIES=(label_fraction sim_eval angles_sampled angles_sampled_sim top_n label_fraction_replicates)
+# The paper's studies, then the replicates that say how much of a small difference is noise.
+STUDIES=(label_fraction sim_eval angles_sampled angles_sampled_sim top_n
+         label_fraction_replicates top_n_replicates angles_sampled_replicates)
 for study in "${STUDIES[@]}"; do
   start=$(date +%s)
   "${ablations[@]}" sweep "experiments/$study.yaml" "$@"

@@ -37,6 +37,8 @@ MODEL_FILE = "model/model.pt"
 LABEL_SCORES = "label_scores.npy"
 WEIGHTINGS = ("uniform", "teacher_score")
 LABEL_DRAWS = ("all", "one_per_scene")
+STUDENT_REPLICATE_TAG = 1000
+"""Offset of a student's own replicate in its seed salt (a teacher replicate r salts with r itself)."""
 ENGINES = ("auto", "inline", "ray_data")
 RAY_DATA_MIN_SCENES = 2000
 """``pseudo_label(engine="auto")`` streams sets at least this large through Ray Data (the paper's 5 000)."""
@@ -241,7 +243,7 @@ def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1, 
 
 
 def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str = "uniform",
-                  label_draw: str = "all") -> dict[str, Any]:
+                  label_draw: str = "all", replicate: int = 0) -> dict[str, Any]:
     """Algorithm 2, second half: a fresh network trained exactly as the teacher on the pseudo-labels,
     judged by the proxy on the same validation scenes as the teacher.
 
@@ -250,7 +252,9 @@ def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str
     ``label_draw="all"`` makes an epoch one pass over every label (with top-n, n times the steps of
     top-1); ``"one_per_scene"`` one label per scene (drawn by ``weighting``), the same steps for every n,
     as the authors' released code trains top-n. The student of a
-    teacher ``replicate`` (when the study's student needs the teacher stage) seeds itself as that replicate."""
+    teacher ``replicate`` (when the study's student needs the teacher stage) seeds itself as that replicate.
+    Its own ``replicate`` > 0 retrains it from the same pseudo-labels with another initialisation and
+    draw of batches and augmentations: how much of a difference between students is training noise."""
     scale = _begin(ctx)
     if weighting not in WEIGHTINGS:
         raise ValueError(f"train_student weighting={weighting!r}: must be one of {', '.join(WEIGHTINGS)}")
@@ -260,6 +264,8 @@ def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str
         salt = _replicate_salt(ctx.upstream("teacher").params.get("replicate", 0))
     except KeyError:  # a study whose student does not need the teacher stage
         salt = ()
+    if _replicate_salt(replicate):  # tagged, so that it never coincides with a teacher replicate's salt
+        salt = (*salt, STUDENT_REPLICATE_TAG + replicate)
     table, splits = _dataset(ctx)
     upstream = ctx.upstream("pseudo_labels")
     labels = read_dataset(upstream.artifact("labels"), load_rgb=False)

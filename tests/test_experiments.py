@@ -46,5 +46,13 @@ def test_simulated_studies_share_the_dataset_proxy_and_teachers():
     assert len(checked) == 2 and checked <= angles
     # the replicates are new teachers (replicate 0 is label_fraction's own)
     assert not {t.key for t in plans["label_fraction_replicates"].of_stage("teacher")} & set(teachers)
+    # the student replicates retrain from their study's own pseudo-labels; every student is new
+    for name in ("top_n", "angles_sampled"):
+        reps = build_plan(load_study(EXPERIMENTS / f"{name}_replicates.yaml"))
+        assert {t.key for t in reps.of_stage("pseudo_labels")} == {t.key for t in plans[name].of_stage("pseudo_labels")}
+        students = [t for t in reps if t.stage.startswith("student")]
+        assert students and all(t.params["replicate"] == 1 for t in students)
+        assert not {t.key for t in students} & {t.key for t in plans[name].trials}
+        assert len(students) == sum(t.stage.startswith("student") for t in plans[name].trials)
     distinct = {t.key for plan in plans.values() for t in plan.trials}
     assert len(distinct) < sum(len(plan.trials) for plan in plans.values())

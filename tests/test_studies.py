@@ -149,3 +149,23 @@ def test_a_teacher_replicate_draws_other_labels_and_its_student_follows(pipeline
     assert same(weights["r0"], base) and not same(weights["r1"], base)
     with pytest.raises(ValueError, match="replicate=-1: must be an integer >= 0"):
         studies.train_teacher(InlineContext(tmp_path / "bad", upstreams=dict(up)), label_fraction=0.5, replicate=-1)
+
+
+def test_a_student_replicate_retrains_from_the_same_labels(pipeline, tmp_path):
+    """A student's own ``replicate`` > 0 is another initialisation on the same pseudo-labels; replicate 0
+    is the student as it was."""
+    _, ctxs = pipeline
+    up = {name: ctxs[name].as_upstream(name, {}) for name in ("data", "proxy", "teacher")}
+    up["pseudo_labels"] = ctxs["labels"].as_upstream("pseudo_labels", {})
+    weights = {}
+    for name, replicate in (("r0", 0), ("r1", 1)):
+        ctx = InlineContext(tmp_path / name, upstreams=dict(up))
+        studies.train_student(ctx, epochs=1, replicate=replicate)
+        weights[name] = torch.load(ctx.artifact_root / studies.MODEL_FILE, weights_only=False)["state_dict"]
+    again = InlineContext(tmp_path / "r0-again", upstreams=dict(up))
+    studies.train_student(again, epochs=1)
+    base = torch.load(again.artifact_root / studies.MODEL_FILE, weights_only=False)["state_dict"]
+    assert all(torch.equal(weights["r0"][k], base[k]) for k in base)
+    assert not all(torch.equal(weights["r1"][k], base[k]) for k in base)
+    with pytest.raises(ValueError, match="replicate=-2: must be an integer >= 0"):
+        studies.train_student(InlineContext(tmp_path / "bad", upstreams=dict(up)), epochs=1, replicate=-2)

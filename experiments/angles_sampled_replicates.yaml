@@ -1,0 +1,31 @@
+# A second run of every angles_sampled.yaml student (replicate 1: another initialisation and draw of
+# batches) on the very same teacher and pseudo-labels, reused from angles_sampled.yaml: how much of the
+# difference between the students is training noise. About 25 min at cpu scale after angles_sampled.yaml.
+#   ablations sweep experiments/angles_sampled_replicates.yaml
+name: angles_sampled_replicates
+description: >
+  Replicate 1 of the angles-sampled students (K = 1 ... 64) on that study's teacher and pseudo-labels;
+  judged by the proxy on the human-labelled validation scenes.
+scale: cpu
+seeds: [0]
+stages:
+  data:
+    step: grasping.studies:collect_sim_dataset
+    params: {n_human: 2000, n_robot: 3000}
+  proxy:
+    step: grasping.studies:train_affordance
+    needs: [data]
+  teacher:
+    step: grasping.studies:train_teacher
+    needs: [data, proxy]
+    params: {label_fraction: 1.0}
+  pseudo_labels:
+    step: grasping.studies:pseudo_label
+    needs: [data, teacher]
+    params: {top_n: 1}
+    grid: {angles_sampled: [1, 2, 4, 8, 16, 32, 64]}
+  student:
+    step: grasping.studies:train_student
+    needs: [data, proxy, teacher, pseudo_labels]
+    grid: {replicate: [1]}
+summary: [pseudo_labels, student]
