@@ -15,6 +15,7 @@ import math
 import os
 import shutil
 import tempfile
+import time
 import uuid
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -27,7 +28,16 @@ from mlflow import MlflowClient
 from ablations.checkpoints import CheckpointSync
 from ablations.pool import PoolMapper, PoolStats
 from ablations.spec import import_step
-from ablations.track import EPISODES_DIR, TAG_EPISODES, log_metrics, log_params, log_result, quiet_mlflow
+from ablations.track import (
+    EPISODES_DIR,
+    STEP_SECONDS,
+    TAG_EPISODES,
+    TAG_STEP_STARTED,
+    log_metrics,
+    log_params,
+    log_result,
+    quiet_mlflow,
+)
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -283,6 +293,8 @@ def run_trial(task: TrialTask) -> dict[str, Any]:
     # A reused worker may have served another sweep: MLflow's fluent API, if a step uses it, goes here.
     os.environ["MLFLOW_TRACKING_URI"] = task.tracking_uri
     ctx = TrialContext(task, pooled=True)
+    started = time.time()
+    ctx._client.set_tag(task.run_id, TAG_STEP_STARTED, str(int(started * 1000)))
     if task.logged_params:
         ctx.log_params(task.logged_params)
     sync = None
@@ -307,6 +319,7 @@ def run_trial(task: TrialTask) -> dict[str, Any]:
         clean = json.loads(json.dumps(dict(result), allow_nan=True))
     except (TypeError, ValueError) as e:
         raise TypeError(f"{task.step} returned a result that is not JSON-able: {e}") from None
+    log_metrics(ctx._client, task.run_id, {STEP_SECONDS: time.time() - started})
     # Before the driver marks the run FINISHED: a FINISHED run always has its result.json.
     log_result(ctx._client, task.run_id, clean)
     return {"result": clean, "episodes": ctx.episodes}
