@@ -6,6 +6,7 @@ Each part owns its config class and presets (``SimConfig``, ``NetConfig``, ``Tra
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from grasping.data.augment import AugmentConfig
@@ -28,7 +29,9 @@ class Scale:
     proxy_net: NetConfig
     """Affordance proxy network."""
     grasp_train: TrainConfig
-    """Teacher and student training."""
+    """Teacher training (and the inference batch of labelling and validation)."""
+    student_train: TrainConfig
+    """Student training: the teacher's recipe; at ``cpu`` scale fewer epochs (see ``scale``)."""
     proxy_train: TrainConfig
     """Affordance proxy training."""
     augment: AugmentConfig
@@ -47,16 +50,33 @@ class Scale:
             )
 
 
+CPU_STUDENT_EPOCHS = 2
+"""Student epochs at ``cpu`` scale (the teacher's: 4)."""
+
+
+def _student_train(name: str, grasp_train: TrainConfig) -> TrainConfig:
+    # The paper trains the student exactly as the teacher (30 epochs). At cpu scale the students are most
+    # of the simulated studies' cost, and 4 epochs put the set near three hours on 2 cores. Two epochs:
+    # a student's epoch is every training scene (3 863), so 2 of them are 7 726 samples, more than the
+    # all-labels teacher's 4 x 1 583; and the cpu students' per-epoch proxy success was level from
+    # the second epoch on (label_fraction at commit ad23f51, experiments/README.md).
+    if name == "cpu":
+        return dataclasses.replace(grasp_train, epochs=CPU_STUDENT_EPOCHS)
+    return grasp_train
+
+
 def scale(name: str) -> Scale:
     """The named scale; an unknown name raises, listing the allowed ones."""
     if name not in SCALES:
         raise ValueError(f"scale {name!r} is unknown; allowed: {', '.join(SCALES)}")
+    grasp_train = TrainConfig.preset(name, role="grasp")
     return Scale(
         name=name,
         sim=SimConfig.preset(name),
         grasp_net=NetConfig.preset(name, role="grasp"),
         proxy_net=NetConfig.preset(name, role="proxy"),
-        grasp_train=TrainConfig.preset(name, role="grasp"),
+        grasp_train=grasp_train,
+        student_train=_student_train(name, grasp_train),
         proxy_train=TrainConfig.preset(name, role="proxy"),
         augment=AugmentConfig.preset(name),
     )

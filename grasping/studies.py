@@ -44,11 +44,26 @@ RAY_DATA_MIN_SCENES = 2000
 """``pseudo_label(engine="auto")`` streams sets at least this large through Ray Data (the paper's 5 000)."""
 
 
+# Parts of a Scale a step does not read: they stay out of its fingerprint, so that re-sizing the
+# students, say, keeps the finished datasets, proxies and teachers. A step not listed hashes every part.
+_UNREAD_PARTS: dict[str, frozenset[str]] = {
+    "collect_sim_dataset": frozenset({"grasp_net", "proxy_net", "grasp_train", "student_train", "proxy_train",
+                                      "augment", "n_angles_deploy"}),
+    "train_affordance": frozenset({"grasp_net", "grasp_train", "student_train", "n_angles_deploy"}),
+    "train_teacher": frozenset({"proxy_net", "proxy_train", "student_train", "n_angles_deploy"}),
+    "pseudo_label": frozenset({"grasp_net", "proxy_net", "proxy_train", "student_train", "augment", "n_angles_deploy"}),
+    "train_student": frozenset({"proxy_net", "proxy_train", "grasp_train", "n_angles_deploy"}),
+    "evaluate_in_sim": frozenset({"grasp_net", "proxy_net", "grasp_train", "student_train", "proxy_train", "augment"}),
+}  # fmt: skip
+
+
 @functools.lru_cache(maxsize=None)
-def scale_fingerprint(scale: str) -> str:
-    """Hash of everything the named scale sets (sim, networks, training, augmentation): the platform
-    puts it in every trial key of these steps, so re-sizing a preset never reuses runs of the old one."""
-    blob = json.dumps(dataclasses.asdict(scale_named(scale)), sort_keys=True)
+def scale_fingerprint(scale: str, step: str) -> str:
+    """Hash of what the named scale sets for ``step`` (sim, networks, training, augmentation): the
+    platform puts it in the step's trial keys, so re-sizing a preset never reuses runs of the old one."""
+    parts = dataclasses.asdict(scale_named(scale))
+    unread = _UNREAD_PARTS.get(step, frozenset())
+    blob = json.dumps({k: v for k, v in parts.items() if k not in unread}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
@@ -279,7 +294,7 @@ def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str
     proxy = load_model(ctx.upstream("proxy").artifact(MODEL_FILE))
     model, history = fit_student(
         train, val_ds=val, proxy=proxy, net_config=scale.grasp_net,
-        train_config=_train_config(scale.grasp_train, epochs), seed=_seed(ctx, 41, *salt),
+        train_config=_train_config(scale.student_train, epochs), seed=_seed(ctx, 41, *salt),
         checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
         sample_weights=weights, groups=list(labels.scene_id) if label_draw == "one_per_scene" else None,
     )

@@ -443,3 +443,15 @@ def test_train_config_validates_and_names_presets() -> None:
     assert (paper.epochs, paper.batch_size, paper.lr, paper.min_lr, paper.weight_decay) == (30, 8, 1e-3, 2e-6, 1e-5)
     assert TrainConfig.preset("paper", role="proxy").batch_size == 16
     assert TrainConfig().ban_radius_px(338) == 10
+
+
+def test_students_train_as_teachers_but_for_fewer_epochs_at_cpu_scale() -> None:
+    from dataclasses import replace
+
+    from grasping.presets import CPU_STUDENT_EPOCHS, scale
+
+    for name in ("smoke", "paper"):
+        assert scale(name).student_train == scale(name).grasp_train
+    cpu = scale("cpu")
+    assert (cpu.grasp_train.epochs, cpu.student_train.epochs) == (4, CPU_STUDENT_EPOCHS) == (4, 2)
+    assert replace(cpu.student_train, epochs=4) == cpu.grasp_train

@@ -155,24 +155,46 @@ def test_a_step_modules_scale_fingerprint_is_part_of_the_key(tmp_path: Path, mon
     step_scale_fingerprint.cache_clear()
     before = {t.stage: t.key for t in plan_of(tmp_path, study)}
     assert before == {t.stage: t.key for t in plan_of(tmp_path, study, name="again.yaml")}
-    monkeypatch.setattr(grasping.studies, "scale_fingerprint", lambda scale: "a re-sized preset")
+    monkeypatch.setattr(grasping.studies, "scale_fingerprint", lambda scale, step: f"{step} re-sized")
     step_scale_fingerprint.cache_clear()
     try:
         after = {t.stage: t.key for t in plan_of(tmp_path, study, name="resized.yaml")}
     finally:
         step_scale_fingerprint.cache_clear()
     assert after["data"] != before["data"] and after["proxy"] != before["proxy"]
-    assert grasping.studies.scale_fingerprint("cpu") == "a re-sized preset"
+    assert grasping.studies.scale_fingerprint("cpu", "train_affordance") == "train_affordance re-sized"
     k = trial_key(step="m:f", params={}, seed=0, scale="cpu", upstream_keys=[])
     assert k == trial_key(step="m:f", params={}, seed=0, scale="cpu", upstream_keys=[], scale_config=None)
     assert k != trial_key(step="m:f", params={}, seed=0, scale="cpu", upstream_keys=[], scale_config="x")
 
 
-def test_the_grasping_fingerprint_follows_the_preset() -> None:
+def test_the_grasping_fingerprint_follows_the_parts_of_the_preset_a_step_reads(monkeypatch) -> None:  # noqa: ANN001
+    import dataclasses
+
+    import grasping.presets
+    import grasping.studies
     from grasping.studies import scale_fingerprint
 
-    assert scale_fingerprint("cpu") == scale_fingerprint("cpu")
-    assert len({scale_fingerprint(s) for s in ("smoke", "cpu", "paper")}) == 3
+    steps = ("collect_sim_dataset", "train_affordance", "train_teacher", "pseudo_label", "train_student",
+             "evaluate_in_sim", "some_new_step")  # fmt: skip
+    before = {step: scale_fingerprint("cpu", step) for step in steps}
+    assert before == {step: scale_fingerprint("cpu", step) for step in steps}
+    assert len({scale_fingerprint(s, "train_student") for s in ("smoke", "cpu", "paper")}) == 3
+    # Re-size the students only: their fingerprint (and that of a step nobody listed) changes, no other.
+    real = grasping.presets.scale
+
+    def resized(name: str):  # noqa: ANN202
+        sc = real(name)
+        return dataclasses.replace(sc, student_train=dataclasses.replace(sc.student_train, epochs=7))
+
+    monkeypatch.setattr(grasping.studies, "scale_named", resized)
+    scale_fingerprint.cache_clear()
+    try:
+        changed = {step for step in steps if scale_fingerprint("cpu", step) != before[step]}
+    finally:
+        monkeypatch.undo()
+        scale_fingerprint.cache_clear()
+    assert changed == {"train_student", "some_new_step"}
 
 
 def test_exclude_leaves_out_matching_trials_and_what_would_read_them(tmp_path: Path) -> None:

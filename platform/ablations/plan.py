@@ -9,8 +9,9 @@ teacher), and each seed is one replicate of the whole pipeline.
 The key hashes (step path, params, seed, scale, sorted upstream keys): two trials with equal keys
 compute the same thing, which is what lets a finished one be reused across sweeps. A scale is a name,
 and what it means can change (a preset re-sized): a step module that defines
-``scale_fingerprint(scale: str) -> str`` has that fingerprint hashed into its trials' keys as well, so
-a changed preset gives new keys and no run of the old one is reused for it.
+``scale_fingerprint(scale: str, step: str) -> str`` (``step``: the function's name) has that
+fingerprint hashed into the step's trial keys as well, so a changed preset gives new keys and no run of
+the old one is reused for it.
 """
 
 from __future__ import annotations
@@ -76,10 +77,10 @@ def trial_key(
 
 @functools.lru_cache(maxsize=None)
 def step_scale_fingerprint(step: str, scale: str) -> str | None:
-    """``scale_fingerprint(scale)`` of the step's module, or None where the module has none."""
-    module = importlib.import_module(step.partition(":")[0])
-    fingerprint = getattr(module, "scale_fingerprint", None)
-    return None if fingerprint is None else str(fingerprint(scale))
+    """``scale_fingerprint(scale, function name)`` of the step's module, or None where it has none."""
+    module_name, _, function = step.partition(":")
+    fingerprint = getattr(importlib.import_module(module_name), "scale_fingerprint", None)
+    return None if fingerprint is None else str(fingerprint(scale, function))
 
 
 def format_value(value: Any) -> str:
