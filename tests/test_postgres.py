@@ -109,7 +109,7 @@ def test_eight_concurrent_trials_log_through_a_postgres_backed_server(
     for rec in out.records:
         run = client.get_run(rec.run_id)
         assert run.info.status == "FINISHED"
-        assert set(run.data.metrics) == {f"m{j}" for j in range(WIDTH)}
+        assert set(run.data.metrics) == {f"m{j}" for j in range(WIDTH)} | {"step_seconds"}
         for j in range(WIDTH):
             history = sorted((m.step, m.value) for m in client.get_metric_history(rec.run_id, f"m{j}"))
             assert history == [(s, float(s * WIDTH + j)) for s in range(N_STEPS)]  # nothing lost, nothing twice
