@@ -87,6 +87,7 @@ def test_first_run_tracks_parent_children_params_metrics_artifacts(main_sweep, m
         # measured in the worker: the step alone, not the run's wait for a CPU
         assert 0 <= run.data.metrics["step_seconds"] <= (run.info.end_time - run.info.start_time) / 1000
         assert run.info.start_time <= int(run.data.tags["ablations.step_started_ms"]) <= run.info.end_time
+        assert rec.step_s is not None and 0 <= rec.step_s <= rec.duration_s  # the driver's view: launch to end
 
     data = kids[next(n for n in kids if n.startswith("data["))]
     assert data.data.params["n"] == "5" and data.data.params["seed"] == "0"

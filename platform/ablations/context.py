@@ -319,7 +319,8 @@ def run_trial(task: TrialTask) -> dict[str, Any]:
         clean = json.loads(json.dumps(dict(result), allow_nan=True))
     except (TypeError, ValueError) as e:
         raise TypeError(f"{task.step} returned a result that is not JSON-able: {e}") from None
-    log_metrics(ctx._client, task.run_id, {STEP_SECONDS: time.time() - started})
+    step_s = time.time() - started
+    log_metrics(ctx._client, task.run_id, {STEP_SECONDS: step_s})
     # Before the driver marks the run FINISHED: a FINISHED run always has its result.json.
     log_result(ctx._client, task.run_id, clean)
-    return {"result": clean, "episodes": ctx.episodes}
+    return {"result": clean, "episodes": ctx.episodes, "step_s": step_s}

@@ -151,6 +151,7 @@ class Driver:
             self.tracker.fail_trial(rec.run_id or "", error=f"{rec.name} failed (trial key {key})\n\n{text}")
         else:
             rec.status, rec.result, rec.episodes = FINISHED, out["result"], int(out["episodes"])
+            rec.step_s = out.get("step_s")
             self.tracker.finish_trial(rec.run_id or "", result=None)  # the worker logged result.json
         self.progress.ended(key)
 

@@ -196,6 +196,9 @@ class SweepProgress:
         if key in self._started:
             rec.duration_s = time.monotonic() - self._started[key]
         took = f" in {rec.duration_s:.1f} s" if rec.duration_s is not None else ""
+        if rec.step_s is not None and rec.duration_s is not None and rec.duration_s - rec.step_s >= 1:
+            # Ray queues a launched trial until a CPU frees up: say how much of the time was that wait.
+            took = f" in {rec.step_s:.1f} s (after {rec.duration_s - rec.step_s:.0f} s waiting for resources)"
         name = escape(rec.name)
         if rec.status == FINISHED:
             self.note(f"[green]✓[/] {name} finished{took}")

@@ -107,6 +107,9 @@ class TrialRecord:
     error: str | None = None
     skipped_because: str | None = None
     duration_s: float | None = None
+    """Seconds from launch to end, as the driver saw them (a wait for CPUs included)."""
+    step_s: float | None = None
+    """Seconds the step itself took in its worker."""
 
     def to_json(self) -> dict[str, Any]:
         return {
