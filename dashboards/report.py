@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ablations.plan import format_value
+from ablations.track import STEP_SECONDS
 from mlflow.exceptions import MlflowException
 
 from dashboards import aggregate, agreement, figures
@@ -125,6 +126,22 @@ def trial_tables(data: SweepData) -> list[TableData]:
     return out
 
 
+def compute_table(data: SweepData) -> TableData:
+    """Minutes the steps of each stage took in their workers (``step_seconds``), a trial reused from
+    another sweep counted where it ran: what the sweep costs from scratch on the same machine, before
+    trials run side by side. Runs from before the metric existed are counted as untimed."""
+    rows, total, timed_all = [], 0.0, 0
+    for stage in data.stages:
+        trials = [t for t in data.trials if t.stage == stage]
+        timed = [float(t.metrics[STEP_SECONDS]) for t in trials if STEP_SECONDS in t.metrics]
+        total, timed_all = total + sum(timed), timed_all + len(timed)
+        rows.append([stage, str(len(trials)), str(len(timed)),
+                     f"{sum(timed) / 60:.1f}" if timed else "-", f"{sum(timed) / 60 / len(timed):.1f}" if timed else "-"])  # fmt: skip
+    rows.append(["all stages", str(len(data.trials)), str(timed_all), f"{total / 60:.1f}" if timed_all else "-", ""])
+    columns = ["stage", "trials", "timed", "step minutes in all", "per timed trial"]
+    return TableData("compute by stage (the steps' own time in their workers)", columns, rows)
+
+
 def sweep_warnings(data: SweepData) -> list[str]:
     if not data.trials:
         return [f"sweep {data.sweep!r} has no trial runs (parent run {data.parent_run_id}): nothing to plot"]
@@ -150,7 +167,8 @@ def build_report(*, tracking_uri: str, sweep: str, out_dir: Path, scenes: int = 
     meta = {"parent run": data.parent_run_id, "scale": tags.get("ablations.scale", "?"),
             "commit": tags.get("ablations.git_commit", "?"), "trials": len(data.trials),
             "tracking": tracking_uri}  # fmt: skip
-    html = page(sweep=sweep, meta=meta, warnings=warnings, items=items, tables=trial_tables(data))
+    tables = trial_tables(data) + ([compute_table(data)] if data.trials else [])
+    html = page(sweep=sweep, meta=meta, warnings=warnings, items=items, tables=tables)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"{_safe(sweep)}.html"

@@ -140,6 +140,8 @@ def log_sweep(uri: str, study_file: Path, *, artifacts: dict[str, Path] | None, 
             for prefix, (bal, correct, prob, n) in PROXY_VERDICTS.items():
                 metrics |= {f"{prefix}proxy_balanced_accuracy": bal, f"{prefix}proxy_accuracy": correct / n,
                             f"{prefix}proxy_mean_prob": prob, f"{prefix}proxy_picks": n}  # fmt: skip
+        # the step's own time, as workers log it: 60 s per trial of the stage's position in the plan
+        metrics["step_seconds"] = 60.0 * (1 + plan.study.topological().index(trial.stage))
         log_metrics(tracker.client, rec.run_id, metrics)
         if artifacts and trial.stage == "data":
             tracker.client.log_artifact(rec.run_id, str(artifacts["dataset"]))
@@ -210,6 +212,14 @@ def test_full_sweep_report_renders_every_figure_in_chromium(full_report, mlflow_
     low, high = wilson_interval(15, 20)
     assert f"validation picks 0.800 0.750 [{low:.3f}, {high:.3f}]" in shown.text
     assert "7 of 7 figures loaded" in shown.text
+    # compute by stage: each stage's trials times the minutes log_sweep gave them
+    plan = build_plan(load_study(next(Path(page).parents[1].glob("report-*.yaml"))))
+    minutes = 0
+    for i, stage in enumerate(plan.study.topological(), start=1):
+        n = len(plan.of_stage(stage))
+        minutes += n * i
+        assert f"{stage} {n} {n} {float(n * i):.1f} {float(i):.1f}" in shown.text, stage
+    assert f"all stages {len(plan)} {len(plan)} {float(minutes):.1f}" in shown.text
     # --figures: the same figures as PNG files, named after the sweep and the figure
     files = sorted(re.findall(r"^figure: (.+\.png)$", out, re.M))
     assert len(files) == 7 and all(Path(f).read_bytes().startswith(b"\x89PNG") for f in files)
