@@ -22,9 +22,17 @@ stages:
     step: grasping.studies:train_teacher
     needs: [data, proxy]
     params: {label_fraction: 1.0}
-  pseudo_labels:
-    step: grasping.studies:pseudo_label
+  label_sets:
+    # One teacher pass for every label set of the angles and top-n studies: a scene's K angles are the
+    # first K of one draw of 64 and top-n picks are greedy, so each (K, n) below is what its own
+    # pseudo_label trial would give (the trial is shared by every study that names it the same way).
+    step: grasping.studies:label_sets
     needs: [data, teacher]
+    params: {angle_counts: [1, 2, 4, 8, 16, 32, 64], top_n: 4}
+    resources: {cpus: 2}  # every later stage waits for it: its pool takes both cores of a laptop
+  pseudo_labels:
+    step: grasping.studies:select_pseudo_labels
+    needs: [data, label_sets]
     params: {angles_sampled: 16}
     grid: {top_n: [1, 2, 3, 4]}
   student:

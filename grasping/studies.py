@@ -7,6 +7,8 @@ returned as JSON-able values; files (datasets, models, episodes) travel as artif
 Data flow of the paper: ``collect_sim_dataset`` -> ``train_affordance`` (all robot experience) ->
 ``train_teacher`` (a fraction of the human-labelled picks) -> ``pseudo_label`` (every training scene,
 labels from the teacher) -> ``train_student`` -> ``evaluate_in_sim`` (picks in the pybullet cell).
+Studies that compare label sets of one teacher label once with ``label_sets`` and take each set out
+of it with ``select_pseudo_labels``.
 """
 
 from __future__ import annotations
@@ -28,13 +30,23 @@ from grasping.episode import collect_attempts, episode_id
 from grasping.evaluation import evaluate_models, proxy_agreement
 from grasping.learning.config import TrainConfig
 from grasping.learning.persist import load_model, save_model
-from grasping.learning.batch_labeller import INPUT_COLUMNS, TeacherBatchLabeller, concat_columns, label_dataset_inline
+from grasping.learning.batch_labeller import (
+    INPUT_COLUMNS,
+    TeacherBatchLabeller,
+    concat_columns,
+    label_dataset_inline,
+    select_labels,
+)
 from grasping.learning.training import train_proxy, train_student as fit_student, train_teacher as fit_teacher
 from grasping.presets import Scale, scale as scale_named
 
 SPLITS = {"train": 0.8, "val": 0.1, "test": 0.1}
 MODEL_FILE = "model/model.pt"
 LABEL_SCORES = "label_scores.npy"
+LABEL_SETS = "label_sets.npz"
+"""``label_sets``' artifact: the label columns of every angle count (``batch_labeller.LABEL_COLUMNS``)."""
+LABEL_CHUNK_IMAGES = 64
+"""Images per backbone call when labelling: measured fastest on CPU (benchmarks/labelling.py)."""
 WEIGHTINGS = ("uniform", "teacher_score")
 LABEL_DRAWS = ("all", "one_per_scene")
 STUDENT_REPLICATE_TAG = 1000
@@ -52,6 +64,9 @@ _UNREAD_PARTS: dict[str, frozenset[str]] = {
     "train_affordance": frozenset({"grasp_net", "grasp_train", "student_train", "n_angles_deploy"}),
     "train_teacher": frozenset({"proxy_net", "proxy_train", "student_train", "n_angles_deploy"}),
     "pseudo_label": frozenset({"grasp_net", "proxy_net", "proxy_train", "student_train", "augment", "n_angles_deploy"}),
+    "label_sets": frozenset({"grasp_net", "proxy_net", "proxy_train", "student_train", "augment", "n_angles_deploy"}),
+    "select_pseudo_labels": frozenset({"grasp_net", "proxy_net", "proxy_train", "student_train", "augment",
+                                       "n_angles_deploy"}),
     "train_student": frozenset({"proxy_net", "proxy_train", "grasp_train", "n_angles_deploy"}),
     "evaluate_in_sim": frozenset({"grasp_net", "proxy_net", "grasp_train", "student_train", "proxy_train", "augment"}),
 }  # fmt: skip
@@ -215,6 +230,46 @@ def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1, 
     ``auto`` takes Ray Data for sets of at least ``RAY_DATA_MIN_SCENES`` scenes. Both give the same labels:
     each scene's angles are drawn from (seed, scene id)."""
     scale = _begin(ctx)
+    cols, scenes, used = _label_pass(ctx, scale, angle_counts=[angles_sampled], top_n=top_n, engine=engine)
+    return {**_write_pseudo_labels(ctx, scale, scenes, cols), "engine": used}
+
+
+def label_sets(ctx: StepContext, *, angle_counts: list[int], top_n: int = 1, engine: str = "auto") -> dict[str, Any]:
+    """``pseudo_label`` for several angle counts K at once, up to ``top_n`` grasps each, from one teacher
+    pass at the largest K: a scene's K angles are the first K of one draw, so each K's labels are the
+    ones its own ``pseudo_label`` trial would give. ``select_pseudo_labels`` takes one K and n <= top_n
+    out of it; the angles and top-n studies label once instead of once per value."""
+    scale = _begin(ctx)
+    if not isinstance(angle_counts, list) or not angle_counts or not all(
+            isinstance(k, int) and not isinstance(k, bool) and 1 <= k <= scale.n_angles for k in angle_counts):
+        raise ValueError(f"label_sets angle_counts={angle_counts!r}: must be a non-empty list of integers "
+                         f"in [1, {scale.n_angles}]")
+    cols, scenes, used = _label_pass(ctx, scale, angle_counts=angle_counts, top_n=top_n, engine=engine)
+    np.savez_compressed(ctx.workdir / LABEL_SETS, **{k: (v.astype(str) if k == "scene_id" else v) for k, v in cols.items()})
+    ctx.log_artifact(ctx.workdir / LABEL_SETS)
+    return {"n_scenes": len(scenes), "n_labels": len(cols["rank"]), "engine": used}
+
+
+def select_pseudo_labels(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1) -> dict[str, Any]:
+    """The pseudo-labels of one angle count and top-n, taken from the upstream ``label_sets`` stage:
+    the same labels, artifacts and result as a ``pseudo_label`` trial with these parameters."""
+    scale = _begin(ctx)
+    upstream = ctx.upstream("label_sets")
+    counts, most = list(upstream.params.get("angle_counts", [])), int(upstream.params.get("top_n", 1))
+    if angles_sampled not in counts or not 1 <= top_n <= most:
+        raise ValueError(f"select_pseudo_labels angles_sampled={angles_sampled}, top_n={top_n}: stage "
+                         f"{upstream.stage!r} labelled angle counts {counts} with top_n up to {most}")
+    with np.load(upstream.artifact(LABEL_SETS), allow_pickle=False) as stored:
+        cols = {name: stored[name] for name in stored.files}
+    table, splits = _dataset(ctx)
+    chosen = select_labels(cols, angles_sampled=angles_sampled, top_n=top_n)
+    return {**_write_pseudo_labels(ctx, scale, _part(table, splits, "train"), chosen),
+            "engine": upstream.result.get("engine", "")}
+
+
+def _label_pass(ctx: StepContext, scale: Scale, *, angle_counts: list[int], top_n: int,
+                engine: str) -> tuple[dict[str, np.ndarray], GraspTable, str]:
+    """One teacher pass over every training scene: the label columns of every K, the scenes, the engine."""
     if engine not in ENGINES:
         raise ValueError(f"pseudo_label engine={engine!r}: must be one of {', '.join(ENGINES)}")
     table, splits = _dataset(ctx)
@@ -222,9 +277,9 @@ def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1, 
     use_ray = engine == "ray_data" or (engine == "auto" and len(scenes) >= RAY_DATA_MIN_SCENES)
     labeller = {
         "model_path": str(ctx.upstream("teacher").artifact(MODEL_FILE)),
-        "height": scenes.height, "width": scenes.width, "angles_sampled": angles_sampled, "top_n": top_n,
-        "n_angles": scale.n_angles, "ban_radius_px": scale.grasp_train.ban_radius_px(scenes.width),
-        "seed": _seed(ctx, 30), "batch_size": scale.grasp_train.eval_batch_size,
+        "height": scenes.height, "width": scenes.width, "angle_counts": [int(k) for k in angle_counts],
+        "top_n": top_n, "n_angles": scale.n_angles, "ban_radius_px": scale.grasp_train.ban_radius_px(scenes.width),
+        "seed": _seed(ctx, 30), "batch_size": scale.grasp_train.eval_batch_size, "chunk_size": LABEL_CHUNK_IMAGES,
         "scene_ids": sorted(splits["train"]), "allowed_mask": scale.sim.workspace.graspable_mask().tolist(),
         # A pool's workers share the trial's CPUs one each; inline, the trial's process takes them all.
         "threads": 1 if use_ray else max(1, int(ctx.cpus)),
@@ -235,7 +290,11 @@ def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1, 
                                 columns=list(INPUT_COLUMNS), rows_per_batch=64)
     else:
         parts = label_dataset_inline(dataset_dir, **labeller)
-    cols = concat_columns(parts)
+    return concat_columns(parts), scenes, "ray_data" if use_ray else "inline"
+
+
+def _write_pseudo_labels(ctx: StepContext, scale: Scale, scenes: GraspTable, cols: dict[str, np.ndarray]) -> dict[str, Any]:
+    """One label set on ``scenes`` as the ``labels`` dataset artifact and its teacher scores; the result."""
     row_of = {str(scene): i for i, scene in enumerate(scenes.scene_id)}
     index = np.array([row_of[str(scene)] for scene in cols["scene_id"]], dtype=np.int64)
     labelled = scenes.subset(index).with_labels(
@@ -253,7 +312,6 @@ def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1, 
         "n_scenes": len(scenes),
         "n_labels": len(index),
         "mean_teacher_score": float(scores.mean()) if len(scores) else float("nan"),
-        "engine": "ray_data" if use_ray else "inline",
     }
 
 

@@ -28,17 +28,17 @@ def test_simulated_studies_share_the_dataset_proxy_and_teachers():
     teachers = {t.key: t.labels for t in plans["label_fraction"].of_stage("teacher")}
     for name in ("angles_sampled", "angles_sampled_sim", "top_n", "sim_eval"):
         assert {t.key for t in plans[name].of_stage("teacher")} <= set(teachers), name
-    # the top-1, 16-angle labels and student of the angles study (and of top-n trained on every label)
-    # are label_fraction's at 1.0; top_n's students draw one label per scene, a recipe of their own
+    # the angles and top-n studies label once: one label_sets trial, from which each takes its sets;
+    # the 16-angle top-1 labels (and the student trained on every label) are one trial in all of them
     def at(name: str, stage: str, param: str, value: float) -> set[str]:
         return {t.key for t in plans[name].of_stage(stage) if t.labels[param] == value}
 
+    sharing = ("angles_sampled", "angles_sampled_sim", "top_n", "top_n_every_label")
+    assert len({t.key for name in sharing for t in plans[name].of_stage("label_sets")}) == 1
     for stage in ("pseudo_labels", "student"):
-        at_one = at("label_fraction", stage, "label_fraction", 1.0)
-        assert at("angles_sampled", stage, "angles_sampled", 16) == at_one, stage
-        assert at("top_n_every_label", stage, "top_n", 1) == at_one, stage
-    assert at("top_n", "pseudo_labels", "top_n", 1) == at("label_fraction", "pseudo_labels", "label_fraction", 1.0)
-    assert not at("top_n", "student", "top_n", 1) & at("label_fraction", "student", "label_fraction", 1.0)
+        assert at("angles_sampled", stage, "angles_sampled", 16) == at("top_n_every_label", stage, "top_n", 1), stage
+    assert at("top_n", "pseudo_labels", "top_n", 1) == at("angles_sampled", "pseudo_labels", "angles_sampled", 16)
+    assert not at("top_n", "student", "top_n", 1) & at("angles_sampled", "student", "angles_sampled", 16)
     assert {t.params.get("label_draw") for t in plans["top_n"].trials if t.stage.startswith("student")} == {"one_per_scene"}
     # the simulated check of the angles study judges that study's own students
     angles = {t.key for t in plans["angles_sampled"].of_stage("student")}

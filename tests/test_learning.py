@@ -24,7 +24,10 @@ from grasping.learning.proxy import ProxyLoss, balanced_accuracy, balanced_weigh
 from grasping.learning.pseudo_labels import (
     PseudoLabelDataset,
     pseudo_label,
+    pseudo_label_sets,
     sample_angle_sets,
+    scene_angle_orders,
+    scene_angle_sets,
     stack_depths,
     top_n_with_ban,
 )
@@ -284,6 +287,32 @@ def test_pseudo_labels_shapes_angles_and_ban() -> None:
     assert all(lab.angle_index in sets[lab.scene_index] for lab in labels)
     with pytest.raises(ValueError, match="angles_sampled=65"):
         pseudo_label(perfect, depths, angles_sampled=65, top_n=1, ban_radius_px=4, rng=rng, batch_size=4)
+
+
+def test_one_pass_labels_every_angle_count_and_top_n_as_its_own_pass_would() -> None:
+    """The K-angle sets are prefixes of one draw per scene, so a 16-angle top-3 pass gives each smaller
+    K's labels (and each n's, as the first n ranks) exactly as their own passes do."""
+    rng = np.random.default_rng(8)
+    depths = np.stack([make_scene(rng)[0] for _ in range(6)])
+    torch.manual_seed(3)
+    model = RotationNet(BarDetector(), depth_mean_m=0.0, depth_std_m=0.01)
+    ids = [f"scene-{i}" for i in range(6)]
+    orders = scene_angle_orders(ids, 16, n_angles=64, seed=4)
+    assert (scene_angle_sets(ids, 4, n_angles=64, seed=4) == np.sort(orders[:, :4], axis=1)).all()
+    sets = pseudo_label_sets(model, depths, angle_orders=orders, angle_counts=[16, 1, 4], top_n=3, ban_radius_px=4,
+                             batch_size=4, chunk_size=5)
+    assert sorted(sets) == [1, 4, 16]
+    for k in (1, 4, 16):
+        for n in (1, 3):
+            own = pseudo_label(model, depths, angles_sampled=k, top_n=n, ban_radius_px=4, batch_size=3,
+                               angle_sets=scene_angle_sets(ids, k, n_angles=64, seed=4))
+            shared = [lab for lab in sets[k] if lab.rank < n]
+            assert [(a.scene_index, a.rank, a.row, a.col, a.angle_index) for a in own] == [
+                (b.scene_index, b.rank, b.row, b.col, b.angle_index) for b in shared], (k, n)
+            np.testing.assert_allclose([a.score for a in own], [b.score for b in shared], rtol=1e-5)
+    with pytest.raises(ValueError, match=r"angle_orders shape \(6, 4\) must be \(6, 16\)"):
+        pseudo_label_sets(model, depths, angle_orders=orders[:, :4], angle_counts=[16], top_n=1, ban_radius_px=4,
+                          batch_size=4)
 
 
 def test_student_trains_on_teacher_pseudo_labels(teacher, attempts) -> None:

@@ -130,6 +130,38 @@ def test_pseudo_labels_do_not_depend_on_the_engine_or_batching(pipeline, tmp_pat
         studies.pseudo_label(ctx, engine="spark")
 
 
+def test_label_sets_give_each_studys_labels_from_one_pass(pipeline, tmp_path):
+    """``label_sets`` then ``select_pseudo_labels`` write what a ``pseudo_label`` trial with the same K
+    and n writes (labels, scores, result), from one teacher pass for several K and n."""
+    import numpy as np
+
+    _, ctxs = pipeline
+    up = {"data": ctxs["data"].as_upstream("data", {}), "teacher": ctxs["teacher"].as_upstream("teacher", {})}
+    sets = InlineContext(tmp_path / "sets", upstreams=dict(up))
+    params = {"angle_counts": [2, 4], "top_n": 2}
+    made = studies.label_sets(sets, **params)
+    sets.log_params(params)  # as the platform does: a downstream trial reads them
+    assert made["n_labels"] > made["n_scenes"] and (sets.artifact_root / studies.LABEL_SETS).is_file()
+    for k, n in ((4, 2), (2, 1), (2, 2)):
+        own = InlineContext(tmp_path / f"own{k}{n}", upstreams=dict(up))
+        mine = studies.pseudo_label(own, angles_sampled=k, top_n=n)
+        taken = InlineContext(tmp_path / f"taken{k}{n}", upstreams={"data": up["data"],
+                                                                  "label_sets": sets.as_upstream("label_sets", made)})
+        theirs = studies.select_pseudo_labels(taken, angles_sampled=k, top_n=n)
+        assert mine.keys() == theirs.keys() and mine["n_labels"] == theirs["n_labels"]
+        assert mine["mean_teacher_score"] == pytest.approx(theirs["mean_teacher_score"], rel=1e-5)
+        a, b = read_dataset(own.artifact_root / "labels"), read_dataset(taken.artifact_root / "labels")
+        assert list(a.scene_id) == list(b.scene_id) and (a.row == b.row).all() and (a.col == b.col).all()
+        assert (a.angle_index == b.angle_index).all()
+        np.testing.assert_allclose(np.load(own.artifact_root / studies.LABEL_SCORES),
+                                   np.load(taken.artifact_root / studies.LABEL_SCORES), rtol=1e-5)
+    for bad in ({"angles_sampled": 8, "top_n": 1}, {"angles_sampled": 4, "top_n": 3}):
+        with pytest.raises(ValueError, match=r"labelled angle counts \[2, 4\] with top_n up to 2"):
+            studies.select_pseudo_labels(taken, **bad)
+    with pytest.raises(ValueError, match=r"angle_counts=\[0, 4\]: must be a non-empty list of integers in \[1, "):
+        studies.label_sets(sets, angle_counts=[0, 4])
+
+
 def test_a_teacher_replicate_draws_other_labels_and_its_student_follows(pipeline, tmp_path):
     """``replicate`` re-trains on the same dataset with another labelled subset and initialisation;
     replicate 0 is the trial as it was before replicates existed."""

@@ -3,7 +3,9 @@
 For each scene, ``angles_sampled`` (K) distinct indices are drawn uniformly from the ``n_angles`` grid
 (the paper's ablation: K = 1 ... 64), the teacher scores them in one wrapper call per batch, and the
 argmax over (angle, row, col) is the label. With ``top_n`` > 1 a (2r+1) x (2r+1) window around each
-chosen pixel is banned across all angles and the next argmax taken, n times.
+chosen pixel is banned across all angles and the next argmax taken, n times. A scene's K angles are
+the first K of one draw, and top-n picks are greedy, so one pass at the largest K and n gives the
+labels of every smaller K and n (``pseudo_label_sets``): the angles and top-n studies share it.
 
 The released code drew these labels online at every training step; here they are drawn once, before
 the student trains, so that a study can store, inspect and reuse them (augmentation then turns the
@@ -48,16 +50,23 @@ def sample_angle_sets(n_scenes: int, k: int, *, n_angles: int, rng: np.random.Ge
     return np.sort(np.argsort(rng.random((n_scenes, n_angles)), axis=1)[:, :k], axis=1)
 
 
-def scene_angle_sets(scene_ids: Sequence[str], k: int, *, n_angles: int, seed: int) -> np.ndarray:
-    """(n_scenes, k) angle sets drawn per scene from ``(seed, scene id)``: the same scene gets the same
-    angles however the scenes are batched or spread over workers (in-process and Ray Data agree)."""
+def scene_angle_orders(scene_ids: Sequence[str], k: int, *, n_angles: int, seed: int) -> np.ndarray:
+    """(n_scenes, k): the first k of a permutation of the grid drawn per scene from ``(seed, scene id)``,
+    in drawn order. The same scene gets the same angles however the scenes are batched or spread over
+    workers (in-process and Ray Data agree), and its K-angle set for any K < k is the first K of them:
+    one teacher pass at the largest K labels every smaller K (``pseudo_label_sets``)."""
     if not 1 <= k <= n_angles:
         raise ValueError(f"angles_sampled={k}: must be in [1, {n_angles}]")
     out = np.empty((len(scene_ids), k), dtype=np.int64)
     for i, scene in enumerate(scene_ids):
         rng = np.random.default_rng([int(seed), zlib.crc32(str(scene).encode())])
-        out[i] = np.sort(rng.permutation(n_angles)[:k])
+        out[i] = rng.permutation(n_angles)[:k]
     return out
+
+
+def scene_angle_sets(scene_ids: Sequence[str], k: int, *, n_angles: int, seed: int) -> np.ndarray:
+    """(n_scenes, k) the scenes' K-angle sets of ``scene_angle_orders``, ascending."""
+    return np.sort(scene_angle_orders(scene_ids, k, n_angles=n_angles, seed=seed), axis=1)
 
 
 def top_n_with_ban(scores: Tensor, *, top_n: int, ban_radius_px: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -103,37 +112,73 @@ def pseudo_label(
     ban_radius_px: int,
     rng: np.random.Generator | None = None,
     batch_size: int,
+    chunk_size: int | None = None,
     allowed_mask: np.ndarray | None = None,
     angle_sets: np.ndarray | None = None,
 ) -> list[PseudoLabel]:
     """Teacher labels for scenes ``depths`` (N, H, W) metres; up to ``top_n`` labels per scene, in
     (scene, rank) order. ``allowed_mask`` (H, W) bool, when given, keeps labels off other pixels.
 
-    ``batch_size`` is scenes per wrapper call: batch_size * angles_sampled images go through the
-    backbone at once, so size it to memory (paper scale, K = 64: a few scenes per GPU call).
     The K angles of each scene are drawn from ``rng``, or given as ``angle_sets`` (N, K) (see
-    ``scene_angle_sets``); exactly one of the two.
+    ``scene_angle_sets``); exactly one of the two. ``batch_size`` and ``chunk_size`` as for
+    ``pseudo_label_sets``.
+    """
+    if (rng is None) == (angle_sets is None):
+        raise ValueError("pseudo_label: give exactly one of rng and angle_sets")
+    if angle_sets is None:
+        angle_sets = sample_angle_sets(len(depths), angles_sampled, n_angles=n_angles, rng=rng)
+    angle_sets = np.asarray(angle_sets, dtype=np.int64)
+    if angle_sets.shape != (len(depths), angles_sampled):
+        raise ValueError(f"pseudo_label: angle_sets shape {angle_sets.shape} != {(len(depths), angles_sampled)}")
+    return pseudo_label_sets(
+        model, depths, angle_orders=angle_sets, angle_counts=[angles_sampled], top_n=top_n, n_angles=n_angles,
+        ban_radius_px=ban_radius_px, batch_size=batch_size, chunk_size=chunk_size, allowed_mask=allowed_mask,
+    )[angles_sampled]
+
+
+def pseudo_label_sets(
+    model: nn.Module,
+    depths: np.ndarray,
+    *,
+    angle_orders: np.ndarray,
+    angle_counts: Sequence[int],
+    top_n: int,
+    n_angles: int = 64,
+    ban_radius_px: int,
+    batch_size: int,
+    chunk_size: int | None = None,
+    allowed_mask: np.ndarray | None = None,
+) -> dict[int, list[PseudoLabel]]:
+    """The labels of every K in ``angle_counts`` from one teacher pass: scene i's K-angle set is
+    ``angle_orders[i, :K]`` (see ``scene_angle_orders``), so the teacher scores the largest K's angles
+    once and each K takes its argmax (and bans) over the first K maps. Top-n picks are greedy, so the
+    labels of any n' < ``top_n`` are each scene's first n'. Returns K -> labels in (scene, rank) order.
+
+    ``batch_size`` is scenes per wrapper call; ``chunk_size`` caps the images per backbone call
+    (batch_size x K images otherwise: on a CPU, 1 024-image calls cost 3x per image what 64-image ones
+    do, see benchmarks/labelling.py).
     """
     depths = np.asarray(depths, dtype=np.float32)
     if depths.ndim != 3:
         raise ValueError(f"pseudo_label: depths must be (N, H, W), got shape {depths.shape}")
     if batch_size < 1:
         raise ValueError(f"pseudo_label: batch_size={batch_size} must be at least 1")
+    counts = sorted({int(k) for k in angle_counts})
+    if not counts:
+        raise ValueError("pseudo_label: angle_counts is empty")
     n, height, width = depths.shape
+    orders = np.asarray(angle_orders, dtype=np.int64)
+    k_max = counts[-1]
+    if counts[0] < 1 or orders.shape != (n, k_max):
+        raise ValueError(f"pseudo_label: angle_orders shape {orders.shape} must be {(n, k_max)} for "
+                         f"angle counts {counts} (each at least 1)")
+    if orders.size and (orders.min() < 0 or orders.max() >= n_angles):
+        raise ValueError(f"pseudo_label: angle_orders must lie in [0, {n_angles - 1}]")
     if allowed_mask is not None and np.asarray(allowed_mask).shape != (height, width):
         raise ValueError(f"pseudo_label: allowed_mask shape {np.asarray(allowed_mask).shape} != {(height, width)}")
-    if (rng is None) == (angle_sets is None):
-        raise ValueError("pseudo_label: give exactly one of rng and angle_sets")
-    if angle_sets is None:
-        angle_sets = sample_angle_sets(n, angles_sampled, n_angles=n_angles, rng=rng)
-    angle_sets = np.asarray(angle_sets, dtype=np.int64)
-    if angle_sets.shape != (n, angles_sampled):
-        raise ValueError(f"pseudo_label: angle_sets shape {angle_sets.shape} != {(n, angles_sampled)}")
-    if angle_sets.size and (angle_sets.min() < 0 or angle_sets.max() >= n_angles):
-        raise ValueError(f"pseudo_label: angle_sets must lie in [0, {n_angles - 1}]")
     device = _model_device(model)
     banned = None if allowed_mask is None else torch.from_numpy(~np.asarray(allowed_mask, dtype=bool)).to(device)
-    labels: list[PseudoLabel] = []
+    labels: dict[int, list[PseudoLabel]] = {k: [] for k in counts}
     was_training = model.training
     model.eval()
     try:
@@ -141,32 +186,35 @@ def pseudo_label(
             for start in range(0, n, batch_size):
                 stop = min(n, start + batch_size)
                 depth = torch.from_numpy(np.array(depths[start:stop])).to(device)[:, None]
-                angles = torch.from_numpy(angle_sets[start:stop]).to(device)
-                scores = model(depth, angles, n_angles).float()
+                angles = torch.from_numpy(orders[start:stop]).to(device)
+                scores = model(depth, angles, n_angles, chunk_size=chunk_size).float()
                 if banned is not None:
                     scores = scores.masked_fill(banned, float("-inf"))
-                log_prob = log_softmax3d(scores)
-                slot, row, col, value = top_n_with_ban(scores, top_n=top_n, ban_radius_px=ban_radius_px)
-                flat = (slot * height * width + row * width + col).reshape(slot.shape[0], -1)
-                prob = log_prob.reshape(slot.shape[0], -1).gather(1, flat).exp()
-                angle = angles.gather(1, slot)
-                for b in range(stop - start):
-                    for rank in range(top_n):
-                        if not torch.isfinite(value[b, rank]):
-                            break
-                        labels.append(
-                            PseudoLabel(
-                                scene_index=start + b,
-                                rank=rank,
-                                row=int(row[b, rank]),
-                                col=int(col[b, rank]),
-                                angle_index=int(angle[b, rank]),
-                                score=float(prob[b, rank]),
-                            )
-                        )
+                for k in counts:
+                    labels[k].extend(_top_labels(scores[:, :k], angles[:, :k], first_scene=start, top_n=top_n,
+                                                 ban_radius_px=ban_radius_px))
     finally:
         model.train(was_training)
     return labels
+
+
+def _top_labels(scores: Tensor, angles: Tensor, *, first_scene: int, top_n: int, ban_radius_px: int) -> list[PseudoLabel]:
+    """Top-n labels of a batch of (B, K, H, W) maps whose slots are the grid angles ``angles`` (B, K)."""
+    _, _, height, width = scores.shape
+    log_prob = log_softmax3d(scores)
+    slot, row, col, value = top_n_with_ban(scores, top_n=top_n, ban_radius_px=ban_radius_px)
+    flat = (slot * height * width + row * width + col).reshape(slot.shape[0], -1)
+    prob = log_prob.reshape(slot.shape[0], -1).gather(1, flat).exp()
+    angle = angles.gather(1, slot)
+    out = []
+    for b in range(scores.shape[0]):
+        for rank in range(top_n):
+            if not torch.isfinite(value[b, rank]):
+                break
+            out.append(PseudoLabel(scene_index=first_scene + b, rank=rank, row=int(row[b, rank]),
+                                   col=int(col[b, rank]), angle_index=int(angle[b, rank]),
+                                   score=float(prob[b, rank])))
+    return out
 
 
 class PseudoLabelDataset(Dataset):
