@@ -230,7 +230,8 @@ def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1, 
     ``auto`` takes Ray Data for sets of at least ``RAY_DATA_MIN_SCENES`` scenes. Both give the same labels:
     each scene's angles are drawn from (seed, scene id)."""
     scale = _begin(ctx)
-    cols, scenes, used = _label_pass(ctx, scale, angle_counts=[angles_sampled], top_n=top_n, engine=engine)
+    cols, scenes, used = _label_pass(ctx, scale, angle_counts=[angles_sampled], top_n=top_n, engine=engine,
+                                     step="pseudo_label")
     return {**_write_pseudo_labels(ctx, scale, scenes, cols), "engine": used}
 
 
@@ -244,7 +245,8 @@ def label_sets(ctx: StepContext, *, angle_counts: list[int], top_n: int = 1, eng
             isinstance(k, int) and not isinstance(k, bool) and 1 <= k <= scale.n_angles for k in angle_counts):
         raise ValueError(f"label_sets angle_counts={angle_counts!r}: must be a non-empty list of integers "
                          f"in [1, {scale.n_angles}]")
-    cols, scenes, used = _label_pass(ctx, scale, angle_counts=angle_counts, top_n=top_n, engine=engine)
+    cols, scenes, used = _label_pass(ctx, scale, angle_counts=angle_counts, top_n=top_n, engine=engine,
+                                     step="label_sets")
     np.savez_compressed(ctx.workdir / LABEL_SETS, **{k: (v.astype(str) if k == "scene_id" else v) for k, v in cols.items()})
     ctx.log_artifact(ctx.workdir / LABEL_SETS)
     return {"n_scenes": len(scenes), "n_labels": len(cols["rank"]), "engine": used}
@@ -268,10 +270,10 @@ def select_pseudo_labels(ctx: StepContext, *, angles_sampled: int = 16, top_n: i
 
 
 def _label_pass(ctx: StepContext, scale: Scale, *, angle_counts: list[int], top_n: int,
-                engine: str) -> tuple[dict[str, np.ndarray], GraspTable, str]:
+                engine: str, step: str) -> tuple[dict[str, np.ndarray], GraspTable, str]:
     """One teacher pass over every training scene: the label columns of every K, the scenes, the engine."""
     if engine not in ENGINES:
-        raise ValueError(f"pseudo_label engine={engine!r}: must be one of {', '.join(ENGINES)}")
+        raise ValueError(f"{step} engine={engine!r}: must be one of {', '.join(ENGINES)}")
     table, splits = _dataset(ctx)
     scenes = _part(table, splits, "train")
     use_ray = engine == "ray_data" or (engine == "auto" and len(scenes) >= RAY_DATA_MIN_SCENES)

@@ -160,6 +160,8 @@ def test_label_sets_give_each_studys_labels_from_one_pass(pipeline, tmp_path):
             studies.select_pseudo_labels(taken, **bad)
     with pytest.raises(ValueError, match=r"angle_counts=\[0, 4\]: must be a non-empty list of integers in \[1, "):
         studies.label_sets(sets, angle_counts=[0, 4])
+    with pytest.raises(ValueError, match="label_sets engine='spark': must be one of auto, inline, ray_data"):
+        studies.label_sets(sets, angle_counts=[4], engine="spark")
 
 
 def test_a_teacher_replicate_draws_other_labels_and_its_student_follows(pipeline, tmp_path):
