@@ -58,15 +58,15 @@ RAY_DATA_MIN_SCENES = 2000
 
 # Parts of a Scale a step does not read: they stay out of its fingerprint, so that re-sizing the
 # students, say, keeps the finished datasets, proxies and teachers. A step not listed hashes every part.
+_LABELLING_UNREAD = frozenset({"grasp_net", "proxy_net", "proxy_train", "student_train", "augment", "n_angles_deploy"})
 _UNREAD_PARTS: dict[str, frozenset[str]] = {
     "collect_sim_dataset": frozenset({"grasp_net", "proxy_net", "grasp_train", "student_train", "proxy_train",
                                       "augment", "n_angles_deploy"}),
     "train_affordance": frozenset({"grasp_net", "grasp_train", "student_train", "n_angles_deploy"}),
     "train_teacher": frozenset({"proxy_net", "proxy_train", "student_train", "n_angles_deploy"}),
-    "pseudo_label": frozenset({"grasp_net", "proxy_net", "proxy_train", "student_train", "augment", "n_angles_deploy"}),
-    "label_sets": frozenset({"grasp_net", "proxy_net", "proxy_train", "student_train", "augment", "n_angles_deploy"}),
-    "select_pseudo_labels": frozenset({"grasp_net", "proxy_net", "proxy_train", "student_train", "augment",
-                                       "n_angles_deploy"}),
+    "pseudo_label": _LABELLING_UNREAD,
+    "label_sets": _LABELLING_UNREAD,
+    "select_pseudo_labels": _LABELLING_UNREAD,
     "train_student": frozenset({"proxy_net", "proxy_train", "grasp_train", "n_angles_deploy"}),
     "evaluate_in_sim": frozenset({"grasp_net", "proxy_net", "grasp_train", "student_train", "proxy_train", "augment"}),
 }  # fmt: skip

@@ -155,8 +155,8 @@ def pseudo_label_sets(
     labels of any n' < ``top_n`` are each scene's first n'. Returns K -> labels in (scene, rank) order.
 
     ``batch_size`` is scenes per wrapper call; ``chunk_size`` caps the images per backbone call
-    (batch_size x K images otherwise: on a CPU, 1 024-image calls cost 3x per image what 64-image ones
-    do, see benchmarks/labelling.py).
+    (batch_size x K images otherwise: on a CPU, 16 scenes x 64 angles in one call took 1.7x as long as
+    in 64-image calls, see benchmarks/labelling.py).
     """
     depths = np.asarray(depths, dtype=np.float32)
     if depths.ndim != 3:
