@@ -6,7 +6,7 @@ name: quickstart
 description: >
   Collect pybullet scenes with scripted labellers, train the affordance proxy, train the teacher at two
   label fractions, pseudo-label every scene with the teacher, train the student, and judge teacher and
-  student by simulated picks with 95% Wilson intervals.
+  student by simulated picks: episodes with 95% intervals, and paired picks on a bank of bin states.
 scale: smoke
 seeds: [0]
 stages:
@@ -31,5 +31,17 @@ stages:
   evaluate:
     step: grasping.studies:evaluate_in_sim
     needs: [teacher, student]
-    params: {picks: 40, models: [teacher, student], record_episodes: 1}
-summary: [teacher, student, evaluate]
+    # the paper's protocol: episodes that clear the bin, every model on the same episodes
+    params: {mode: episodes, picks: 40, models: [teacher, student], record_episodes: 1}
+    resources: {cpus: 1, actors: auto}
+  bank:
+    step: grasping.studies:bank_states
+    params: {n_states: 60, stride: 2}
+    resources: {cpus: 1, actors: auto}
+  paired:
+    step: grasping.studies:evaluate_in_sim
+    needs: [teacher, student, bank]
+    # every model picks once from each banked bin state: outcomes paired by state
+    params: {mode: bank, models: [teacher, student]}
+    resources: {cpus: 1, actors: auto}
+summary: [teacher, student, evaluate, paired]

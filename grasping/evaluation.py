@@ -1,13 +1,24 @@
-"""Judging grasp networks by picks in the pybullet cell: the paper's simulated evaluation.
+"""Judging grasp networks by picks in the pybullet cell: the work one evaluation actor does.
 
-Every model is evaluated on its own cell built from the same config and seed, so all models see the same
-first scene and the same sequence of scene draws; each then clears the bin in the paper's epochs (until the
-graspable area is empty or after five failures in a row), 16 deployment angles, argmax.
+Two designs, both sharded so that the result never depends on how many actors ran it or in what order:
+
+* ``episodes`` (the paper's protocol): episode ``e`` is scene ``e`` of the evaluation seed, cleared by
+  the model until 98% of the graspable area is background or five failures in a row, 16 angles, argmax.
+  Every model runs the same episodes; a model's N picks are the first N of its episodes in order.
+* ``bank``: every model picks once from every banked bin state (``grasping.sim.bank``); outcomes pair by
+  state, which is what lets a few thousand picks tell two models apart.
+
+An ``EvalWorker`` is what a pool actor runs: it holds the models as bytes (so an actor on any node can
+load them), builds one cell and one policy per model the first time it needs them, and turns each job
+(one episode, or one shard of bank states) into ``PickRecord`` rows. Nothing here knows about the pool.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Mapping
+import os
+import tempfile
+import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -15,137 +26,94 @@ from typing import Any
 import numpy as np
 import torch
 
-from grasping.episode import run_epoch
+from grasping.episode import is_empty, run_epoch
 from grasping.geometry import AngleGrid
-from grasping.learning.persist import load_model
-from grasping.policy import GraspPolicy
-from grasping.stats import wilson_interval
+from grasping.sim.bank import BankState
+from grasping.sim.config import SimConfig
 
-_MAX_EMPTY_EPOCHS = 3
-
-
-@dataclass
-class ModelScore:
-    """Outcome of a model's simulated picks."""
-
-    name: str
-    attempts: int
-    successes: int
-    epochs: int
-    episodes: list[Path] = field(default_factory=list)
-    """Rerun recordings of the first epochs."""
-    proxy_probs: list[float] = field(default_factory=list)
-    """The affordance proxy's success probability for every executed pick (when a proxy was given)."""
-    outcomes: list[bool] = field(default_factory=list)
-    """Success of every executed pick, in pick order."""
-
-    @property
-    def rate(self) -> float:
-        return self.successes / self.attempts if self.attempts else float("nan")
-
-    @property
-    def ci(self) -> tuple[float, float]:
-        return wilson_interval(self.successes, self.attempts)
+MODES = ("episodes", "bank")
+EPISODE_PICK_CAP = 4
+"""An episode is cut after this many picks per block of the scene (a model may fail and succeed forever)."""
 
 
 @dataclass(frozen=True)
-class _Job:
-    name: str
-    model_path: Path
-    sim: Any
-    seed: int
-    picks: int
+class PickRecord:
+    """One executed pick of one model: a row of the evaluation's outcomes table."""
+
+    model: str
+    mode: str
+    """``episodes`` or ``bank``."""
+    unit: int
+    """The episode index (episodes) or the bank state index (bank): what picks pair or cluster by."""
+    cluster: int
+    """Picks that share a bin: the episode (episodes) or the labeller episode the state came from (bank)."""
+    pick: int
+    """Pick number within the episode (0 for a bank state)."""
+    row: int
+    col: int
+    angle_index: int
     n_angles: int
+    score: float
+    success: bool
+    proxy_prob: float
+    """The affordance proxy's success probability for this grasp (NaN when not asked)."""
+    policy_s: float
+    """Wall seconds the policy took to choose the grasp."""
+    sim_s: float
+    """Wall seconds the cell took: observing, picking and (amortised on the first pick) resetting."""
+
+
+@dataclass(frozen=True)
+class EvalSetup:
+    """What every actor of one evaluation needs; sent to the pool once."""
+
+    sim: SimConfig
+    seed: int
+    """Episode ``e`` is scene ``e`` of this seed."""
+    n_angles: int
+    """The models' training grid."""
     n_angles_deploy: int
-    record_episodes: int
-    record_dir: Path
-    proxy_path: Path | None = None
+    models: Mapping[str, bytes]
+    """Model files' bytes, by name."""
+    proxy: bytes | None = None
+    """The affordance proxy's model file, when every pick is also to be scored by it."""
+    threads: int = 1
+    """torch threads per actor (its CPUs)."""
+    chunk_size: int | None = None
+    """Deployed angles per backbone call (None: all in one; see ``grasping.policy.deploy_chunk``)."""
 
 
-def proxy_agreement(scores: Iterable[ModelScore]) -> dict[str, float]:
-    """How well the proxy's verdicts (probability > 0.5) match the simulated outcomes of the same picks:
-    balanced accuracy and accuracy over every pick of ``scores``, and the picks counted."""
-    from grasping.learning.proxy import balanced_accuracy_from
-
-    probs = np.array([p for s in scores for p in s.proxy_probs], dtype=np.float64)
-    actual = np.array([o for s in scores for o in s.outcomes if s.proxy_probs], dtype=np.float64)
-    if not len(probs):
-        return {"proxy_picks": 0}
-    return {
-        "proxy_balanced_accuracy": balanced_accuracy_from(probs, actual),
-        "proxy_accuracy": float(((probs > 0.5) == (actual > 0.5)).mean()),
-        "proxy_mean_prob": float(probs.mean()),
-        "proxy_picks": len(probs),
-    }
+@dataclass(frozen=True)
+class EpisodeJob:
+    model: str
+    episode: int
+    record: bool = False
+    """Also write a rerun recording of the episode (returned as bytes)."""
 
 
-def evaluate_models(
-    *,
-    model_paths: Mapping[str, Path],
-    scale: Any,
-    seed: int,
-    picks: int,
-    record_episodes: int,
-    record_dir: Path,
-    map_fn: Callable[[Callable[[_Job], ModelScore], Iterable[_Job]], list[ModelScore]] | None = None,
-    proxy_path: Path | None = None,
-) -> dict[str, ModelScore]:
-    """``picks`` simulated picks for every model in ``model_paths`` (name -> model file), in parallel
-    through ``map_fn`` (a ctx's ``map``) when given. ``scale`` is a ``grasping.presets.Scale``. With
-    ``proxy_path`` (an affordance model) every executed pick is also scored by the proxy."""
-    jobs = [
-        _Job(name=name, model_path=Path(path), sim=scale.sim, seed=seed, picks=picks, n_angles=scale.n_angles,
-             n_angles_deploy=scale.n_angles_deploy, record_episodes=record_episodes, record_dir=record_dir,
-             proxy_path=None if proxy_path is None else Path(proxy_path))
-        for name, path in model_paths.items()
-    ]
-    results = (map_fn or (lambda fn, items: [fn(i) for i in items]))(_evaluate, jobs)
-    return {score.name: score for score in results}
+@dataclass(frozen=True)
+class BankJob:
+    model: str
+    states: tuple[BankState, ...]
 
 
-def _evaluate(job: _Job) -> ModelScore:
-    # imported here: only the simulated evaluation needs pybullet and rerun
-    from grasping.sim.cell import SimCell
-    from grasping.viz import EpisodeRecorder
+@dataclass
+class JobResult:
+    records: list[PickRecord]
+    recording: bytes | None = None
+    cpu_s: float = 0.0
+    """CPU seconds the actor's process spent on this job."""
+    pid: int = 0
+    meta: dict[str, Any] = field(default_factory=dict)
 
-    model = load_model(job.model_path)
-    proxy = None if job.proxy_path is None else load_model(job.proxy_path).eval()
-    score = ModelScore(name=job.name, attempts=0, successes=0, epochs=0)
-    empty_epochs = 0
-    with SimCell(job.sim, seed=job.seed) as cell:
-        policy = GraspPolicy(model, workspace=cell.workspace, n_angles_deploy=job.n_angles_deploy,
-                             n_angles_model=job.n_angles)
-        while score.attempts < job.picks:
-            recorder = None
-            if score.epochs < job.record_episodes:
-                job.record_dir.mkdir(parents=True, exist_ok=True)
-                path = job.record_dir / f"{job.name}-epoch{score.epochs:03d}.rrd"
-                recorder = EpisodeRecorder(path, workspace=cell.workspace, name=f"{job.name} epoch {score.epochs}")
-                score.episodes.append(path)
-            picked = [0]
 
-            def on_pick(obs, grasp, outcome, recorder=recorder, picked=picked) -> None:  # noqa: ANN001
-                score.outcomes.append(bool(outcome.success))
-                if proxy is not None:
-                    score.proxy_probs.append(proxy_probability(proxy, obs.depth_m, grasp, n_angles=job.n_angles))
-                if recorder is not None:
-                    recorder.log_pick(index=picked[0], obs=obs, grasp=grasp, outcome=outcome,
-                                      affordance=policy.scores(obs.depth_m)[grasp.angle_index],
-                                      scene=obs.info.get("scene"))  # the scene the images show, before the pick
-                picked[0] += 1
+def _load_bytes(blob: bytes) -> torch.nn.Module:
+    from grasping.learning.persist import load_model
 
-            try:
-                outcomes = run_epoch(cell, policy, max_picks=job.picks - score.attempts, on_pick=on_pick)
-            finally:
-                if recorder is not None:
-                    recorder.close()
-            score.epochs += 1
-            score.attempts += len(outcomes)
-            score.successes += sum(1 for o in outcomes if o.success)
-            empty_epochs = 0 if outcomes else empty_epochs + 1
-            if empty_epochs >= _MAX_EMPTY_EPOCHS:
-                raise RuntimeError(f"evaluate {job.name}: {_MAX_EMPTY_EPOCHS} scenes in a row were empty at the start")
-    return score
+    with tempfile.TemporaryDirectory(prefix="eval-model-") as tmp:
+        path = Path(tmp) / "model.pt"
+        path.write_bytes(blob)
+        return load_model(path)
 
 
 def proxy_probability(proxy: Any, depth_m: np.ndarray, grasp: Any, *, n_angles: int) -> float:
@@ -157,3 +125,125 @@ def proxy_probability(proxy: Any, depth_m: np.ndarray, grasp: Any, *, n_angles: 
         depth = torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32))[None, None]
         logits = proxy(depth, torch.tensor([[k]], dtype=torch.int64), n_angles)
     return float(torch.sigmoid(logits[0, 0, grasp.row, grasp.col]))
+
+
+class EvalWorker:
+    """A pool actor's work function: ``worker(job) -> JobResult`` for episode and bank jobs."""
+
+    def __init__(self, setup: EvalSetup) -> None:
+        self.setup = setup
+        self._cell: Any = None
+        self._policies: dict[str, Any] = {}
+        self._proxy: Any = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"setup": self.setup}  # the cell and the loaded models are per process
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["setup"])
+
+    def _ready(self, model: str) -> tuple[Any, Any]:
+        from grasping.policy import GraspPolicy
+        from grasping.sim.cell import SimCell
+
+        if self._cell is None:
+            torch.set_num_threads(max(1, int(self.setup.threads)))
+            self._cell = SimCell(self.setup.sim, seed=self.setup.seed).open()
+            if self.setup.proxy is not None:
+                self._proxy = _load_bytes(self.setup.proxy).eval()
+        if model not in self._policies:
+            if model not in self.setup.models:
+                raise ValueError(f"evaluation job names model {model!r}; this evaluation has {sorted(self.setup.models)}")
+            self._policies[model] = GraspPolicy(
+                _load_bytes(self.setup.models[model]), workspace=self._cell.workspace,
+                n_angles_deploy=self.setup.n_angles_deploy, n_angles_model=self.setup.n_angles,
+                chunk_size=self.setup.chunk_size,
+            )
+        return self._cell, self._policies[model]
+
+    def __call__(self, job: EpisodeJob | BankJob) -> JobResult:
+        cpu0 = time.process_time()
+        if isinstance(job, EpisodeJob):
+            out = self._episode(job)
+        elif isinstance(job, BankJob):
+            out = self._bank(job)
+        else:
+            raise TypeError(f"EvalWorker: unknown job {type(job).__name__}")
+        out.cpu_s = time.process_time() - cpu0
+        out.pid = os.getpid()
+        return out
+
+    def _record(self, *, model: str, mode: str, unit: int, cluster: int, pick: int, obs: Any, grasp: Any,
+                success: bool, policy_s: float, sim_s: float) -> PickRecord:
+        prob = float("nan")
+        if self._proxy is not None:
+            prob = proxy_probability(self._proxy, obs.depth_m, grasp, n_angles=self.setup.n_angles)
+        return PickRecord(model=model, mode=mode, unit=unit, cluster=cluster, pick=pick, row=int(grasp.row),
+                          col=int(grasp.col), angle_index=int(grasp.angle_index), n_angles=int(grasp.n_angles),
+                          score=float(grasp.score if grasp.score is not None else float("nan")),
+                          success=bool(success), proxy_prob=prob, policy_s=policy_s, sim_s=sim_s)
+
+    def _episode(self, job: EpisodeJob) -> JobResult:
+        from grasping.viz import EpisodeRecorder
+
+        cell, policy = self._ready(job.model)
+        t = time.perf_counter()
+        cell.reset_scene(job.episode)
+        reset_s = [time.perf_counter() - t]  # the reset is charged to the episode's first pick
+        records: list[PickRecord] = []
+        clock = {"policy": 0.0}
+
+        def timed_policy(obs):  # noqa: ANN001, ANN202 - the Policy contract
+            t0 = time.perf_counter()
+            grasp = policy(obs)
+            clock["policy"] = time.perf_counter() - t0
+            return grasp
+
+        recorder, tmp = None, None
+        if job.record:
+            tmp = tempfile.TemporaryDirectory(prefix="eval-rrd-")
+            recorder = EpisodeRecorder(Path(tmp.name) / "episode.rrd", workspace=cell.workspace,
+                                       name=f"{job.model} episode {job.episode}")
+        last = [time.perf_counter()]
+
+        def on_pick(obs, grasp, outcome) -> None:  # noqa: ANN001
+            now = time.perf_counter()
+            sim_s = now - last[0] - clock["policy"] + (reset_s.pop() if reset_s else 0.0)
+            records.append(self._record(model=job.model, mode="episodes", unit=job.episode, cluster=job.episode,
+                                        pick=len(records), obs=obs, grasp=grasp, success=outcome.success,
+                                        policy_s=clock["policy"], sim_s=max(0.0, sim_s)))
+            if recorder is not None:
+                recorder.log_pick(index=len(records) - 1, obs=obs, grasp=grasp, outcome=outcome,
+                                  affordance=policy.scores(obs.depth_m)[grasp.angle_index],
+                                  scene=obs.info.get("scene"))
+            last[0] = time.perf_counter()
+
+        try:
+            run_epoch(cell, timed_policy, max_picks=EPISODE_PICK_CAP * self.setup.sim.n_blocks, on_pick=on_pick)
+            recording = None
+            if recorder is not None:
+                recorder.close()
+                recording = recorder.path.read_bytes()
+        finally:
+            if tmp is not None:
+                tmp.cleanup()
+        return JobResult(records=records, recording=recording)
+
+    def _bank(self, job: BankJob) -> JobResult:
+        cell, policy = self._ready(job.model)
+        records = []
+        for state in job.states:
+            t0 = time.perf_counter()
+            cell.restore(state.blocks, scene_index=state.index)
+            obs = cell.observe()
+            if is_empty(obs):
+                raise ValueError(f"bank state {state.index} is an empty bin; a bank holds only bins to pick from")
+            t1 = time.perf_counter()
+            grasp = policy(obs)
+            t2 = time.perf_counter()
+            outcome = cell.pick(grasp)
+            t3 = time.perf_counter()
+            records.append(self._record(model=job.model, mode="bank", unit=state.index, cluster=state.episode,
+                                        pick=0, obs=obs, grasp=grasp, success=outcome.success,
+                                        policy_s=t2 - t1, sim_s=(t1 - t0) + (t3 - t2)))
+        return JobResult(records=records)

@@ -51,7 +51,10 @@ class GraspPolicy:
         n_angles_deploy: int = 16,
         n_angles_model: int = 64,
         score: str = "softmax",
+        chunk_size: int | None = None,
     ) -> None:
+        """``chunk_size``: deployed angles per backbone call (None: all of them in one call); on a CPU
+        at high resolution smaller calls are faster (``deploy_chunk``)."""
         if score not in SCORES:
             raise ValueError(f"GraspPolicy: score={score!r} must be one of {', '.join(SCORES)}")
         if n_angles_deploy < 1 or n_angles_model % n_angles_deploy:
@@ -63,6 +66,9 @@ class GraspPolicy:
         self.n_angles_deploy = n_angles_deploy
         self.n_angles_model = n_angles_model
         self.score = score
+        if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
+            raise ValueError(f"GraspPolicy: chunk_size={chunk_size!r} must be None or an integer >= 1")
+        self.chunk_size = chunk_size
         self.model_indices = AngleGrid(n_angles_model).subgrid(n_angles_deploy)
         """Model-grid index of each deployed angle index (deployed j is model j * 64 / 16)."""
         self._device = _device_of(model)
@@ -79,8 +85,11 @@ class GraspPolicy:
             raise ValueError("GraspPolicy: depth_m contains NaN or inf; the loader must fill holes")
         with torch.inference_mode():
             x = torch.from_numpy(depth).to(self._device)[None, None]
-            raw = self.model(x, self._angles, self.n_angles_model).float()
-            raw = raw.masked_fill(self._banned, float("-inf"))
+            if self.chunk_size is None:
+                raw = self.model(x, self._angles, self.n_angles_model)
+            else:
+                raw = self.model(x, self._angles, self.n_angles_model, chunk_size=self.chunk_size)
+            raw = raw.float().masked_fill(self._banned, float("-inf"))
             return _activate(raw, self.score)[0].cpu().numpy()
 
     def __call__(self, obs: Observation) -> Grasp:
@@ -116,3 +125,20 @@ def affordance_maps(
             return _activate(raw, activation)[0].cpu().numpy()
     finally:
         model.train(was_training)
+
+
+CPU_CHUNK_FROM_PX = 128
+"""On a CPU, heightmaps from this side up are scored a few angles per backbone call (see ``deploy_chunk``)."""
+CPU_CHUNK = 1
+"""Deployed angles per backbone call on a CPU at high resolution (benchmarks/sim_eval_throughput.py)."""
+
+
+def deploy_chunk(*, device: str, image_px: int) -> int | None:
+    """Deployed angles per backbone call for ``device`` (``cpu``, ``cuda``) at ``image_px`` heightmaps.
+
+    One call of all 16 angles is fastest on a GPU and on a CPU at small images; on a CPU at the paper's
+    338 px a 16-image batch of 480 px padded inputs runs out of cache, and smaller calls win (measured
+    by ``benchmarks/sim_eval_throughput.py``: ``paper_ms_wrapper`` against ``paper_ms_loop``)."""
+    if device == "cpu" and image_px >= CPU_CHUNK_FROM_PX:
+        return CPU_CHUNK
+    return None

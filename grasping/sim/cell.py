@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import time
 from collections import defaultdict
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -24,7 +25,7 @@ from grasping.geometry import AngleGrid, Workspace, gripper_yaw
 from grasping.sim.assets import JOINT_FINGER_LEFT, JOINT_FINGER_RIGHT
 from grasping.sim.camera import Render
 from grasping.sim.config import SimConfig
-from grasping.sim.world import SimWorld
+from grasping.sim.world import BlockRecord, SimWorld
 from grasping.types import Grasp, Observation, PickOutcome
 
 _APPROACH_CLEARANCE_M = 0.01
@@ -115,11 +116,22 @@ class SimCell:
         return self.config.workspace
 
     # -- Cell protocol ---------------------------------------------------------------------------------
-    def reset_scene(self) -> None:
+    def reset_scene(self, scene_index: int | None = None) -> None:
+        """A fresh scene: the next one, or scene ``scene_index`` of this cell's seed (a pure function of
+        the two, so an evaluation can hand episodes to any cell of the same config and seed)."""
         t = time.perf_counter()
-        steps = self.world.reset_scene()
+        steps = self.world.reset_scene(scene_index)
         self.timings["reset"] += time.perf_counter() - t
         self.counts["reset_steps"] += steps
+        self.counts["resets"] += 1
+        self.picks_in_scene = 0
+
+    def restore(self, records: Sequence[BlockRecord], *, scene_index: int = 0) -> None:
+        """Put the bin in a captured state (``SimWorld.capture``, e.g. one of a bank's), as the scene
+        ``scene_index``; the next pick is the state's first."""
+        t = time.perf_counter()
+        self.world.restore(tuple(records), scene_index=scene_index)
+        self.timings["reset"] += time.perf_counter() - t
         self.counts["resets"] += 1
         self.picks_in_scene = 0
 

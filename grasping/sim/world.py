@@ -38,6 +38,23 @@ class Block:
     rgba: tuple[float, float, float, float]
     mass_kg: float
     friction: float
+    scale: float = 1.0
+    """The block's scale factor (its unit edge is ``block_unit_m * scale``)."""
+
+
+@dataclass(frozen=True)
+class BlockRecord:
+    """Everything needed to rebuild one block at rest in another process: what it is and where it lies."""
+
+    block_type: str
+    scale: float
+    position: tuple[float, float, float]
+    """Centre of mass, world frame (metres)."""
+    quaternion: tuple[float, float, float, float]
+    """Orientation (x, y, z, w)."""
+    mass_kg: float
+    friction: float
+    rgba: tuple[float, float, float, float]
 
 
 @dataclass(frozen=True)
@@ -171,7 +188,7 @@ class SimWorld:
             mass = density * geom.volume_m3
             body = create_body(self.client, geom, position=(x, y, z), orientation=_random_quaternion(rng),
                                mass_kg=mass, friction=friction, rgba=rgba)
-            self.blocks[body] = Block(body, geom, rgba, mass, friction)
+            self.blocks[body] = Block(body, geom, rgba, mass, friction, scale)
 
     def add_block(self, block_type: str, *, position: tuple[float, float, float], yaw: float = 0.0,
                   scale: float = 1.0, friction: float = 0.6, density_kg_m3: float = 600.0,
@@ -198,9 +215,35 @@ class SimWorld:
         mass = density_kg_m3 * geom.volume_m3
         body = create_body(self.client, geom, position=tuple(com), orientation=quat, mass_kg=mass,
                            friction=friction, rgba=rgba)
-        self.blocks[body] = Block(body, geom, rgba, mass, friction)
+        self.blocks[body] = Block(body, geom, rgba, mass, friction, scale)
         self.version += 1
         return body
+
+    def capture(self) -> tuple[BlockRecord, ...]:
+        """The blocks as they lie now, in body order: ``restore`` rebuilds exactly this state."""
+        out = []
+        for body in sorted(self.blocks):
+            blk = self.blocks[body]
+            pos, quat = self.client.getBasePositionAndOrientation(body)
+            out.append(BlockRecord(blk.geometry.block_type, blk.scale, tuple(float(v) for v in pos),
+                                   tuple(float(v) for v in quat), blk.mass_kg, blk.friction, blk.rgba))
+        return tuple(out)
+
+    def restore(self, records: tuple[BlockRecord, ...] | list[BlockRecord], *, scene_index: int = 0) -> None:
+        """A fresh world holding exactly ``records`` (from ``capture``, maybe in another process), asleep
+        as after a pick's settling. Not stepped: the heightmap is the captured one.
+
+        The world is rebuilt from nothing (``resetSimulation``), so the state and every pick on it replay
+        the same in any process, whatever this world held before."""
+        self._check_open()
+        self._build_static()
+        self.blocks, self.output_box, self.scene_index = {}, [], int(scene_index)
+        for rec in records:
+            geom = build_geometry(check_block_type(rec.block_type), unit_m=self.config.block_unit_m, scale=rec.scale)
+            body = create_body(self.client, geom, position=rec.position, orientation=rec.quaternion,
+                               mass_kg=rec.mass_kg, friction=rec.friction, rgba=rec.rgba)
+            self.blocks[body] = Block(body, geom, rec.rgba, rec.mass_kg, rec.friction, rec.scale)
+        self.set_sleeping(True)
 
     def clear_blocks(self) -> None:
         """Remove every block (an empty bin), keeping the static world."""

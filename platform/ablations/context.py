@@ -77,6 +77,8 @@ class TrialTask:
     """The stage's ``resources.cpus`` (``cpus`` is it rounded down): what ``ctx.map``'s pool may use."""
     gpus: float = 0.0
     """The stage's ``resources.gpus``."""
+    actors: int | str = 0
+    """The stage's ``resources.actors``: the size of ``ctx.map``'s pool beyond the trial's own CPUs."""
     sync_checkpoints: bool = False
     """Mirror ``checkpoint_dir`` to the run (a multi-node cluster: a retry may land on another node)."""
 
@@ -170,7 +172,7 @@ class TrialContext:
             for stage, info in task.upstream.items()
         }
         if pooled:
-            mapper = PoolMapper(cpus=task.reserved_cpus, gpus=task.gpus, on_stats=self.record_pool)
+            mapper = PoolMapper(cpus=task.reserved_cpus, gpus=task.gpus, actors=task.actors, on_stats=self.record_pool)
         self._mapper = mapper or InProcessMapper()
         self.episodes = 0
         self._maps = 0

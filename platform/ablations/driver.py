@@ -117,6 +117,7 @@ class Driver:
             logged_params=trial.logged_params,
             reserved_cpus=stage.resources.cpus,
             gpus=stage.resources.gpus,
+            actors=stage.resources.actors,
             sync_checkpoints=self.sync_checkpoints,
         )
         retry_exc = [resolve_exception(n) for n in stage.retry_exceptions]

@@ -81,6 +81,8 @@ class PoolStats:
     """Wall time from the first actor created to the last result."""
     busy_s: float
     """Sum over completed items of the time the work function ran."""
+    nodes: int = 1
+    """Ray nodes whose actors completed items."""
 
     @property
     def items_per_s(self) -> float:
@@ -100,6 +102,7 @@ class PoolStats:
             "pool_requeued": float(self.requeued),
             "pool_items_per_s": self.items_per_s,
             "pool_utilisation": self.utilisation,
+            "pool_nodes": float(self.nodes),
         }
 
 
@@ -122,10 +125,10 @@ class _PoolActor:
         os.environ[WORKER_ENV] = str(index)
         self._fn = fn
 
-    def run(self, item: Any) -> tuple[Any, float]:
+    def run(self, item: Any) -> tuple[Any, float, str]:
         started = time.perf_counter()
         out = self._fn(item)
-        return out, time.perf_counter() - started
+        return out, time.perf_counter() - started, ray.get_runtime_context().get_node_id()
 
 
 def run_pool(
@@ -160,6 +163,7 @@ def run_pool(
     actors: list[Any] = []  # None: retired (no work left for it)
     restarts = requeued = duplicates = 0
     busy = 0.0
+    nodes: set[str] = set()
 
     def submit(slot: int) -> None:
         item_id = queue.popleft()
@@ -175,7 +179,7 @@ def run_pool(
             ready, _ = ray.wait(list(inflight), num_returns=1)
             slot, item_id = inflight.pop(ready[0])
             try:
-                out, item_busy = ray.get(ready[0])
+                out, item_busy, node = ray.get(ready[0])
             except ray.exceptions.RayActorError as e:
                 # The actor is gone with the item it held: replace it, redo the item (first in line).
                 if attempts[item_id] >= config.max_attempts:
@@ -196,6 +200,7 @@ def run_pool(
                 else:
                     done[item_id] = out
                     busy += item_busy
+                    nodes.add(node)
             if queue:
                 submit(slot)
             else:
@@ -210,31 +215,42 @@ def run_pool(
     wall = time.perf_counter() - started
     stats = PoolStats(
         items=len(done), workers=n, restarts=restarts, requeued=requeued,
-        duplicates_dropped=duplicates, wall_s=wall, busy_s=busy,
+        duplicates_dropped=duplicates, wall_s=wall, busy_s=busy, nodes=len(nodes),
     )  # fmt: skip
     return PoolResult({k: done[k] for k in work}, stats)
 
 
-class PoolMapper:
-    """``ctx.map`` inside a trial: an actor pool (``run_pool``) sized to the trial's reservation.
+def cluster_cpus() -> int:
+    """CPUs of every alive node of the connected Ray."""
+    return int(sum(n.get("Resources", {}).get("CPU", 0) for n in ray.nodes() if n.get("Alive")))
 
-    The trial's task is blocked while the pool works, so Ray lends its CPUs to the pool's actors: each
-    actor reserves ``cpus / num_workers`` and ``gpus / num_workers`` of the trial's share (never its
-    custom resources, which name things like a robot cell that only the trial holds). One worker, or
-    one item, runs in process: an actor would only add its start-up time.
+
+class PoolMapper:
+    """``ctx.map`` inside a trial: an actor pool (``run_pool``).
+
+    The trial's task is blocked while the pool works, so Ray lends its CPUs to the pool's actors. By
+    default (``actors=0``) the pool is sized to the trial's reservation: each actor reserves ``cpus /
+    num_workers`` and ``gpus / num_workers`` of it (never its custom resources, which name things like
+    a robot cell that only the trial holds). With ``actors`` (the stage's ``resources.actors``: a
+    number, or ``"auto"`` for every CPU of the cluster) each actor reserves one CPU of its own, placed
+    anywhere on the cluster: a pool that grows with the cluster without a change to the study. One
+    worker, or one item, runs in process: an actor would only add its start-up time.
     """
 
-    def __init__(self, *, cpus: float, gpus: float, on_stats: Callable[[PoolStats], None]) -> None:
-        self._cpus, self._gpus, self._on_stats = cpus, gpus, on_stats
+    def __init__(self, *, cpus: float, gpus: float, on_stats: Callable[[PoolStats], None],
+                 actors: int | str = 0) -> None:
+        self._cpus, self._gpus, self._on_stats, self._actors = cpus, gpus, on_stats, actors
 
     def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None) -> list[R]:
         work = list(items)
-        n = min(num_workers or max(1, math.floor(self._cpus)), len(work))
+        own = self._actors == "auto" or (isinstance(self._actors, int) and self._actors > 0)
+        wanted = num_workers or (cluster_cpus() if self._actors == "auto" else self._actors if own else 0)
+        n = min(wanted or max(1, math.floor(self._cpus)), len(work))
         if n <= 1:
             return [fn(item) for item in work]
-        threads = max(1, math.floor(self._cpus / n))
+        threads = 1 if own else max(1, math.floor(self._cpus / n))
         config = PoolConfig(
-            num_workers=n, num_cpus=self._cpus / n, num_gpus=self._gpus / n,
+            num_workers=n, num_cpus=1.0 if own else self._cpus / n, num_gpus=0.0 if own else self._gpus / n,
             env_vars={"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)},
         )  # fmt: skip
         out = run_pool(fn, work, config=config)

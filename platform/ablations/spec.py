@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
 
 SCALES: tuple[str, ...] = ("smoke", "cpu", "paper")
 # Names a step never receives as a keyword: the platform passes them through ctx.
@@ -54,6 +54,16 @@ class _ResourcesModel(_Strict):
     cpus: float = Field(1.0, gt=0, description="CPUs reserved per trial (Ray num_cpus).")
     gpus: float = Field(0.0, ge=0, description="GPUs reserved per trial (Ray num_gpus).")
     custom: dict[str, float] = Field(default_factory=dict, description="Custom Ray resources, e.g. robot_cell: 1.")
+    actors: int | Literal["auto"] = Field(
+        0, description="Pool actors of a trial's ctx.map, 1 CPU each anywhere on the cluster ('auto': one per "
+        "CPU of the cluster); 0: the pool shares the trial's own CPUs.")
+
+    @field_validator("actors")
+    @classmethod
+    def _actors_non_negative(cls, v: int | str) -> int | str:
+        if isinstance(v, int) and v < 0:
+            raise ValueError("must be an integer >= 0 or 'auto'")
+        return v
 
 
 class _StageModel(_Strict):
@@ -103,6 +113,10 @@ class Resources:
     """GPUs per trial (Ray ``num_gpus``)."""
     custom: Mapping[str, float] = field(default_factory=dict)
     """Custom Ray resources, e.g. ``{"robot_cell": 1}``."""
+    actors: int | str = 0
+    """Actors of a trial's ``ctx.map`` pool, each reserving 1 CPU of its own anywhere on the cluster
+    (the trial's own CPUs are lent to them while it waits); ``"auto"``: one per CPU of the cluster; 0:
+    the pool shares the trial's CPUs, one actor per CPU."""
 
     def __post_init__(self) -> None:
         if self.cpus <= 0:
@@ -393,7 +407,8 @@ def load_study(path: Path | str) -> Study:
             needs=tuple(st.needs),
             params=dict(st.params),
             grid={k: tuple(v) for k, v in st.grid.items()},
-            resources=Resources(cpus=st.resources.cpus, gpus=st.resources.gpus, custom=dict(st.resources.custom)),
+            resources=Resources(cpus=st.resources.cpus, gpus=st.resources.gpus, custom=dict(st.resources.custom),
+                                actors=st.resources.actors),
             retries=st.retries,
             retry_exceptions=tuple(st.retry_exceptions),
             max_concurrent=st.max_concurrent,
@@ -405,6 +420,8 @@ def load_study(path: Path | str) -> Study:
         raise fail(("stages", cycle[0], "needs"), f"cycle: {' -> '.join(cycle)}")
     for name, stage in stages.items():
         _check_exclude(stages, name, stage.exclude, fail)
+    for name, stage in stages.items():
+        _check_with_step_module(stages, name, fail)
     if len(set(raw.seeds)) != len(raw.seeds):
         raise fail(("seeds",), "seeds must be distinct")
     if raw.summary is not None:
@@ -467,6 +484,23 @@ def _check_step(st: _StageModel, sloc: Loc, fail: Callable[..., SpecError]) -> N
             raise fail((*sloc, "step"), f"{st.step}: drop parameter {p.name!r}; the platform gives it as ctx.{p.name}")
         if p.name in by_name and p.default is p.empty and p.name not in given:
             raise fail(sloc, f"{st.step} requires parameter {p.name!r}; give it in params or grid", key=True)
+
+
+def _check_with_step_module(stages: Mapping[str, Stage], name: str, fail: Callable[..., SpecError]) -> None:
+    """A step module may define ``check_stage(*, step, params, grid, needs, cpus) -> (field, message) | None``
+    (``step``: the function's name; ``needs``: each needed stage's step path; ``field`` a dotted path in
+    the stage, e.g. ``params.models``): what the step would refuse is refused when the file loads."""
+    stage = stages[name]
+    module_name, _, function = stage.step.partition(":")
+    hook = getattr(importlib.import_module(module_name), "check_stage", None)
+    if hook is None:
+        return
+    problem = hook(step=function, params=dict(stage.params), grid={k: list(v) for k, v in stage.grid.items()},
+                   needs={n: stages[n].step for n in stage.needs}, cpus=stage.resources.cpus)
+    if problem:
+        field_path, message = problem
+        loc: Loc = ("stages", name, *(int(p) if p.isdigit() else p for p in field_path.split(".")))
+        raise fail(loc, f"{stage.step}: {message}")
 
 
 def _check_exclude(

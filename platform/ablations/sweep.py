@@ -33,6 +33,7 @@ from ablations.driver import Driver
 from ablations.gitinfo import git_info
 from ablations.plan import Plan, Trial, build_plan
 from ablations.progress import Summary, SweepProgress, build_summary, print_summary
+from ablations.pool import cluster_cpus
 from ablations.runtime import alive_nodes, check_ray_address, check_tracking, infeasible, needs_of, ray_runtime
 from ablations.spec import Study
 from ablations.track import (
@@ -89,8 +90,16 @@ def _needs_of(study: Study, stage: str) -> dict[str, float]:
 
 
 def infeasible_stages(study: Study, stages: Iterable[str]) -> list[str]:
-    """Stages whose per-trial resources no alive Ray node has (one line each)."""
-    return infeasible({f"stage {s!r} (per trial)": _needs_of(study, s) for s in stages})
+    """Stages whose per-trial resources no alive Ray node has, or whose pool asks for more actors (one
+    CPU each) than the cluster has CPUs (one line each)."""
+    problems = infeasible({f"stage {s!r} (per trial)": _needs_of(study, s) for s in stages})
+    total = cluster_cpus()
+    for s in stages:
+        actors = study.stages[s].resources.actors
+        if isinstance(actors, int) and actors > total:
+            problems.append(f"stage {s!r}: resources.actors={actors} needs {actors} CPUs, one per pool actor; "
+                            f"the cluster has {total}")
+    return problems
 
 
 LOOKUP_THREADS = 8
