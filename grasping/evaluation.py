@@ -16,10 +16,11 @@ load them), builds one cell and one policy per model the first time it needs the
 from __future__ import annotations
 
 import os
+import resource
 import tempfile
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -104,7 +105,21 @@ class JobResult:
     cpu_s: float = 0.0
     """CPU seconds the actor's process spent on this job."""
     pid: int = 0
-    meta: dict[str, Any] = field(default_factory=dict)
+    peak_rss_mb: float = 0.0
+    """The actor process's peak resident memory so far (shared library pages included)."""
+    pss_mb: float = float("nan")
+    """Its proportional set size after the job: shared pages divided among the processes that map them."""
+
+
+def _pss_mb() -> float:
+    try:
+        with open("/proc/self/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:  # not Linux
+        pass
+    return float("nan")
 
 
 def _load_bytes(blob: bytes) -> torch.nn.Module:
@@ -171,6 +186,8 @@ class EvalWorker:
             raise TypeError(f"EvalWorker: unknown job {type(job).__name__}")
         out.cpu_s = time.process_time() - cpu0
         out.pid = os.getpid()
+        out.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        out.pss_mb = _pss_mb()
         return out
 
     def _record(self, *, model: str, mode: str, unit: int, cluster: int, pick: int, obs: Any, grasp: Any,

@@ -70,7 +70,8 @@ def run_episodes(
                 continue
             seen = next_episode[m]
             rate = got / seen if seen and got else per_episode_guess
-            n = max(1, math.ceil((picks - got) / max(rate, 1.0) * (1.1 if seen else 1.0)))
+            # a few percent over what the episodes so far say: a short last wave costs an actor start-up
+            n = max(1, math.ceil((picks - got) / max(rate, 1.0) * (1.03 if seen else 1.0)))
             if not seen and num_workers:
                 n = max(n, math.ceil(num_workers / len(models)))
             wave += [EpisodeJob(model=m, episode=e, record=e < record_episodes)

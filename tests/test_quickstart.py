@@ -45,7 +45,7 @@ def test_quickstart_runs_every_stage_and_tracks_it(first_run, mlflow_server):
     )
     stages = sorted(run.data.tags["ablations.stage"] for run in children)
     assert stages == sorted(["data", "proxy", "teacher", "teacher", "pseudo_labels", "pseudo_labels",
-                             "student", "student", "evaluate", "evaluate"])
+                             "student", "student", "evaluate", "evaluate", "bank", "paired", "paired"])
     assert {run.info.status for run in children} == {"FINISHED"}
     for run in children:
         assert run.data.tags.get("ablations.git_commit"), "every trial is tagged with the commit"
@@ -57,6 +57,36 @@ def test_quickstart_runs_every_stage_and_tracks_it(first_run, mlflow_server):
     for row in evaluate.rows:
         assert 0.0 <= row.values["teacher_success"] <= 1.0 and row.values["teacher_picks"] == 40
         assert 0.0 <= row.values["student_success"] <= 1.0 and row.values["student_picks"] == 40
+
+
+def test_two_evaluation_modes_episodes_and_paired_bank_states(first_run, mlflow_server, tmp_path):
+    """The quickstart judges each pair twice: the paper's episodes, and paired picks on one bank."""
+    import pyarrow.parquet as pq
+
+    outcome, _ = first_run
+    client = MlflowClient(mlflow_server)
+    bank = next(r for r in outcome.records if r.stage == "bank")
+    assert bank.result["n_states"] == 60 and bank.result["full_bins"] >= 1
+    for rec in (r for r in outcome.records if r.stage == "paired"):
+        pair = rec.result["paired"]["student-teacher"]
+        assert pair["n"] == 60
+        assert pair["both"] + pair["only_first"] + pair["only_second"] + pair["neither"] == 60
+        assert pair["ci_low"] <= pair["diff"] <= pair["ci_high"] and 0 < pair["mcnemar_p"] <= 1
+        metrics = client.get_run(rec.run_id).data.metrics
+        assert metrics["paired/student-teacher/diff"] == pytest.approx(pair["diff"])
+        assert metrics["pool_workers"] == 2  # resources.actors: auto -> both CPUs of this Ray
+        table = pq.read_table(_download(client, rec.run_id, "outcomes.parquet", tmp_path / rec.run_id)).to_pandas()
+        assert len(table) == 120 and set(table.model) == {"teacher", "student"}
+        by_state = table.pivot(index="unit", columns="model", values="success")
+        assert list(by_state.index) == list(range(60))  # every model on every state, paired by state
+        assert (by_state.student & ~by_state.teacher).sum() == pair["only_first"]
+    for rec in (r for r in outcome.records if r.stage == "evaluate"):
+        table = pq.read_table(_download(client, rec.run_id, "outcomes.parquet", tmp_path / rec.run_id)).to_pandas()
+        assert (table.groupby("model").size() == 40).all()
+        for _, picks in table.groupby("model"):  # each model's picks: episodes 0, 1, 2, ... in order
+            assert sorted(set(picks.unit)) == list(range(picks.unit.max() + 1))
+            assert list(picks.unit) == sorted(picks.unit)
+        assert rec.result["teacher_boot_ci"][0] <= rec.result["teacher_success_rate"] <= rec.result["teacher_boot_ci"][1]
 
 
 def test_episodes_are_valid_rrd_files_and_replay_fetches_them(first_run, capsys):
@@ -79,7 +109,7 @@ def test_second_run_reuses_every_trial_and_prints_the_same_table(first_run, mlfl
     # through the CLI too: it says so and prints the table
     assert main(["sweep", str(STUDY), "--runs-dir", str(runs), "--scale", "smoke"]) == 0
     out = capsys.readouterr().out
-    assert "reused 10 finished trials" in out and "evaluate" in out and "ablations replay" in out
+    assert "reused 13 finished trials" in out and "evaluate" in out and "ablations replay" in out
 
 
 def _download(client: MlflowClient, run_id: str, path: str, dest: Path) -> Path:
