@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Any, Protocol, TypeVar, runtime_checkable
+from typing import Any, ContextManager, Protocol, TypeVar, runtime_checkable
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -82,6 +82,14 @@ class StepContext(Protocol):
 
     def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None = None) -> list[R]:
         """Apply a picklable ``fn`` to every item, possibly in parallel on a pool; results in item order."""
+        ...
+
+    def serve(self, factory: Callable[[], Callable[[list], list]], *, max_batch: int = 64,
+              max_wait_ms: float = 2.0) -> ContextManager[Callable[[list], list]]:
+        """A batching service for the duration of a ``with`` block: one process builds ``fn = factory()``
+        once (on the trial's GPUs, if it has any) and answers the picklable handle it yields,
+        ``handle(items) -> results``, from any process of the trial's pool, calling ``fn`` on the items
+        of every waiting request at once (at most ``max_batch``)."""
         ...
 
     def map_batches(

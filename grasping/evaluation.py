@@ -82,6 +82,9 @@ class EvalSetup:
     """torch threads per actor (its CPUs)."""
     chunk_size: int | None = None
     """Deployed angles per backbone call (None: all in one; see ``grasping.policy.deploy_chunk``)."""
+    served: Any = None
+    """An inference service (``StepContext.serve`` of a ``grasping.inference.BatchScorer``): the actors
+    send it their heightmaps instead of running the models themselves."""
 
 
 @dataclass(frozen=True)
@@ -169,6 +172,11 @@ class EvalWorker:
         if model not in self._policies:
             if model not in self.setup.models:
                 raise ValueError(f"evaluation job names model {model!r}; this evaluation has {sorted(self.setup.models)}")
+            if self.setup.served is not None:
+                from grasping.inference import RemotePolicy
+
+                self._policies[model] = RemotePolicy(self.setup.served, model=model, workspace=self._cell.workspace)
+                return self._cell, self._policies[model]
             self._policies[model] = GraspPolicy(
                 _load_bytes(self.setup.models[model]), workspace=self._cell.workspace,
                 n_angles_deploy=self.setup.n_angles_deploy, n_angles_model=self.setup.n_angles,
@@ -230,8 +238,9 @@ class EvalWorker:
                                         pick=len(records), obs=obs, grasp=grasp, success=outcome.success,
                                         policy_s=clock["policy"], sim_s=max(0.0, sim_s)))
             if recorder is not None:
+                maps = getattr(policy, "scores", None)  # a remote policy has no local maps to show
                 recorder.log_pick(index=len(records) - 1, obs=obs, grasp=grasp, outcome=outcome,
-                                  affordance=policy.scores(obs.depth_m)[grasp.angle_index],
+                                  affordance=None if maps is None else maps(obs.depth_m)[grasp.angle_index],
                                   scene=obs.info.get("scene"))
             last[0] = time.perf_counter()
 

@@ -248,8 +248,15 @@ def proxy_agreement(rows: list[PickRecord]) -> dict[str, float]:
             "proxy_mean_prob": float(probs.mean()), "proxy_picks": len(scored)}
 
 
-def evaluation_problem(*, mode: Any, picks: Any, models: Any, record_episodes: Any) -> tuple[str, str] | None:
+INFERENCE = ("local", "served")
+"""Where an evaluation's models run: in every actor, or in one batching service (``ctx.serve``)."""
+
+
+def evaluation_problem(*, mode: Any, picks: Any, models: Any, record_episodes: Any,
+                       inference: Any = "local") -> tuple[str, str] | None:
     """The first bad parameter of an evaluation as (field, what is allowed), or None."""
+    if inference not in INFERENCE:
+        return "inference", f"{inference!r}: allowed: {', '.join(INFERENCE)}"
     if mode not in MODES:
         return "mode", f"{mode!r} is not a mode; allowed: {', '.join(MODES)}"
     if picks is not None and (isinstance(picks, bool) or not isinstance(picks, int) or picks < 1):

@@ -31,6 +31,7 @@ from grasping.data import GraspTable, label_subset, read_dataset, split_by_scene
 from grasping.data.torch_dataset import GraspDataset
 from grasping.episode import collect_attempts, episode_id
 from grasping.evaluation import EvalSetup
+from grasping.inference import BatchScorer
 from grasping.learning.config import TrainConfig
 from grasping.learning.persist import load_model, read_model_file, save_model
 from grasping.learning.batch_labeller import (
@@ -429,6 +430,7 @@ def evaluate_in_sim(
     record_episodes: int = 1,
     score_with_proxy: bool = False,
     bank: str = "bank",
+    inference: str = "local",
 ) -> dict[str, Any]:
     """Judge each upstream model by picks in the pybullet cell, sharded over the trial's pool of actors
     (``ctx.map``: one per CPU of the trial, or the stage's ``resources.actors``).
@@ -439,9 +441,12 @@ def evaluate_in_sim(
     first ``picks`` states when given); per-model rates and, for every pair of models, the paired
     difference, its intervals, exact McNemar and the smallest detectable difference.
     ``score_with_proxy`` (needs the ``proxy`` stage) also asks the affordance proxy about every pick.
+    ``inference="served"``: the actors send their heightmaps to one batching inference service on the
+    trial's GPUs (``ctx.serve``) instead of each running the models (``"local"``); the same grasps.
     Every pick is logged as a row of ``outcomes.parquet``."""
     scale = _begin(ctx)
-    problem = evaluation_problem(mode=mode, picks=picks, models=models, record_episodes=record_episodes)
+    problem = evaluation_problem(mode=mode, picks=picks, models=models, record_episodes=record_episodes,
+                                 inference=inference)
     if problem:
         raise ValueError(f"evaluate_in_sim {problem[0]}: {problem[1]}")
     model_bytes = {}
@@ -453,10 +458,35 @@ def evaluate_in_sim(
                              f"this evaluation runs at {scale.name!r}")
         model_bytes[name] = path.read_bytes()
     proxy = ctx.upstream("proxy").artifact(MODEL_FILE).read_bytes() if score_with_proxy else None
+    states = _banked_states(ctx, bank=bank, scale=scale, picks=picks) if mode == "bank" else None
     # One thread per actor: every pool actor holds one CPU (the in-process case runs on one as well).
     setup = EvalSetup(sim=scale.sim, seed=_seed(ctx, 50), n_angles=scale.n_angles,
                       n_angles_deploy=scale.n_angles_deploy, models=model_bytes, proxy=proxy, threads=1,
                       chunk_size=deploy_chunk(device="cpu", image_px=scale.sim.image_px))
+    if inference == "served":
+        factory = functools.partial(BatchScorer, models=model_bytes, workspace=scale.sim.workspace,
+                                    n_angles=scale.n_angles, n_angles_deploy=scale.n_angles_deploy)
+        with ctx.serve(factory) as served:
+            # the actors keep only the models' names: the service holds the networks
+            setup = dataclasses.replace(setup, served=served, models={name: b"" for name in model_bytes})
+            return _evaluate(ctx, setup, mode=mode, picks=picks, states=states, record_episodes=record_episodes,
+                             score_with_proxy=score_with_proxy)
+    return _evaluate(ctx, setup, mode=mode, picks=picks, states=states, record_episodes=record_episodes,
+                     score_with_proxy=score_with_proxy)
+
+
+def _banked_states(ctx: StepContext, *, bank: str, scale: Scale, picks: int | None) -> list[BankState]:
+    """The bank stage's states (its first ``picks``), refused when built in another cell than this scale's."""
+    stored = read_bank(ctx.upstream(bank).artifact(BANK_FILE))
+    if stored.sim_fingerprint != sim_fingerprint(scale.sim):
+        raise ValueError(f"evaluate_in_sim bank: the bank of stage {bank!r} ({stored.path}) was built in another "
+                         f"cell (sim config {stored.sim_fingerprint}) than this {scale.name!r} evaluation's "
+                         f"({sim_fingerprint(scale.sim)})")
+    return list(stored.states[: picks or len(stored.states)])
+
+
+def _evaluate(ctx: StepContext, setup: EvalSetup, *, mode: str, picks: int | None, states: list[BankState] | None,
+              record_episodes: int, score_with_proxy: bool) -> dict[str, Any]:
     started = time.perf_counter()
     if mode == "episodes":
         by_model, recordings, jobs = run_episodes(setup=setup, picks=int(picks), map_fn=ctx.map,
@@ -467,13 +497,7 @@ def evaluate_in_sim(
             path.write_bytes(blob)
             ctx.log_episode(path)
     else:
-        stored = read_bank(ctx.upstream(bank).artifact(BANK_FILE))
-        if stored.sim_fingerprint != sim_fingerprint(scale.sim):
-            raise ValueError(f"evaluate_in_sim bank: the bank of stage {bank!r} ({stored.path}) was built in another "
-                             f"cell (sim config {stored.sim_fingerprint}) than this {scale.name!r} evaluation's "
-                             f"({sim_fingerprint(scale.sim)})")
-        states = stored.states[: picks or len(stored.states)]
-        by_model, jobs = run_bank(setup=setup, states=states, map_fn=ctx.map)
+        by_model, jobs = run_bank(setup=setup, states=states or [], map_fn=ctx.map)
     wall = time.perf_counter() - started
     return report_evaluation(ctx, mode=mode, by_model=by_model, jobs=jobs, wall_s=wall,
                               score_with_proxy=score_with_proxy)
@@ -511,11 +535,13 @@ def check_stage(*, step: str, params: Mapping[str, Any], grid: Mapping[str, list
         for picks_at, picks in _values(params, grid, "picks", None):
             for models_at, models in _values(params, grid, "models", ["teacher", "student"]):
                 for rec_at, record in _values(params, grid, "record_episodes", 1):
-                    problem = evaluation_problem(mode=mode, picks=picks, models=models, record_episodes=record)
-                    if problem:
-                        at = {"mode": mode_at, "picks": picks_at, "models": models_at,
-                              "record_episodes": rec_at}[problem[0]]
-                        return at, problem[1]
+                    for inf_at, inference in _values(params, grid, "inference", "local"):
+                        problem = evaluation_problem(mode=mode, picks=picks, models=models, record_episodes=record,
+                                                     inference=inference)
+                        if problem:
+                            at = {"mode": mode_at, "picks": picks_at, "models": models_at,
+                                  "record_episodes": rec_at, "inference": inf_at}[problem[0]]
+                            return at, problem[1]
                 for i, model in enumerate(models):
                     if model not in needs:
                         return f"{models_at}.{i}", (f"model {model!r} is not a stage this one needs; needs: "

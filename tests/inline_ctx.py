@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -74,6 +75,10 @@ class InlineContext:
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any], *, num_workers: int | None = None) -> list[Any]:
         return [fn(item) for item in items]
+
+    def serve(self, factory: Callable[[], Callable[[list], list]], *, max_batch: int = 64,
+              max_wait_ms: float = 2.0) -> Any:
+        return contextlib.nullcontext(factory())
 
     def map_batches(self, fn_class: type, *, dataset: Path, fn_kwargs: Mapping[str, Any], columns: list[str],
                     rows_per_batch: int = 64, num_workers: int | None = None) -> list[dict[str, Any]]:

@@ -237,6 +237,13 @@ class TrialContext:
     def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None = None) -> list[R]:
         return self._mapper.map(fn, items, num_workers=num_workers)
 
+    def serve(self, factory: Callable[[], Callable[[list], list]], *, max_batch: int = 64,
+              max_wait_ms: float = 2.0) -> Any:
+        """A batching actor on the trial's GPUs (``ablations.serve``), for a ``with`` block."""
+        from ablations.serve import serve
+
+        return serve(factory, num_gpus=self._task.gpus, max_batch=max_batch, max_wait_ms=max_wait_ms)
+
     def map_batches(self, fn_class: type, *, dataset: Path, fn_kwargs: Mapping[str, Any], columns: list[str],
                     rows_per_batch: int = 64, num_workers: int | None = None) -> list[dict[str, Any]]:
         """Stream a Parquet dataset directory through a pool of ``fn_class`` workers (Ray Data)."""
