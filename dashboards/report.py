@@ -17,7 +17,7 @@ from ablations.plan import format_value
 from ablations.track import STEP_SECONDS
 from mlflow.exceptions import MlflowException
 
-from dashboards import aggregate, agreement, figures
+from dashboards import aggregate, agreement, figures, paired
 from dashboards.aggregate import Estimate, Missing, Panel, Spread
 from dashboards.collect import SweepData, collect_sweep
 from dashboards.html import Item, TableData, page
@@ -36,8 +36,9 @@ CAPTION_PROXY = (
     "intervals; dotted, same colour: the paper's EMA (alpha 0.8) of that series, mean over seeds; dashed bands: "
     "runs that do not depend on the swept value."
 )
-CAPTION_SIM = ("Share of successful picks in the pybullet cell, every model on the same scene sequence, seeds pooled, "
-               "95% Wilson intervals.")  # fmt: skip
+CAPTION_SIM = ("Share of successful picks in the pybullet cell, every model of a run on the same episodes (or the same "
+               "banked bin states), seeds pooled, 95% Wilson intervals (they take picks as independent; the tables of "
+               "each run give the episode-bootstrap interval too).")  # fmt: skip
 CAPTION_ENTROPY = ("Entropy of the softmax of each model's map at the labelled angle on the validation scenes (last "
                    "epoch); lower is more confident. Error bars: smallest and largest run.")  # fmt: skip
 
@@ -97,6 +98,7 @@ def figure_items(data: SweepData, *, workdir: Path, scenes: int) -> list[Item]:
         lambda p: figures.bars(p, title=TITLE_SIM, ylabel="success rate of simulated picks (95% CI)", caption=CAPTION_SIM),
         lambda p: _rate_rows(sorted(p.points, key=lambda e: (e.x, e.series)), x_name="setting", ema=False),
     ))  # fmt: skip
+    items.append(_item(paired.TITLE, paired.paired_differences(data), paired.figure, paired.rows))
     items.append(_item(agreement.TITLE, agreement.proxy_agreement(data), agreement.figure, agreement.rows))
     items.append(_item(
         TITLE_ENTROPY, aggregate.entropy_pairs(data),

@@ -163,3 +163,45 @@ def test_a_robot_cell_stage_runs_only_on_the_node_that_has_the_cell(
     # The retry found the checkpoint its first attempt wrote, though that attempt wiped its local copy.
     resumed = results["resume[seed=0]"]
     assert resumed["resumed_with"]["epoch"] == 3 and resumed["resumed_with"]["pid"] != resumed["pid"]
+
+
+BANK_STUDY = """\
+name: {name}
+scale: smoke
+stages:
+  bank:
+    step: grasping.studies:bank_states
+    params: {{n_states: 12, stride: 2}}
+    # two pool actors of one CPU each: one on each node (the trial lends its own while it waits)
+    resources: {{cpus: 0.5, actors: 2}}
+"""
+
+
+def test_simulation_shards_run_on_both_nodes_and_give_the_same_bank(
+    two_nodes: str, tmp_path: Path, mlflow_server: str
+) -> None:
+    import numpy as np
+
+    from grasping.sim import SimConfig
+    from grasping.sim.bank import collect_episode, number_states, read_bank
+
+    name = f"bank-cluster-{uuid.uuid4().hex[:8]}"
+    study_file = tmp_path / "bank.yaml"
+    study_file.write_text(BANK_STUDY.format(name=name))
+    env = {**_node_env("driver"), "PYTHONPATH": str(REPO_ROOT)}
+    command = [str(Path(sys.executable).parent / "ablations"), "sweep", str(study_file), "--address", two_nodes,
+               "--tracking-uri", mlflow_server, "--runs-dir", str(tmp_path / "runs")]  # fmt: skip
+    done = subprocess.run(command, env=env, cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    (rec,) = Tracker(mlflow_server).read_sweep(name)[1]
+    client = MlflowClient(mlflow_server)
+    metrics = client.get_run(rec.run_id).data.metrics
+    assert metrics["pool_workers"] == 2 and metrics["pool_nodes"] == 2  # shards ran on both nodes
+    bank = read_bank(Path(client.download_artifacts(rec.run_id, "bank.parquet", str(tmp_path))))
+    # the bank a single process builds from the same seed: the same states, whatever ran them where
+    seed = int(np.random.SeedSequence([0, 60]).generate_state(1)[0] % 2**31)
+    episodes, have = [], 0
+    while have < 12:
+        episodes.append(collect_episode(config=SimConfig.preset("smoke"), seed=seed, episode=len(episodes), stride=2))
+        have += len(episodes[-1])
+    assert bank.states == tuple(number_states(episodes, 12))

@@ -27,7 +27,7 @@ from ablations.track import FINISHED, TrialRecord, Tracker, log_metrics
 from mlflow import MlflowClient
 
 from dashboards.browser import check_page
-from grasping.stats import wilson_interval
+from grasping.stats import mcnemar_exact_p, paired_interval, paired_mdd, wilson_interval
 
 FULL = """\
 name: {name}
@@ -45,6 +45,11 @@ stages:
     step: grasping.studies:evaluate_in_sim
     needs: [teacher, student, proxy]
     params: {{picks: 40, score_with_proxy: true}}
+  bank: {{step: "grasping.studies:bank_states", params: {{n_states: 40}}}}
+  paired:
+    step: grasping.studies:evaluate_in_sim
+    needs: [teacher, student, bank]
+    params: {{mode: bank}}
 """
 # Two seeds; no evaluation, one angles_sampled value, no top_n, students without entropy, no models.
 PARTIAL = """\
@@ -62,11 +67,15 @@ TITLES = [
     "Proxy success vs angles sampled",
     "Proxy success vs labels per scene (top-n)",
     "Simulated evaluation: teacher vs student",
+    "Paired differences on banked bin states",
     "Proxy agreement with simulated outcomes",
     "Entropy of teacher and student maps",
     "Affordance maps: teacher vs student on the same scenes",
 ]
 
+
+# the paired table of every bank evaluation: both succeed, only the student, only the teacher, neither
+PAIRED = (20, 8, 3, 9)
 
 # metric prefix -> (balanced accuracy, picks called right, mean probability, picks)
 PROXY_VERDICTS = {"teacher_": (0.70, 30, 0.60, 40), "student_": (0.72, 32, 0.65, 40), "": (0.71, 62, 0.625, 80)}
@@ -140,6 +149,18 @@ def log_sweep(uri: str, study_file: Path, *, artifacts: dict[str, Path] | None, 
             for prefix, (bal, correct, prob, n) in PROXY_VERDICTS.items():
                 metrics |= {f"{prefix}proxy_balanced_accuracy": bal, f"{prefix}proxy_accuracy": correct / n,
                             f"{prefix}proxy_mean_prob": prob, f"{prefix}proxy_picks": n}  # fmt: skip
+        elif trial.stage == "paired":
+            both, only_student, only_teacher, neither = PAIRED
+            n = sum(PAIRED)
+            for name, k in (("teacher", both + only_teacher), ("student", both + only_student)):
+                low, high = wilson_interval(k, n)
+                metrics |= {f"{name}_success_rate": k / n, f"{name}_ci_low": low, f"{name}_ci_high": high}
+                result |= {f"{name}_success_rate": k / n, f"{name}_attempts": n}
+            low, high = paired_interval(*PAIRED)
+            metrics |= {f"paired/student-teacher/{k}": v for k, v in {
+                "n": n, "diff": (only_student - only_teacher) / n, "ci_low": low, "ci_high": high,
+                "boot_ci_low": low - 0.01, "boot_ci_high": high + 0.01, "mcnemar_p": mcnemar_exact_p(8, 3),
+                "only_first": only_student, "only_second": only_teacher, "mdd80": paired_mdd(n, 11 / n)}.items()}
         # the step's own time, as workers log it: 60 s per trial of the stage's position in the plan
         metrics["step_seconds"] = 60.0 * (1 + plan.study.topological().index(trial.stage))
         log_metrics(tracker.client, rec.run_id, metrics)
@@ -197,13 +218,18 @@ def test_full_sweep_report_renders_every_figure_in_chromium(full_report, mlflow_
     for title in TITLES:
         assert title in out  # the command's table of what it drew
     shown = check_page(page)
-    assert (shown.total, shown.loaded, shown.failed) == (7, 7, []), shown.text
+    assert (shown.total, shown.loaded, shown.failed) == (8, 8, []), shown.text
     assert shown.titles == TITLES
     assert "Not drawn" not in shown.text
     low, high = wilson_interval(6, 20)
     assert f"teacher 0.1 0.300 {low:.3f}-{high:.3f} 6 / 20 1 0.250" in shown.text
     assert "student [angles_sampled=16, top_n=1] 1 0.850" in shown.text  # 14 + 1 + 2 of 20
-    assert "teacher label_fraction=1, angles_sampled=16, top_n=2 0.500" in shown.text  # 20 of 40 picks
+    assert "teacher evaluate: label_fraction=1, angles_sampled=16, top_n=2 0.500" in shown.text  # 20 of 40 picks
+    # the paired differences: student - teacher = (8 - 3) / 40 on every bank evaluation, with its numbers
+    low, high = paired_interval(*PAIRED)
+    assert (f"label_fraction=0.1, angles_sampled=4, top_n=1 student - teacher 40 +12.5 "
+            f"[{100 * low:+.1f}, {100 * high:+.1f}]") in shown.text
+    assert f"{mcnemar_exact_p(8, 3):.3g} 8 / 3 {100 * paired_mdd(40, 11 / 40):.1f}" in shown.text
     setting = "[label_fraction=1, angles_sampled=16, top_n=2]"
     low, high = wilson_interval(62, 80)
     assert f"all picks {setting} 0.710 0.775 [{low:.3f}, {high:.3f}] 0.625" in shown.text  # teacher 20 + student 30 of 80
@@ -211,7 +237,7 @@ def test_full_sweep_report_renders_every_figure_in_chromium(full_report, mlflow_
     assert f"0.625 [{low:.3f}, {high:.3f}] 80 1" in shown.text
     low, high = wilson_interval(15, 20)
     assert f"validation picks 0.800 0.750 [{low:.3f}, {high:.3f}]" in shown.text
-    assert "7 of 7 figures loaded" in shown.text
+    assert "8 of 8 figures loaded" in shown.text
     # compute by stage: each stage's trials times the minutes log_sweep gave them
     plan = build_plan(load_study(next(Path(page).parents[1].glob("report-*.yaml"))))
     minutes = 0
@@ -222,7 +248,7 @@ def test_full_sweep_report_renders_every_figure_in_chromium(full_report, mlflow_
     assert f"all stages {len(plan)} {len(plan)} {float(minutes):.1f}" in shown.text
     # --figures: the same figures as PNG files, named after the sweep and the figure
     files = sorted(re.findall(r"^figure: (.+\.png)$", out, re.M))
-    assert len(files) == 7 and all(Path(f).read_bytes().startswith(b"\x89PNG") for f in files)
+    assert len(files) == 8 and all(Path(f).read_bytes().startswith(b"\x89PNG") for f in files)
     assert any(f.endswith("-proxy_agreement_with_simulated_outcomes.png") for f in files)
     logged = [a.path for a in MlflowClient(mlflow_server).list_artifacts(parent, "report")]
     assert logged == [f"report/{page.name}"]
@@ -235,8 +261,8 @@ def test_a_figure_that_does_not_decode_is_reported_by_the_page(full_report, tmp_
     page = tmp_path / "broken.html"
     page.write_text(html.replace(first.group(1), broken, 1))
     shown = check_page(page)
-    assert shown.total == 7 and shown.loaded == 6 and shown.failed == [TITLES[0]]
-    assert "6 of 7 figures loaded (not loaded: Proxy success vs label fraction)" in shown.text
+    assert shown.total == 8 and shown.loaded == 7 and shown.failed == [TITLES[0]]
+    assert "7 of 8 figures loaded (not loaded: Proxy success vs label fraction)" in shown.text
 
 
 def test_missing_metrics_are_named_and_the_rest_still_renders(mlflow_server, tmp_path, capsys):
@@ -254,6 +280,7 @@ def test_missing_metrics_are_named_and_the_rest_still_renders(mlflow_server, tmp
     assert "Not drawn: no teacher or student run has parameter top_n" in text
     assert "Not drawn: no finished runs of a simulated evaluation stage" in text
     assert "Not drawn: no finished simulated evaluation scored its picks with the proxy" in text
+    assert "Not drawn: no finished simulated evaluation in bank mode" in text
     assert "Not drawn: no finished runs of stage student with metric entropy" in text
     assert "Not drawn: no student run with a teacher ancestor, both with a model/model.pt artifact" in text
     assert "stage teacher (teacher)" in text and "stage student (student)" in text
