@@ -135,7 +135,11 @@ def main() -> None:
     ap.add_argument("--model", help="a trained model file (default: an untrained cpu-preset network)")
     ap.add_argument("--paper-repeats", type=int, default=1, help="timed runs per paper-scale measurement")
     ap.add_argument("--skip-paper", action="store_true", help="leave out the paper-scale policy timing")
+    ap.add_argument("--only-paper", action="store_true", help="only the paper-scale policy timing")
     args = ap.parse_args()
+    if args.only_paper:
+        print(json.dumps(paper_policy_ms(args.paper_repeats)))
+        return
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     import ray
 

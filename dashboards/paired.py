@@ -1,7 +1,7 @@
 """Paired differences between models judged on the same banked bin states: a forest plot and its table.
 
 ``evaluate_in_sim`` in bank mode logs, for every pair of the models it judged, metrics
-``paired/<first>-<second>/<stat>``: ``diff`` (first - second), ``ci_low`` / ``ci_high`` (Newcombe's
+``paired/<first> vs <second>/<stat>``: ``diff`` (first - second), ``ci_low`` / ``ci_high`` (Newcombe's
 paired interval), ``boot_ci_low`` / ``boot_ci_high`` (bootstrap over the labeller episodes the states
 came from), ``mcnemar_p``, the discordant counts ``only_first`` / ``only_second``, ``n`` and ``mdd80``
 (the smallest difference the bank detects at 80% power). One row per pair and evaluation run.
@@ -52,7 +52,7 @@ def _pairs(t: TrialRun) -> list[str]:
 def paired_differences(data: SweepData) -> Panel | Missing:
     runs = [t for t in data.of_role(EVALUATION) if t.finished and _pairs(t)]
     if not runs:
-        return Missing("no finished simulated evaluation in bank mode (metrics paired/<first>-<second>/diff, as "
+        return Missing("no finished simulated evaluation in bank mode (metrics paired/<first> vs <second>/diff, as "
                        "evaluate_in_sim with mode: bank logs them)")
     several = len({t.stage for t in runs}) > 1
     points = []
@@ -62,7 +62,7 @@ def paired_differences(data: SweepData) -> Panel | Missing:
             m = {k[len(PREFIX) + len(pair) + 1:]: v for k, v in t.metrics.items() if k.startswith(f"{PREFIX}{pair}/")}
             if "diff" not in m:
                 continue
-            label = " ".join(x for x in ((f"{t.stage}:" if several else ""), where, pair.replace("-", " - ")) if x)
+            label = " ".join(x for x in ((f"{t.stage}:" if several else ""), where, pair.replace(" vs ", " - ")) if x)
             points.append(PairedDiff(
                 label=label, diff=m["diff"], low=m.get("ci_low", math.nan), high=m.get("ci_high", math.nan),
                 boot_low=m.get("boot_ci_low", math.nan), boot_high=m.get("boot_ci_high", math.nan),

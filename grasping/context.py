@@ -23,6 +23,11 @@ class Upstream(Protocol):
     def stage(self) -> str: ...
 
     @property
+    def name(self) -> str:
+        """The trial's display name, e.g. ``teacher[label_fraction=0.1,seed=0]``."""
+        ...
+
+    @property
     def params(self) -> Mapping[str, Any]:
         """The upstream trial's parameters (grid values and fixed params, ``seed`` included)."""
         ...
@@ -66,6 +71,11 @@ class StepContext(Protocol):
 
     def upstream(self, stage: str) -> Upstream:
         """The one trial of ``stage`` (named in this stage's ``needs``) that feeds this trial."""
+        ...
+
+    def gathered(self, stage: str) -> list[Upstream]:
+        """Every trial of a stage this one gathers (the stage's ``gather`` in the study file): e.g. the
+        teachers of every label fraction, for one evaluation of them all."""
         ...
 
     def log_params(self, params: Mapping[str, Any]) -> None: ...

@@ -213,8 +213,8 @@ def report_evaluation(ctx: StepContext, *, mode: str, by_model: dict[str, list[P
         paired: dict[str, dict[str, float]] = {}
         for first, second in pairs(list(by_model)):
             summary = paired_summary(by_model[first], by_model[second])
-            paired[f"{first}-{second}"] = summary
-            ctx.log_metrics({f"paired/{first}-{second}/{k}": v for k, v in summary.items() if np.isfinite(v)})
+            paired[f"{first} vs {second}"] = summary
+            ctx.log_metrics({f"paired/{first} vs {second}/{k}": v for k, v in summary.items() if np.isfinite(v)})
         result["paired"] = paired
         if len(paired) == 1:
             (only,) = paired.values()

@@ -18,6 +18,7 @@ import functools
 import hashlib
 import json
 import math
+import re
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -450,8 +451,8 @@ def evaluate_in_sim(
     if problem:
         raise ValueError(f"evaluate_in_sim {problem[0]}: {problem[1]}")
     model_bytes = {}
-    for name in models:
-        path = ctx.upstream(name).artifact(MODEL_FILE)
+    for name, up in _models(ctx, models).items():
+        path = up.artifact(MODEL_FILE)
         meta = read_model_file(path).get("meta", {})
         if meta.get("scale", scale.name) != scale.name:
             raise ValueError(f"evaluate_in_sim models: {name!r} was trained at scale {meta.get('scale')!r}; "
@@ -473,6 +474,29 @@ def evaluate_in_sim(
                              score_with_proxy=score_with_proxy)
     return _evaluate(ctx, setup, mode=mode, picks=picks, states=states, record_episodes=record_episodes,
                      score_with_proxy=score_with_proxy)
+
+
+def _models(ctx: StepContext, models: tuple[str, ...] | list[str]) -> dict[str, Any]:
+    """Model name -> the upstream trial holding it: a needed stage is one model named by the stage; a
+    gathered stage gives one model per trial, named by its grid values (``teacher:label_fraction:0.1``)."""
+    out: dict[str, Any] = {}
+    for stage in models:
+        try:
+            out[stage] = ctx.upstream(stage)
+            continue
+        except KeyError:
+            pass
+        for up in ctx.gathered(stage):
+            out[model_label(stage, up.name)] = up
+    return out
+
+
+def model_label(stage: str, trial_name: str) -> str:
+    """A gathered trial's model name, usable in metric names: ``teacher[label_fraction=0.1,seed=0]`` ->
+    ``teacher:label_fraction:0.1`` (the seed is the evaluation's own)."""
+    inside = trial_name[len(stage) + 1 : -1] if trial_name.startswith(f"{stage}[") else ""
+    parts = [p.replace("=", ":") for p in inside.split(",") if p and not p.startswith("seed=")]
+    return re.sub(r"[^\w.\-: /]", "_", ":".join([stage, *parts]))
 
 
 def _banked_states(ctx: StepContext, *, bank: str, scale: Scale, picks: int | None) -> list[BankState]:

@@ -16,6 +16,7 @@ class InlineUpstream:
     params: Mapping[str, Any]
     result: Mapping[str, Any]
     artifact_root: Path
+    name: str = ""
 
     def artifact(self, path: str) -> Path:
         local = self.artifact_root / path
@@ -53,6 +54,12 @@ class InlineContext:
 
     def upstream(self, stage: str) -> InlineUpstream:
         return self.upstreams[stage]
+
+    def gathered(self, stage: str) -> list[InlineUpstream]:
+        found = [up for key, up in self.upstreams.items() if up.stage == stage and key != stage]
+        if not found:
+            raise KeyError(f"gathers no trials of {stage!r}")
+        return found
 
     def log_params(self, params: Mapping[str, Any]) -> None:
         self.params.update(params)

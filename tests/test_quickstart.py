@@ -68,12 +68,12 @@ def test_two_evaluation_modes_episodes_and_paired_bank_states(first_run, mlflow_
     bank = next(r for r in outcome.records if r.stage == "bank")
     assert bank.result["n_states"] == 60 and bank.result["full_bins"] >= 1
     for rec in (r for r in outcome.records if r.stage == "paired"):
-        pair = rec.result["paired"]["student-teacher"]
+        pair = rec.result["paired"]["student vs teacher"]
         assert pair["n"] == 60
         assert pair["both"] + pair["only_first"] + pair["only_second"] + pair["neither"] == 60
         assert pair["ci_low"] <= pair["diff"] <= pair["ci_high"] and 0 < pair["mcnemar_p"] <= 1
         metrics = client.get_run(rec.run_id).data.metrics
-        assert metrics["paired/student-teacher/diff"] == pytest.approx(pair["diff"])
+        assert metrics["paired/student vs teacher/diff"] == pytest.approx(pair["diff"])
         assert metrics["pool_workers"] == 2  # resources.actors: auto -> both CPUs of this Ray
         table = pq.read_table(_download(client, rec.run_id, "outcomes.parquet", tmp_path / rec.run_id)).to_pandas()
         assert len(table) == 120 and set(table.model) == {"teacher", "student"}

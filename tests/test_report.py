@@ -157,7 +157,7 @@ def log_sweep(uri: str, study_file: Path, *, artifacts: dict[str, Path] | None, 
                 metrics |= {f"{name}_success_rate": k / n, f"{name}_ci_low": low, f"{name}_ci_high": high}
                 result |= {f"{name}_success_rate": k / n, f"{name}_attempts": n}
             low, high = paired_interval(*PAIRED)
-            metrics |= {f"paired/student-teacher/{k}": v for k, v in {
+            metrics |= {f"paired/student vs teacher/{k}": v for k, v in {
                 "n": n, "diff": (only_student - only_teacher) / n, "ci_low": low, "ci_high": high,
                 "boot_ci_low": low - 0.01, "boot_ci_high": high + 0.01, "mcnemar_p": mcnemar_exact_p(8, 3),
                 "only_first": only_student, "only_second": only_teacher, "mdd80": paired_mdd(n, 11 / n)}.items()}

@@ -305,3 +305,8 @@ def resume_elsewhere(ctx: Any, salt: Salt = "") -> dict[str, Any]:
     for path in ctx.checkpoint_dir.iterdir():
         path.unlink()
     os._exit(1)
+
+
+def gathered_losses(ctx: Any, stage: str = "train", salt: Salt = "") -> dict[str, Any]:
+    """Every gathered trial of ``stage``: its name, its lr and the loss it returned."""
+    return {"losses": {up.name: [up.params["lr"], up.result["loss"]] for up in ctx.gathered(stage)}}

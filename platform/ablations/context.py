@@ -52,6 +52,8 @@ class UpstreamInfo:
     run_id: str
     params: Mapping[str, Any]
     result: Mapping[str, Any]
+    name: str = ""
+    """The trial's display name, e.g. ``teacher[label_fraction=0.1,seed=0]`` (how a gathered trial is named)."""
 
 
 @dataclass(frozen=True)
@@ -107,6 +109,11 @@ class UpstreamRun:
     @property
     def stage(self) -> str:
         return self._info.stage
+
+    @property
+    def name(self) -> str:
+        """The trial's display name (its stage when the driver gave none)."""
+        return self._info.name or self._info.stage
 
     @property
     def key(self) -> str:
@@ -210,6 +217,13 @@ class TrialContext:
         except KeyError:
             needs = ", ".join(self._upstream) or "nothing"
             raise KeyError(f"stage {self._task.stage!r} does not need {stage!r}; it needs: {needs}") from None
+
+    def gathered(self, stage: str) -> list[UpstreamRun]:
+        """Every trial of a stage this one gathers (its ``gather``), in plan order."""
+        found = [run for key, run in self._upstream.items() if run.stage == stage and key != stage]
+        if not found:
+            raise KeyError(f"stage {self._task.stage!r} gathers no trials of {stage!r}")
+        return found
 
     def log_params(self, params: Mapping[str, Any]) -> None:
         log_params(self._client, self.run_id, params)

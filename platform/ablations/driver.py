@@ -78,10 +78,11 @@ class Driver:
 
     def _upstream_info(self, trial: Trial) -> dict[str, UpstreamInfo]:
         out = {}
-        for stage, key in trial.upstream.items():
+        for stage, key in trial.upstream.items():  # a needed stage's name, or a gathered trial's
             rec, up = self.records[key], self.plan[key]
             out[stage] = UpstreamInfo(
-                stage=stage, key=key, run_id=rec.run_id or "", params=up.logged_params, result=rec.result or {}
+                stage=up.stage, key=key, run_id=rec.run_id or "", params=up.logged_params, result=rec.result or {},
+                name=up.name,
             )
         return out
 

@@ -4,7 +4,9 @@ A stage's trials are the product of (one trial of each needed stage) x (its own 
 root stages), keeping only lineage-consistent combinations: when two chosen upstream trials share an
 ancestor stage they must share the very same ancestor trial, and all upstream trials must carry the
 same seed. So ``evaluate`` needing ``[teacher, student]`` gets one trial per (teacher, student of that
-teacher), and each seed is one replicate of the whole pipeline.
+teacher), and each seed is one replicate of the whole pipeline. A stage's ``gather`` stages are not
+combined: every trial of them with the trial's seed feeds it, under its trial name (one evaluation of
+the teachers and students of every grid point).
 
 The key hashes (step path, params, seed, scale, sorted upstream keys): two trials with equal keys
 compute the same thing, which is what lets a finished one be reused across sweeps. A scale is a name,
@@ -190,9 +192,11 @@ def build_plan(study: Study, *, scale: str | None = None) -> Plan:
             combos = [((), {}, seed) for seed in study.seeds]
         made: list[Trial] = []
         for chosen, lineage, seed in combos:
+            # gathered: every trial of those stages with this seed, named by its trial name
+            gathered = {t.name: t.key for g in stage.gather for t in by_stage[g] if t.seed == seed}
             for point in _grid_points(stage):
                 params = {**stage.params, **point}
-                upstream = {t.stage: t.key for t in chosen}
+                upstream = {**{t.stage: t.key for t in chosen}, **gathered}
                 key = trial_key(
                     step=stage.step, params=params, seed=seed, scale=scale, upstream_keys=list(upstream.values()),
                     scale_config=step_scale_fingerprint(stage.step, scale),
@@ -205,7 +209,7 @@ def build_plan(study: Study, *, scale: str | None = None) -> Plan:
                         message=f"its trial with {point or 'no grid values'} computes exactly what {other} "
                         "computes (same step, params, seed and inputs); make their params differ",
                     )  # fmt: skip
-                full_lineage = {**lineage, stage_name: key}
+                full_lineage = {**lineage, **gathered, stage_name: key}
                 by_stage_points = {s: points_of[k] for s, k in lineage.items()} | {stage_name: point}
                 if _excluded(stage, by_stage_points, seed):
                     continue

@@ -69,6 +69,8 @@ class _ResourcesModel(_Strict):
 class _StageModel(_Strict):
     step: str = Field(description="Import path 'module:function' of the step.")
     needs: list[str] = Field(default_factory=list, description="Upstream stages.")
+    gather: list[str] = Field(default_factory=list,
+                              description="Upstream stages every trial of which (same seed) feeds each trial.")
     params: dict[str, Any] = Field(default_factory=dict, description="Fixed keyword parameters.")
     grid: dict[str, list[Any]] = Field(default_factory=dict, description="Lists whose product gives the trials.")
     resources: _ResourcesModel = Field(default_factory=_ResourcesModel)
@@ -150,6 +152,14 @@ class Stage:
     exclude: tuple[Mapping[str, Any], ...] = ()
     """Trials left out of the plan: one whose labels (grid values along its lineage, ``seed``) match every
     item of one of these mappings, e.g. ``{top_n: 1}`` where a variant cannot differ at n = 1."""
+    gather: tuple[str, ...] = ()
+    """Upstream stages whose every trial of the same seed feeds each trial of this one (e.g. an evaluation
+    of the teachers and students of every grid point at once); the step finds them by ``ctx.gathered``."""
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        """Every upstream stage: ``needs`` then ``gather``."""
+        return (*self.needs, *self.gather)
 
 
 @dataclass(frozen=True)
@@ -178,7 +188,7 @@ class Study:
         while changed:
             changed = False
             for s in self.stages.values():
-                if s.name not in out and out.intersection(s.needs):
+                if s.name not in out and out.intersection(s.inputs):
                     out.add(s.name)
                     changed = True
         return out
@@ -188,7 +198,7 @@ class Study:
         done: list[str] = []
         while len(done) < len(self.stages):
             for s in self.stages.values():
-                if s.name not in done and all(n in done for n in s.needs):
+                if s.name not in done and all(n in done for n in s.inputs):
                     done.append(s.name)
                     break
         return done
@@ -376,13 +386,17 @@ def load_study(path: Path | str) -> Study:
         sloc: Loc = ("stages", name)
         if not _STAGE_NAME.match(name):
             raise fail(sloc, f"stage name {name!r} must be letters, digits, '_' or '-'", key=True)
-        for i, need in enumerate(st.needs):
-            if need not in raw.stages:
-                raise fail((*sloc, "needs", i), f"unknown stage {need!r}; stages are: {', '.join(raw.stages)}")
-            if need == name:
-                raise fail((*sloc, "needs", i), "a stage cannot need itself")
-        if len(set(st.needs)) != len(st.needs):
-            raise fail((*sloc, "needs"), "a stage is listed twice")
+        for section in ("needs", "gather"):
+            for i, need in enumerate(getattr(st, section)):
+                if need not in raw.stages:
+                    raise fail((*sloc, section, i), f"unknown stage {need!r}; stages are: {', '.join(raw.stages)}")
+                if need == name:
+                    raise fail((*sloc, section, i), "a stage cannot need itself")
+                if section == "gather" and need in st.needs:
+                    raise fail((*sloc, section, i), f"{need!r} is in needs too; a stage is either needed (one "
+                                                    "trial) or gathered (every trial)")
+            if len(set(getattr(st, section))) != len(getattr(st, section)):
+                raise fail((*sloc, section), "a stage is listed twice")
         for key, values in st.grid.items():
             if not values:
                 raise fail((*sloc, "grid", key), "a grid entry needs at least one value")
@@ -405,6 +419,7 @@ def load_study(path: Path | str) -> Study:
             name=name,
             step=st.step,
             needs=tuple(st.needs),
+            gather=tuple(st.gather),
             params=dict(st.params),
             grid={k: tuple(v) for k, v in st.grid.items()},
             resources=Resources(cpus=st.resources.cpus, gpus=st.resources.gpus, custom=dict(st.resources.custom),
@@ -430,7 +445,7 @@ def load_study(path: Path | str) -> Study:
                 raise fail(("summary", i), f"unknown stage {s!r}; stages are: {', '.join(stages)}")
         summary = tuple(raw.summary)
     else:
-        needed = {n for s in stages.values() for n in s.needs}
+        needed = {n for s in stages.values() for n in s.inputs}
         summary = tuple(s for s in stages if s not in needed)
     return Study(
         name=raw.name,
@@ -488,7 +503,7 @@ def _check_step(st: _StageModel, sloc: Loc, fail: Callable[..., SpecError]) -> N
 
 def _check_with_step_module(stages: Mapping[str, Stage], name: str, fail: Callable[..., SpecError]) -> None:
     """A step module may define ``check_stage(*, step, params, grid, needs, cpus) -> (field, message) | None``
-    (``step``: the function's name; ``needs``: each needed stage's step path; ``field`` a dotted path in
+    (``step``: the function's name; ``needs``: each needed or gathered stage's step path; ``field`` a dotted path in
     the stage, e.g. ``params.models``): what the step would refuse is refused when the file loads."""
     stage = stages[name]
     module_name, _, function = stage.step.partition(":")
@@ -496,7 +511,7 @@ def _check_with_step_module(stages: Mapping[str, Stage], name: str, fail: Callab
     if hook is None:
         return
     problem = hook(step=function, params=dict(stage.params), grid={k: list(v) for k, v in stage.grid.items()},
-                   needs={n: stages[n].step for n in stage.needs}, cpus=stage.resources.cpus)
+                   needs={n: stages[n].step for n in stage.inputs}, cpus=stage.resources.cpus)
     if problem:
         field_path, message = problem
         loc: Loc = ("stages", name, *(int(p) if p.isdigit() else p for p in field_path.split(".")))
@@ -536,7 +551,7 @@ def _find_cycle(stages: Mapping[str, Stage]) -> list[str] | None:
     def visit(name: str) -> list[str] | None:
         state[name] = 1
         stack.append(name)
-        for need in stages[name].needs:
+        for need in stages[name].inputs:
             if state.get(need) == 1:
                 return [*stack[stack.index(need):], need]
             if need not in state:

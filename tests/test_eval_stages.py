@@ -1,5 +1,6 @@
-"""Bad evaluation stages are refused when the study file loads (exit 2 before anything runs), and a bank
-from another cell, or a corrupt one, is refused by the step naming the file and what is wrong."""
+"""Evaluation stages: models gathered from every grid point; bad stages refused when the study file loads
+(exit 2 before anything runs); a bank from another cell, or a corrupt one, refused by the step naming the
+file and what is wrong."""
 
 from __future__ import annotations
 
@@ -101,11 +102,26 @@ def _bank_upstream(tmp: Path, config: SimConfig) -> InlineUpstream:
     return InlineUpstream(stage="bank", params={}, result={}, artifact_root=root)
 
 
-def _model_upstream(tmp: Path) -> InlineUpstream:
-    root = tmp / "teacher"
+def _model_upstream(tmp: Path, *, name: str = "teacher", seed: int = 0) -> InlineUpstream:
+    root = tmp / name
     (root / "model").mkdir(parents=True)
-    (root / "model" / "model.pt").write_bytes(model_bytes(tmp, seed=0, name="teacher"))
-    return InlineUpstream(stage="teacher", params={}, result={}, artifact_root=root)
+    (root / "model" / "model.pt").write_bytes(model_bytes(tmp, seed=seed, name="teacher"))
+    return InlineUpstream(stage="teacher", params={}, result={}, artifact_root=root, name=name)
+
+
+def test_gathered_models_of_every_grid_point_are_judged_on_one_bank(tmp_path):
+    names = ["teacher[label_fraction=0.1,seed=0]", "teacher[label_fraction=1,seed=0]"]
+    ups = {n: _model_upstream(tmp_path, name=n, seed=i) for i, n in enumerate(names)}
+    ctx = InlineContext(tmp_path / "ctx", upstreams={**ups, "bank": _bank_upstream(tmp_path, SimConfig.preset("smoke"))})
+    out = studies.evaluate_in_sim(ctx, mode="bank", models=("teacher",))
+    assert out["models"] == ["teacher:label_fraction:0.1", "teacher:label_fraction:1"]
+    pair = out["paired"]["teacher:label_fraction:1 vs teacher:label_fraction:0.1"]
+    assert pair["n"] == 3 and out["teacher:label_fraction:1_attempts"] == 3
+    logged = {k for metrics, _ in ctx.metrics for k in metrics}
+    assert "paired/teacher:label_fraction:1 vs teacher:label_fraction:0.1/diff" in logged
+    # the same stage loads with the models gathered instead of needed
+    text = STUDY.replace("needs: [teacher, proxy, bank]", "needs: [proxy, bank]\n    gather: [teacher]")
+    assert load_study(_write(tmp_path, text)).stages["evaluate"].gather == ("teacher",)
 
 
 def test_a_bank_from_another_cell_is_refused(tmp_path):
