@@ -3,7 +3,6 @@ actor's episode redone and counted once, bank states paired across models."""
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import pytest
 

@@ -1,0 +1,232 @@
+"""The evaluation steps: a bank of bin states, and models judged by simulated picks (``grasping.sim_eval``).
+
+``grasping.studies`` re-exports them, so a study file names them ``grasping.studies:bank_states`` and
+``grasping.studies:evaluate_in_sim`` like every other step; ``check_stage`` finds what they would refuse
+when the study file loads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import re
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from grasping.context import StepContext
+from grasping.evaluation import EvalSetup
+from grasping.inference import BatchScorer
+from grasping.learning.persist import read_model_file
+from grasping.policy import deploy_chunk
+from grasping.presets import Scale
+from grasping.sim.bank import (
+    BANK_FILE,
+    BANK_LABELLERS,
+    BankState,
+    collect_episode,
+    number_states,
+    read_bank,
+    sim_fingerprint,
+    write_bank,
+)
+from grasping.sim_eval import evaluation_problem, report_evaluation, run_bank, run_episodes
+from grasping.step_base import MODEL_FILE, begin as _begin, derived_seed as _seed
+
+
+def bank_states(ctx: StepContext, *, n_states: int = 1000, stride: int = 3, labeller: str = "human") -> dict[str, Any]:
+    """A bank of ``n_states`` bin states (``grasping.sim.bank``) for paired evaluation: the states before
+    every ``stride``-th pick of the scripted ``labeller``'s bin-clearing episodes, collected on the
+    trial's pool (``ctx.map``); the same bank for any number of actors."""
+    scale = _begin(ctx)
+    if isinstance(n_states, bool) or not isinstance(n_states, int) or n_states < 1:
+        raise ValueError(f"bank_states n_states={n_states!r}: must be an integer >= 1")
+    seed = _seed(ctx, 60)
+    episodes: list[list[BankState]] = []
+    per_episode = max(1.0, 0.5 * scale.sim.n_blocks / stride)
+    while sum(map(len, episodes)) < n_states:
+        have = sum(map(len, episodes))
+        if episodes:
+            per_episode = max(1.0, have / len(episodes))
+        n = max(1, math.ceil((n_states - have) / per_episode), 0 if episodes else int(ctx.cpus))
+        jobs = [(scale.sim, seed, e, stride, labeller) for e in range(len(episodes), len(episodes) + n)]
+        episodes += ctx.map(_bank_episode, jobs)
+    states = number_states(episodes, n_states)
+    path = write_bank(ctx.workdir / BANK_FILE, states, config=scale.sim, seed=seed, labeller=labeller)
+    ctx.log_artifact(path)
+    blocks = [len(s.blocks) for s in states]
+    result = {"n_states": len(states), "episodes": len({s.episode for s in states}),
+              "full_bins": sum(1 for s in states if s.pick == 0), "mean_blocks": float(np.mean(blocks)),
+              "min_blocks": int(min(blocks)), "max_blocks": int(max(blocks)), "sim_fingerprint": sim_fingerprint(scale.sim)}
+    ctx.log_metrics({k: float(v) for k, v in result.items() if not isinstance(v, str)})
+    return result
+
+
+def _bank_episode(job: tuple[Any, int, int, int, str]) -> list[BankState]:
+    config, seed, episode, stride, labeller = job
+    return collect_episode(config=config, seed=seed, episode=episode, stride=stride, labeller=labeller)
+
+
+def evaluate_in_sim(
+    ctx: StepContext,
+    *,
+    mode: str = "episodes",
+    picks: int | None = None,
+    models: tuple[str, ...] = ("teacher", "student"),
+    record_episodes: int = 1,
+    score_with_proxy: bool = False,
+    bank: str = "bank",
+    inference: str = "local",
+) -> dict[str, Any]:
+    """Judge each upstream model by picks in the pybullet cell, sharded over the trial's pool of actors
+    (``ctx.map``: one per CPU of the trial, or the stage's ``resources.actors``).
+
+    ``mode="episodes"``: the paper's protocol, ``picks`` per model (required) over the same episodes
+    (bin clearing until empty or five failures in a row, 16 angles, argmax); Wilson and episode-bootstrap
+    intervals. ``mode="bank"``: every model picks once from each state of the ``bank`` stage's bank (its
+    first ``picks`` states when given); per-model rates and, for every pair of models, the paired
+    difference, its intervals, exact McNemar and the smallest detectable difference.
+    ``score_with_proxy`` (needs the ``proxy`` stage) also asks the affordance proxy about every pick.
+    ``inference="served"``: the actors send their heightmaps to one batching inference service on the
+    trial's GPUs (``ctx.serve``) instead of each running the models (``"local"``); the same grasps.
+    Every pick is logged as a row of ``outcomes.parquet``."""
+    scale = _begin(ctx)
+    problem = evaluation_problem(mode=mode, picks=picks, models=models, record_episodes=record_episodes,
+                                 inference=inference)
+    if problem:
+        raise ValueError(f"evaluate_in_sim {problem[0]}: {problem[1]}")
+    model_bytes = {}
+    for name, up in _models(ctx, models).items():
+        path = up.artifact(MODEL_FILE)
+        meta = read_model_file(path).get("meta", {})
+        if meta.get("scale", scale.name) != scale.name:
+            raise ValueError(f"evaluate_in_sim models: {name!r} was trained at scale {meta.get('scale')!r}; "
+                             f"this evaluation runs at {scale.name!r}")
+        model_bytes[name] = path.read_bytes()
+    proxy = ctx.upstream("proxy").artifact(MODEL_FILE).read_bytes() if score_with_proxy else None
+    states = _banked_states(ctx, bank=bank, scale=scale, picks=picks) if mode == "bank" else None
+    # One thread per actor: every pool actor holds one CPU (the in-process case runs on one as well).
+    setup = EvalSetup(sim=scale.sim, seed=_seed(ctx, 50), n_angles=scale.n_angles,
+                      n_angles_deploy=scale.n_angles_deploy, models=model_bytes, proxy=proxy, threads=1,
+                      chunk_size=deploy_chunk(device="cpu", image_px=scale.sim.image_px))
+    if inference == "served":
+        factory = functools.partial(BatchScorer, models=model_bytes, workspace=scale.sim.workspace,
+                                    n_angles=scale.n_angles, n_angles_deploy=scale.n_angles_deploy)
+        with ctx.serve(factory) as served:
+            # the actors keep only the models' names: the service holds the networks
+            setup = dataclasses.replace(setup, served=served, models={name: b"" for name in model_bytes})
+            return _evaluate(ctx, setup, mode=mode, picks=picks, states=states, record_episodes=record_episodes,
+                             score_with_proxy=score_with_proxy)
+    return _evaluate(ctx, setup, mode=mode, picks=picks, states=states, record_episodes=record_episodes,
+                     score_with_proxy=score_with_proxy)
+
+
+def _models(ctx: StepContext, models: tuple[str, ...] | list[str]) -> dict[str, Any]:
+    """Model name -> the upstream trial holding it: a needed stage is one model named by the stage; a
+    gathered stage gives one model per trial, named by its grid values (``teacher:label_fraction:0.1``)."""
+    out: dict[str, Any] = {}
+    for stage in models:
+        try:
+            out[stage] = ctx.upstream(stage)
+            continue
+        except KeyError:
+            pass
+        for up in ctx.gathered(stage):
+            out[model_label(stage, up.name)] = up
+    return out
+
+
+def model_label(stage: str, trial_name: str) -> str:
+    """A gathered trial's model name, usable in metric names: ``teacher[label_fraction=0.1,seed=0]`` ->
+    ``teacher:label_fraction:0.1`` (the seed is the evaluation's own)."""
+    inside = trial_name[len(stage) + 1 : -1] if trial_name.startswith(f"{stage}[") else ""
+    parts = [p.replace("=", ":") for p in inside.split(",") if p and not p.startswith("seed=")]
+    return re.sub(r"[^\w.\-: /]", "_", ":".join([stage, *parts]))
+
+
+def _banked_states(ctx: StepContext, *, bank: str, scale: Scale, picks: int | None) -> list[BankState]:
+    """The bank stage's states (its first ``picks``), refused when built in another cell than this scale's."""
+    stored = read_bank(ctx.upstream(bank).artifact(BANK_FILE))
+    if stored.sim_fingerprint != sim_fingerprint(scale.sim):
+        raise ValueError(f"evaluate_in_sim bank: the bank of stage {bank!r} ({stored.path}) was built in another "
+                         f"cell (sim config {stored.sim_fingerprint}) than this {scale.name!r} evaluation's "
+                         f"({sim_fingerprint(scale.sim)})")
+    return list(stored.states[: picks or len(stored.states)])
+
+
+def _evaluate(ctx: StepContext, setup: EvalSetup, *, mode: str, picks: int | None, states: list[BankState] | None,
+              record_episodes: int, score_with_proxy: bool) -> dict[str, Any]:
+    started = time.perf_counter()
+    if mode == "episodes":
+        by_model, recordings, jobs = run_episodes(setup=setup, picks=int(picks), map_fn=ctx.map,
+                                                  record_episodes=record_episodes)
+        for (name, episode), blob in sorted(recordings.items()):
+            path = ctx.workdir / "episodes" / f"{name}-episode{episode:03d}.rrd"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(blob)
+            ctx.log_episode(path)
+    else:
+        by_model, jobs = run_bank(setup=setup, states=states or [], map_fn=ctx.map)
+    wall = time.perf_counter() - started
+    return report_evaluation(ctx, mode=mode, by_model=by_model, jobs=jobs, wall_s=wall,
+                              score_with_proxy=score_with_proxy)
+
+
+MODEL_STEPS = ("train_teacher", "train_student", "train_affordance")
+"""Steps whose runs hold a model (``model/model.pt``): what an evaluation may name in ``models``."""
+
+
+def _values(params: Mapping[str, Any], grid: Mapping[str, list], name: str, default: Any) -> list[tuple[str, Any]]:
+    """Every value a stage gives ``name``, with the field that gives it."""
+    if name in grid:
+        return [(f"grid.{name}.{i}", v) for i, v in enumerate(grid[name])]
+    return [(f"params.{name}", params[name]) if name in params else (f"params.{name}", default)]
+
+
+def check_stage(*, step: str, params: Mapping[str, Any], grid: Mapping[str, list], needs: Mapping[str, str],
+                cpus: float) -> tuple[str, str] | None:
+    """What ``evaluate_in_sim`` and ``bank_states`` would refuse, found when the study file loads (the
+    platform calls this for every stage of this module): the field and what is allowed, or None."""
+    if step not in ("evaluate_in_sim", "bank_states"):
+        return None
+    if step == "bank_states":
+        for where, n in _values(params, grid, "n_states", 1000):
+            if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+                return where, f"n_states={n!r}: a bank needs at least one state (an integer >= 1)"
+        for where, stride in _values(params, grid, "stride", 3):
+            if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+                return where, f"stride={stride!r}: must be an integer >= 1"
+        for where, labeller in _values(params, grid, "labeller", "human"):
+            if labeller not in BANK_LABELLERS:
+                return where, f"labeller={labeller!r}: allowed: {', '.join(BANK_LABELLERS)}"
+        return None
+    for mode_at, mode in _values(params, grid, "mode", "episodes"):
+        for picks_at, picks in _values(params, grid, "picks", None):
+            for models_at, models in _values(params, grid, "models", ["teacher", "student"]):
+                for rec_at, record in _values(params, grid, "record_episodes", 1):
+                    for inf_at, inference in _values(params, grid, "inference", "local"):
+                        problem = evaluation_problem(mode=mode, picks=picks, models=models, record_episodes=record,
+                                                     inference=inference)
+                        if problem:
+                            at = {"mode": mode_at, "picks": picks_at, "models": models_at,
+                                  "record_episodes": rec_at, "inference": inf_at}[problem[0]]
+                            return at, problem[1]
+                for i, model in enumerate(models):
+                    if model not in needs:
+                        return f"{models_at}.{i}", (f"model {model!r} is not a stage this one needs; needs: "
+                                                    f"{', '.join(needs) or 'none'}")
+                    if needs[model].rpartition(":")[2] not in MODEL_STEPS:
+                        return f"{models_at}.{i}", (f"stage {model!r} runs {needs[model]}, which holds no model; "
+                                                    f"a model comes from {', '.join(MODEL_STEPS)}")
+            if mode == "bank":
+                for bank_at, bank in _values(params, grid, "bank", "bank"):
+                    if bank not in needs or needs[bank].rpartition(":")[2] != "bank_states":
+                        return bank_at, (f"bank mode reads the bank of stage {bank!r}, which must be a needed "
+                                         f"stage running grasping.studies:bank_states")
+    for where, proxy in _values(params, grid, "score_with_proxy", False):
+        if proxy and "proxy" not in needs:
+            return where, "score_with_proxy needs the proxy stage in needs"
+    return None
