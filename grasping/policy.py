@@ -53,8 +53,8 @@ class GraspPolicy:
         score: str = "softmax",
         chunk_size: int | None = None,
     ) -> None:
-        """``chunk_size``: deployed angles per backbone call (None: all of them in one call); on a CPU
-        at high resolution smaller calls are faster (``deploy_chunk``)."""
+        """``chunk_size``: deployed angles per wrapper call (None: all of them in one call); on a CPU at
+        high resolution smaller calls are faster (``deploy_chunk``), and at 1 it is the per-angle loop."""
         if score not in SCORES:
             raise ValueError(f"GraspPolicy: score={score!r} must be one of {', '.join(SCORES)}")
         if n_angles_deploy < 1 or n_angles_model % n_angles_deploy:
@@ -87,8 +87,10 @@ class GraspPolicy:
             x = torch.from_numpy(depth).to(self._device)[None, None]
             if self.chunk_size is None:
                 raw = self.model(x, self._angles, self.n_angles_model)
-            else:
-                raw = self.model(x, self._angles, self.n_angles_model, chunk_size=self.chunk_size)
+            else:  # whole wrapper calls of a few angles each: at chunk 1 exactly the per-angle loop
+                c = self.chunk_size
+                raw = torch.cat([self.model(x, self._angles[:, i : i + c], self.n_angles_model)
+                                 for i in range(0, self._angles.shape[1], c)], dim=1)
             raw = raw.float().masked_fill(self._banned, float("-inf"))
             return _activate(raw, self.score)[0].cpu().numpy()
 

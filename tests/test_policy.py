@@ -108,3 +108,35 @@ def test_affordance_maps_for_visualisation() -> None:
     assert ((sig >= 0) & (sig <= 1)).all()
     with pytest.raises(ValueError, match="angle_index=64"):
         affordance_maps(model, depth, [64])
+
+
+def test_chunked_scoring_is_the_same_policy_and_chunk_1_is_the_per_angle_loop():
+    import torch
+
+    from grasping.learning.config import NetConfig
+    from grasping.nets import RotationNet
+    from grasping.policy import deploy_chunk
+
+    torch.manual_seed(0)
+    model = RotationNet.from_config(NetConfig.preset("smoke", role="grasp")).eval()
+    ws = Workspace(size_px=64)
+    depth = np.random.default_rng(3).uniform(0, 0.05, (64, 64)).astype(np.float32)
+    whole = GraspPolicy(model, workspace=ws).scores(depth)
+    with torch.inference_mode():  # the released code's loop: one wrapper call per deployed angle
+        x = torch.from_numpy(depth)[None, None]
+        loop = torch.cat([model(x, torch.tensor([[k]]), 64) for k in range(0, 64, 4)], dim=1)[0].numpy()
+    one = GraspPolicy(model, workspace=ws, chunk_size=1)
+    np.testing.assert_allclose(one.scores(depth), whole, rtol=1e-4, atol=1e-7)
+    loop_policy = np.exp(loop - loop[:, ws.graspable_mask()].max())  # the loop's maps through the same softmax
+    loop_policy = np.where(ws.graspable_mask(), loop_policy, 0) / np.where(ws.graspable_mask(), loop_policy, 0).sum()
+    np.testing.assert_allclose(one.scores(depth), loop_policy, rtol=1e-4, atol=1e-9)
+    obs = Observation(depth_m=depth, workspace=ws)
+    best = GraspPolicy(model, workspace=ws)(obs)
+    for chunk in (1, 3, 16):
+        got = GraspPolicy(model, workspace=ws, chunk_size=chunk)(obs)
+        assert (got.row, got.col, got.angle_index) == (best.row, best.col, best.angle_index)
+        assert got.score == pytest.approx(best.score, rel=1e-4)
+    assert deploy_chunk(device="cpu", image_px=338) == 1 and deploy_chunk(device="cpu", image_px=64) is None
+    assert deploy_chunk(device="cuda", image_px=338) is None
+    with pytest.raises(ValueError, match="chunk_size=0"):
+        GraspPolicy(model, workspace=ws, chunk_size=0)
