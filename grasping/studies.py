@@ -73,8 +73,9 @@ _UNREAD_PARTS: dict[str, frozenset[str]] = {
 }  # fmt: skip
 
 
-_STEP_VERSIONS = {"evaluate_in_sim": 2}
-"""Steps whose results changed meaning: the version joins their fingerprint, so older runs are not reused."""
+_STEP_VERSIONS = {"evaluate_in_sim": 2, "train_affordance": 2, "train_teacher": 2, "train_student": 2}
+"""Steps whose results changed meaning: the version joins their fingerprint, so older runs are not reused.
+Training 2: every epoch augments anew (``fit`` calls ``set_epoch``; before, one augmented copy for all)."""
 
 
 @functools.lru_cache(maxsize=None)

@@ -484,3 +484,35 @@ def test_students_train_as_teachers_but_for_fewer_epochs_at_cpu_scale() -> None:
     cpu = scale("cpu")
     assert (cpu.grasp_train.epochs, cpu.student_train.epochs) == (4, CPU_STUDENT_EPOCHS) == (4, 2)
     assert replace(cpu.student_train, epochs=4) == cpu.grasp_train
+
+
+def test_fit_gives_each_epoch_its_own_augmentation() -> None:
+    """``fit`` tells the dataset the epoch, so a sample is augmented anew every epoch (it was not)."""
+    from grasping.data.augment import AugmentConfig
+    from grasping.data.torch_dataset import GraspDataset
+    from grasping.learning.training import fit
+    from grasping.types import Attempt
+    from grasping.data import GraspTable
+    from grasping.geometry import Workspace
+
+    rng = np.random.default_rng(0)
+    attempts = [Attempt(scene_id=f"s{i}", depth_m=rng.uniform(0, 0.05, (32, 32)).astype(np.float32), row=16, col=16,
+                        angle_index=0, n_angles=64, success=True, source="human") for i in range(4)]
+    table = GraspTable.from_attempts(attempts, workspace=Workspace(size_px=32), n_angles=64)
+    ds = GraspDataset(table, n_angles=64, augment=AugmentConfig.preset("cpu"), seed=3)
+    seen: dict[int, list[np.ndarray]] = {}
+    model = nn.Conv2d(1, 1, 1)
+    epoch = {"now": 0}
+
+    def loss_fn(net: nn.Module, batch: dict) -> torch.Tensor:
+        seen.setdefault(epoch["now"], []).append(batch["depth"].numpy().copy())
+        return net(batch["depth"]).mean() * 0 + net.weight.sum() * 0 + 1.0
+
+    def on_epoch(_record: dict) -> None:
+        epoch["now"] += 1
+
+    config = dataclasses.replace(TrainConfig.preset("smoke"), epochs=2, batch_size=4, num_workers=0)
+    fit(model, ds, loss_fn=loss_fn, config=config, seed=0, checkpoint_dir=None, on_epoch=on_epoch, progress=False)
+    first, second = (np.concatenate(seen[e]) for e in (0, 1))
+    # the same four samples in both epochs (shuffled): compare them as sets of sums
+    assert sorted(first.sum(axis=(1, 2, 3)).round(5)) != sorted(second.sum(axis=(1, 2, 3)).round(5))

@@ -210,3 +210,23 @@ def test_exclude_leaves_out_matching_trials_and_what_would_read_them(tmp_path: P
     assert {t.key for t in distill} <= {t.key for t in base.of_stage("distill")}
     assert {t.upstream["distill"] for t in plan.of_stage("evaluate")} == {t.key for t in distill}
     assert len(plan.of_stage("train")) == len(base.of_stage("train"))
+
+
+def test_a_step_whose_results_changed_meaning_gets_new_keys() -> None:
+    """Training since every epoch augments anew (version 2): old runs of those steps are never reused."""
+    import grasping.studies
+    from grasping.studies import scale_fingerprint
+
+    for step in ("train_affordance", "train_teacher", "train_student", "evaluate_in_sim"):
+        assert grasping.studies._STEP_VERSIONS[step] >= 2
+        scale_fingerprint.cache_clear()
+        with_version = scale_fingerprint("cpu", step)
+        saved = dict(grasping.studies._STEP_VERSIONS)
+        try:
+            del grasping.studies._STEP_VERSIONS[step]
+            scale_fingerprint.cache_clear()
+            assert scale_fingerprint("cpu", step) != with_version
+        finally:
+            grasping.studies._STEP_VERSIONS.clear()
+            grasping.studies._STEP_VERSIONS.update(saved)
+            scale_fingerprint.cache_clear()

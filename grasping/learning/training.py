@@ -129,6 +129,11 @@ def fit(
             start_epoch = int(state["epoch"])
 
     for epoch in range(start_epoch, config.epochs):
+        # A dataset that draws its augmentation from (seed, epoch, index) must be told the epoch, or every
+        # epoch trains on the same augmented copy of each sample.
+        set_epoch = getattr(train_ds, "set_epoch", None)
+        if callable(set_epoch):
+            set_epoch(epoch)
         _seed_all(_epoch_seed(seed, epoch))
         gen = torch.Generator().manual_seed(_epoch_seed(seed, epoch))
         sampler: Sampler[int] | None = None
