@@ -516,3 +516,29 @@ def test_fit_gives_each_epoch_its_own_augmentation() -> None:
     first, second = (np.concatenate(seen[e]) for e in (0, 1))
     # the same four samples in both epochs (shuffled): compare them as sets of sums
     assert sorted(first.sum(axis=(1, 2, 3)).round(5)) != sorted(second.sum(axis=(1, 2, 3)).round(5))
+
+
+def test_a_small_training_set_gets_the_epochs_of_its_floor_of_steps() -> None:
+    """A teacher on a few labels trained a handful of steps; ``min_steps`` raises its epochs to hold them."""
+    from grasping.learning.training import fit
+
+    class Tiny(torch.utils.data.Dataset):
+        def __len__(self) -> int:
+            return 4
+
+        def __getitem__(self, i: int) -> dict:
+            return {"depth": torch.full((1, 4, 4), float(i))}
+
+    steps = []
+    model = nn.Conv2d(1, 1, 1)
+
+    def loss_fn(net: nn.Module, batch: dict) -> torch.Tensor:
+        steps.append(1)
+        return net(batch["depth"]).pow(2).mean()
+
+    config = dataclasses.replace(TrainConfig.preset("smoke"), epochs=1, batch_size=2, min_steps=7)
+    history = fit(model, Tiny(), loss_fn=loss_fn, config=config, seed=0, checkpoint_dir=None, progress=False)
+    assert len(steps) == 8 and len(history) == 4  # 2 steps an epoch: 4 epochs hold the 7
+    assert TrainConfig.preset("cpu").min_steps == 300 and TrainConfig.preset("cpu", role="proxy").min_steps == 0
+    with pytest.raises(ValueError, match="min_steps=-1"):
+        dataclasses.replace(config, min_steps=-1)

@@ -106,6 +106,9 @@ class TrainConfig:
 
     epochs: int = 30
     """Passes over the training set."""
+    min_steps: int = 0
+    """At least this many gradient steps: a small training set (a teacher on 1% of the labels) gets the
+    epochs that hold them, so it trains at all (0: ``epochs`` alone)."""
     batch_size: int = 8
     """Samples per step (paper: 8 for teacher and student, 16 for the proxy)."""
     lr: float = 1e-3
@@ -137,6 +140,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.epochs={self.epochs}: must be at least 1")
         if self.batch_size < 1:
             raise ValueError(f"TrainConfig.batch_size={self.batch_size}: must be at least 1")
+        if isinstance(self.min_steps, bool) or not isinstance(self.min_steps, int) or self.min_steps < 0:
+            raise ValueError(f"TrainConfig.min_steps={self.min_steps!r}: must be an integer >= 0")
         if not self.lr > 0:
             raise ValueError(f"TrainConfig.lr={self.lr}: must be positive")
         if not 0 <= self.min_lr <= self.lr:
@@ -169,7 +174,9 @@ class TrainConfig:
         if name == "paper":
             return cls(epochs=30, batch_size=batch)
         if name == "cpu":
-            return cls(epochs=4, batch_size=batch, eval_batch_size=16)
+            # A floor of 300 steps, inside the paper's 60-600 for its teachers at 1-10% of the labels
+            # (30 epochs of 2-20 steps); 4 epochs alone gave them 8-80.
+            return cls(epochs=4, batch_size=batch, eval_batch_size=16, min_steps=300 if role == "grasp" else 0)
         return cls(epochs=3, batch_size=batch, eval_batch_size=16)
 
     def ban_radius_px(self, image_side_px: int) -> int:

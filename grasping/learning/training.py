@@ -84,7 +84,8 @@ def fit(
     replacement (the proxy's balanced sampler), ``len(train_ds)`` draws per epoch. ``groups`` (each
     item's group, e.g. its scene) makes an epoch one item per group instead (``OnePerGroup``, drawn by
     ``sample_weights`` within a group where given). ``on_epoch(record)``
-    runs after each epoch's checkpoint is written (log metrics there).
+    runs after each epoch's checkpoint is written (log metrics there). ``config.min_steps`` raises the
+    epochs of a small training set until they hold that many gradient steps.
     """
     n = len(train_ds)
     if n == 0:
@@ -103,8 +104,9 @@ def fit(
     # A lone last sample would give batch-norm a batch of one: drop it rather than crash.
     drop_last = per_epoch % config.batch_size == 1 and per_epoch > 1
     steps_per_epoch = per_epoch // config.batch_size if drop_last else math.ceil(per_epoch / config.batch_size)
+    epochs = max(config.epochs, math.ceil(config.min_steps / max(1, steps_per_epoch)))
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
-        optimizer, T_max=config.epochs * steps_per_epoch, eta_min=config.min_lr
+        optimizer, T_max=epochs * steps_per_epoch, eta_min=config.min_lr
     )
     history: list[dict[str, float]] = []
     start_epoch = 0
@@ -128,7 +130,7 @@ def fit(
             history = [dict(r) for r in state["history"]]
             start_epoch = int(state["epoch"])
 
-    for epoch in range(start_epoch, config.epochs):
+    for epoch in range(start_epoch, epochs):
         # A dataset that draws its augmentation from (seed, epoch, index) must be told the epoch, or every
         # epoch trains on the same augmented copy of each sample.
         set_epoch = getattr(train_ds, "set_epoch", None)
@@ -155,7 +157,7 @@ def fit(
         )
         model.train()
         losses, seen, t0 = [], 0, time.perf_counter()
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress, leave=False)
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{epochs}", disable=not progress, leave=False)
         for step, batch in enumerate(bar):
             batch = _to_device(batch, device)
             loss = loss_fn(model, batch)
@@ -202,7 +204,7 @@ def fit(
             on_epoch(dict(record))
         if progress:
             shown = ", ".join(f"{k}={v:.4g}" for k, v in record.items() if k != "epoch")
-            tqdm.write(f"epoch {epoch + 1}/{config.epochs}: {shown}")
+            tqdm.write(f"epoch {epoch + 1}/{epochs}: {shown}")
     model.eval()
     return history
 
