@@ -17,6 +17,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -73,9 +74,10 @@ _UNREAD_PARTS: dict[str, frozenset[str]] = {
 }  # fmt: skip
 
 
-_STEP_VERSIONS = {"evaluate_in_sim": 2, "train_affordance": 2, "train_teacher": 2, "train_student": 2}
+_STEP_VERSIONS = {"evaluate_in_sim": 2, "train_affordance": 2, "train_teacher": 2, "train_student": 3}
 """Steps whose results changed meaning: the version joins their fingerprint, so older runs are not reused.
-Training 2: every epoch augments anew (``fit`` calls ``set_epoch``; before, one augmented copy for all)."""
+Training 2: every epoch augments anew (``fit`` calls ``set_epoch``; before, one augmented copy for all).
+Student 3: also judged at its teacher's angles (the paper's protocol)."""
 
 
 @functools.lru_cache(maxsize=None)
@@ -187,7 +189,8 @@ def train_affordance(ctx: StepContext, *, epochs: int | None = None) -> dict[str
 
 def _grasp_result(history: list[dict[str, float]], n_train: int) -> dict[str, Any]:
     last = history[-1]
-    keys = ("proxy_success_rate_ema", "proxy_success_rate", "entropy", "top5_rate", "val_loss")
+    keys = ("proxy_success_rate_ema", "proxy_success_rate", "entropy", "top5_rate", "val_loss",
+            "teacher_angle_proxy_success_rate_ema", "teacher_angle_proxy_success_rate")
     out = {k: float(last[k]) for k in keys if k in last}
     out["n_train"] = n_train
     return out
@@ -349,17 +352,53 @@ def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str
         if len(weights) != len(labels):
             raise ValueError(f"train_student: {len(weights)} label scores for {len(labels)} labels in {upstream.stage}")
     train = GraspDataset(labels, n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 40, *salt))
-    val = GraspDataset(_part(table, splits, "val", source="human"), n_angles=scale.n_angles, augment=None, seed=0)
+    val_table = _part(table, splits, "val", source="human")
+    val = GraspDataset(val_table, n_angles=scale.n_angles, augment=None, seed=0)
+    at_teacher = None
+    try:
+        teacher = ctx.upstream("teacher")
+    except KeyError:  # no teacher stage: only the human-angle judging
+        teacher = None
+    if teacher is not None:
+        at_teacher = GraspDataset(
+            _at_teacher_angles(ctx, scale, val_table, teacher_path=teacher.artifact(MODEL_FILE),
+                               angles_sampled=int(upstream.params.get("angles_sampled", 16)),
+                               top_n=int(upstream.params.get("top_n", 1))),
+            n_angles=scale.n_angles, augment=None, seed=0)
     proxy = load_model(ctx.upstream("proxy").artifact(MODEL_FILE))
     model, history = fit_student(
         train, val_ds=val, proxy=proxy, net_config=scale.grasp_net,
         train_config=_train_config(scale.student_train, epochs), seed=_seed(ctx, 41, *salt),
         checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
         sample_weights=weights, groups=list(labels.scene_id) if label_draw == "one_per_scene" else None,
+        teacher_angle_ds=at_teacher,
     )
     _log_history(ctx, history)
     _save(ctx, model, role="student", meta={"scale": scale.name, "weighting": weighting, "label_draw": label_draw})
     return _grasp_result(history, len(train))
+
+
+def _at_teacher_angles(ctx: StepContext, scale: Scale, val: GraspTable, *, teacher_path: Path, angles_sampled: int,
+                       top_n: int) -> GraspTable:
+    """The validation scenes at the angle the teacher chooses among ``angles_sampled`` of the 64 (drawn as
+    when labelling), its ``top_n``-th label where it has that many: where the paper judges a student."""
+    scene_ids = sorted(set(val.scene_id.astype(str)))
+    cols = concat_columns(label_dataset_inline(
+        ctx.upstream("data").artifact("dataset"), model_path=str(teacher_path), height=val.height, width=val.width,
+        angle_counts=[angles_sampled], top_n=top_n, n_angles=scale.n_angles,
+        ban_radius_px=scale.grasp_train.ban_radius_px(val.width), seed=_seed(ctx, 30),
+        batch_size=scale.grasp_train.eval_batch_size, chunk_size=LABEL_CHUNK_IMAGES, scene_ids=scene_ids,
+        allowed_mask=scale.sim.workspace.graspable_mask().tolist(), threads=max(1, int(ctx.cpus))))
+    chosen: dict[str, int] = {}  # scene -> the row of its top_n-th label (or its last, if fewer)
+    for i, (scene, rank) in enumerate(zip(cols["scene_id"].astype(str), cols["rank"].astype(np.int64))):
+        if rank < top_n and (scene not in chosen or rank > cols["rank"][chosen[scene]]):
+            chosen[scene] = i
+    missing = [sc for sc in scene_ids if sc not in chosen]
+    if missing:
+        raise ValueError(f"train_student: the teacher labelled no grasp in validation scene {missing[0]!r}")
+    rows = [chosen[str(sc)] for sc in val.scene_id]
+    return val.with_labels(rows=cols["row"][rows].astype(np.int64), cols=cols["col"][rows].astype(np.int64),
+                           angles=cols["angle_index"][rows].astype(np.int64), success=True, source="teacher")
 
 
 __all__ = ["bank_states", "check_stage", "evaluate_in_sim"]  # the evaluation steps, named here in study files

@@ -203,3 +203,37 @@ def test_a_student_replicate_retrains_from_the_same_labels(pipeline, tmp_path):
     assert not all(torch.equal(weights["r1"][k], base[k]) for k in base)
     with pytest.raises(ValueError, match="replicate=-2: must be an integer >= 0"):
         studies.train_student(InlineContext(tmp_path / "bad", upstreams=dict(up)), epochs=1, replicate=-2)
+
+
+def test_the_student_is_also_judged_at_its_teachers_angles(pipeline):
+    """The paper's protocol: a student is judged at the angle its teacher chose among the K it sampled
+    (the n-th label for top-n), beside the human-labelled angle the teacher is judged at."""
+    import json
+
+    import numpy as np
+
+    from grasping.learning.persist import load_model
+    from grasping.policy import affordance_maps
+    from grasping.presets import scale
+
+    out, ctxs = pipeline
+    assert 0.0 <= out["student"]["teacher_angle_proxy_success_rate"] <= 1.0
+    assert "teacher_angle_proxy_success_rate_ema" in out["student"]
+    smoke = scale("smoke")
+    table = read_dataset(ctxs["data"].artifact_root / "dataset", load_rgb=False)
+    splits = json.loads((ctxs["data"].artifact_root / "splits.json").read_text())
+    val = table.select(scene_ids=splits["val"]).select(source="human")
+    teacher_path = ctxs["teacher"].artifact_root / studies.MODEL_FILE
+    student_ctx = InlineContext(ctxs["labels"].root.parent / "judge", upstreams={
+        "data": ctxs["data"].as_upstream("data", {})})
+    # with all 64 angles and one label, the teacher's choice is its argmax over every angle
+    judged = studies._at_teacher_angles(student_ctx, smoke, val, teacher_path=teacher_path, angles_sampled=64, top_n=1)
+    teacher = load_model(teacher_path)
+    mask = smoke.sim.workspace.graspable_mask()
+    for depth, angle in zip(judged.depth, judged.angle_index):
+        maps = affordance_maps(teacher, np.array(depth), list(range(64)))
+        maps[:, ~mask] = -np.inf
+        assert int(angle) == int(np.unravel_index(np.argmax(maps), maps.shape)[0])
+    # with one angle sampled, the teacher has no choice: the angle is the scene's one draw
+    one = studies._at_teacher_angles(student_ctx, smoke, val, teacher_path=teacher_path, angles_sampled=1, top_n=1)
+    assert len(one) == len(val) and list(one.scene_id) == list(val.scene_id)

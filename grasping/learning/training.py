@@ -224,24 +224,29 @@ def _mean_loss(model: nn.Module, dataset: Dataset, loss_fn: LossFn, *, batch_siz
     return total / max(count, 1)
 
 
+TEACHER_ANGLE = "teacher_angle_"
+"""Prefix of the proxy metrics of a student judged at its teacher's angles (the paper's protocol)."""
+
+
 def _grasp_val_fn(
     val_ds: Dataset | None, proxy: nn.Module | None, loss_fn: LossFn, config: TrainConfig, seed: int,
-    allowed_mask: np.ndarray | None,
+    allowed_mask: np.ndarray | None, teacher_angle_ds: Dataset | None = None,
 ) -> Callable[[nn.Module], dict[str, float]] | None:
     if val_ds is None or len(val_ds) == 0:
         return None
     side = int(val_ds[0]["depth"].shape[-1])
 
+    def judged(model: nn.Module, ds: Dataset) -> dict[str, float]:
+        return evaluate_with_proxy(model, proxy, ds, batch_size=config.eval_batch_size, n_angles=config.n_angles,
+                                   ban_radius_px=config.ban_radius_px(side), allowed_mask=allowed_mask)
+
     def val_fn(model: nn.Module) -> dict[str, float]:
         out = {"val_loss": _mean_loss(model, val_ds, loss_fn, batch_size=config.eval_batch_size, seed=seed)}
         if proxy is not None:
             proxy.to(next(model.parameters()).device)
-            out.update(
-                evaluate_with_proxy(
-                    model, proxy, val_ds, batch_size=config.eval_batch_size, n_angles=config.n_angles,
-                    ban_radius_px=config.ban_radius_px(side), allowed_mask=allowed_mask,
-                )
-            )
+            out.update(judged(model, val_ds))
+            if teacher_angle_ds is not None:
+                out.update({f"{TEACHER_ANGLE}{k}": v for k, v in judged(model, teacher_angle_ds).items()})
         return out
 
     return val_fn
@@ -253,15 +258,16 @@ def _train_grasp_net(
     on_epoch: Callable[[dict[str, float]], None] | None, allowed_mask: np.ndarray | None,
     sample_weights: Sequence[float] | np.ndarray | None = None,
     groups: Sequence[object] | np.ndarray | None = None,
+    teacher_angle_ds: Dataset | None = None,
 ) -> tuple[RotationNet, list[dict[str, float]]]:
     _seed_all(seed)
     model = RotationNet.from_config(net_config)
     loss_fn = ImitationLoss.from_config(train_config)
     history = fit(
         model, train_ds, loss_fn=loss_fn, config=train_config, seed=seed, checkpoint_dir=checkpoint_dir,
-        val_fn=_grasp_val_fn(val_ds, proxy, loss_fn, train_config, seed, allowed_mask), on_epoch=on_epoch,
-        progress=progress, ema_keys=("proxy_success_rate",), sample_weights=sample_weights,
-        groups=groups,
+        val_fn=_grasp_val_fn(val_ds, proxy, loss_fn, train_config, seed, allowed_mask, teacher_angle_ds),
+        on_epoch=on_epoch, progress=progress, ema_keys=("proxy_success_rate", f"{TEACHER_ANGLE}proxy_success_rate"),
+        sample_weights=sample_weights, groups=groups,
     )
     return model, history
 
@@ -301,10 +307,13 @@ def train_student(
     allowed_mask: np.ndarray | None = None,
     sample_weights: Sequence[float] | np.ndarray | None = None,
     groups: Sequence[object] | np.ndarray | None = None,
+    teacher_angle_ds: Dataset | None = None,
 ) -> tuple[RotationNet, list[dict[str, float]]]:
     """Algorithm 2's second half: a fresh net trained exactly as the teacher on pseudo-labelled scenes
-    (a ``PseudoLabelDataset`` of labelled and unlabelled scenes). ``val_ds`` holds validation scenes
-    with the teacher's angles, which is where the paper conditions the student's proxy metric.
+    (a ``PseudoLabelDataset`` of labelled and unlabelled scenes). ``val_ds`` holds the validation scenes
+    at their human-labelled angles (the teacher is judged there); ``teacher_angle_ds`` the same scenes at
+    the angles the teacher chose among the K it sampled (the n-th label for top-n), which is where the
+    paper judges the student: its metrics carry the prefix ``teacher_angle_``.
     ``sample_weights`` (e.g. the teacher's score of each label, the paper's open question for top-n)
     turn uniform shuffling into weighted resampling; the paper trains with uniform weights. ``groups``
     (each label's scene) makes an epoch one label per scene, as the released code trains top-n."""
@@ -314,7 +323,7 @@ def train_student(
     return _train_grasp_net(
         train_ds, val_ds=val_ds, proxy=proxy, net_config=net_config, train_config=train_config, seed=seed,
         checkpoint_dir=checkpoint_dir, progress=progress, on_epoch=on_epoch, allowed_mask=allowed_mask,
-        sample_weights=sample_weights, groups=groups,
+        sample_weights=sample_weights, groups=groups, teacher_angle_ds=teacher_angle_ds,
     )
 
 
