@@ -74,10 +74,11 @@ _UNREAD_PARTS: dict[str, frozenset[str]] = {
 }  # fmt: skip
 
 
-_STEP_VERSIONS = {"evaluate_in_sim": 2, "train_affordance": 2, "train_teacher": 2, "train_student": 3}
+_STEP_VERSIONS = {"evaluate_in_sim": 2, "train_affordance": 3, "train_teacher": 2, "train_student": 3}
 """Steps whose results changed meaning: the version joins their fingerprint, so older runs are not reused.
 Training 2: every epoch augments anew (``fit`` calls ``set_epoch``; before, one augmented copy for all).
-Student 3: also judged at its teacher's angles (the paper's protocol)."""
+Student 3: also judged at its teacher's angles (the paper's protocol). Proxy 3: the epoch of the best
+validation balanced accuracy is kept, not the last."""
 
 
 @functools.lru_cache(maxsize=None)
@@ -178,10 +179,12 @@ def train_affordance(ctx: StepContext, *, epochs: int | None = None) -> dict[str
     )
     _log_history(ctx, history)
     _save(ctx, model, role="proxy", meta={"scale": scale.name})
-    last = history[-1]
+    kept = history[int(history[-1].get("best_epoch", len(history) - 1))]  # the epoch whose weights it keeps
     return {
-        "balanced_accuracy": float(last.get("val_balanced_accuracy", float("nan"))),
-        "accuracy": float(last.get("val_accuracy", float("nan"))),
+        "balanced_accuracy": float(kept.get("val_balanced_accuracy", float("nan"))),
+        "accuracy": float(kept.get("val_accuracy", float("nan"))),
+        "kept_epoch": int(kept.get("epoch", len(history) - 1)),
+        "last_balanced_accuracy": float(history[-1].get("val_balanced_accuracy", float("nan"))),
         "n_train": len(train),
         "n_val": len(val),
     }

@@ -542,3 +542,33 @@ def test_a_small_training_set_gets_the_epochs_of_its_floor_of_steps() -> None:
     assert TrainConfig.preset("cpu").min_steps == 300 and TrainConfig.preset("cpu", role="proxy").min_steps == 0
     with pytest.raises(ValueError, match="min_steps=-1"):
         dataclasses.replace(config, min_steps=-1)
+
+
+def test_fit_keeps_the_epoch_with_the_best_validation_metric(tmp_path: Path) -> None:
+    """A judge kept at its best: ``keep_best`` returns the weights of the best epoch, also after a resume."""
+    from grasping.learning.training import fit
+
+    class Tiny(torch.utils.data.Dataset):
+        def __len__(self) -> int:
+            return 4
+
+        def __getitem__(self, i: int) -> dict:
+            return {"depth": torch.full((1, 4, 4), float(i + 1))}
+
+    scripted = iter([0.5, 0.9, 0.7, 0.6])
+    weights_after: list[torch.Tensor] = []
+
+    def val_fn(net: nn.Module) -> dict:
+        weights_after.append(net.weight.detach().clone())
+        return {"score": next(scripted)}
+
+    model = nn.Conv2d(1, 1, 1)
+    config = dataclasses.replace(TrainConfig.preset("smoke"), epochs=4, batch_size=2, lr=0.1)
+    history = fit(model, Tiny(), loss_fn=lambda net, b: net(b["depth"]).pow(2).mean(), config=config, seed=0,
+                  checkpoint_dir=tmp_path, val_fn=val_fn, progress=False, keep_best="score")
+    assert [r["best_epoch"] for r in history] == [0, 1, 1, 1]
+    assert torch.equal(model.weight, weights_after[1]) and not torch.equal(weights_after[1], weights_after[3])
+    assert (tmp_path / "best.pt").exists()
+    with pytest.raises(ValueError, match="keep_best='nope'"):
+        fit(nn.Conv2d(1, 1, 1), Tiny(), loss_fn=lambda net, b: net(b["depth"]).pow(2).mean(), config=config,
+            seed=1, checkpoint_dir=None, val_fn=lambda net: {"score": 0.0}, progress=False, keep_best="nope")

@@ -31,6 +31,8 @@ from grasping.nets.rotation import RotationNet
 
 LossFn = Callable[[nn.Module, dict[str, Tensor]], Tensor]
 CHECKPOINT_NAME = "last.pt"
+BEST_NAME = "best.pt"
+"""Beside the last checkpoint: the weights of the best epoch so far, when ``fit`` keeps the best."""
 
 
 def resolve_device(name: str) -> torch.device:
@@ -75,6 +77,7 @@ def fit(
     groups: Sequence[object] | np.ndarray | None = None,
     ema_keys: Sequence[str] = (),
     ema_alpha: float = 0.8,
+    keep_best: str | None = None,
 ) -> list[dict[str, float]]:
     """Train ``model`` in place on ``train_ds`` (data-contract items) and return the per-epoch history.
 
@@ -85,7 +88,9 @@ def fit(
     item's group, e.g. its scene) makes an epoch one item per group instead (``OnePerGroup``, drawn by
     ``sample_weights`` within a group where given). ``on_epoch(record)``
     runs after each epoch's checkpoint is written (log metrics there). ``config.min_steps`` raises the
-    epochs of a small training set until they hold that many gradient steps.
+    epochs of a small training set until they hold that many gradient steps. ``keep_best`` (a metric of
+    ``val_fn``, higher is better) leaves ``model`` with the weights of the epoch where it was highest, not
+    the last; every record's ``best_epoch`` says which that is so far.
     """
     n = len(train_ds)
     if n == 0:
@@ -129,6 +134,10 @@ def fit(
             scheduler.load_state_dict(state["scheduler"])
             history = [dict(r) for r in state["history"]]
             start_epoch = int(state["epoch"])
+    best: dict[str, Any] | None = None
+    best_path = None if ckpt_path is None else ckpt_path.with_name(BEST_NAME)
+    if keep_best is not None and best_path is not None and best_path.exists() and start_epoch > 0:
+        best = torch.load(best_path, map_location=device, weights_only=True)
 
     for epoch in range(start_epoch, epochs):
         # A dataset that draws its augmentation from (seed, epoch, index) must be told the epoch, or every
@@ -185,6 +194,16 @@ def fit(
             if key in record:
                 past = [r[key] for r in history if key in r] + [record[key]]
                 record[f"{key}_ema"] = ema(past, ema_alpha)[-1]
+        if keep_best is not None:
+            if keep_best not in record:
+                raise ValueError(f"fit keep_best={keep_best!r}: the epoch's metrics have no such key; "
+                                 f"they have {', '.join(sorted(record))}")
+            if best is None or record[keep_best] > best["value"]:
+                best = {"epoch": epoch, "value": float(record[keep_best]),
+                        "model": {k: v.detach().clone() for k, v in model.state_dict().items()}}
+                if best_path is not None:
+                    _save_atomic(best, best_path)
+            record["best_epoch"] = float(best["epoch"])
         history.append(record)
         if ckpt_path is not None:
             _save_atomic(
@@ -206,6 +225,8 @@ def fit(
             shown = ", ".join(f"{k}={v:.4g}" for k, v in record.items() if k != "epoch")
             tqdm.write(f"epoch {epoch + 1}/{epochs}: {shown}")
     model.eval()
+    if best is not None:
+        model.load_state_dict(best["model"])
     return history
 
 
@@ -339,7 +360,8 @@ def train_proxy(
     on_epoch: Callable[[dict[str, float]], None] | None = None,
 ) -> tuple[RotationNet, list[dict[str, float]]]:
     """Algorithm 3 with balanced resampling; with ``val_ds`` each epoch logs ``val_loss``,
-    ``val_accuracy`` and ``val_balanced_accuracy`` (the paper: 80%)."""
+    ``val_accuracy`` and ``val_balanced_accuracy`` (the paper: 80%), and the model returned is the
+    epoch's with the best validation balanced accuracy (``best_epoch``): a judge is kept at its best."""
     _seed_all(seed)
     model = RotationNet.from_config(net_config)
     loss_fn = ProxyLoss.from_config(train_config)
@@ -358,5 +380,6 @@ def train_proxy(
     history = fit(
         model, train_ds, loss_fn=loss_fn, config=train_config, seed=seed, checkpoint_dir=checkpoint_dir,
         val_fn=val_fn, on_epoch=on_epoch, progress=progress, sample_weights=balanced_weights(success_labels(train_ds)),
+        keep_best="val_balanced_accuracy" if val_fn is not None else None,
     )
     return model, history
