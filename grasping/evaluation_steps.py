@@ -80,6 +80,7 @@ def evaluate_in_sim(
     score_with_proxy: bool = False,
     bank: str = "bank",
     inference: str = "local",
+    pairs: list[list[str]] | None = None,
 ) -> dict[str, Any]:
     """Judge each upstream model by picks in the pybullet cell, sharded over the trial's pool of actors
     (``ctx.map``: one per CPU of the trial, or the stage's ``resources.actors``).
@@ -90,6 +91,9 @@ def evaluate_in_sim(
     first ``picks`` states when given); per-model rates and, for every pair of models, the paired
     difference, its intervals, exact McNemar and the smallest detectable difference.
     ``score_with_proxy`` (needs the ``proxy`` stage) also asks the affordance proxy about every pick.
+    ``pairs``: the pairs ``[first, second]`` of model names whose paired difference (first - second) is
+    reported, e.g. ``[student:label_fraction:0.1, teacher:label_fraction:1]`` for the 10-fold claim;
+    default every pair, later model first.
     ``inference="served"``: the actors send their heightmaps to one batching inference service on the
     trial's GPUs (``ctx.serve``) instead of each running the models (``"local"``); the same grasps.
     Every pick is logged as a row of ``outcomes.parquet``."""
@@ -119,9 +123,9 @@ def evaluate_in_sim(
             # the actors keep only the models' names: the service holds the networks
             setup = dataclasses.replace(setup, served=served, models={name: b"" for name in model_bytes})
             return _evaluate(ctx, setup, mode=mode, picks=picks, states=states, record_episodes=record_episodes,
-                             score_with_proxy=score_with_proxy)
+                             score_with_proxy=score_with_proxy, pairs=pairs)
     return _evaluate(ctx, setup, mode=mode, picks=picks, states=states, record_episodes=record_episodes,
-                     score_with_proxy=score_with_proxy)
+                     score_with_proxy=score_with_proxy, pairs=pairs)
 
 
 def _models(ctx: StepContext, models: tuple[str, ...] | list[str]) -> dict[str, Any]:
@@ -158,7 +162,7 @@ def _banked_states(ctx: StepContext, *, bank: str, scale: Scale, picks: int | No
 
 
 def _evaluate(ctx: StepContext, setup: EvalSetup, *, mode: str, picks: int | None, states: list[BankState] | None,
-              record_episodes: int, score_with_proxy: bool) -> dict[str, Any]:
+              record_episodes: int, score_with_proxy: bool, pairs: list[list[str]] | None) -> dict[str, Any]:
     started = time.perf_counter()
     if mode == "episodes":
         by_model, recordings, jobs = run_episodes(setup=setup, picks=int(picks), map_fn=ctx.map,
@@ -172,7 +176,8 @@ def _evaluate(ctx: StepContext, setup: EvalSetup, *, mode: str, picks: int | Non
         by_model, jobs = run_bank(setup=setup, states=states or [], map_fn=ctx.map)
     wall = time.perf_counter() - started
     return report_evaluation(ctx, mode=mode, by_model=by_model, jobs=jobs, wall_s=wall,
-                              score_with_proxy=score_with_proxy)
+                             score_with_proxy=score_with_proxy,
+                             compare=None if pairs is None else [(str(a), str(b)) for a, b in pairs])
 
 
 MODEL_STEPS = ("train_teacher", "train_student", "train_affordance")
@@ -186,8 +191,41 @@ def _values(params: Mapping[str, Any], grid: Mapping[str, list], name: str, defa
     return [(f"params.{name}", params[name]) if name in params else (f"params.{name}", default)]
 
 
+def _label_value(value: Any) -> str:
+    """A grid value as trial names (and so gathered model names) write it (``ablations.plan.format_value``)."""
+    if isinstance(value, bool) or value is None or isinstance(value, (list, dict)):
+        import json
+
+        return json.dumps(value)
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _pair_problem(name: Any, *, models: list[str], gather: tuple[str, ...], grids: Mapping[str, Mapping[str, list]]
+                  ) -> str | None:
+    """Why ``name`` is not a model of this evaluation (a needed model stage, or ``stage:param:value...`` of a
+    gathered one with values of its grid), or None."""
+    if not isinstance(name, str):
+        return f"{name!r} is not a model name"
+    stage, *rest = name.split(":")
+    if stage not in models:
+        return f"{name!r}: {stage!r} is not one of the models {models}"
+    if stage not in gather:
+        return None if not rest else f"{name!r}: {stage!r} is a needed stage (one model): write {stage!r}"
+    if len(rest) % 2 or not rest:
+        return f"{name!r}: a gathered model is named stage:param:value, e.g. {stage}:label_fraction:0.1"
+    grid = grids.get(stage, {})
+    for param, value in zip(rest[::2], rest[1::2]):
+        allowed = [_label_value(v) for v in grid.get(param, [])]
+        if param not in grid:
+            return f"{name!r}: {stage!r} has no grid parameter {param!r}; it has {', '.join(grid) or 'none'}"
+        if value not in allowed:
+            return f"{name!r}: {param}={value} is not in the grid of {stage!r}; allowed: {', '.join(allowed)}"
+    return None
+
+
 def check_stage(*, step: str, params: Mapping[str, Any], grid: Mapping[str, list], needs: Mapping[str, str],
-                cpus: float) -> tuple[str, str] | None:
+                cpus: float, gather: tuple[str, ...] = (), grids: Mapping[str, Mapping[str, list]] | None = None,
+                ) -> tuple[str, str] | None:
     """What ``evaluate_in_sim`` and ``bank_states`` would refuse, found when the study file loads (the
     platform calls this for every stage of this module): the field and what is allowed, or None."""
     if step not in ("evaluate_in_sim", "bank_states"):
@@ -221,6 +259,17 @@ def check_stage(*, step: str, params: Mapping[str, Any], grid: Mapping[str, list
                     if needs[model].rpartition(":")[2] not in MODEL_STEPS:
                         return f"{models_at}.{i}", (f"stage {model!r} runs {needs[model]}, which holds no model; "
                                                     f"a model comes from {', '.join(MODEL_STEPS)}")
+                for pairs_at, listed in _values(params, grid, "pairs", None):
+                    if listed is None:
+                        continue
+                    if not isinstance(listed, list) or not all(isinstance(p, list) and len(p) == 2 for p in listed):
+                        return pairs_at, f"{listed!r}: must be a list of [first, second] model names"
+                    for i, pair in enumerate(listed):
+                        for j, name in enumerate(pair):
+                            problem = _pair_problem(name, models=list(models), gather=tuple(gather),
+                                                    grids=grids or {})
+                            if problem:
+                                return f"{pairs_at}.{i}.{j}", problem
             if mode == "bank":
                 for bank_at, bank in _values(params, grid, "bank", "bank"):
                     if bank not in needs or needs[bank].rpartition(":")[2] != "bank_states":

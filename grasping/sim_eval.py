@@ -193,8 +193,10 @@ def costs(results: Sequence[JobResult]) -> dict[str, float]:
 
 
 def report_evaluation(ctx: StepContext, *, mode: str, by_model: dict[str, list[PickRecord]], jobs: list,
-                       wall_s: float, score_with_proxy: bool) -> dict[str, Any]:
-    """Per-model and per-pair statistics as metrics and result, every pick as ``outcomes.parquet``."""
+                       wall_s: float, score_with_proxy: bool,
+                       compare: Sequence[tuple[str, str]] | None = None) -> dict[str, Any]:
+    """Per-model and per-pair statistics as metrics and result, every pick as ``outcomes.parquet``;
+    ``compare``: the pairs (first, second) to difference, default every pair (``pairs``)."""
     rows = [r for name in by_model for r in by_model[name]]
     ctx.log_artifact(write_outcomes(ctx.workdir / OUTCOMES_FILE, rows))
     table: dict[str, Any] = {}
@@ -211,7 +213,10 @@ def report_evaluation(ctx: StepContext, *, mode: str, by_model: dict[str, list[P
                        f"{name}_{'episodes' if mode == 'episodes' else 'clusters'}": int(summary["clusters"])})
     if mode == "bank":
         paired: dict[str, dict[str, float]] = {}
-        for first, second in pairs(list(by_model)):
+        for first, second in (pairs(list(by_model)) if compare is None else compare):
+            if first not in by_model or second not in by_model:
+                raise ValueError(f"evaluate_in_sim pairs: [{first!r}, {second!r}] names a model this evaluation "
+                                 f"did not judge; it judged {', '.join(by_model)}")
             summary = paired_summary(by_model[first], by_model[second])
             paired[f"{first} vs {second}"] = summary
             ctx.log_metrics({f"paired/{first} vs {second}/{k}": v for k, v in summary.items() if np.isfinite(v)})

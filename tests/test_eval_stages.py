@@ -147,3 +147,53 @@ def test_a_corrupt_bank_stops_the_evaluation_naming_the_state(tmp_path):
     ctx = InlineContext(tmp_path / "ctx", upstreams={"teacher": _model_upstream(tmp_path), "bank": up})
     with pytest.raises(ValueError, match=r"bank\.parquet: state 2: a block has .*mass <= 0"):
         studies.evaluate_in_sim(ctx, mode="bank", models=("teacher",))
+
+
+GATHERED = """\
+name: eval-pairs
+scale: smoke
+stages:
+  data:
+    step: grasping.studies:collect_sim_dataset
+    params: {n_human: 10, n_robot: 10}
+  proxy:
+    step: grasping.studies:train_affordance
+    needs: [data]
+  teacher:
+    step: grasping.studies:train_teacher
+    needs: [data, proxy]
+    grid: {label_fraction: [0.1, 1.0]}
+  bank:
+    step: grasping.studies:bank_states
+    params: {n_states: 20}
+  evaluate:
+    step: grasping.studies:evaluate_in_sim
+    needs: [proxy, bank]
+    gather: [teacher]
+    params: {mode: bank, models: [teacher], pairs: [[teacher:label_fraction:1, teacher:label_fraction:0.1]]}
+"""
+
+
+@pytest.mark.parametrize(("pair", "words"), [
+    ("[teacher:label_fraction:0.5, teacher:label_fraction:0.1]",
+     "label_fraction=0.5 is not in the grid of 'teacher'; allowed: 0.1, 1"),
+    ("[teacher:lf:1, teacher:label_fraction:0.1]", "'teacher' has no grid parameter 'lf'; it has label_fraction"),
+    ("[student:label_fraction:1, teacher:label_fraction:0.1]", "'student' is not one of the models ['teacher']"),
+    ("[teacher, teacher:label_fraction:0.1]", "a gathered model is named stage:param:value"),
+])
+def test_a_pair_outside_the_grid_is_refused_naming_the_allowed_values(tmp_path, pair, words):
+    good = load_study(_write(tmp_path, GATHERED))
+    assert good.stages["evaluate"].params["pairs"] == [["teacher:label_fraction:1", "teacher:label_fraction:0.1"]]
+    text = GATHERED.replace("[[teacher:label_fraction:1, teacher:label_fraction:0.1]]", f"[{pair}]")
+    with pytest.raises(SpecError) as info:
+        load_study(_write(tmp_path, text))
+    assert "stages.evaluate.params.pairs[0]" in str(info.value) and words in str(info.value), str(info.value)
+
+
+def test_pairs_choose_which_differences_are_reported(tmp_path):
+    names = ["teacher[label_fraction=0.1,seed=0]", "teacher[label_fraction=1,seed=0]"]
+    ups = {n: _model_upstream(tmp_path, name=n, seed=i) for i, n in enumerate(names)}
+    ctx = InlineContext(tmp_path / "ctx", upstreams={**ups, "bank": _bank_upstream(tmp_path, SimConfig.preset("smoke"))})
+    out = studies.evaluate_in_sim(ctx, mode="bank", models=("teacher",),
+                                  pairs=[["teacher:label_fraction:0.1", "teacher:label_fraction:1"]])
+    assert list(out["paired"]) == ["teacher:label_fraction:0.1 vs teacher:label_fraction:1"]

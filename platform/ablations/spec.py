@@ -501,17 +501,35 @@ def _check_step(st: _StageModel, sloc: Loc, fail: Callable[..., SpecError]) -> N
             raise fail(sloc, f"{st.step} requires parameter {p.name!r}; give it in params or grid", key=True)
 
 
+def _lineage_grid(stages: Mapping[str, Stage], name: str) -> dict[str, list[Any]]:
+    """The grid values a trial of ``name`` carries: its own grid's and its needed ancestors'."""
+    out: dict[str, list[Any]] = {}
+    pending, seen = [name], set()
+    while pending:
+        current = pending.pop()
+        if current in seen:
+            continue
+        seen.add(current)
+        for key, values in stages[current].grid.items():
+            out.setdefault(key, []).extend(v for v in values if v not in out.get(key, []))
+        pending.extend(stages[current].needs)
+    return out
+
+
 def _check_with_step_module(stages: Mapping[str, Stage], name: str, fail: Callable[..., SpecError]) -> None:
-    """A step module may define ``check_stage(*, step, params, grid, needs, cpus) -> (field, message) | None``
-    (``step``: the function's name; ``needs``: each needed or gathered stage's step path; ``field`` a dotted path in
-    the stage, e.g. ``params.models``): what the step would refuse is refused when the file loads."""
+    """A step module may define ``check_stage(*, step, params, grid, needs, cpus, gather, grids) -> (field,
+    message) | None`` (``step``: the function's name; ``needs``: each needed or gathered stage's step path;
+    ``gather``: the gathered ones; ``grids``: the grid values each of them carries along its lineage;
+    ``field`` a dotted path in the stage, e.g. ``params.models``): what the step would refuse is refused
+    when the file loads."""
     stage = stages[name]
     module_name, _, function = stage.step.partition(":")
     hook = getattr(importlib.import_module(module_name), "check_stage", None)
     if hook is None:
         return
     problem = hook(step=function, params=dict(stage.params), grid={k: list(v) for k, v in stage.grid.items()},
-                   needs={n: stages[n].step for n in stage.inputs}, cpus=stage.resources.cpus)
+                   needs={n: stages[n].step for n in stage.inputs}, cpus=stage.resources.cpus,
+                   gather=tuple(stage.gather), grids={n: _lineage_grid(stages, n) for n in stage.inputs})
     if problem:
         field_path, message = problem
         loc: Loc = ("stages", name, *(int(p) if p.isdigit() else p for p in field_path.split(".")))
