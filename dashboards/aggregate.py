@@ -94,11 +94,16 @@ def pooled(*, series: str, x: Any, counts: list[tuple[int, int]], ema: list[floa
                     len(counts), ema_mean)  # fmt: skip
 
 
-def _proxy_counts(trial: TrialRun) -> tuple[int, int] | None:
+TEACHER_ANGLE = "teacher_angle_"
+"""Prefix of a student's proxy metrics at its teacher's angles (the paper's judging protocol)."""
+AT_TEACHER_ANGLES = "at the teacher's angles"
+
+
+def _proxy_counts(trial: TrialRun, prefix: str = "") -> tuple[int, int] | None:
     m = trial.metrics
-    if "proxy_successes" not in m or "n_scenes" not in m:
+    if f"{prefix}proxy_successes" not in m or f"{prefix}n_scenes" not in m:
         return None
-    return int(round(m["proxy_successes"])), int(round(m["n_scenes"]))
+    return int(round(m[f"{prefix}proxy_successes"])), int(round(m[f"{prefix}n_scenes"]))
 
 
 def trainers(data: SweepData) -> list[TrialRun]:
@@ -117,7 +122,7 @@ def proxy_success_vs(data: SweepData, param: str) -> Panel | Missing:
         return Missing(f"no teacher or student run has parameter {param}")
     if len(values) < 2:
         return Missing(f"{param} takes one value in this sweep ({values.pop()}): nothing to compare")
-    groups: dict[tuple[str, str], list[TrialRun]] = {}
+    groups: dict[tuple[str, str, str], list[TrialRun]] = {}
     notes = []
     for t in runs:
         counts = _proxy_counts(t)
@@ -127,12 +132,16 @@ def proxy_success_vs(data: SweepData, param: str) -> Panel | Missing:
         x = t.lineage_params.get(param)
         other = setting(t.labels, drop=[param])
         series = t.stage + (f" [{other}]" if other else "")
-        groups.setdefault((series, repr(x)), []).append(t)
+        groups.setdefault((series, repr(x), ""), []).append(t)
+        if _proxy_counts(t, TEACHER_ANGLE) is not None:  # a student judged the paper's way as well
+            groups.setdefault((f"{t.stage} {AT_TEACHER_ANGLES}" + (f" [{other}]" if other else ""), repr(x),
+                               TEACHER_ANGLE), []).append(t)
     points = []
-    for (series, _), members in groups.items():
+    for (series, _, prefix), members in groups.items():
         x = members[0].lineage_params.get(param)
-        ema = [t.metrics["proxy_success_rate_ema"] for t in members if "proxy_success_rate_ema" in t.metrics]
-        points.append(pooled(series=series, x=x, counts=[_proxy_counts(t) for t in members], ema=ema))  # type: ignore[misc]
+        ema = [t.metrics[f"{prefix}proxy_success_rate_ema"] for t in members
+               if f"{prefix}proxy_success_rate_ema" in t.metrics]
+        points.append(pooled(series=series, x=x, counts=[_proxy_counts(t, prefix) for t in members], ema=ema))  # type: ignore[misc]
     points.sort(key=lambda p: (not p.series.startswith(TEACHER), p.series, sort_key(p.x)))  # teacher first
     return Panel(points, notes)
 

@@ -33,7 +33,8 @@ TITLE_SIM = "Simulated evaluation: teacher vs student"
 TITLE_ENTROPY = "Entropy of teacher and student maps"
 CAPTION_PROXY = (
     "Proxy success rate at the last epoch on the human-labelled validation scenes, seeds pooled, 95% Wilson "
-    "intervals; dotted, same colour: the paper's EMA (alpha 0.8) of that series, mean over seeds; dashed bands: "
+    "intervals; teachers at the human-labelled angles, students there and 'at the teacher's angles' (the paper's "
+    "protocol: the angle the teacher chose among the K it sampled); dotted, same colour: the paper's EMA (alpha 0.8) of that series, mean over seeds; dashed bands: "
     "runs that do not depend on the swept value."
 )
 CAPTION_SIM = ("Share of successful picks in the pybullet cell, every model of a run on the same episodes (or the same "

@@ -138,6 +138,9 @@ def log_sweep(uri: str, study_file: Path, *, artifacts: dict[str, Path] | None, 
             metrics = _grasp_metrics(teacher_successes(labels["label_fraction"], labels["seed"]), entropy=6.0 - labels["label_fraction"])
         elif trial.stage == "student":
             metrics = _grasp_metrics(student_successes(labels), entropy=2.0 if student_entropy else None)
+            if student_entropy:  # judged the paper's way too: at its teacher's angles, one success fewer
+                metrics |= {f"teacher_angle_{k}": v for k, v in
+                            _grasp_metrics(student_successes(labels) - 1, entropy=None).items()}
         elif trial.stage == "proxy":
             result = {"balanced_accuracy": 0.8, "accuracy": 0.75, "n_val": 20}
         elif trial.stage == "evaluate":
@@ -224,6 +227,7 @@ def test_full_sweep_report_renders_every_figure_in_chromium(full_report, mlflow_
     low, high = wilson_interval(6, 20)
     assert f"teacher 0.1 0.300 {low:.3f}-{high:.3f} 6 / 20 1 0.250" in shown.text
     assert "student [angles_sampled=16, top_n=1] 1 0.850" in shown.text  # 14 + 1 + 2 of 20
+    assert "student at the teacher's angles [angles_sampled=16, top_n=1] 1 0.800" in shown.text  # one fewer
     assert "teacher evaluate: label_fraction=1, angles_sampled=16, top_n=2 0.500" in shown.text  # 20 of 40 picks
     # the paired differences: student - teacher = (8 - 3) / 40 on every bank evaluation, with its numbers
     low, high = paired_interval(*PAIRED)
