@@ -43,8 +43,9 @@ sysdeps:
 test: install sysdeps
 	$(BIN)/python -m pytest -q
 
+# proxy_judge.py reads a finished sweep (python benchmarks/proxy_judge.py SWEEP): run it by hand.
 bench: install
-	for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+	for b in benchmarks/*.py; do [ "$$b" = benchmarks/proxy_judge.py ] && continue; echo "== $$b"; $(BIN)/python $$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) runs

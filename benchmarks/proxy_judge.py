@@ -1,0 +1,86 @@
+"""How good a judge the affordance proxy is, read from a finished sweep's artifacts: its balanced
+accuracy on the picks the trained policies made in the simulator (every ``outcomes.parquet`` of the
+sweep's evaluation runs scored with ``score_with_proxy: true``) and on the dataset's validation picks
+(the proxy's own training run). The issue's target at cpu scale: >= 0.70 on the policies' picks.
+
+The last line printed is one JSON object.
+
+    python benchmarks/proxy_judge.py SWEEP [--runs-dir runs | --tracking-uri URI]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def balanced_accuracy(probs: np.ndarray, actual: np.ndarray) -> float:
+    from grasping.learning.proxy import balanced_accuracy_from
+
+    return float(balanced_accuracy_from(np.asarray(probs, np.float64), np.asarray(actual, np.float64)))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("sweep")
+    ap.add_argument("--runs-dir", default="runs", help="runs root of the embedded server (default ./runs)")
+    ap.add_argument("--tracking-uri", help="an MLflow server instead of the runs dir's")
+    args = ap.parse_args()
+    import pandas as pd
+    from mlflow import MlflowClient
+
+    from ablations.server import embedded_server
+    from ablations.track import FINISHED, REUSED, Tracker
+
+    def measure(uri: str) -> dict:
+        client = MlflowClient(uri)
+        found = Tracker(uri).read_sweep(args.sweep)
+        if found is None:
+            print(f"proxy_judge: no sweep named {args.sweep!r} on {uri}", file=sys.stderr)
+            raise SystemExit(2)
+        _, records = found
+        frames, validation = [], []
+        for rec in records:
+            if not rec.run_id or rec.status not in (FINISHED, REUSED):
+                continue
+            if rec.result and "balanced_accuracy" in rec.result and "n_val" in rec.result:
+                validation.append(float(rec.result["balanced_accuracy"]))
+            names = {a.path for a in client.list_artifacts(rec.run_id)}
+            if "outcomes.parquet" in names:
+                with tempfile.TemporaryDirectory() as tmp:
+                    df = pd.read_parquet(client.download_artifacts(rec.run_id, "outcomes.parquet", tmp))
+                df = df[np.isfinite(df.proxy_prob)]
+                if len(df):
+                    frames.append(df.assign(run=rec.name))
+        if not frames:
+            print(f"proxy_judge: sweep {args.sweep!r} has no evaluation with proxy-scored picks "
+                  "(score_with_proxy: true)", file=sys.stderr)
+            raise SystemExit(2)
+        picks = pd.concat(frames)
+        per_run = {name: round(balanced_accuracy(g.proxy_prob.to_numpy(), g.success.to_numpy()), 4)
+                   for name, g in picks.groupby("run")}
+        for name, value in per_run.items():
+            print(f"{name}: balanced accuracy {value:.3f} on its picks", file=sys.stderr)
+        return {
+            "proxy_bacc_policy_picks": round(balanced_accuracy(picks.proxy_prob.to_numpy(), picks.success.to_numpy()), 4),
+            "proxy_bacc_validation": round(float(np.mean(validation)), 4) if validation else None,
+            "proxy_bacc_by_run": per_run,
+            "picks": int(len(picks)),
+            "target_met_ge_0_70": bool(balanced_accuracy(picks.proxy_prob.to_numpy(), picks.success.to_numpy()) >= 0.70),
+        }
+
+    if args.tracking_uri:
+        result = measure(args.tracking_uri)
+    else:
+        with embedded_server(Path(args.runs_dir).resolve()) as info:
+            result = measure(info.uri)
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
