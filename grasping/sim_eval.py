@@ -58,9 +58,11 @@ def run_episodes(
     models = list(setup.models)
     done: dict[tuple[str, int], JobResult] = {}
     next_episode = {m: 0 for m in models}
-    # First wave: enough episodes that every actor has work and a model that clears about a bin's worth
-    # of picks per episode is nearly done; later waves are sized by the picks per episode seen so far.
-    per_episode_guess = max(1.0, 0.6 * setup.sim.n_blocks)
+    # A first wave of about a quarter of the picks at the most a model could make per episode (a good one
+    # clears the bin, some picks failing: up to ~2 per block), so it never overshoots; later waves are
+    # sized by the picks per episode seen so far. (A first wave sized for 0.6 picks per block did twice
+    # the picks asked of a trained model.)
+    per_episode_guess = max(1.0, 2.0 * setup.sim.n_blocks)
     results: list[JobResult] = []
     for _ in range(_MAX_WAVES):
         wave: list[EpisodeJob] = []
@@ -71,7 +73,8 @@ def run_episodes(
             seen = next_episode[m]
             rate = got / seen if seen and got else per_episode_guess
             # a few percent over what the episodes so far say: a short last wave costs an actor start-up
-            n = max(1, math.ceil((picks - got) / max(rate, 1.0) * (1.03 if seen else 1.0)))
+            share = 1.03 if seen else 0.25
+            n = max(1, math.ceil((picks - got) / max(rate, 1.0) * share))
             if not seen and num_workers:
                 n = max(n, math.ceil(num_workers / len(models)))
             wave += [EpisodeJob(model=m, episode=e, record=e < record_episodes)
