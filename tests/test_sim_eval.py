@@ -46,7 +46,8 @@ def test_episodes_give_the_same_picks_in_process_and_on_one_or_two_actors(setup,
         sharded, _, jobs = run_episodes(setup=setup, picks=PICKS, map_fn=_pool_map(actors, stats))
         for model in by_model:
             assert _key(sharded[model]) == _key(by_model[model]), (actors, model)
-        assert len({j.pid for j in jobs}) == actors  # really that many processes
+        # really that many actor processes at once (each wave of episodes starts its own)
+        assert max(s.workers for s in stats) == actors and len({j.pid for j in jobs}) >= actors
         assert all(s.duplicates_dropped == 0 and s.restarts == 0 for s in stats)
     # every model starts on the same scenes: episode 0 is the same bin for both
     assert by_model["teacher"][0].unit == by_model["student"][0].unit == 0
