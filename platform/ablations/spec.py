@@ -541,15 +541,8 @@ def _check_exclude(
 ) -> None:
     """Every ``exclude`` item names grid values this stage's trials carry, each one a value its grid has."""
     values: dict[str, set[str]] = {"seed": set()}
-    pending, seen = [name], set()
-    while pending:
-        current = pending.pop()
-        if current in seen:
-            continue
-        seen.add(current)
-        for key, grid in stages[current].grid.items():
-            values.setdefault(key, set()).update(json.dumps(v, sort_keys=True) for v in grid)
-        pending.extend(stages[current].needs)
+    for key, grid in _lineage_grid(stages, name).items():
+        values[key] = {json.dumps(v, sort_keys=True) for v in grid}
     for i, entry in enumerate(exclude):
         loc = ("stages", name, "exclude", i)
         if not entry:
