@@ -1,10 +1,15 @@
 # Student success by the number of angles the teacher scores when it labels a scene (the paper's table
-# "student-angles-sampled": 1, 2, 4, ..., 64 of the 64 grid), teacher trained on all labels.
+# "student-angles-sampled": 1, 2, 4, ..., 64 of the 64 grid), teacher trained on all labels. Judged by
+# the affordance proxy (both protocols: the human's angle and the teacher's choice among its K) and, as
+# the primary measurement, by paired simulated picks: every student and the teacher pick once from each
+# of the same 1 000 banked bin states (stage judged). K = 1, 4, 16, 64 (the paper's 2, 8 and 32 are left
+# out to fit the two-hour budget of the whole set on 2 cores; add them to the grid, nothing else changes).
 #   ablations sweep experiments/angles_sampled.yaml
 name: angles_sampled
 description: >
   One teacher (all human labels); pseudo-labels from K angles sampled uniformly from the 64 grid for
-  K = 1 ... 64; one student per K, judged by the affordance proxy.
+  K = 1, 4, 16, 64; one student per K, judged by paired simulated picks on a bank of bin states and by
+  the affordance proxy.
 scale: cpu
 seeds: [0]
 stages:
@@ -30,8 +35,28 @@ stages:
     step: grasping.studies:select_pseudo_labels
     needs: [data, label_sets]
     params: {top_n: 1}
-    grid: {angles_sampled: [1, 2, 4, 8, 16, 32, 64]}
+    grid: {angles_sampled: [1, 4, 16, 64]}
   student:
     step: grasping.studies:train_student
     needs: [data, proxy, teacher, pseudo_labels]
-summary: [pseudo_labels, student]
+  bank:
+    step: grasping.studies:bank_states
+    params: {n_states: 1000, stride: 3}
+    resources: {cpus: 1, actors: auto}
+  judged:
+    step: grasping.studies:evaluate_in_sim
+    needs: [proxy, bank, teacher]
+    gather: [student]
+    params:
+      mode: bank
+      models: [teacher, student]
+      score_with_proxy: true
+      # the paper's finding: success rises with the angles sampled (each difference reads first - second)
+      pairs:
+        - [student:angles_sampled:4, student:angles_sampled:1]
+        - [student:angles_sampled:16, student:angles_sampled:4]
+        - [student:angles_sampled:64, student:angles_sampled:16]
+        - [student:angles_sampled:64, student:angles_sampled:1]
+        - [student:angles_sampled:16, teacher]
+    resources: {cpus: 1, actors: auto}
+summary: [pseudo_labels, student, judged]

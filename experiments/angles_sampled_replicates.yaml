@@ -31,7 +31,7 @@ stages:
     step: grasping.studies:select_pseudo_labels
     needs: [data, label_sets]
     params: {top_n: 1}
-    grid: {angles_sampled: [1, 2, 4, 8, 16, 32, 64]}
+    grid: {angles_sampled: [1, 4, 16, 64]}
   student:
     step: grasping.studies:train_student
     needs: [data, proxy, teacher, pseudo_labels]

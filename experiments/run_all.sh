@@ -15,7 +15,7 @@ for ((i = 0; i < ${#args[@]}; i++)); do
 done
 mkdir -p "$runs_dir"
 # The paper's studies, then the replicates that say how much of a small difference is noise.
-STUDIES=(label_fraction sim_eval angles_sampled angles_sampled_sim top_n
+STUDIES=(label_fraction sim_eval angles_sampled top_n
          label_fraction_replicates top_n_replicates angles_sampled_replicates)
 for study in "${STUDIES[@]}"; do
   start=$(date +%s)

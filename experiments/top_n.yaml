@@ -3,12 +3,17 @@
 # by the teacher's score of each (weighting: teacher_score) instead of uniformly.
 # The students train as the authors' released code trains top-n: one of the scene's n labels per step,
 # so every n gets the same gradient steps and only the labels differ. Training on every label every
-# epoch instead (n times the steps of top-1) is top_n_every_label.yaml.
+# epoch instead (n times the steps of top-1) is top_n_every_label.yaml. The released code also trains a
+# top-n student 30 x n epochs and its n = 2 label mask returns the top-1 grasp in about half the scenes
+# (PAPER-NOTES.md); neither is followed here: every n trains the same steps on its own n labels.
+# Judged by the proxy and, as the primary measurement, by paired simulated picks on 1 000 banked bin
+# states (stage judged): n = 1 against every n, and teacher-score against uniform drawing at each n.
 #   ablations sweep experiments/top_n.yaml
 name: top_n
 description: >
   One teacher (all human labels); pseudo-labels top-n for n = 1 ... 4 (16 of 64 angles); students
-  trained on one of the scene's labels per step, drawn uniformly (the paper) or by teacher score.
+  trained on one of the scene's labels per step, drawn uniformly (the paper) or by teacher score; judged
+  by paired simulated picks on a bank of bin states and by the affordance proxy.
 scale: cpu
 seeds: [0]
 stages:
@@ -45,4 +50,25 @@ stages:
     params: {weighting: teacher_score, label_draw: one_per_scene}
     # With one label per scene, weighting within the scene changes nothing: it would repeat student's run.
     exclude: [{top_n: 1}]
-summary: [pseudo_labels, student, student_weighted]
+  bank:
+    step: grasping.studies:bank_states
+    params: {n_states: 1000, stride: 3}
+    resources: {cpus: 1, actors: auto}
+  judged:
+    step: grasping.studies:evaluate_in_sim
+    needs: [proxy, bank]
+    gather: [student, student_weighted]
+    params:
+      mode: bank
+      models: [student, student_weighted]
+      score_with_proxy: true
+      # the paper's finding: n = 1 is best (each difference reads first - second)
+      pairs:
+        - [student:top_n:1, student:top_n:2]
+        - [student:top_n:1, student:top_n:3]
+        - [student:top_n:1, student:top_n:4]
+        - [student_weighted:top_n:2, student:top_n:2]
+        - [student_weighted:top_n:3, student:top_n:3]
+        - [student_weighted:top_n:4, student:top_n:4]
+    resources: {cpus: 1, actors: auto}
+summary: [pseudo_labels, student, student_weighted, judged]

@@ -10,8 +10,8 @@ from ablations.plan import build_plan
 from ablations.spec import load_study
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
-SIMULATED = ("label_fraction", "label_fraction_replicates", "angles_sampled", "angles_sampled_sim", "top_n",
-             "top_n_every_label", "sim_eval")
+SIMULATED = ("label_fraction", "label_fraction_replicates", "angles_sampled", "top_n", "top_n_every_label",
+             "sim_eval")
 
 
 @pytest.mark.parametrize("path", sorted(EXPERIMENTS.glob("*.yaml")), ids=lambda p: p.stem)
@@ -26,24 +26,26 @@ def test_simulated_studies_share_the_dataset_proxy_and_teachers():
         keys = {t.key for plan in plans.values() for t in plan.of_stage(stage)}
         assert len(keys) == 1, f"{stage}: {len(keys)} distinct trials across {SIMULATED}"
     teachers = {t.key: t.labels for t in plans["label_fraction"].of_stage("teacher")}
-    for name in ("angles_sampled", "angles_sampled_sim", "top_n", "sim_eval"):
+    for name in ("angles_sampled", "top_n", "sim_eval"):
         assert {t.key for t in plans[name].of_stage("teacher")} <= set(teachers), name
     # the angles and top-n studies label once: one label_sets trial, from which each takes its sets;
     # the 16-angle top-1 labels (and the student trained on every label) are one trial in all of them
     def at(name: str, stage: str, param: str, value: float) -> set[str]:
         return {t.key for t in plans[name].of_stage(stage) if t.labels[param] == value}
 
-    sharing = ("angles_sampled", "angles_sampled_sim", "top_n", "top_n_every_label")
+    sharing = ("angles_sampled", "top_n", "top_n_every_label")
     assert len({t.key for name in sharing for t in plans[name].of_stage("label_sets")}) == 1
     for stage in ("pseudo_labels", "student"):
         assert at("angles_sampled", stage, "angles_sampled", 16) == at("top_n_every_label", stage, "top_n", 1), stage
     assert at("top_n", "pseudo_labels", "top_n", 1) == at("angles_sampled", "pseudo_labels", "angles_sampled", 16)
     assert not at("top_n", "student", "top_n", 1) & at("angles_sampled", "student", "angles_sampled", 16)
     assert {t.params.get("label_draw") for t in plans["top_n"].trials if t.stage.startswith("student")} == {"one_per_scene"}
-    # the simulated check of the angles study judges that study's own students
-    angles = {t.key for t in plans["angles_sampled"].of_stage("student")}
-    checked = {t.key for t in plans["angles_sampled_sim"].of_stage("student")}
-    assert len(checked) == 2 and checked <= angles
+    # every study judged by paired picks judges on the one bank (built once), its own stage's models
+    judged = ("label_fraction", "angles_sampled", "top_n")
+    assert len({t.key for name in (*judged, "sim_eval") for t in plans[name].of_stage("bank")}) == 1
+    for name in judged:
+        (evaluation,) = plans[name].of_stage("judged")
+        assert evaluation.params["mode"] == "bank" and len(evaluation.upstream) > 4, name
     # the replicates are new teachers (replicate 0 is label_fraction's own)
     assert not {t.key for t in plans["label_fraction_replicates"].of_stage("teacher")} & set(teachers)
     # the student replicates retrain from their study's own pseudo-labels; every student is new
