@@ -46,6 +46,13 @@ def _report(args: argparse.Namespace) -> int:
     for title, why in outcome.missing.items():
         table.add_row(escape(title), f"[yellow]no[/]: {escape(why)}")
     console.print(table)
+    if outcome.verdicts is not None:  # the numbers people come for, in the terminal as well
+        verdicts = Table(title=f"[bold]{escape(outcome.verdicts.title)}[/]", title_justify="left")
+        for column in outcome.verdicts.columns:
+            verdicts.add_column(escape(column), overflow="fold")
+        for row in outcome.verdicts.rows:
+            verdicts.add_row(*map(escape, row))
+        console.print(verdicts)
     if outcome.artifact:
         console.print(f"logged to parent run {outcome.parent_run_id} as {outcome.artifact}")
     for path in outcome.figure_files:

@@ -4,7 +4,9 @@
 ``paired/<first> vs <second>/<stat>``: ``diff`` (first - second), ``ci_low`` / ``ci_high`` (Newcombe's
 paired interval), ``boot_ci_low`` / ``boot_ci_high`` (bootstrap over the labeller episodes the states
 came from), ``mcnemar_p``, the discordant counts ``only_first`` / ``only_second``, ``n`` and ``mdd80``
-(the smallest difference the bank detects at 80% power). One row per pair and evaluation run.
+(the smallest difference the bank detects at 80% power), and the proxy's difference of the same two models
+on the validation scenes, ``proxy_<protocol>_<statistic>`` (protocol ``human`` or ``teacher``, the paper's;
+statistic ``last`` epoch or the paper's ``ema``). One row per pair and evaluation run, with its verdict.
 """
 
 from __future__ import annotations
@@ -27,6 +29,10 @@ CAPTION = (
     "5% level); a true difference inside it may well go unseen. p: exact McNemar test on the discordant pairs."
 )
 PREFIX = "paired/"
+PROXY_COLUMNS = {"proxy_human_last": "proxy, human angle, last epoch",
+                 "proxy_teacher_last": "proxy, teacher's angle (paper), last epoch",
+                 "proxy_human_ema": "proxy, human angle, EMA", "proxy_teacher_ema": "proxy, teacher's angle (paper), EMA"}
+"""The proxy's differences an evaluation logs for a pair, in the order the table shows them."""
 
 
 @dataclass(frozen=True)
@@ -43,6 +49,17 @@ class PairedDiff:
     only_second: int
     n: int
     mdd: float
+    proxy: dict[str, float]
+    """The proxy's difference first - second by ``PROXY_COLUMNS`` key, where the evaluation logged it."""
+
+    @property
+    def verdict(self) -> str:
+        """What the paired interval says: which is higher, or that this bank cannot tell."""
+        if self.low > 0:
+            return "first higher"
+        if self.high < 0:
+            return "second higher"
+        return "not resolved" + (f" (|difference| < {100 * self.mdd:.1f} pts unseen)" if math.isfinite(self.mdd) else "")
 
 
 def _pairs(t: TrialRun) -> list[str]:
@@ -67,7 +84,8 @@ def paired_differences(data: SweepData) -> Panel | Missing:
                 label=label, diff=m["diff"], low=m.get("ci_low", math.nan), high=m.get("ci_high", math.nan),
                 boot_low=m.get("boot_ci_low", math.nan), boot_high=m.get("boot_ci_high", math.nan),
                 p=m.get("mcnemar_p", math.nan), only_first=int(m.get("only_first", 0)),
-                only_second=int(m.get("only_second", 0)), n=int(m.get("n", 0)), mdd=m.get("mdd80", math.nan)))
+                only_second=int(m.get("only_second", 0)), n=int(m.get("n", 0)), mdd=m.get("mdd80", math.nan),
+                proxy={k: m[k] for k in PROXY_COLUMNS if k in m}))
     return Panel(points, [])
 
 
@@ -101,13 +119,19 @@ def figure(panel: Panel) -> Rendered:
 
 
 def rows(panel: Panel) -> tuple[list[str], list[list[str]]]:
+    """The verdict table: each pair's simulated paired difference (points), its verdict, and the proxy's
+    difference of the same two models in each protocol and statistic that was logged."""
+    points: list[PairedDiff] = panel.points
+    proxies = [k for k in PROXY_COLUMNS if any(k in p.proxy for p in points)]
     columns = ["pair (first - second)", "states", "difference", "95% CI (Newcombe)", "95% CI (episode bootstrap)",
-               "McNemar p", "only first / only second", "detectable at 80% power"]
+               "McNemar p", "only first / only second", "detectable at 80% power", "verdict",
+               *(PROXY_COLUMNS[k] for k in proxies)]
 
     def pts(v: float) -> str:
         return "" if not math.isfinite(v) else f"{100 * v:+.1f}"
 
     body = [[p.label, str(p.n), pts(p.diff), f"[{pts(p.low)}, {pts(p.high)}]", f"[{pts(p.boot_low)}, {pts(p.boot_high)}]",
-             f"{p.p:.3g}", f"{p.only_first} / {p.only_second}", "" if not math.isfinite(p.mdd) else f"{100 * p.mdd:.1f}"]
-            for p in panel.points]
+             f"{p.p:.3g}", f"{p.only_first} / {p.only_second}", "" if not math.isfinite(p.mdd) else f"{100 * p.mdd:.1f}",
+             p.verdict, *(pts(p.proxy.get(k, math.nan)) for k in proxies)]
+            for p in points]
     return columns, body

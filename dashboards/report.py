@@ -59,6 +59,8 @@ class ReportOutcome:
     """Artifact path on the parent run, when logged."""
     figure_files: list[Path] = field(default_factory=list)
     """PNG files of the drawn figures, when asked for (``figures_dir``)."""
+    verdicts: TableData | None = None
+    """The paired differences' table (each pair's verdict and the proxy's differences), when there is one."""
 
 
 def _f(value: float | None, digits: int = 3) -> str:
@@ -189,6 +191,7 @@ def build_report(*, tracking_uri: str, sweep: str, out_dir: Path, scenes: int = 
         path=path, drawn=[i.title for i in items if i.figure is not None],
         missing={i.title: i.missing or "" for i in items if i.figure is None}, warnings=warnings,
         parent_run_id=data.parent_run_id, artifact=artifact, figure_files=figure_files,
+        verdicts=next((i.table for i in items if i.title == paired.TITLE and i.table is not None), None),
     )  # fmt: skip
 
 

@@ -12,7 +12,7 @@ import functools
 import math
 import re
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -33,7 +33,14 @@ from grasping.sim.bank import (
     sim_fingerprint,
     write_bank,
 )
-from grasping.sim_eval import evaluation_problem, report_evaluation, run_bank, run_episodes
+from grasping.sim_eval import (
+    PROXY_PROTOCOLS,
+    PROXY_STATISTICS,
+    evaluation_problem,
+    report_evaluation,
+    run_bank,
+    run_episodes,
+)
 from grasping.step_base import MODEL_FILE, begin as _begin, derived_seed as _seed
 
 
@@ -81,6 +88,8 @@ def evaluate_in_sim(
     bank: str = "bank",
     inference: str = "local",
     pairs: list[list[str]] | None = None,
+    proxy_protocols: Sequence[str] = tuple(PROXY_PROTOCOLS),
+    proxy_statistics: Sequence[str] = tuple(PROXY_STATISTICS),
 ) -> dict[str, Any]:
     """Judge each upstream model by picks in the pybullet cell, sharded over the trial's pool of actors
     (``ctx.map``: one per CPU of the trial, or the stage's ``resources.actors``).
@@ -93,17 +102,22 @@ def evaluate_in_sim(
     ``score_with_proxy`` (needs the ``proxy`` stage) also asks the affordance proxy about every pick.
     ``pairs``: the pairs ``[first, second]`` of model names whose paired difference (first - second) is
     reported, e.g. ``[student:label_fraction:0.1, teacher:label_fraction:1]`` for the 10-fold claim;
-    default every pair, later model first.
+    default every pair, later model first. Each pair also gets the proxy's difference of the same two models
+    on the validation scenes (from their training results) under each of ``proxy_protocols`` (``human``: at
+    the human angle; ``teacher``: a student at its teacher's angles, the paper's protocol) and
+    ``proxy_statistics`` (``last`` epoch, or the paper's ``ema``): the secondary judge beside the primary.
     ``inference="served"``: the actors send their heightmaps to one batching inference service on the
     trial's GPUs (``ctx.serve``) instead of each running the models (``"local"``); the same grasps.
     Every pick is logged as a row of ``outcomes.parquet``."""
     scale = _begin(ctx)
     problem = evaluation_problem(mode=mode, picks=picks, models=models, record_episodes=record_episodes,
-                                 inference=inference)
+                                 inference=inference, proxy_protocols=proxy_protocols,
+                                 proxy_statistics=proxy_statistics)
     if problem:
         raise ValueError(f"evaluate_in_sim {problem[0]}: {problem[1]}")
-    model_bytes = {}
+    model_bytes, trained = {}, {}
     for name, up in _models(ctx, models).items():
+        trained[name] = up.result
         path = up.artifact(MODEL_FILE)
         meta = read_model_file(path).get("meta", {})
         if meta.get("scale", scale.name) != scale.name:
@@ -123,9 +137,11 @@ def evaluate_in_sim(
             # the actors keep only the models' names: the service holds the networks
             setup = dataclasses.replace(setup, served=served, models={name: b"" for name in model_bytes})
             return _evaluate(ctx, setup, mode=mode, picks=picks, states=states, record_episodes=record_episodes,
-                             score_with_proxy=score_with_proxy, pairs=pairs)
+                             score_with_proxy=score_with_proxy, pairs=pairs, trained=trained,
+                             proxy=(proxy_protocols, proxy_statistics))
     return _evaluate(ctx, setup, mode=mode, picks=picks, states=states, record_episodes=record_episodes,
-                     score_with_proxy=score_with_proxy, pairs=pairs)
+                     score_with_proxy=score_with_proxy, pairs=pairs, trained=trained,
+                     proxy=(proxy_protocols, proxy_statistics))
 
 
 def _models(ctx: StepContext, models: tuple[str, ...] | list[str]) -> dict[str, Any]:
@@ -162,7 +178,8 @@ def _banked_states(ctx: StepContext, *, bank: str, scale: Scale, picks: int | No
 
 
 def _evaluate(ctx: StepContext, setup: EvalSetup, *, mode: str, picks: int | None, states: list[BankState] | None,
-              record_episodes: int, score_with_proxy: bool, pairs: list[list[str]] | None) -> dict[str, Any]:
+              record_episodes: int, score_with_proxy: bool, pairs: list[list[str]] | None,
+              trained: dict[str, Any], proxy: tuple[Sequence[str], Sequence[str]]) -> dict[str, Any]:
     started = time.perf_counter()
     if mode == "episodes":
         by_model, recordings, jobs = run_episodes(setup=setup, picks=int(picks), map_fn=ctx.map,
@@ -177,7 +194,8 @@ def _evaluate(ctx: StepContext, setup: EvalSetup, *, mode: str, picks: int | Non
     wall = time.perf_counter() - started
     return report_evaluation(ctx, mode=mode, by_model=by_model, jobs=jobs, wall_s=wall,
                              score_with_proxy=score_with_proxy,
-                             compare=None if pairs is None else [(str(a), str(b)) for a, b in pairs])
+                             compare=None if pairs is None else [(str(a), str(b)) for a, b in pairs],
+                             trained=trained, proxy_protocols=proxy[0], proxy_statistics=proxy[1])
 
 
 MODEL_STEPS = ("train_teacher", "train_student", "train_affordance")
@@ -247,10 +265,12 @@ def check_stage(*, step: str, params: Mapping[str, Any], grid: Mapping[str, list
                 for rec_at, record in _values(params, grid, "record_episodes", 1):
                     for inf_at, inference in _values(params, grid, "inference", "local"):
                         problem = evaluation_problem(mode=mode, picks=picks, models=models, record_episodes=record,
-                                                     inference=inference)
+                                                     inference=inference,
+                                                     proxy_protocols=params.get("proxy_protocols", list(PROXY_PROTOCOLS)),
+                                                     proxy_statistics=params.get("proxy_statistics", list(PROXY_STATISTICS)))
                         if problem:
                             at = {"mode": mode_at, "picks": picks_at, "models": models_at,
-                                  "record_episodes": rec_at, "inference": inf_at}[problem[0]]
+                                  "record_episodes": rec_at, "inference": inf_at}.get(problem[0], f"params.{problem[0]}")
                             return at, problem[1]
                 for i, model in enumerate(models):
                     if model not in needs:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
@@ -195,11 +195,43 @@ def costs(results: Sequence[JobResult]) -> dict[str, float]:
             "actor_processes": float(len({res.pid for res in results}))}
 
 
+PROXY_PROTOCOLS = {"human": "", "teacher": "teacher_angle_"}
+"""How the proxy judges a model on the validation scenes -> the prefix of its metrics: ``human`` at the
+human-labelled angle, ``teacher`` (the paper's protocol) a student at its teacher's choice among the K
+angles it sampled (a teacher, which has no teacher, is judged at the human angle in both)."""
+PROXY_STATISTICS = {"last": "proxy_success_rate", "ema": "proxy_success_rate_ema"}
+"""Which of a model's per-epoch proxy rates: ``last`` its last epoch (the same meaning for every model),
+``ema`` the paper's exponential moving average (alpha 0.8) over its epochs."""
+
+
+def proxy_verdicts(*, first: Mapping[str, Any], second: Mapping[str, Any], protocols: Sequence[str],
+                   statistics: Sequence[str]) -> dict[str, float]:
+    """The proxy's difference first - second (from the two models' training results) under each judging
+    protocol and statistic, as ``proxy_<protocol>_<statistic>``; absent where a result lacks the rate."""
+    out = {}
+    for protocol in protocols:
+        for statistic in statistics:
+            rates = []
+            for result in (first, second):
+                key = PROXY_STATISTICS[statistic]
+                prefixed = f"{PROXY_PROTOCOLS[protocol]}{key}"
+                value = result.get(prefixed, result.get(key))
+                rates.append(float(value) if isinstance(value, (int, float)) else math.nan)
+            if all(math.isfinite(r) for r in rates):
+                out[f"proxy_{protocol}_{statistic}"] = rates[0] - rates[1]
+    return out
+
+
 def report_evaluation(ctx: StepContext, *, mode: str, by_model: dict[str, list[PickRecord]], jobs: list,
                        wall_s: float, score_with_proxy: bool,
-                       compare: Sequence[tuple[str, str]] | None = None) -> dict[str, Any]:
+                       compare: Sequence[tuple[str, str]] | None = None,
+                       trained: Mapping[str, Mapping[str, Any]] | None = None,
+                       proxy_protocols: Sequence[str] = tuple(PROXY_PROTOCOLS),
+                       proxy_statistics: Sequence[str] = tuple(PROXY_STATISTICS)) -> dict[str, Any]:
     """Per-model and per-pair statistics as metrics and result, every pick as ``outcomes.parquet``;
-    ``compare``: the pairs (first, second) to difference, default every pair (``pairs``)."""
+    ``compare``: the pairs (first, second) to difference, default every pair (``pairs``). ``trained``:
+    each model's training result, from which every pair also gets the proxy's difference under each of
+    ``proxy_protocols`` and ``proxy_statistics`` (``proxy_verdicts``), beside the simulated one."""
     rows = [r for name in by_model for r in by_model[name]]
     ctx.log_artifact(write_outcomes(ctx.workdir / OUTCOMES_FILE, rows))
     table: dict[str, Any] = {}
@@ -221,6 +253,9 @@ def report_evaluation(ctx: StepContext, *, mode: str, by_model: dict[str, list[P
                 raise ValueError(f"evaluate_in_sim pairs: [{first!r}, {second!r}] names a model this evaluation "
                                  f"did not judge; it judged {', '.join(by_model)}")
             summary = paired_summary(by_model[first], by_model[second])
+            if trained and first in trained and second in trained:
+                summary.update(proxy_verdicts(first=trained[first], second=trained[second],
+                                              protocols=proxy_protocols, statistics=proxy_statistics))
             paired[f"{first} vs {second}"] = summary
             ctx.log_metrics({f"paired/{first} vs {second}/{k}": v for k, v in summary.items() if np.isfinite(v)})
         result["paired"] = paired
@@ -260,9 +295,17 @@ INFERENCE = ("local", "served")
 """Where an evaluation's models run: in every actor, or in one batching service (``ctx.serve``)."""
 
 
-def evaluation_problem(*, mode: Any, picks: Any, models: Any, record_episodes: Any,
-                       inference: Any = "local") -> tuple[str, str] | None:
+def evaluation_problem(*, mode: Any, picks: Any, models: Any, record_episodes: Any, inference: Any = "local",
+                       proxy_protocols: Any = tuple(PROXY_PROTOCOLS),
+                       proxy_statistics: Any = tuple(PROXY_STATISTICS)) -> tuple[str, str] | None:
     """The first bad parameter of an evaluation as (field, what is allowed), or None."""
+    for field, given, allowed in (("proxy_protocols", proxy_protocols, PROXY_PROTOCOLS),
+                                  ("proxy_statistics", proxy_statistics, PROXY_STATISTICS)):
+        if not isinstance(given, (list, tuple)) or not given:
+            return field, f"{given!r}: must be a non-empty list; allowed names: {', '.join(allowed)}"
+        for name in given:
+            if name not in allowed:
+                return field, f"{name!r} is not one; allowed: {', '.join(allowed)}"
     if inference not in INFERENCE:
         return "inference", f"{inference!r}: allowed: {', '.join(INFERENCE)}"
     if mode not in MODES:

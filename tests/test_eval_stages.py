@@ -56,6 +56,10 @@ BAD = [
     ("an empty bank", "n_states: 20", "n_states: 0", "stages.bank.params.n_states", ["at least one state"]),
     ("bank mode without a bank", "needs: [teacher, proxy, bank]", "needs: [teacher, proxy]",
      "stages.evaluate.params.bank", ["bank mode reads the bank of stage 'bank'"]),
+    ("an unknown judging protocol", "models: [teacher]", "models: [teacher], proxy_protocols: [human, paper]",
+     "stages.evaluate.params.proxy_protocols", ["'paper' is not one; allowed: human, teacher"]),
+    ("an unknown statistic", "models: [teacher]", "models: [teacher], proxy_statistics: [best]",
+     "stages.evaluate.params.proxy_statistics", ["'best' is not one; allowed: last, ema"]),
     ("negative actors", "params: {n_states: 20}", "params: {n_states: 20}\n    resources: {actors: -1}",
      "stages.bank.resources.actors", ["must be an integer >= 0 or 'auto'"]),
 ]
@@ -102,11 +106,11 @@ def _bank_upstream(tmp: Path, config: SimConfig) -> InlineUpstream:
     return InlineUpstream(stage="bank", params={}, result={}, artifact_root=root)
 
 
-def _model_upstream(tmp: Path, *, name: str = "teacher", seed: int = 0) -> InlineUpstream:
+def _model_upstream(tmp: Path, *, name: str = "teacher", seed: int = 0, result: dict | None = None) -> InlineUpstream:
     root = tmp / name
     (root / "model").mkdir(parents=True)
     (root / "model" / "model.pt").write_bytes(model_bytes(tmp, seed=seed, name="teacher"))
-    return InlineUpstream(stage="teacher", params={}, result={}, artifact_root=root, name=name)
+    return InlineUpstream(stage="teacher", params={}, result=result or {}, artifact_root=root, name=name)
 
 
 def test_gathered_models_of_every_grid_point_are_judged_on_one_bank(tmp_path):
@@ -197,3 +201,23 @@ def test_pairs_choose_which_differences_are_reported(tmp_path):
     out = studies.evaluate_in_sim(ctx, mode="bank", models=("teacher",),
                                   pairs=[["teacher:label_fraction:0.1", "teacher:label_fraction:1"]])
     assert list(out["paired"]) == ["teacher:label_fraction:0.1 vs teacher:label_fraction:1"]
+
+
+def test_every_pair_gets_the_proxys_difference_in_each_protocol_and_statistic(tmp_path):
+    # a student has its teacher-angle rates (the paper's protocol); a teacher is judged at the human angle in both
+    trained = {"teacher": {"proxy_success_rate": 0.60, "proxy_success_rate_ema": 0.55},
+               "student": {"proxy_success_rate": 0.70, "proxy_success_rate_ema": 0.62,
+                           "teacher_angle_proxy_success_rate": 0.75, "teacher_angle_proxy_success_rate_ema": 0.66}}
+    ups = {n: _model_upstream(tmp_path, name=n, seed=i, result=trained[n]) for i, n in enumerate(trained)}
+    ctx = InlineContext(tmp_path / "ctx", upstreams={**ups, "bank": _bank_upstream(tmp_path, SimConfig.preset("smoke"))})
+    out = studies.evaluate_in_sim(ctx, mode="bank", models=("teacher", "student"))
+    pair = out["paired"]["student vs teacher"]
+    assert pair["proxy_human_last"] == pytest.approx(0.10) and pair["proxy_teacher_last"] == pytest.approx(0.15)
+    assert pair["proxy_human_ema"] == pytest.approx(0.07) and pair["proxy_teacher_ema"] == pytest.approx(0.11)
+    logged = {k: v for metrics, _ in ctx.metrics for k, v in metrics.items()}
+    assert logged["paired/student vs teacher/proxy_teacher_last"] == pytest.approx(0.15)
+    only = studies.evaluate_in_sim(InlineContext(tmp_path / "ctx2", upstreams=ctx.upstreams), mode="bank",
+                                   models=("teacher", "student"), proxy_protocols=["teacher"], proxy_statistics=["ema"])
+    assert {k for k in only["paired"]["student vs teacher"] if k.startswith("proxy_")} == {"proxy_teacher_ema"}
+    with pytest.raises(ValueError, match="proxy_statistics: 'mean' is not one; allowed: last, ema"):
+        studies.evaluate_in_sim(ctx, mode="bank", models=("teacher", "student"), proxy_statistics=["mean"])

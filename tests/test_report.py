@@ -163,7 +163,8 @@ def log_sweep(uri: str, study_file: Path, *, artifacts: dict[str, Path] | None, 
             metrics |= {f"paired/student vs teacher/{k}": v for k, v in {
                 "n": n, "diff": (only_student - only_teacher) / n, "ci_low": low, "ci_high": high,
                 "boot_ci_low": low - 0.01, "boot_ci_high": high + 0.01, "mcnemar_p": mcnemar_exact_p(8, 3),
-                "only_first": only_student, "only_second": only_teacher, "mdd80": paired_mdd(n, 11 / n)}.items()}
+                "only_first": only_student, "only_second": only_teacher, "mdd80": paired_mdd(n, 11 / n),
+                "proxy_human_last": 0.05, "proxy_teacher_last": 0.075}.items()}
         # the step's own time, as workers log it: 60 s per trial of the stage's position in the plan
         metrics["step_seconds"] = 60.0 * (1 + plan.study.topological().index(trial.stage))
         log_metrics(tracker.client, rec.run_id, metrics)
@@ -233,7 +234,11 @@ def test_full_sweep_report_renders_every_figure_in_chromium(full_report, mlflow_
     low, high = paired_interval(*PAIRED)
     assert (f"label_fraction=0.1, angles_sampled=4, top_n=1 student - teacher 40 +12.5 "
             f"[{100 * low:+.1f}, {100 * high:+.1f}]") in shown.text
-    assert f"{mcnemar_exact_p(8, 3):.3g} 8 / 3 {100 * paired_mdd(40, 11 / 40):.1f}" in shown.text
+    verdict = "first higher" if low > 0 else f"not resolved (|difference| < {100 * paired_mdd(40, 11 / 40):.1f} pts unseen)"
+    assert (f"{mcnemar_exact_p(8, 3):.3g} 8 / 3 {100 * paired_mdd(40, 11 / 40):.1f} {verdict} +5.0 +7.5"
+            in shown.text), shown.text  # the verdict, then the proxy's differences in both protocols (last epoch)
+    assert "proxy, teacher's angle (paper), last epoch" in shown.text and "proxy, human angle, EMA" not in shown.text
+    assert "Paired differences on banked bin states: numbers" in out  # the verdict table, in the terminal too
     setting = "[label_fraction=1, angles_sampled=16, top_n=2]"
     low, high = wilson_interval(62, 80)
     assert f"all picks {setting} 0.710 0.775 [{low:.3f}, {high:.3f}] 0.625" in shown.text  # teacher 20 + student 30 of 80
