@@ -83,6 +83,9 @@ class TrialTask:
     """The stage's ``resources.actors``: the size of ``ctx.map``'s pool beyond the trial's own CPUs."""
     sync_checkpoints: bool = False
     """Mirror ``checkpoint_dir`` to the run (a multi-node cluster: a retry may land on another node)."""
+    fresh_checkpoint: bool = False
+    """``--force``: the first attempt of this run empties ``checkpoint_dir`` (what is in it was trained by
+    an earlier run, perhaps with other code); a retry of the same run still resumes from it."""
 
 
 class Mapper(Protocol):
@@ -172,6 +175,8 @@ class TrialContext:
         root = _writable_root(Path(task.runs_root))
         # Kept across retries on this node; mirrored to the run when the task asks (ablations.checkpoints).
         self._checkpoint_dir = root / "checkpoints" / task.key
+        if task.fresh_checkpoint:
+            claim_checkpoint_dir(directory=self._checkpoint_dir, run_id=task.run_id)
         self._checkpoint_dir.mkdir(parents=True, exist_ok=True)
         self._workdir = Path(tempfile.mkdtemp(prefix=f"ablations-{task.key}-"))
         self._upstream = {
@@ -303,6 +308,25 @@ def _writable_root(root: Path) -> Path:
         fallback = Path(tempfile.gettempdir()) / "ablations-runs"
         (fallback / "checkpoints").mkdir(parents=True, exist_ok=True)
         return fallback
+
+
+def claim_checkpoint_dir(*, directory: Path, run_id: str) -> bool:
+    """Empty ``directory`` for run ``run_id`` unless that run already claimed it; True if it was emptied.
+
+    The owner is written beside the directory (``<key>.run``), not in it: a step, or a restore from the
+    run's mirror, takes any file inside as a checkpoint. A retry of the same run (a lost worker) finds
+    itself the owner and resumes; a forced run, a new run id, starts from nothing.
+    """
+    owner = directory.with_name(f"{directory.name}.run")
+    with contextlib.suppress(OSError):
+        if owner.read_text().strip() == run_id:
+            return False
+    shutil.rmtree(directory, ignore_errors=True)
+    directory.mkdir(parents=True, exist_ok=True)
+    tmp = owner.with_name(f".{owner.name}.{uuid.uuid4().hex}")
+    tmp.write_text(run_id)
+    tmp.replace(owner)  # atomic: a retry never reads a half-written owner and clears the dir again
+    return True
 
 
 def cpus_for(reserved: float) -> int:

@@ -69,10 +69,12 @@ class Driver:
         git: GitInfo,
         runs_root: Path,
         sync_checkpoints: bool = False,
+        forced: frozenset[str] = frozenset(),
     ) -> None:
+        """``forced``: the stages ``--force`` reruns; their trials start from empty checkpoint dirs."""
         self.plan, self.tracker, self.exp, self.parent = plan, tracker, experiment_id, parent_id
         self.records, self.progress, self.git, self.runs_root = records, progress, git, runs_root
-        self.sync_checkpoints = sync_checkpoints
+        self.sync_checkpoints, self.forced = sync_checkpoints, forced
         self.running: dict[ray.ObjectRef, str] = {}
         self.ran = 0
 
@@ -120,6 +122,8 @@ class Driver:
             gpus=stage.resources.gpus,
             actors=stage.resources.actors,
             sync_checkpoints=self.sync_checkpoints,
+            # A forced trial must recompute, not resume from the old run's last checkpoint.
+            fresh_checkpoint=trial.stage in self.forced,
         )
         retry_exc = [resolve_exception(n) for n in stage.retry_exceptions]
         ref = _trial_task.options(

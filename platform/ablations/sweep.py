@@ -198,6 +198,7 @@ def run_sweep(
         driver = Driver(
             plan=plan, tracker=tracker, experiment_id=experiment_id, parent_id=parent_id,
             records=records, progress=progress, git=git, runs_root=runs_root, sync_checkpoints=sync_checkpoints,
+            forced=frozenset(forced),
         )  # fmt: skip
         status = "KILLED"
         try:
