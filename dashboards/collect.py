@@ -136,9 +136,13 @@ def sweep_names(tracker: Tracker) -> list[str]:
 def _roles(stages: list[str], runs: dict[str, list[Run]], params: dict[str, list[Mapping[str, Any]]],
            results: dict[str, list[Mapping[str, Any]]]) -> dict[str, str]:
     roles: dict[str, str] = {}
+    declared_roles = (TEACHER, STUDENT, PSEUDO, EVALUATION, PROXY)
     for stage in stages:
         metric_names = {k for r in runs[stage] for k in r.data.metrics}
-        if any(PSEUDO_PARAM in p for p in params[stage]):
+        declared = {r.get("role") for r in results[stage]} - {None}
+        if len(declared) == 1 and next(iter(declared)) in declared_roles:  # the step said what it is
+            roles[stage] = str(declared.pop())
+        elif any(PSEUDO_PARAM in p for p in params[stage]):
             roles[stage] = PSEUDO
         elif any(k.endswith("_success_rate") and f"{k[: -len('_success_rate')]}_ci_low" in metric_names
                  for k in metric_names if k != GRASP_METRIC):  # fmt: skip
@@ -150,7 +154,7 @@ def _roles(stages: list[str], runs: dict[str, list[Run]], params: dict[str, list
         else:
             roles[stage] = OTHER
     for stage in stages:
-        if roles[stage] != TEACHER:
+        if roles[stage] != TEACHER or any(r.get("role") == TEACHER for r in results[stage]):
             continue
         upstream = {s for r in runs[stage] for s in json.loads(r.data.tags.get(TAG_UPSTREAM_RUNS, "{}"))}
         if any(roles.get(s) == PSEUDO for s in upstream):

@@ -198,7 +198,7 @@ def _evaluate(ctx: StepContext, setup: EvalSetup, *, mode: str, picks: int | Non
                              trained=trained, proxy_protocols=proxy[0], proxy_statistics=proxy[1])
 
 
-MODEL_STEPS = ("train_teacher", "train_student", "train_affordance")
+MODEL_STEPS = ("train_teacher", "train_student", "train_student_online", "train_affordance")
 """Steps whose runs hold a model (``model/model.pt``): what an evaluation may name in ``models``."""
 
 

@@ -36,7 +36,12 @@ from grasping.learning.batch_labeller import (
     label_dataset_inline,
     select_labels,
 )
-from grasping.learning.training import train_proxy, train_student as fit_student, train_teacher as fit_teacher
+from grasping.learning.training import (
+    train_proxy,
+    train_student as fit_student,
+    train_student_online as fit_student_online,
+    train_teacher as fit_teacher,
+)
 from grasping.presets import Scale, scale as scale_named
 from grasping.evaluation_steps import bank_states, check_stage, evaluate_in_sim
 from grasping.step_base import MODEL_FILE, begin as _begin, derived_seed as _seed
@@ -68,6 +73,7 @@ _UNREAD_PARTS: dict[str, frozenset[str]] = {
     "label_sets": _LABELLING_UNREAD,
     "select_pseudo_labels": _LABELLING_UNREAD,
     "train_student": frozenset({"proxy_net", "proxy_train", "grasp_train", "n_angles_deploy"}),
+    "train_student_online": frozenset({"proxy_net", "proxy_train", "grasp_train", "n_angles_deploy"}),
     "evaluate_in_sim": frozenset({"grasp_net", "proxy_net", "grasp_train", "student_train", "proxy_train", "augment"}),
     "bank_states": frozenset({"grasp_net", "proxy_net", "grasp_train", "student_train", "proxy_train", "augment",
                               "n_angles_deploy"}),
@@ -190,12 +196,14 @@ def train_affordance(ctx: StepContext, *, epochs: int | None = None) -> dict[str
     }
 
 
-def _grasp_result(history: list[dict[str, float]], n_train: int) -> dict[str, Any]:
+def _grasp_result(history: list[dict[str, float]], n_train: int, *, role: str) -> dict[str, Any]:
+    """The last epoch's judged metrics, and the role the model plays (what the report groups by)."""
     last = history[-1]
     keys = ("proxy_success_rate_ema", "proxy_success_rate", "entropy", "top5_rate", "val_loss",
             "teacher_angle_proxy_success_rate_ema", "teacher_angle_proxy_success_rate")
     out = {k: float(last[k]) for k in keys if k in last}
     out["n_train"] = n_train
+    out["role"] = role
     return out
 
 
@@ -223,7 +231,7 @@ def train_teacher(
     )
     _log_history(ctx, history)
     _save(ctx, model, role="teacher", meta={"label_fraction": label_fraction, "scale": scale.name})
-    return {**_grasp_result(history, len(train)), "n_labels": len(labelled)}
+    return {**_grasp_result(history, len(train), role="teacher"), "n_labels": len(labelled)}
 
 
 def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1, engine: str = "auto") -> dict[str, Any]:
@@ -378,7 +386,46 @@ def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str
     )
     _log_history(ctx, history)
     _save(ctx, model, role="student", meta={"scale": scale.name, "weighting": weighting, "label_draw": label_draw})
-    return _grasp_result(history, len(train))
+    return _grasp_result(history, len(train), role="student")
+
+
+def train_student_online(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1, epochs: int | None = None,
+                         replicate: int = 0) -> dict[str, Any]:
+    """The released code's student: every training scene (labelled and unlabelled, its own label unused)
+    labelled by the teacher on each augmented batch as it trains, ``angles_sampled`` of the 64 angles and
+    the n-th of ``top_n`` grasps drawn per batch (``grasping.learning.online_labels``); no pseudo-label
+    stage. Trained and judged as ``train_student`` (both judging protocols); ``replicate`` as there."""
+    scale = _begin(ctx)
+    if isinstance(angles_sampled, bool) or not isinstance(angles_sampled, int) or not 1 <= angles_sampled <= scale.n_angles:
+        raise ValueError(f"train_student_online angles_sampled={angles_sampled!r}: must be an integer in [1, {scale.n_angles}]")
+    if isinstance(top_n, bool) or not isinstance(top_n, int) or top_n < 1:
+        raise ValueError(f"train_student_online top_n={top_n!r}: must be an integer >= 1")
+    teacher = ctx.upstream("teacher")
+    salt = _replicate_salt(teacher.params.get("replicate", 0))
+    if _replicate_salt(replicate):
+        salt = (*salt, STUDENT_REPLICATE_TAG + replicate)
+    table, splits = _dataset(ctx)
+    train_rows = _part(table, splits, "train")
+    _, first = np.unique(train_rows.scene_id.astype(str), return_index=True)  # one item per scene
+    scenes = train_rows.subset(np.sort(first))
+    train = GraspDataset(scenes, n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 40, *salt))
+    val_table = _part(table, splits, "val", source="human")
+    val = GraspDataset(val_table, n_angles=scale.n_angles, augment=None, seed=0)
+    at_teacher = GraspDataset(
+        _at_teacher_angles(ctx, scale, val_table, teacher_path=teacher.artifact(MODEL_FILE),
+                           angles_sampled=angles_sampled, top_n=top_n),
+        n_angles=scale.n_angles, augment=None, seed=0)
+    model, history = fit_student_online(
+        train, teacher=load_model(teacher.artifact(MODEL_FILE)), angles_sampled=angles_sampled, top_n=top_n,
+        val_ds=val, proxy=load_model(ctx.upstream("proxy").artifact(MODEL_FILE)), net_config=scale.grasp_net,
+        train_config=_train_config(scale.student_train, epochs), seed=_seed(ctx, 41, *salt),
+        checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
+        teacher_angle_ds=at_teacher,
+    )
+    _log_history(ctx, history)
+    _save(ctx, model, role="student", meta={"scale": scale.name, "labels": "online", "angles_sampled": angles_sampled,
+                                             "top_n": top_n})
+    return _grasp_result(history, len(train), role="student")
 
 
 def _at_teacher_angles(ctx: StepContext, scale: Scale, val: GraspTable, *, teacher_path: Path, angles_sampled: int,

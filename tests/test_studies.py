@@ -237,3 +237,19 @@ def test_the_student_is_also_judged_at_its_teachers_angles(pipeline):
     # with one angle sampled, the teacher has no choice: the angle is the scene's one draw
     one = studies._at_teacher_angles(student_ctx, smoke, val, teacher_path=teacher_path, angles_sampled=1, top_n=1)
     assert len(one) == len(val) and list(one.scene_id) == list(val.scene_id)
+
+
+def test_the_online_student_step_trains_and_is_judged_both_ways(pipeline):
+    """The released code's recipe as a step: the teacher labels each batch; no pseudo-label stage."""
+    from grasping.learning.persist import read_model_file
+
+    out, ctxs = pipeline
+    up = {name: ctxs[name].as_upstream(name, out[name]) for name in ("data", "proxy", "teacher")}
+    student = InlineContext(ctxs["labels"].root.parent / "online", upstreams=dict(up))
+    result = studies.train_student_online(student, angles_sampled=4, top_n=2, epochs=1)
+    assert result["role"] == "student" and 0.0 <= result["teacher_angle_proxy_success_rate"] <= 1.0
+    assert 0.0 <= result["proxy_success_rate"] <= 1.0 and result["n_train"] == out["pseudo_labels"]["n_scenes"]
+    meta = read_model_file(student.artifact_root / studies.MODEL_FILE)["meta"]
+    assert meta["role"] == "student" and meta["labels"] == "online" and meta["top_n"] == 2
+    with pytest.raises(ValueError, match="train_student_online top_n=0: must be an integer >= 1"):
+        studies.train_student_online(InlineContext(student.root.parent / "bad", upstreams=dict(up)), top_n=0)

@@ -24,12 +24,12 @@ from tqdm.auto import tqdm
 
 from grasping.learning.config import NetConfig, TrainConfig
 from grasping.learning.metrics import ema, evaluate_with_proxy
+from grasping.learning.online_labels import LossFn, OnlineLabelLoss
 from grasping.learning.proxy import ProxyLoss, balanced_accuracy_from, balanced_weights, predict_at_labels, success_labels
 from grasping.learning.sampling import OnePerGroup
 from grasping.learning.teacher import ImitationLoss
 from grasping.nets.rotation import RotationNet
 
-LossFn = Callable[[nn.Module, dict[str, Tensor]], Tensor]
 CHECKPOINT_NAME = "last.pt"
 BEST_NAME = "best.pt"
 """Beside the last checkpoint: the weights of the best epoch so far, when ``fit`` keeps the best."""
@@ -280,12 +280,15 @@ def _train_grasp_net(
     sample_weights: Sequence[float] | np.ndarray | None = None,
     groups: Sequence[object] | np.ndarray | None = None,
     teacher_angle_ds: Dataset | None = None,
+    wrap_loss: Callable[[LossFn], LossFn] | None = None,
 ) -> tuple[RotationNet, list[dict[str, float]]]:
     _seed_all(seed)
     model = RotationNet.from_config(net_config)
     loss_fn = ImitationLoss.from_config(train_config)
+    # validation keeps the plain loss on the human labels, whatever labels the training batches get
     history = fit(
-        model, train_ds, loss_fn=loss_fn, config=train_config, seed=seed, checkpoint_dir=checkpoint_dir,
+        model, train_ds, loss_fn=loss_fn if wrap_loss is None else wrap_loss(loss_fn), config=train_config,
+        seed=seed, checkpoint_dir=checkpoint_dir,
         val_fn=_grasp_val_fn(val_ds, proxy, loss_fn, train_config, seed, allowed_mask, teacher_angle_ds),
         on_epoch=on_epoch, progress=progress, ema_keys=("proxy_success_rate", f"{TEACHER_ANGLE}proxy_success_rate"),
         sample_weights=sample_weights, groups=groups,
@@ -345,6 +348,40 @@ def train_student(
         train_ds, val_ds=val_ds, proxy=proxy, net_config=net_config, train_config=train_config, seed=seed,
         checkpoint_dir=checkpoint_dir, progress=progress, on_epoch=on_epoch, allowed_mask=allowed_mask,
         sample_weights=sample_weights, groups=groups, teacher_angle_ds=teacher_angle_ds,
+    )
+
+
+def train_student_online(
+    train_ds: Dataset,
+    *,
+    teacher: nn.Module,
+    angles_sampled: int,
+    top_n: int,
+    val_ds: Dataset | None = None,
+    proxy: nn.Module | None = None,
+    net_config: NetConfig,
+    train_config: TrainConfig,
+    seed: int,
+    checkpoint_dir: Path | str | None = None,
+    progress: bool = True,
+    on_epoch: Callable[[dict[str, float]], None] | None = None,
+    allowed_mask: np.ndarray | None = None,
+    teacher_angle_ds: Dataset | None = None,
+) -> tuple[RotationNet, list[dict[str, float]]]:
+    """The released code's student: ``train_ds``'s scenes (their own labels unused) labelled by ``teacher``
+    on every augmented batch, ``angles_sampled`` angles and the n-th of ``top_n`` drawn per batch
+    (``OnlineLabelLoss``); validation as ``train_student``."""
+    side = int(train_ds[0]["depth"].shape[-1])
+
+    def online(base: LossFn) -> LossFn:
+        return OnlineLabelLoss(base=base, teacher=teacher, angles_sampled=angles_sampled, top_n=top_n,
+                               n_angles=train_config.n_angles, ban_radius_px=train_config.ban_radius_px(side),
+                               allowed_mask=allowed_mask)
+
+    return _train_grasp_net(
+        train_ds, val_ds=val_ds, proxy=proxy, net_config=net_config, train_config=train_config, seed=seed,
+        checkpoint_dir=checkpoint_dir, progress=progress, on_epoch=on_epoch, allowed_mask=allowed_mask,
+        teacher_angle_ds=teacher_angle_ds, wrap_loss=online,
     )
 
 

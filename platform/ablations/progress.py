@@ -60,12 +60,17 @@ def _scalar(value: Any) -> bool:
     return isinstance(value, (int, float, str, bool))
 
 
+ROLE = "role"
+"""A result's declaration of what its run is (e.g. ``teacher``), for readers of runs such as the report;
+the same in every row of a stage, so not a column of the tables."""
+
+
 def result_values(result: Mapping[str, Any] | None) -> dict[str, Any]:
     """The scalar entries to show: the nested ``table`` mapping if present, else top-level scalars."""
     if not result:
         return {}
     source = result["table"] if isinstance(result.get("table"), Mapping) else result
-    return {k: v for k, v in source.items() if not str(k).startswith("_") and _scalar(v)}
+    return {k: v for k, v in source.items() if not str(k).startswith("_") and k != ROLE and _scalar(v)}
 
 
 def format_cell(value: Any) -> str:
