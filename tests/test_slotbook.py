@@ -53,7 +53,7 @@ def test_book_and_refusals_name_their_reason(book):
     with pytest.raises(BookingRefused, match="outside_window: .*not inside an availability window") as info:
         _book(book, who="bob", start=T0 + 7 * H, length=2 * H)  # runs past the window's end
     assert info.value.reason == "outside_window"
-    with pytest.raises(BookingRefused, match=r"bad_quantity: picks=0: must be a whole number of at least 1"):
+    with pytest.raises(BookingRefused, match=r"bad_quantity: picks=0: must be a whole number from 1 to 10000000"):
         _book(book, who="bob", start=T0 + 4 * H, picks=0)
     with pytest.raises(BookingRefused, match="bad_quantity: give picks or epochs"):
         _book(book, who="bob", start=T0 + 4 * H, picks=None)
@@ -67,6 +67,30 @@ def test_book_and_refusals_name_their_reason(book):
     b = _book(book, who="bob", start=T0 + 3 * H, length=H, epochs=2, picks=None)
     assert b.epochs == 2 and b.picks is None
     assert [x.id for x in book.bookings()] == [a.id, b.id]
+
+
+def test_values_past_the_books_limits_are_refused_naming_the_field(book, tmp_path):
+    """Called directly (not over HTTP), the book refuses what it cannot hold, never an OverflowError or an
+    unbounded write: 10^30 picks, year 9999, a 10^30 booking id, a 10 MB note or reason."""
+    size = sum(p.stat().st_size for p in tmp_path.glob("slots.sqlite*"))
+    with pytest.raises(BookingRefused, match=r"bad_quantity: picks=1000000000000000000000000000000: .* to 10000000"):
+        _book(book, start=T0 + H, picks=10**30)
+    with pytest.raises(BookingRefused, match=r"bad_time: start=9999-12-31T22:00:00\+00:00: must lie from 2000-01-01"):
+        _book(book, start=datetime(9999, 12, 31, 22, tzinfo=timezone.utc))
+    with pytest.raises(BookingRefused, match=r"bad_time: end=9999-12-31T23:00:00\+00:00"):
+        book.open_window(by="olga", start=T0, end=datetime(9999, 12, 31, 23, tzinfo=timezone.utc))
+    with pytest.raises(NotFound, match="no booking 1000000000000000000000000000000: booking ids are whole numbers"):
+        book.cancel(10**30, by="olga")
+    with pytest.raises(BookingRefused, match=r"bad_request: note='nnnn.*\(10000000 chars\): must be a text of at most 1000"):
+        _book(book, start=T0 + H, note="n" * 10_000_000)
+    a = _book(book, start=T0 + H, note="n" * 1000)
+    with pytest.raises(BookingRefused, match=r"bad_request: reason=.*at most 1000 characters"):
+        book.cancel(a.id, by="ann", reason="r" * 10_000_000)
+    with pytest.raises(BookingRefused, match=r"bad_request: note=.*at most 1000 characters"):
+        book.open_window(by="olga", start=T0 + 9 * H, end=T0 + 10 * H, note="w" * 1001)
+    with pytest.raises(BookingRefused, match=r"bad_request: models=.*a list of 1 to 16 model names"):
+        book.book(who="ann", study="s", models=[f"m{i}" for i in range(17)], start=T0 + 3 * H, length=H, picks=5)
+    assert sum(p.stat().st_size for p in tmp_path.glob("slots.sqlite*")) - size < 100_000
 
 
 def test_windows_adjoin_and_only_operators_open_them(book):

@@ -31,8 +31,10 @@ from ablations.slots import (
     PermissionDenied,
     SlotBookError,
     Window,
+    check_models,
     check_name,
     check_quantity,
+    check_text,
     fmt_us,
     from_us,
     to_us,
@@ -87,7 +89,7 @@ class SlotBook(SlotStore):
 
     def open_window(self, *, by: str, start: datetime, end: datetime, note: str = "") -> Window:
         """Open the cell for bookings from ``start`` to ``end`` (operators only)."""
-        by = check_name(by, "by")
+        by, note = check_name(by, "by"), check_text(note, "note")
         s, e = to_us(start, "start"), to_us(end, "end")
         if e <= s:
             raise BookingRefused("bad_time", f"window end {fmt_us(e)} is not after its start {fmt_us(s)}")
@@ -183,9 +185,10 @@ class SlotBook(SlotStore):
         The booking joins the owner's unfinished job for ``study`` (or ``job_id`` when given), so its
         progress adds to the slots before it; ``new_job=True`` starts a fresh job instead.
         """
-        who, study = check_name(who, "who"), check_name(study, "study")
-        if isinstance(models, str) or not models or not all(isinstance(m, str) and m.strip() for m in models):
-            raise BookingRefused("bad_request", f"models={models!r}: must be a non-empty list of model names")
+        who, study, note = check_name(who, "who"), check_name(study, "study"), check_text(note, "note")
+        models = check_models(models)
+        if job_id is not None:
+            job_id = check_name(job_id, "job_id")
         picks, epochs = check_quantity(picks, "picks"), check_quantity(epochs, "epochs")
         if picks is None and epochs is None:
             raise BookingRefused("bad_quantity", "give picks or epochs (or both): how much cell work the slot is for")
@@ -200,7 +203,7 @@ class SlotBook(SlotStore):
             cur = conn.execute(
                 "INSERT INTO bookings (owner, study, models, picks, epochs, start_us, end_us, state, job_id, note, created_us, "
                 "updated_us) VALUES (?, ?, ?, ?, ?, ?, ?, 'booked', ?, ?, ?, ?)",
-                (who, study, json.dumps([m.strip() for m in models]), picks, epochs, s, e, job, note, now, now))
+                (who, study, json.dumps(models), picks, epochs, s, e, job, note, now, now))
             self._log(conn, now, who, "book", booking_id=cur.lastrowid, detail=f"{fmt_us(s)}..{fmt_us(e)} job {job}")
             return self._booking(self._get(conn, cur.lastrowid))
 
@@ -250,9 +253,7 @@ class SlotBook(SlotStore):
             new_epochs = check_quantity(epochs, "epochs") if epochs is not None else row["epochs"]
             new_models = row["models"]
             if models is not None:
-                if isinstance(models, str) or not models or not all(isinstance(m, str) and m.strip() for m in models):
-                    raise BookingRefused("bad_request", f"models={models!r}: must be a non-empty list of model names")
-                new_models = json.dumps([m.strip() for m in models])
+                new_models = json.dumps(check_models(models))
             now = self._now_us()
             conn.execute("UPDATE bookings SET start_us = ?, end_us = ?, picks = ?, epochs = ?, models = ?, updated_us = ? "
                          "WHERE id = ?", (s, e, new_picks, new_epochs, new_models, now, booking_id))
@@ -261,6 +262,7 @@ class SlotBook(SlotStore):
 
     def cancel(self, booking_id: int, *, by: str, reason: str = "") -> Booking:
         """Cancel a booked or running slot (its owner or an operator); a running job sees ``should_stop``."""
+        reason = check_text(reason, "reason")
         with self._tx() as conn:
             row = self._get(conn, booking_id)
             self._may_manage(conn, row, by, "cancel")

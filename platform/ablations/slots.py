@@ -11,6 +11,22 @@ STATES = ("booked", "running", "interrupted", "done", "cancelled")
 HOLDING = ("booked", "running", "interrupted")  # states whose time is taken
 _EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
 
+# Limits of what the book stores, shared by every entry point (the HTTP requests check the same ones):
+# each bounds the book's size or keeps a value inside what SQLite's integers and datetime can hold.
+MAX_NAME = 200
+"""Characters of a user, study, model or job name."""
+MAX_TEXT = 1000
+"""Characters of a free text (a window's or booking's note, a cancellation's reason)."""
+MAX_MODELS = 16
+"""Models one booking may name."""
+MAX_QUANTITY = 10_000_000
+"""Picks or epochs one job may ask for (the paper's evaluation is 25 000 picks per model)."""
+TIME_MIN = datetime(2000, 1, 1, tzinfo=timezone.utc)
+TIME_MAX = datetime(2200, 1, 1, tzinfo=timezone.utc)
+"""Times the book accepts: far from datetime's limits, so a slot's end (start + length) always exists."""
+MAX_ID = 2**63 - 1
+"""The largest row id SQLite holds."""
+
 
 class SlotBookError(Exception):
     """Base of the slot book's errors."""
@@ -101,6 +117,9 @@ def to_us(value: datetime, field: str) -> int:
         raise BookingRefused("bad_time", f"{field}={value!r}: must be a datetime")
     if value.tzinfo is None or value.utcoffset() is None:
         raise BookingRefused("bad_time", f"{field}={value.isoformat()}: must be timezone-aware (e.g. UTC)")
+    if not TIME_MIN <= value < TIME_MAX:
+        raise BookingRefused("bad_time", f"{field}={value.isoformat()}: must lie from {TIME_MIN.date()} to "
+                             f"{TIME_MAX.date()} (UTC)")
     return (value - _EPOCH) // timedelta(microseconds=1)
 
 
@@ -112,15 +131,35 @@ def fmt_us(us: int) -> str:
     return from_us(us).isoformat(timespec="minutes")
 
 
+def _shown(value: Any) -> str:
+    """``value`` for a message: its repr, cut short (a refused 10 MB note is not echoed back)."""
+    text = repr(value)
+    return text if len(text) <= 60 else f"{text[:40]}... ({len(value) if isinstance(value, str) else len(text)} chars)"
+
+
 def check_name(value: Any, field: str) -> str:
-    if not isinstance(value, str) or not value.strip() or len(value) > 200:
-        raise BookingRefused("bad_request", f"{field}={value!r}: must be a non-empty name of at most 200 characters")
+    if not isinstance(value, str) or not value.strip() or len(value) > MAX_NAME:
+        raise BookingRefused("bad_request", f"{field}={_shown(value)}: must be a non-empty name of at most "
+                             f"{MAX_NAME} characters")
     return value.strip()
+
+
+def check_text(value: Any, field: str) -> str:
+    if not isinstance(value, str) or len(value) > MAX_TEXT:
+        raise BookingRefused("bad_request", f"{field}={_shown(value)}: must be a text of at most {MAX_TEXT} characters")
+    return value
+
+
+def check_models(value: Any, field: str = "models") -> list[str]:
+    if isinstance(value, str) or not isinstance(value, (list, tuple)) or not 1 <= len(value) <= MAX_MODELS:
+        raise BookingRefused("bad_request", f"{field}={_shown(value)}: must be a list of 1 to {MAX_MODELS} model names")
+    return [check_name(m, f"{field}[{i}]") for i, m in enumerate(value)]
 
 
 def check_quantity(value: Any, field: str) -> int | None:
     if value is None:
         return None
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise BookingRefused("bad_quantity", f"{field}={value!r}: must be a whole number of at least 1 (or omitted)")
+    if not isinstance(value, int) or isinstance(value, bool) or not 1 <= value <= MAX_QUANTITY:
+        raise BookingRefused("bad_quantity", f"{field}={_shown(value)}: must be a whole number from 1 to {MAX_QUANTITY} "
+                             "(or omitted)")
     return value

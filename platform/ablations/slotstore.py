@@ -16,7 +16,7 @@ from contextlib import contextmanager
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
-from ablations.slots import Booking, NotFound, PermissionDenied, SlotBookError, from_us, to_us
+from ablations.slots import MAX_ID, Booking, NotFound, PermissionDenied, SlotBookError, from_us, to_us
 
 SCHEMA_VERSION = 1
 
@@ -42,7 +42,6 @@ CREATE TABLE IF NOT EXISTS events (
 
 class SlotStore:
     """The SQLite file at ``path`` (created on first use), its connections and the lookups the rules share."""
-    """The schedule in the SQLite file at ``path`` (created on first use)."""
 
     def __init__(
         self,
@@ -128,6 +127,8 @@ class SlotStore:
                        updated=from_us(row["updated_us"]))
 
     def _get(self, conn: sqlite3.Connection, booking_id: int) -> sqlite3.Row:
+        if isinstance(booking_id, bool) or not isinstance(booking_id, int) or not 0 < booking_id <= MAX_ID:
+            raise NotFound(f"no booking {booking_id!r}: booking ids are whole numbers from 1 to {MAX_ID}")
         row = conn.execute("SELECT * FROM bookings WHERE id = ?", (booking_id,)).fetchone()
         if row is None:
             raise NotFound(f"no booking {booking_id}")
