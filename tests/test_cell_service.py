@@ -124,13 +124,13 @@ def test_bad_bookings_and_requests_are_refused_with_the_reason(runs, mlflow_serv
                                         picks=5), 409, "unknown_model")
         assert "has no model file 'model/model.pt'" in msg
         msg = _refused(lambda: bob.book(study="real_eval", models=_models(runs), start=now + timedelta(hours=1),
-                                        length_s=60, picks=0), 409, "bad_quantity")
-        assert "picks=0" in msg
+                                        length_s=60, picks=0), 400, "bad_quantity")
+        assert "picks=0" in msg and "at least 1" in msg
         _refused(lambda: bob.book(study="sim_eval", models=_models(runs), start=now + timedelta(hours=1), length_s=60,
                                   picks=5), 409, "unknown_study")
         _refused(lambda: bob.request("POST", "/bookings", {"study": "real_eval", "models": _models(runs),
                                                            "start": "tomorrow", "length_s": 60, "picks": 5}),
-                 400, "bad_request")
+                 400, "bad_time")
         # only the owner or an operator may cancel; only an operator opens windows
         assert "belongs to 'alice'" in _refused(lambda: bob.cancel(a["id"]), 403, "forbidden")
         _refused(lambda: bob.open_window(start=now, end=now + timedelta(hours=1)), 403, "forbidden")

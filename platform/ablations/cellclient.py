@@ -14,10 +14,11 @@ USER_HEADER = "X-Cell-User"
 
 
 class CellServiceError(Exception):
-    """A request the service refused: HTTP ``status``, short ``reason``, and the message in words."""
+    """A request the service refused: HTTP ``status``, short ``reason``, the message in words, and the
+    ``field`` (body field, query parameter or header) it refused, where one is to blame."""
 
-    def __init__(self, status: int, reason: str, message: str) -> None:
-        self.status, self.reason, self.message = status, reason, message
+    def __init__(self, status: int, reason: str, message: str, *, field: str | None = None) -> None:
+        self.status, self.reason, self.message, self.field = status, reason, message, field
         super().__init__(f"{reason}: {message}")
 
 
@@ -43,7 +44,8 @@ class CellClient:
                 payload = json.loads(e.read())
             except ValueError:
                 payload = {"error": "http", "message": str(e)}
-            raise CellServiceError(e.code, payload.get("error", "http"), payload.get("message", "")) from None
+            raise CellServiceError(e.code, payload.get("error", "http"), payload.get("message", ""),
+                                   field=payload.get("field")) from None
         except urllib.error.URLError as e:
             raise CellServiceError(0, "unreachable", f"no cell service at {self.url} ({e.reason})") from None
 

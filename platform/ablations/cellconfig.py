@@ -17,6 +17,7 @@ from __future__ import annotations
 import ipaddress
 import json
 import os
+import socket
 import stat
 from pathlib import Path
 from typing import Any
@@ -29,7 +30,7 @@ class CellConfigError(ValueError):
     """The cell service config is invalid; names the file and the field."""
 
 
-def _is_loopback(host: str) -> bool:
+def is_loopback(host: str) -> bool:
     if host == "localhost":
         return True
     try:
@@ -60,12 +61,16 @@ class CellServiceConfig(BaseModel):
     max_slot_s: float = Field(86400.0, gt=0, description="Longest slot that may be booked, seconds.")
     poll_s: float = Field(1.0, gt=0, description="How often the scheduler looks for a slot that has begun, seconds.")
     cpus: int = Field(1, ge=1, description="Threads the job's step may use (policy inference).")
+    request_timeout_s: float = Field(5.0, gt=0, le=300, description="A request's head and body must arrive within "
+                                     "this many seconds of connecting, or the connection is dropped (slow clients).")
+    max_body_bytes: int = Field(65536, ge=1024, le=16 * 2**20, description="Largest request body accepted, bytes.")
+    handlers: int = Field(8, ge=1, le=256, description="Threads answering requests; more wait briefly, then get 503.")
     operators: list[str] = Field(default_factory=list, description="Users made operators of the slot book when the "
                                  "service starts (whoever may edit this file on the robot's host is trusted).")
 
     @model_validator(mode="after")
     def _check(self) -> "CellServiceConfig":
-        if not _is_loopback(self.host) and self.tokens_file is None:
+        if not is_loopback(self.host) and self.tokens_file is None:
             raise ValueError(f"host={self.host!r} is not loopback: give tokens_file so that users prove who they are")
         if self.max_slot_s < self.min_slot_s:
             raise ValueError(f"max_slot_s={self.max_slot_s} is below min_slot_s={self.min_slot_s}")
@@ -86,7 +91,7 @@ class CellServiceConfig(BaseModel):
         except (OSError, ValueError) as e:
             raise CellConfigError(f"{path}: tokens_file cannot be read as JSON ({e})") from None
         if mode & (stat.S_IRWXG | stat.S_IRWXO):
-            raise CellConfigError(f"{path}: tokens_file is readable by others; chmod 600 it")
+            raise CellConfigError(f"{path}: tokens_file is readable by others (mode {stat.S_IMODE(mode):o}); chmod 600 it")
         if not isinstance(data, dict) or not all(isinstance(k, str) and isinstance(v, str) and len(v) >= 16
                                                  for k, v in data.items()):
             raise CellConfigError(f"{path}: tokens_file must map user names to tokens of at least 16 characters")
@@ -118,3 +123,29 @@ def load_cell_config(path: str | os.PathLike[str], **overrides: Any) -> CellServ
         where = ".".join(str(p) for p in err["loc"]) or "<file>"
         allowed = f"; allowed fields: {sorted(CellServiceConfig.model_fields)}" if err["type"] == "extra_forbidden" else ""
         raise CellConfigError(f"{path}: field {where!r}: {err['msg']}{allowed}") from None
+
+
+def check_before_start(config: CellServiceConfig) -> None:
+    """Read what the service reads when it starts (tokens file, study files, slot book, the port), so a
+    mistake in any of them is one message before Ray or MLflow start; raises ``CellConfigError``."""
+    from ablations.slotbook import SlotBook, SlotBookError
+    from ablations.spec import SpecError, load_study
+
+    config.load_tokens()
+    for path in config.studies:
+        try:
+            load_study(path)
+        except SpecError as e:
+            raise CellConfigError(f"field 'studies': {e}") from None
+    try:
+        SlotBook(config.book)
+    except (SlotBookError, OSError) as e:
+        raise CellConfigError(f"field 'book': {e}") from None
+    if config.port:
+        family = socket.AF_INET6 if ":" in config.host else socket.AF_INET
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind((config.host, config.port))
+            except OSError as e:
+                raise CellConfigError(f"field 'port': cannot listen on {config.host}:{config.port} ({e.strerror})") from None

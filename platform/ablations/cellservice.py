@@ -7,8 +7,10 @@ server on 127.0.0.1 unless ``host`` says otherwise. Requests name their user in 
 ``Authorization: Bearer`` token proves it. The book enforces who may do what (operators open windows;
 only a booking's owner or an operator changes or cancels it). Bookings are checked before they are
 written: the study must be one this cell runs and every model a run on the tracking server that holds a
-model file. Refusals answer 409 with ``{"error": reason, "message": ...}`` (403 not allowed, 404 unknown,
-400 malformed, 401 unauthenticated).
+model file. Refusals answer ``{"error": reason, "message": ..., "field": ...}``: 409 refused by the book,
+400 a value that is not allowed (the field and what it allows, checked in ``ablations.cellrequests``),
+403 not allowed, 404 unknown, 401 unauthenticated, 421 a Host header of another name on loopback; slow or
+oversized requests are refused by the transport (``ablations.cellhttp``: 408, 411, 413, 431, 503).
 
 API: ``GET /status``, ``GET|POST /windows``, ``GET|POST /bookings``, ``POST /bookings/ID/cancel``,
 ``POST /bookings/ID/change``, ``GET /jobs/JOB_ID``, ``POST /operators``, ``POST /fault/clear``.
@@ -18,22 +20,48 @@ API: ``GET /status``, ``GET|POST /windows``, ``GET|POST /bookings``, ``POST /boo
 from __future__ import annotations
 
 import hmac
-import json
+import logging
 import threading
 import urllib.parse
 from collections.abc import Callable
 from dataclasses import asdict, is_dataclass
 from datetime import datetime, timedelta
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
 from ablations.cell import RemoteCell, start_cell_actor, stop_cell_actor
 from ablations.cellclient import USER_HEADER, CellServiceError
-from ablations.cellconfig import CellServiceConfig
+from ablations.cellconfig import CellServiceConfig, is_loopback
+from ablations.cellhttp import CellHTTPServer, HTTPLimits
 from ablations.celljob import JobRunner, resolve_models
-from ablations.slotbook import BookingRefused, NotFound, PermissionDenied, SlotBook, SlotBookError
+from ablations.cellrequests import (
+    BookingsQuery,
+    BookRequest,
+    CancelRequest,
+    ChangeRequest,
+    EmptyRequest,
+    Headers,
+    OperatorRequest,
+    WindowRequest,
+    booking_id,
+    check_host,
+    check_user,
+    job_id,
+    loopback_hosts,
+    parse_body,
+    parse_query,
+)
+from ablations.slotbook import (
+    BookingRefused,
+    NotFound,
+    PermissionDenied,
+    SlotBook,
+    SlotBookError,
+)
 from ablations.spec import load_study
+
+log = logging.getLogger(__name__)
+
 
 def _jsonable(value: Any) -> Any:
     if is_dataclass(value) and not isinstance(value, type):
@@ -47,22 +75,6 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, timedelta):
         return value.total_seconds()
     return value
-
-
-def _time(body: dict[str, Any], key: str) -> datetime:
-    value = body.get(key)
-    try:
-        return datetime.fromisoformat(value)
-    except (TypeError, ValueError):
-        raise CellServiceError(400, "bad_request", f"{key}={value!r}: must be an ISO 8601 time with a zone, "
-                               "e.g. 2030-05-06T08:00:00+00:00") from None
-
-
-def _seconds(body: dict[str, Any], key: str) -> timedelta:
-    value = body.get(key)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
-        raise CellServiceError(400, "bad_request", f"{key}={value!r}: must be a positive number of seconds")
-    return timedelta(seconds=value)
 
 
 class CellService:
@@ -84,13 +96,15 @@ class CellService:
         self.runner: JobRunner | None = None
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        self._http: ThreadingHTTPServer | None = None
+        self._http: CellHTTPServer | None = None
+        self._hosts: frozenset[str] | None = None
+        """Host headers accepted: on loopback only its own names and port (DNS rebinding); else any."""
 
     @property
     def url(self) -> str:
         assert self._http is not None, "the service is not started"
         host, port = self._http.server_address[:2]
-        return f"http://{host}:{port}"
+        return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
 
     def start(self) -> str:
         cfg = self.config
@@ -108,8 +122,11 @@ class CellService:
                                     tracking_uri=self.tracking_uri, runs_root=self.runs_root,
                                     model_artifact=cfg.model_artifact, stop_margin=timedelta(seconds=cfg.stop_margin_s),
                                     cpus=cfg.cpus)
-            self._http = ThreadingHTTPServer((cfg.host, cfg.port), _handler(self))
-            self._http.daemon_threads = True
+            limits = HTTPLimits(request_timeout_s=cfg.request_timeout_s, max_body_bytes=cfg.max_body_bytes,
+                                handlers=cfg.handlers)
+            self._http = CellHTTPServer((cfg.host, cfg.port), app=self.answer, limits=limits)
+            if is_loopback(cfg.host):
+                self._hosts = loopback_hosts(self._http.server_address[1], bound=cfg.host)
         except BaseException:
             stop_cell_actor(self.actor, resource=self.config.resource)
             raise
@@ -141,10 +158,29 @@ class CellService:
 
     # ------------------------------------------------------------------ requests
 
-    def identify(self, headers: Any) -> str:
-        user = (headers.get(USER_HEADER) or "").strip()
-        if not user:
-            raise CellServiceError(401, "unauthenticated", f"say who you are in the {USER_HEADER} header (--user)")
+    def answer(self, *, method: str, target: str, headers: Headers, body: bytes) -> tuple[int, Any]:
+        """One request, whatever carries it: (HTTP status, JSON-able payload); every refusal is a 4xx."""
+        url = urllib.parse.urlsplit(target)
+        try:
+            if self._hosts is not None:
+                check_host(headers.get("Host"), allowed=self._hosts)
+            user = self.identify(headers)
+            query = dict(urllib.parse.parse_qsl(url.query))
+            return 200, _jsonable(self.handle(method, url.path, query, body, user))
+        except CellServiceError as e:
+            return e.status, {"error": e.reason, "message": e.message, "field": e.field}
+        except BookingRefused as e:
+            return 409, {"error": e.reason, "message": str(e).split(": ", 1)[-1]}
+        except (PermissionDenied, NotFound) as e:
+            return _STATUS[type(e)][0], {"error": _STATUS[type(e)][1], "message": str(e)}
+        except SlotBookError as e:
+            return 500, {"error": "slot_book", "message": str(e)}
+        except Exception as e:  # noqa: BLE001 - answer, never drop the connection
+            log.exception("cell service: %s %s failed", method, url.path)
+            return 500, {"error": "internal", "message": f"{type(e).__name__}: {e}"}
+
+    def identify(self, headers: Headers) -> str:
+        user = check_user(headers.get(USER_HEADER))
         if self.tokens is not None:
             auth = headers.get("Authorization") or ""
             token = auth[7:] if auth.startswith("Bearer ") else ""
@@ -153,7 +189,8 @@ class CellService:
                 raise CellServiceError(401, "unauthenticated", f"no valid token for user {user!r} (--token)")
         return user
 
-    def handle(self, method: str, path: str, query: dict[str, str], body: dict[str, Any], user: str) -> Any:
+    def handle(self, method: str, path: str, query: dict[str, str], body: bytes, user: str) -> Any:
+        """Route a request whose body is still bytes; each route checks its fields (``ablations.cellrequests``)."""
         parts = [p for p in path.split("/") if p]
         b = self.book
         if method == "GET" and parts == ["status"]:
@@ -161,105 +198,49 @@ class CellService:
             running = None if current is None else {"booking_id": current.id, "job_id": current.job_id}
             return {"cell": RemoteCell(self.actor).status(), "active": b.active(), "running": running,
                     "studies": sorted(self.studies)}
-        if parts == ["windows"]:
-            if method == "GET":
-                return b.windows()
-            return b.open_window(by=user, start=_time(body, "start"), end=_time(body, "end"), note=str(body.get("note", "")))
+        if parts == ["windows"] and method == "GET":
+            return b.windows()
+        if parts == ["windows"] and method == "POST":
+            w = parse_body(WindowRequest, body)
+            return b.open_window(by=user, start=w.start, end=w.end, note=w.note)
         if parts == ["bookings"] and method == "GET":
             states = query.get("states")
-            return b.bookings(owner=query.get("owner"), states=states.split(",") if states else None)
+            q = parse_query(BookingsQuery, {"owner": query.get("owner"), "states": states.split(",") if states else None})
+            return b.bookings(owner=q.owner, states=q.states)
         if parts == ["bookings"] and method == "POST":
-            return self._book(body, user)
+            return self._book(parse_body(BookRequest, body), user)
         if len(parts) == 3 and parts[0] == "bookings" and method == "POST" and parts[2] in ("cancel", "change"):
-            try:
-                booking_id = int(parts[1])
-            except ValueError:
-                raise CellServiceError(400, "bad_request", f"booking id {parts[1]!r} is not a number") from None
+            bid = booking_id(parts[1])
             if parts[2] == "cancel":
-                return b.cancel(booking_id, by=user, reason=str(body.get("reason", "")))
-            models = body.get("models")
-            if models is not None:
-                self._check_models(models)
-            return b.change(booking_id, by=user, start=_time(body, "start") if "start" in body else None,
-                            length=_seconds(body, "length_s") if "length_s" in body else None,
-                            picks=body.get("picks"), epochs=body.get("epochs"), models=models)
+                return b.cancel(bid, by=user, reason=parse_body(CancelRequest, body).reason)
+            c = parse_body(ChangeRequest, body)
+            if c.models is not None:
+                self._check_models(c.models)
+            return b.change(bid, by=user, start=c.start, picks=c.picks, epochs=c.epochs, models=c.models,
+                            length=None if c.length_s is None else timedelta(seconds=c.length_s))
         if len(parts) == 2 and parts[0] == "jobs" and method == "GET":
-            return b.job(parts[1])
+            return b.job(job_id(parts[1]))
         if parts == ["operators"] and method == "POST":
-            b.grant_operator(str(body.get("name", "")), by=user)
-            return {"granted": body.get("name")}
+            name = parse_body(OperatorRequest, body).name
+            b.grant_operator(name, by=user)
+            return {"granted": name}
         if parts == ["fault", "clear"] and method == "POST":
+            parse_body(EmptyRequest, body)
             if not b.is_operator(user):
                 raise PermissionDenied(f"{user!r} may not clear a cell fault: only an operator may")
             return {"cleared": RemoteCell(self.actor).clear_fault(only_recoverable=False)}
         raise CellServiceError(404, "not_found", f"no endpoint {method} /{'/'.join(parts)}")
 
-    def _check_models(self, models: Any) -> None:
-        if isinstance(models, str) or not isinstance(models, list) or not models:
-            raise BookingRefused("bad_request", f"models={models!r}: must be a non-empty list of MLflow run ids")
+    def _check_models(self, models: list[str]) -> None:
         resolve_models(self.runner.tracker.client, models, artifact=self.config.model_artifact)
 
-    def _book(self, body: dict[str, Any], user: str) -> Any:
-        study = body.get("study")
-        if study not in self.studies:
-            raise BookingRefused("unknown_study", f"study {study!r}: this cell runs {sorted(self.studies)}")
-        for key in ("picks", "epochs"):
-            if key in body and body[key] is not None and (isinstance(body[key], bool) or not isinstance(body[key], int)
-                                                           or body[key] < 1):
-                raise BookingRefused("bad_quantity", f"{key}={body[key]!r}: must be a whole number of at least 1")
-        self._check_models(body.get("models"))
-        return self.book.book(who=user, study=study, models=body["models"], start=_time(body, "start"),
-                              length=_seconds(body, "length_s"), picks=body.get("picks"), epochs=body.get("epochs"),
-                              job_id=body.get("job_id"), new_job=bool(body.get("new_job", False)),
-                              note=str(body.get("note", "")))
+    def _book(self, req: BookRequest, user: str) -> Any:
+        if req.study not in self.studies:
+            raise BookingRefused("unknown_study", f"study {req.study!r}: this cell runs {sorted(self.studies)}")
+        self._check_models(req.models)
+        return self.book.book(who=user, study=req.study, models=req.models, start=req.start,
+                              length=timedelta(seconds=req.length_s), picks=req.picks, epochs=req.epochs,
+                              job_id=req.job_id, new_job=req.new_job, note=req.note)
 
 
 _STATUS = {BookingRefused: (409, None), PermissionDenied: (403, "forbidden"), NotFound: (404, "not_found")}
-
-
-def _handler(service: CellService) -> type[BaseHTTPRequestHandler]:
-    class Handler(BaseHTTPRequestHandler):
-        server_version = "ablations-cell/1"
-
-        def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
-            return None  # requests are not logged to stderr; the slot book keeps the audit trail
-
-        def _serve(self, method: str) -> None:
-            url = urllib.parse.urlsplit(self.path)
-            query = dict(urllib.parse.parse_qsl(url.query))
-            try:
-                user = service.identify(self.headers)
-                body: Any = {}
-                length = int(self.headers.get("Content-Length") or 0)
-                if length:
-                    try:
-                        body = json.loads(self.rfile.read(length))
-                    except json.JSONDecodeError as e:
-                        raise CellServiceError(400, "bad_request", f"the body is not JSON: {e}") from None
-                if not isinstance(body, dict):
-                    raise CellServiceError(400, "bad_request", "the body must be a JSON object")
-                status, payload = 200, _jsonable(service.handle(method, url.path, query, body, user))
-            except CellServiceError as e:
-                status, payload = e.status, {"error": e.reason, "message": e.message}
-            except BookingRefused as e:
-                status, payload = 409, {"error": e.reason, "message": str(e).split(": ", 1)[-1]}
-            except (PermissionDenied, NotFound) as e:
-                status, payload = _STATUS[type(e)][0], {"error": _STATUS[type(e)][1], "message": str(e)}
-            except SlotBookError as e:
-                status, payload = 500, {"error": "slot_book", "message": str(e)}
-            except Exception as e:  # noqa: BLE001 - answer, never drop the connection
-                status, payload = 500, {"error": "internal", "message": f"{type(e).__name__}: {e}"}
-            data = json.dumps(payload).encode()
-            self.send_response(status)
-            self.send_header("Content-Type", "application/json")
-            self.send_header("Content-Length", str(len(data)))
-            self.end_headers()
-            self.wfile.write(data)
-
-        def do_GET(self) -> None:  # noqa: N802 - http.server's naming
-            self._serve("GET")
-
-        def do_POST(self) -> None:  # noqa: N802
-            self._serve("POST")
-
-    return Handler
