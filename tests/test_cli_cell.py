@@ -1,8 +1,10 @@
 """``ablations cell ...`` as users run it: real subprocesses against a real cell service on loopback."""
 
 import json
+import shutil
 import subprocess
 import sys
+import tempfile
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime, timedelta, timezone
@@ -130,3 +132,39 @@ def test_only_operators_clear_faults_and_grant_operators(cell, capsys):
     code, text = run("olga", "grant-operator", "dora")
     assert code == 0 and "dora is an operator" in text
     assert run("dora", "clear-fault")[0] == 0
+
+
+def serve_nothing_started(config, runs):
+    """``ablations cell serve`` in a subprocess with its own runs dir and Ray temp dir: (the process, whether
+    Ray started, whether the embedded MLflow server started)."""
+    from tests.conftest import worker_env
+
+    ray_tmp = Path(tempfile.mkdtemp(prefix="ray-", dir="/tmp"))  # short: Ray's socket paths must fit 107 bytes
+    env = {k: v for k, v in worker_env().items() if k != "MLFLOW_TRACKING_URI"}  # the embedded server, in runs
+    env["RAY_TMPDIR"] = str(ray_tmp)  # where a local Ray would put its session
+    try:
+        done = subprocess.run([str(ABLATIONS), "cell", "serve", "--config", str(config), "--runs-dir", str(runs),
+                               "--once"], capture_output=True, text=True, env=env, timeout=300)
+        return done, bool(list(ray_tmp.iterdir())), runs.exists()
+    finally:
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+
+
+def test_serve_refuses_a_tokens_file_readable_by_others_before_ray_or_mlflow_start(tmp_path):
+    tokens = tmp_path / "tokens.json"
+    tokens.write_text(json.dumps({"olga": "olga-token-0123456789"}))
+    tokens.chmod(0o644)
+    config = tmp_path / "cell.yaml"
+    config.write_text(f"book: slots.sqlite\ncell_factory: tests.cell_rigs:sim_cell\nstudies: [{STUDY}]\n"
+                      "tokens_file: tokens.json\nport: 0\n")
+    done, ray_started, mlflow_started = serve_nothing_started(config, tmp_path / "runs")
+    assert done.returncode == 2, (done.stdout, done.stderr)
+    assert done.stderr == f"error: {tokens}: tokens_file is readable by others (mode 644); chmod 600 it\n"
+    assert not ray_started, "Ray started before the config was checked"
+    assert not mlflow_started, "the MLflow server started before the config was checked"
+    # the other files the service reads are checked as early: a study file that is not there
+    config.write_text("book: slots.sqlite\ncell_factory: tests.cell_rigs:sim_cell\nstudies: [gone.yaml]\nport: 0\n")
+    done, ray_started, mlflow_started = serve_nothing_started(config, tmp_path / "runs")
+    assert (done.returncode, ray_started, mlflow_started) == (2, False, False), done.stderr
+    assert done.stderr.startswith("error: field 'studies': ") and "gone.yaml" in done.stderr
+    assert done.stderr.count("\n") == 1 and "Traceback" not in done.stderr

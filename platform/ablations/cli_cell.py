@@ -136,17 +136,20 @@ def _grant_operator(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    import ray
+    from ablations.cellconfig import CellConfigError, check_before_start, load_cell_config
+    from ablations.cli import UsageError
 
-    from ablations.cellconfig import CellConfigError, load_cell_config
-    from ablations.cellservice import CellService
-    from ablations.cli import UsageError, tracking
-    from ablations.server import resolve_runs_root
-
-    try:
+    try:  # every file the service reads, read before Ray or MLflow start: one message, exit 2
         config = load_cell_config(args.config, host=args.host, port=args.port)
+        check_before_start(config)
     except CellConfigError as e:
         raise UsageError(str(e)) from None
+    import ray
+
+    from ablations.cellservice import CellService
+    from ablations.cli import tracking
+    from ablations.server import resolve_runs_root
+
     console = Console(highlight=False)
     started_ray = False
     if not ray.is_initialized():
