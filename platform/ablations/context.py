@@ -33,6 +33,8 @@ from ablations.track import (
     STEP_SECONDS,
     TAG_EPISODES,
     TAG_STEP_STARTED,
+    ArtifactRejected,
+    guard_uploads,
     log_metrics,
     log_params,
     log_result,
@@ -170,9 +172,12 @@ class TrialContext:
     def __init__(self, task: TrialTask, *, mapper: Mapper | None = None, pooled: bool = False) -> None:
         """``pooled``: ``map`` runs on an actor pool (in a Ray worker); else ``mapper``, else in process."""
         quiet_mlflow()
+        # A read-only or full store fails the step's uploads at once, with the reason, not in minutes.
+        guard_uploads(tracking_uri=task.tracking_uri, runs_root=Path(task.runs_root))
         self._task = task
         self._client = MlflowClient(tracking_uri=task.tracking_uri)
         root = _writable_root(Path(task.runs_root))
+        self._root = root
         # Kept across retries on this node; mirrored to the run when the task asks (ablations.checkpoints).
         self._checkpoint_dir = root / "checkpoints" / task.key
         if task.fresh_checkpoint:
@@ -369,5 +374,12 @@ def run_trial(task: TrialTask) -> dict[str, Any]:
     step_s = time.time() - started
     log_metrics(ctx._client, task.run_id, {STEP_SECONDS: step_s})
     # Before the driver marks the run FINISHED: a FINISHED run always has its result.json.
-    log_result(ctx._client, task.run_id, clean)
+    try:
+        log_result(ctx._client, task.run_id, clean)
+    except ArtifactRejected as e:
+        # The trial fails (a FINISHED run has its result.json), but what the step computed is kept.
+        kept = ctx._root / "results" / f"{task.run_id}.json"
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        kept.write_text(json.dumps(clean, indent=1))
+        raise ArtifactRejected(f"{e}; the step's result is kept in {kept}") from None
     return {"result": clean, "episodes": ctx.episodes, "step_s": step_s}

@@ -154,7 +154,8 @@ class Driver:
             text = failure_text(e)
             rec.status = FAILED
             rec.error = next((ln for ln in text.strip().splitlines()[::-1] if ln.strip()), type(e).__name__)
-            self.tracker.fail_trial(rec.run_id or "", error=f"{rec.name} failed (trial key {key})\n\n{text}")
+            kept = self.tracker.fail_trial(rec.run_id or "", error=f"{rec.name} failed (trial key {key})\n\n{text}")
+            rec.error_file = str(kept) if kept else None
         else:
             rec.status, rec.result, rec.episodes = FINISHED, out["result"], int(out["episodes"])
             rec.step_s = out.get("step_s")

@@ -47,6 +47,7 @@ from ablations.track import (
     TAG_GIT_DIRTY,
     TAG_SCALE,
     TAG_SUMMARY,
+    ArtifactRejected,
     Tracker,
     TrialRecord,
     quiet_mlflow,
@@ -72,6 +73,8 @@ class SweepOutcome:
     ran: int
     failed: list[TrialRecord] = field(default_factory=list)
     skipped: list[TrialRecord] = field(default_factory=list)
+    upload_error: str | None = None
+    """The first upload the tracking server refused (a read-only or full store), if any."""
 
 
 def forced_stages(study: Study, force: Iterable[str]) -> set[str]:
@@ -152,7 +155,7 @@ def run_sweep(
     forced = forced_stages(study, force)
     git = git_info(study.path)
     runs_root = Path(runs_root).resolve()
-    tracker = Tracker(tracking_uri)
+    tracker = Tracker(tracking_uri, local_dir=runs_root)
     records = {t.key: TrialRecord(key=t.key, stage=t.stage, name=t.name, labels=dict(t.labels)) for t in plan}
     _reuse_finished(plan, tracker, records, forced)
     reused = sum(r.status == REUSED for r in records.values())
@@ -185,7 +188,12 @@ def run_sweep(
             },
         )
         stale = tracker.kill_stale_children(parent_id, experiment_id)
-        tracker.write_trials(parent_id, records.values())
+        try:
+            tracker.write_trials(parent_id, records.values())
+        except ArtifactRejected as e:
+            # Every trial would fail at its first upload: stop now, one message, no run left RUNNING.
+            tracker.fail_parent(parent_id, error=str(e))
+            raise ArtifactRejected(f"{e}. No trial was started; the sweep's parent run {parent_id} is FAILED") from None
         console.print(
             f"[bold]{escape(study.name)}[/] ({plan.scale}): {len(plan)} trials, reused {reused} finished trials"
             + (f", {stale} left running by a stopped driver will rerun" if stale else "")
@@ -211,7 +219,7 @@ def run_sweep(
     ordered = [records[t.key] for t in plan]
     failed = [r for r in ordered if r.status == FAILED]
     return SweepOutcome(
-        exit_code=1 if failed else 0,
+        exit_code=1 if failed or tracker.upload_error else 0,
         parent_run_id=parent_id,
         experiment_id=experiment_id,
         summary=build_summary(study.summary, ordered),
@@ -220,6 +228,7 @@ def run_sweep(
         ran=driver.ran,
         failed=failed,
         skipped=[r for r in ordered if r.status == SKIPPED],
+        upload_error=tracker.upload_error,
     )
 
 
@@ -232,9 +241,12 @@ def report(console: Console, outcome: SweepOutcome, *, sweep: str, browse: str =
         f"failed {len(outcome.failed)}, skipped {len(outcome.skipped)}"
     )
     for r in outcome.failed:
-        console.print(f"[red]failed:[/] {escape(r.name)}: {escape(r.error or '')}  (run {r.run_id}, artifact error.txt)")
+        where_error = f"error in {r.error_file}" if r.error_file else "artifact error.txt"
+        console.print(f"[red]failed:[/] {escape(r.name)}: {escape(r.error or '')}  (run {r.run_id}, {where_error})")
     for r in outcome.skipped:
         console.print(f"[yellow]skipped:[/] {escape(r.name)} because {escape(r.skipped_because or '')} failed")
+    if outcome.upload_error:
+        console.print(f"[red]error:[/] the tracking server refused to store artifacts: {escape(outcome.upload_error)}")
     console.print(f"parent run: {outcome.parent_run_id}  (experiment {sweep})")
     console.print(f"browse:  {browse}")
     console.print(f"compare: ablations runs {sweep}{where}")

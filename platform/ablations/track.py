@@ -5,14 +5,21 @@ or a cluster's), never a local store, so that the driver and any number of Ray w
 once. A trial's identity is its content key (tag ``ablations.trial_key``): a FINISHED run with that key,
 in any experiment, is a result that can be reused. The driver owns each run's lifecycle (create,
 ``result.json``, terminal status); workers only log params, metrics and artifacts into it.
+
+An artifact the server refuses to store (a read-only or full store: HTTP 500) fails at once with the
+server's reason (``guard_uploads``); the driver then keeps a trial's error in the run's description and a
+local file, and still ends every run, so no run stays RUNNING because its store broke.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
+import threading
 import time
+import urllib.parse
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +28,8 @@ from typing import Any
 from mlflow import MlflowClient
 from mlflow.entities import Metric, Param, Run, RunTag, ViewType
 from mlflow.exceptions import MlflowException
+
+from ablations.server import ServerError
 
 TAG_SWEEP = "ablations.sweep"
 TAG_ROLE = "ablations.role"
@@ -42,13 +51,18 @@ TAG_STEP_STARTED = "ablations.step_started_ms"
 """When the worker began the step: a run's own start is its launch, which may queue for CPUs first."""
 STEP_SECONDS = "step_seconds"
 """Metric: seconds the step itself took in its worker (a run's duration also counts its wait for CPUs)."""
+TAG_ERROR_FILE = "ablations.error_file"
+"""Where the driver kept a trial's error when the server refused its ``error.txt`` (a local path)."""
 MLFLOW_PARENT = "mlflow.parentRunId"
 MLFLOW_GIT = "mlflow.source.git.commit"
+MLFLOW_NOTE = "mlflow.note.content"
+"""A run's description in the MLflow UI."""
 RESULT_ARTIFACT = "result.json"
 ERROR_ARTIFACT = "error.txt"
 TRIALS_ARTIFACT = "trials.json"
 EPISODES_DIR = "episodes"
 _PARAM_MAX = 6000
+_TAG_MAX = 8000  # MLflow's limit on a tag's value
 _BATCH = 100
 
 # Statuses of a trial as the platform sees them (MLflow's are FINISHED/FAILED/KILLED/RUNNING).
@@ -59,6 +73,111 @@ def quiet_mlflow() -> None:
     """Keep MLflow from printing run URLs and download progress bars into the sweep's display."""
     os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+
+
+# ---------------------------------------------------------------------- refused artifact uploads
+
+UPLOAD_RETRY_CODES = frozenset({408, 429, 502, 503, 504})
+"""What an artifact upload retries. Not 500: MLflow's artifact proxy answers 500 when its store refuses
+the write (read-only, full, no permission), which no retry mends; the client's default retries of it
+(seven, with backoff: about four minutes a file) only delay the failure and hide its cause."""
+REASON_WAIT_S = 2.0
+"""How long to wait for the server's log to show why: it logs the traceback after answering."""
+SERVER_RECORD, SERVER_LOG = "server.json", "server.log"  # what ablations.server keeps in a runs root
+_ARTIFACTS_ROUTE = "/mlflow-artifacts/artifacts/"
+_EXCEPTION_LINE = re.compile(r"^[\w.]*(Error|Exception): .+$", re.MULTILINE)
+_server_logs: dict[str, Path] = {}
+_guard_lock = threading.Lock()
+
+
+class ArtifactRejected(ServerError):
+    """The tracking server refused to store an artifact; the message says which, and why where known."""
+
+
+def _base(url: str) -> str:
+    parts = urllib.parse.urlparse(url)
+    return f"{parts.scheme}://{parts.netloc}"
+
+
+def _server_log(tracking_uri: str, runs_root: Path) -> Path | None:
+    """The log of the embedded server behind ``tracking_uri``, if ``runs_root`` holds it (same machine)."""
+    try:
+        info = json.loads((runs_root / SERVER_RECORD).read_text())
+        served = f"{info['host']}:{info['port']}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    log = runs_root / SERVER_LOG
+    return log if served == urllib.parse.urlparse(tracking_uri).netloc and log.is_file() else None
+
+
+def _size(path: Path | None) -> int:
+    try:
+        return path.stat().st_size if path is not None else 0
+    except OSError:
+        return 0
+
+
+def _logged_reason(log: Path, offset: int) -> str | None:
+    """The last exception line the server logged after ``offset`` (waiting up to ``REASON_WAIT_S``)."""
+    deadline = time.monotonic() + REASON_WAIT_S
+    while True:
+        try:
+            with open(log, "rb") as f:
+                f.seek(offset if offset <= log.stat().st_size else 0)
+                text = f.read(1 << 20).decode(errors="replace")
+            lines = [m.group(0) for m in _EXCEPTION_LINE.finditer(text)]
+        except OSError:
+            return None
+        if lines or time.monotonic() > deadline:
+            return lines[-1].strip() if lines else None
+        time.sleep(0.05)
+
+
+def _rejection(host: str, endpoint: str, response: Any, log: Path | None, offset: int) -> str:
+    what = host.split(_ARTIFACTS_ROUTE, 1)[-1].rstrip("/") + endpoint if _ARTIFACTS_ROUTE in host else endpoint
+    text = f"the tracking server {_base(host)} refused to store artifact {what} (HTTP {response.status_code} {response.reason})"
+    body = (response.text or "").strip()
+    if body and body != response.reason:
+        text += f": {body[:500]}"
+    reason = _logged_reason(log, offset) if log is not None else None
+    return text + (f"; its log {log} says: {reason}" if reason else "; the cause is in the tracking server's log")
+
+
+def guard_uploads(*, tracking_uri: str, runs_root: Path | None = None) -> None:
+    """Make every artifact upload of this process fail at once, with the server's reason, on a 500.
+
+    MLflow's artifact client has no per-call retry setting, so its module's ``http_request`` is wrapped
+    (once per process) to upload without retrying 500 and to raise ``ArtifactRejected`` then. The
+    server answers only "Internal Server Error": with ``runs_root`` (the embedded server's, on this
+    machine) the reason is read from its log. Other requests keep MLflow's retries.
+    """
+    from mlflow.store.artifact import http_artifact_repo
+
+    if runs_root is not None and (log := _server_log(tracking_uri, Path(runs_root))) is not None:
+        _server_logs[_base(tracking_uri)] = log
+    with _guard_lock:
+        original = http_artifact_repo.http_request
+        if getattr(original, "ablations_guard", False):
+            return
+
+        def http_request(host_creds: Any, endpoint: str, method: str, *args: Any, **kwargs: Any) -> Any:
+            if method != "PUT":
+                return original(host_creds, endpoint, method, *args, **kwargs)
+            kwargs.setdefault("retry_codes", UPLOAD_RETRY_CODES)
+            log = _server_logs.get(_base(host_creds.host))
+            offset = _size(log)
+            response = original(host_creds, endpoint, method, *args, **kwargs)
+            if response.status_code >= 500:
+                raise ArtifactRejected(_rejection(host_creds.host, endpoint, response, log, offset))
+            return response
+
+        http_request.ablations_guard = True  # type: ignore[attr-defined]
+        http_artifact_repo.http_request = http_request
+
+
+def _tail(text: str, limit: int = _TAG_MAX) -> str:
+    """The end of ``text`` within a tag's limit: a traceback's last lines say what went wrong."""
+    return text if len(text) <= limit else "…" + text[-(limit - 1) :]
 
 
 def flatten(params: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
@@ -110,6 +229,8 @@ class TrialRecord:
     """Seconds from launch to end, as the driver saw them (a wait for CPUs included)."""
     step_s: float | None = None
     """Seconds the step itself took in its worker."""
+    error_file: str | None = None
+    """Where the error was kept when the server refused ``error.txt`` (None: it is the run's artifact)."""
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -126,10 +247,15 @@ class TrialRecord:
 class Tracker:
     """The sweep driver's view of the tracking server."""
 
-    def __init__(self, tracking_uri: str) -> None:
+    def __init__(self, tracking_uri: str, *, local_dir: Path | None = None) -> None:
+        """``local_dir``: where a trial's error goes when the server refuses its ``error.txt``."""
         quiet_mlflow()
+        guard_uploads(tracking_uri=tracking_uri, runs_root=local_dir)
         self.uri = tracking_uri
         self.client = MlflowClient(tracking_uri=tracking_uri)
+        self.local_dir = local_dir
+        self.upload_error: str | None = None
+        """The first upload of this tracker the server refused: the sweep's one message about its store."""
 
     # ------------------------------------------------------------------ experiments and parent runs
 
@@ -172,14 +298,25 @@ class Tracker:
         self.client.log_text(run_id, json.dumps([r.to_json() for r in records], indent=1), TRIALS_ARTIFACT)
 
     def close_parent(self, run_id: str, *, status: str, records: Iterable[TrialRecord]) -> None:
+        """The final trial list and counts, then the status: FAILED if the list could not be stored."""
         records = list(records)
-        self.write_trials(run_id, records)
+        try:
+            self.write_trials(run_id, records)
+        except Exception as e:  # noqa: BLE001 - a broken store must not leave the parent RUNNING
+            self._refused(e)
+            self._set_tags(run_id, {TAG_ERROR: _tail(f"{TRIALS_ARTIFACT} could not be stored: {e}")})
+            status = "FAILED" if status == "FINISHED" else status
         counts: dict[str, float] = {}
         for r in records:
             counts[f"trials_{r.status}"] = counts.get(f"trials_{r.status}", 0) + 1
         counts["trials_total"] = len(records)
         log_metrics(self.client, run_id, counts)
         self.client.set_terminated(run_id, status=status)
+
+    def fail_parent(self, run_id: str, *, error: str) -> None:
+        """End a parent run that could not start its sweep (its description stays the study's)."""
+        self._set_tags(run_id, {TAG_ERROR: _tail(error)})
+        self.client.set_terminated(run_id, status="FAILED")
 
     def kill_stale_children(self, parent_id: str, experiment_id: str) -> int:
         """Children left RUNNING by a driver that died: mark them KILLED (they will be rerun)."""
@@ -241,11 +378,32 @@ class Tracker:
             log_result(self.client, run_id, result)
         self.client.set_terminated(run_id, status="FINISHED")
 
-    def fail_trial(self, run_id: str, *, error: str, status: str = "FAILED") -> None:
-        self.client.log_text(run_id, error, ERROR_ARTIFACT)
+    def fail_trial(self, run_id: str, *, error: str, status: str = "FAILED") -> Path | None:
+        """``error.txt``, the error's last line as a tag, the status. If the server refuses ``error.txt``
+        the whole error goes to the run's description and a local file instead; returns that file."""
         first = next((line for line in error.strip().splitlines()[::-1] if line.strip()), "failed")
-        self.client.set_tag(run_id, TAG_ERROR, first[:4000])
+        tags = {TAG_ERROR: first[:4000]}
+        kept = None
+        try:
+            self.client.log_text(run_id, error, ERROR_ARTIFACT)
+        except Exception as e:  # noqa: BLE001 - the trial's error must outlive a broken store
+            self._refused(e)
+            kept = self._keep_locally(run_id, error)
+            tags[TAG_ERROR_FILE] = str(kept)
+            tags[MLFLOW_NOTE] = _tail(f"{error}\n\n({ERROR_ARTIFACT} could not be stored: {e}; kept in {kept})")
+        self._set_tags(run_id, tags)
         self.client.set_terminated(run_id, status=status)
+        return kept
+
+    def _refused(self, error: BaseException) -> None:
+        self.upload_error = self.upload_error or str(error)
+
+    def _keep_locally(self, run_id: str, error: str) -> Path:
+        where = (self.local_dir or Path(tempfile.gettempdir()) / "ablations-runs") / "errors"
+        where.mkdir(parents=True, exist_ok=True)
+        path = where / f"{run_id}.txt"
+        path.write_text(error)
+        return path
 
     def skip_trial(self, run_id: str, *, because: str) -> None:
         self.client.set_tag(run_id, TAG_SKIPPED, because)
