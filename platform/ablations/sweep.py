@@ -8,7 +8,9 @@ failed trial skips its dependants and nothing else.
 
 Faults: a lost worker is retried by Ray (``max_retries``), as are the exceptions a stage lists
 (``retry_exceptions``); a retry finds the attempt's ``checkpoint_dir`` (keyed by trial key; on a
-multi-node cluster mirrored to the run by ``ablations.checkpoints``) and resumes.
+multi-node cluster mirrored to the run by ``ablations.checkpoints``) and resumes. ``--force`` trials get a
+new run whose first attempt empties that dir, so a forced stage recomputes instead of resuming the old
+run's last checkpoint. A tracking server that refuses artifacts fails the trial at once (``ablations.track``).
 A driver that is killed leaves child runs RUNNING: the next run of the same command marks them KILLED
 (tag ``ablations.error`` says why) and runs those trials again, so no run stays RUNNING and every trial
 ends with exactly one FINISHED run. Where trials run (local Ray, or a cluster that gets this checkout
