@@ -156,9 +156,9 @@ def guard_uploads(*, tracking_uri: str, runs_root: Path | None = None) -> None:
     if runs_root is not None and (log := _server_log(tracking_uri, Path(runs_root))) is not None:
         _server_logs[_base(tracking_uri)] = log
     with _guard_lock:
-        original = http_artifact_repo.http_request
-        if getattr(original, "ablations_guard", False):
-            return
+        original = getattr(http_artifact_repo, "http_request", None)
+        if original is None or getattr(original, "ablations_guard", False):
+            return  # None: an MLflow that moved it; uploads then keep its own retries
 
         def http_request(host_creds: Any, endpoint: str, method: str, *args: Any, **kwargs: Any) -> Any:
             if method != "PUT":
