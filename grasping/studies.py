@@ -80,11 +80,12 @@ _UNREAD_PARTS: dict[str, frozenset[str]] = {
 }  # fmt: skip
 
 
-_STEP_VERSIONS = {"evaluate_in_sim": 2, "train_affordance": 3, "train_teacher": 2, "train_student": 3}
+_STEP_VERSIONS = {"evaluate_in_sim": 2, "train_affordance": 3, "train_teacher": 3, "train_student": 3}
 """Steps whose results changed meaning: the version joins their fingerprint, so older runs are not reused.
 Training 2: every epoch augments anew (``fit`` calls ``set_epoch``; before, one augmented copy for all).
 Student 3: also judged at its teacher's angles (the paper's protocol). Proxy 3: the epoch of the best
-validation balanced accuracy is kept, not the last."""
+validation balanced accuracy is kept, not the last. Teacher 3: a teacher whose floor of steps stretches
+its epochs is validated ``epochs`` times, not every short epoch (its EMA has as many points as any)."""
 
 
 @functools.lru_cache(maxsize=None)

@@ -544,6 +544,34 @@ def test_a_small_training_set_gets_the_epochs_of_its_floor_of_steps() -> None:
         dataclasses.replace(config, min_steps=-1)
 
 
+def test_a_stretched_training_is_validated_as_often_as_its_nominal_epochs() -> None:
+    """A floor of steps stretched a 1%-label teacher to 150 epochs, each validated: the validation cost 37x
+    that of training and its EMA had 150 points against the all-labels teacher's 4."""
+    from grasping.learning.training import fit, validation_epochs
+
+    class Tiny(torch.utils.data.Dataset):
+        def __len__(self) -> int:
+            return 4
+
+        def __getitem__(self, i: int) -> dict:
+            return {"depth": torch.full((1, 4, 4), float(i))}
+
+    calls = []
+
+    def val_fn(net: nn.Module) -> dict:
+        calls.append(1)
+        return {"score": float(len(calls))}
+
+    config = dataclasses.replace(TrainConfig.preset("smoke"), epochs=3, batch_size=2, min_steps=20)
+    history = fit(nn.Conv2d(1, 1, 1), Tiny(), loss_fn=lambda net, b: net(b["depth"]).pow(2).mean(), config=config,
+                  seed=0, checkpoint_dir=None, progress=False, val_fn=val_fn, ema_keys=("score",), keep_best="score")
+    assert len(history) == 10 and len(calls) == 3  # 10 epochs of 2 steps hold the 20; validated 3 times
+    assert [int(r["epoch"]) for r in history if "score" in r] == [3, 6, 9]  # evenly, the last included
+    assert history[-1]["score_ema"] == pytest.approx(0.8 * (0.8 * 1 + 0.2 * 2) + 0.2 * 3)  # over the 3 points
+    assert validation_epochs(nominal=4, actual=4) == frozenset(range(4))
+    assert validation_epochs(nominal=4, actual=150) == frozenset({37, 74, 112, 149})
+
+
 def test_fit_keeps_the_epoch_with_the_best_validation_metric(tmp_path: Path) -> None:
     """A judge kept at its best: ``keep_best`` returns the weights of the best epoch, also after a resume."""
     from grasping.learning.training import fit

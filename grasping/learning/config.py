@@ -108,7 +108,9 @@ class TrainConfig:
     """Passes over the training set."""
     min_steps: int = 0
     """At least this many gradient steps: a small training set (a teacher on 1% of the labels) gets the
-    epochs that hold them, so it trains at all (0: ``epochs`` alone)."""
+    epochs that hold them, so it trains at all (0: ``epochs`` alone). Validation still runs ``epochs``
+    times, spread evenly over the stretched training and ending at its last epoch, so every model's
+    history (and its EMA) has the same number of points."""
     batch_size: int = 8
     """Samples per step (paper: 8 for teacher and student, 16 for the proxy)."""
     lr: float = 1e-3

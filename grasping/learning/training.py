@@ -110,6 +110,7 @@ def fit(
     drop_last = per_epoch % config.batch_size == 1 and per_epoch > 1
     steps_per_epoch = per_epoch // config.batch_size if drop_last else math.ceil(per_epoch / config.batch_size)
     epochs = max(config.epochs, math.ceil(config.min_steps / max(1, steps_per_epoch)))
+    validated = validation_epochs(nominal=config.epochs, actual=epochs)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
         optimizer, T_max=epochs * steps_per_epoch, eta_min=config.min_lr
     )
@@ -187,14 +188,14 @@ def fit(
             "lr": float(scheduler.get_last_lr()[0]),
             "train_samples_per_s": seen / elapsed if elapsed > 0 else float("nan"),
         }
-        if val_fn is not None:
+        if val_fn is not None and epoch in validated:
             record.update({k: float(v) for k, v in val_fn(model).items()})
             model.train()
         for key in ema_keys:
             if key in record:
                 past = [r[key] for r in history if key in r] + [record[key]]
                 record[f"{key}_ema"] = ema(past, ema_alpha)[-1]
-        if keep_best is not None:
+        if keep_best is not None and (val_fn is None or epoch in validated):
             if keep_best not in record:
                 raise ValueError(f"fit keep_best={keep_best!r}: the epoch's metrics have no such key; "
                                  f"they have {', '.join(sorted(record))}")
@@ -228,6 +229,16 @@ def fit(
     if best is not None:
         model.load_state_dict(best["model"])
     return history
+
+
+def validation_epochs(*, nominal: int, actual: int) -> frozenset[int]:
+    """The epochs (0-based) after which to validate: all ``actual`` ones when training runs its ``nominal``
+    epochs; when a floor of steps stretches it, ``nominal`` of them, evenly spaced, the last included, so
+    a teacher on 1% of the labels (150 short epochs) is judged as often as one on all of them (4), and
+    its validation costs no more."""
+    if actual <= nominal:
+        return frozenset(range(actual))
+    return frozenset(math.ceil((i + 1) * actual / nominal) - 1 for i in range(nominal))
 
 
 def _mean_loss(model: nn.Module, dataset: Dataset, loss_fn: LossFn, *, batch_size: int, seed: int) -> float:
