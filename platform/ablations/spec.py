@@ -27,6 +27,9 @@ SCALES: tuple[str, ...] = ("smoke", "cpu", "paper")
 RESERVED_PARAMS: frozenset[str] = frozenset({"ctx", "seed", "scale"})
 _STAGE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
 _STEP_PATH = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
+# A lost worker or node is the cluster's fault, not the step's: rerun the trial (it resumes from its
+# checkpoint dir). An exception the step raises is retried only when the stage lists it.
+DEFAULT_RETRIES = 2
 
 Loc = tuple[str | int, ...]
 
@@ -74,8 +77,9 @@ class _StageModel(_Strict):
     params: dict[str, Any] = Field(default_factory=dict, description="Fixed keyword parameters.")
     grid: dict[str, list[Any]] = Field(default_factory=dict, description="Lists whose product gives the trials.")
     resources: _ResourcesModel = Field(default_factory=_ResourcesModel)
-    retries: int = Field(0, ge=0, description="Retries of a trial whose worker was lost.")
-    retry_exceptions: list[str] = Field(default_factory=list, description="Exception class names also retried.")
+    retries: int = Field(DEFAULT_RETRIES, ge=0, description="Retries of a trial whose worker or node was lost.")
+    retry_exceptions: list[str] = Field(default_factory=list,
+                                        description="Exception class names the step raises that are retried too.")
     max_concurrent: int | None = Field(None, ge=1, description="At most this many trials of the stage at once.")
     exclude: list[dict[str, Any]] = Field(
         default_factory=list, description="Combinations left out: grid values (own or upstream) or seed."
@@ -143,10 +147,11 @@ class Stage:
     """Parameter -> values; the cartesian product gives one trial each."""
     resources: Resources
     """Per-trial reservation."""
-    retries: int = 0
-    """Ray ``max_retries``: retries after a lost worker (and the listed exceptions)."""
+    retries: int = DEFAULT_RETRIES
+    """Ray ``max_retries``: reruns after a lost worker or node (and after the listed exceptions)."""
     retry_exceptions: tuple[str, ...] = ()
-    """Exception class names (builtin or ``module.Class``) that are retried too."""
+    """Exception class names (builtin or ``module.Class``) the step raises that are retried too; any other
+    exception fails the trial at once."""
     max_concurrent: int | None = None
     """Driver-enforced bound on running trials of this stage."""
     exclude: tuple[Mapping[str, Any], ...] = ()
