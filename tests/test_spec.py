@@ -219,6 +219,34 @@ BAD = [
         11,
         ["ctx.seed"],
     ),
+    (
+        "step whose first parameter is not ctx",
+        GOOD.replace("tests.toy_steps:train", "tests.toy_steps:announce"),
+        "stages.train.step",
+        11,
+        ["its first parameter is 'path'", "step(ctx, ...)"],
+    ),
+    (
+        "step from a module outside the project",
+        GOOD.replace("tests.toy_steps:train", "os:system"),
+        "stages.train.step",
+        11,
+        ["module 'os' is not this project's", "step_modules"],
+    ),
+    (
+        "step_modules entry not a module name",
+        GOOD + "step_modules: [my-lab]\n",
+        "step_modules[0]",
+        17,
+        ["'my-lab' is not a module name"],
+    ),
+    (
+        "max_trials below 1",
+        GOOD + "max_trials: 0\n",
+        "max_trials",
+        17,
+        ["greater than or equal to 1"],
+    ),
 ]
 
 

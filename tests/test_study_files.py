@@ -1,11 +1,18 @@
-"""A study that says nothing about retries (issue 18, item 7): its lost workers are retried, while an
-exception its step raises fails the trial at once.
+"""Hostile and careless study files (issue 18, items 7 and 9), through the real CLI.
+
+Each bad input must end in one line naming the file, field or value and what is allowed, exit 2, no
+traceback, before the tracking server or Ray starts (the runs dir, which the embedded server would make,
+never appears) and without touching what is already there. And a study that says nothing about retries
+gets its lost workers retried, while an exception its step raises fails the trial at once.
 """
 
 from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
+import textwrap
 import threading
 import uuid
 from pathlib import Path
@@ -13,10 +20,134 @@ from pathlib import Path
 import pytest
 from rich.console import Console
 
-from ablations.spec import DEFAULT_RETRIES, load_study
+from ablations.cli import main
+from ablations.spec import DEFAULT_MAX_TRIALS, DEFAULT_RETRIES, load_study
+from ablations.studyfile import MAX_DEPTH
 from ablations.sweep import run_sweep
 from ablations.track import FAILED, FINISHED
 from tests.toy_steps import wait_for
+
+ABLATIONS = str(Path(sys.executable).parent / "ablations")
+
+
+def alias_bomb(levels: int) -> str:
+    """The billion-laughs study: each level a list of nine aliases of the one before (~50 bytes a level)."""
+    lines = ['name: bomb', 'l0: &l0 ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]']
+    lines += [f"l{i}: &l{i} [{','.join([f'*l{i - 1}'] * 9)}]" for i in range(1, levels)]
+    return "\n".join([*lines, f"stages: {{a: {{step: 'tests.toy_steps:summarize', params: {{salt: *l{levels - 1}}}}}}}"]) + "\n"
+
+
+def test_alias_bomb_is_refused_in_under_a_second(tmp_path: Path, subprocess_env: dict[str, str]) -> None:
+    bomb = tmp_path / "bomb.yaml"
+    bomb.write_text(alias_bomb(9))  # 9^9 = 387 million strings once expanded
+    assert len(bomb.read_bytes()) < 600
+    # In a subprocess with a deadline: without the bounded loader this runs for minutes and gigabytes.
+    probe = ("import time; from ablations.spec import load_study, SpecError\n"
+             f"t = time.perf_counter()\ntry:\n    load_study({str(bomb)!r})\nexcept SpecError as e:\n"
+             "    print(f'{time.perf_counter() - t:.4f}'); print(e)\n")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", probe], env=subprocess_env, capture_output=True, text=True,
+                         timeout=60)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    seconds, message = out.stdout.splitlines()
+    assert float(seconds) < 1.0, seconds
+    assert message.startswith(f"{bomb}:6: ") and "more than 50000 values once its aliases are expanded" in message
+
+
+STUDY = """\
+name: {name}
+stages:
+  a:
+    step: {step}
+    params: {params}
+"""
+
+
+def study_text(*, step: str = "tests.toy_steps:summarize", params: str = "{salt: x}", name: str = "bad") -> str:
+    return STUDY.format(name=name, step=step, params=params)
+
+
+LATIN1 = study_text().encode().replace(b"salt: x", b"salt: caf\xe9")  # café saved as Latin-1
+# (id, file contents, what the one line must say)
+BAD_FILES: list[tuple[str, bytes, list[str]]] = [
+    ("alias bomb", alias_bomb(9).encode(), [":6: ", "more than 50000 values", "alias"]),
+    ("deep flow nesting", study_text(params="{salt: " + "[" * 5000 + "]" * 5000 + "}").encode(),
+     [":5: ", f"nested deeper than {MAX_DEPTH} levels"]),
+    ("deep block nesting", (study_text(params="") + "".join(" " * (i + 6) + f"k{i}:\n" for i in range(600))).encode(),
+     [":34: ", f"nested deeper than {MAX_DEPTH} levels"]),
+    ("recursive alias", study_text(params="&p {salt: x, again: *p}").encode(), [":5: ", "recursive"]),
+    ("not UTF-8", LATIN1, [f"not UTF-8: byte 0xe9 at byte offset {LATIN1.index(0xE9)} (line 5, column 23)"]),
+    ("os:system", study_text(step="os:system", params="{}").encode(),
+     [":4: stages.a.step: os:system: ", "module 'os' is not this project's", "step_modules"]),
+    ("builtins:exec", study_text(step="builtins:exec", params="{}").encode(),
+     [":4: stages.a.step: builtins:exec: ", "module 'builtins' is not this project's"]),
+    ("first parameter not ctx", study_text(step="tests.toy_steps:announce", params="{text: hi}").encode(),
+     [":4: stages.a.step: ", "its first parameter is 'path'", "step(ctx, ...)"]),
+    ("a million trials", (study_text().replace("params: {salt: x}", "grid: {salt: [" + ",".join(map(str, range(1000)))
+                          + "], i: [" + ",".join(map(str, range(1000))) + "]}")
+                          .replace("summarize", "noop")).encode(),
+     ["stages.a.grid: the study would plan 1000000 trials", f"at most max_trials = {DEFAULT_MAX_TRIALS}"]),
+]
+
+
+@pytest.mark.parametrize(("content", "words"), [b[1:] for b in BAD_FILES], ids=[b[0] for b in BAD_FILES])
+def test_bad_study_file_is_one_line_exit_2_before_anything_starts(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], content: bytes,
+    words: list[str],
+) -> None:
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)  # so a sweep would start its embedded server
+    study = tmp_path / "study.yaml"
+    study.write_bytes(content)
+    runs = tmp_path / "runs"
+    capsys.readouterr()
+    assert main(["sweep", str(study), "--runs-dir", str(runs)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"error: {study}"), err
+    for word in words:
+        assert word in err, err
+    assert not runs.exists()  # neither the tracking server nor Ray got as far as the runs dir
+
+
+def test_a_module_outside_the_project_is_not_imported_unless_listed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    outside = tmp_path / "lib"
+    outside.mkdir()
+    module = f"outside_steps_{uuid.uuid4().hex[:8]}"
+    marker = tmp_path / "imported"
+    (outside / f"{module}.py").write_text(
+        f"from pathlib import Path\nPath({str(marker)!r}).write_text('side effect')\n"
+        "def step(ctx, n: int = 1) -> dict:\n    return {'n': n}\n")  # fmt: skip
+    monkeypatch.syspath_prepend(str(outside))
+    text = study_text(step=f"{module}:step", params="{n: 2}")
+    path = tmp_path / "outside.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=rf"stages\.a\.step: {module}:step: module '{module}' is not this project's"):
+        load_study(path)
+    assert not marker.exists()  # refused before its import could run anything
+    path.write_text(text + f"step_modules: [{module}]\n")
+    assert load_study(path).stages["a"].step == f"{module}:step"  # listed: trusted, imported, checked
+    assert marker.read_text() == "side effect"
+
+
+def test_max_trials_is_configurable_and_counts_upstream_combinations(tmp_path: Path) -> None:
+    text = """\
+    name: capped
+    max_trials: {cap}
+    seeds: [0, 1]
+    stages:
+      a: {{step: "tests.toy_steps:noop", grid: {{i: [0, 1, 2]}}}}
+      b: {{step: "tests.toy_steps:noop", needs: [a], grid: {{i: [0, 1]}}}}
+    """
+    path = tmp_path / "capped.yaml"
+    path.write_text(textwrap.dedent(text.format(cap=18)))
+    from ablations.plan import build_plan
+
+    assert len(build_plan(load_study(path))) == 18  # 2 seeds x 3, then those 6 x 2
+    path.write_text(textwrap.dedent(text.format(cap=17)))
+    with pytest.raises(ValueError, match=r"stages\.b\.grid: the study would plan 18 trials \(6 before this stage "
+                                         r"and 12 of its own: 6 upstream combinations or seeds x 2 grid points\); "
+                                         r"at most max_trials = 17"):  # fmt: skip
+        build_plan(load_study(path))
 
 
 DEFAULT_RETRY = """\

@@ -79,10 +79,12 @@ def _sweep(args: argparse.Namespace) -> int:
             scale = check_scale(args.scale)
         except ValueError as e:
             raise UsageError(f"--scale: {e}") from None
+    from ablations.plan import build_plan
     from ablations.server import resolve_runs_root
     from ablations.sweep import forced_stages, report, run_sweep
 
     forced_stages(study, args.force)  # a bad --force fails before anything starts
+    build_plan(study, scale=scale)  # so does a plan past max_trials (or with duplicate trials)
     console = _console()
     with tracking(args) as (uri, browse):
         outcome = run_sweep(

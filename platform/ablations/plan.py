@@ -14,6 +14,10 @@ and what it means can change (a preset re-sized): a step module that defines
 ``scale_fingerprint(scale: str, step: str) -> str`` (``step``: the function's name) has that
 fingerprint hashed into the step's trial keys as well, so a changed preset gives new keys and no run of
 the old one is reused for it.
+
+A plan has at most the study's ``max_trials`` trials: each stage's count (upstream combinations x grid
+points) is known before its trials are made, so a grid that would plan a million trials is refused at
+once, with the count, instead of filling memory.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import hashlib
 import importlib
 import itertools
 import json
+import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -137,9 +142,25 @@ class Plan:
         return hashlib.sha256(blob.encode()).hexdigest()[:KEY_HEX]
 
 
-def _grid_points(stage: Stage) -> list[dict[str, Any]]:
+def _grid_points(stage: Stage) -> Iterator[dict[str, Any]]:
     names = list(stage.grid)
-    return [dict(zip(names, combo)) for combo in itertools.product(*(stage.grid[n] for n in names))]
+    return (dict(zip(names, combo)) for combo in itertools.product(*(stage.grid[n] for n in names)))
+
+
+def _too_many(study: Study, stage: Stage, *, planned: int, combos: int, exact: bool) -> SpecError:
+    """The refusal of a plan past ``max_trials``: the count, exact where the stage has no ``exclude``
+    (its trials are then combinations x grid points), else a lower bound."""
+    points = math.prod(len(v) for v in stage.grid.values())
+    if exact:
+        count = (f"{planned + combos * points} trials ({planned} before this stage and {combos * points} of its "
+                 f"own: {combos} upstream combinations or seeds x {points} grid points)")  # fmt: skip
+    else:
+        count = f"more than {study.max_trials} trials ({planned} before this stage, the rest of its own)"
+    return SpecError(
+        file=study.path, path=f"stages.{stage.name}" + (".grid" if points > 1 else ""),
+        message=f"the study would plan {count}; at most max_trials = {study.max_trials} are allowed: shrink the "
+        "grid, or raise max_trials in the study file if that many are meant",
+    )  # fmt: skip
 
 
 def _consistent(chosen: tuple[Trial, ...]) -> tuple[dict[str, str], int] | None:
@@ -183,13 +204,20 @@ def build_plan(study: Study, *, scale: str | None = None) -> Plan:
     for stage_name in study.topological():
         stage = study.stages[stage_name]
         combos: list[tuple[tuple[Trial, ...], dict[str, str], int]] = []
+        points = math.prod(len(v) for v in stage.grid.values())
+        budget = study.max_trials - len(trials)
         if stage.needs:
-            for chosen in itertools.product(*(by_stage[n] for n in stage.needs)):
+            for tried, chosen in enumerate(itertools.product(*(by_stage[n] for n in stage.needs))):
                 merged = _consistent(chosen)
                 if merged is not None:
                     combos.append((chosen, *merged))
+                    # Counted to the end for the exact count, unless the product of the upstreams is huge.
+                    if tried > 100 * study.max_trials and not stage.exclude and len(combos) * points > budget:
+                        raise _too_many(study, stage, planned=len(trials), combos=len(combos), exact=False)
         else:
             combos = [((), {}, seed) for seed in study.seeds]
+        if len(combos) * points > budget and not stage.exclude:
+            raise _too_many(study, stage, planned=len(trials), combos=len(combos), exact=True)
         made: list[Trial] = []
         for chosen, lineage, seed in combos:
             # gathered: every trial of those stages with this seed, named by its trial name
@@ -213,6 +241,8 @@ def build_plan(study: Study, *, scale: str | None = None) -> Plan:
                 by_stage_points = {s: points_of[k] for s, k in lineage.items()} | {stage_name: point}
                 if _excluded(stage, by_stage_points, seed):
                     continue
+                if len(made) >= budget:  # only with exclude: its trials are counted as they are made
+                    raise _too_many(study, stage, planned=len(trials), combos=len(combos), exact=False)
                 labels = _labels(study, full_lineage, by_stage_points, seed)
                 points_of[key] = point
                 made.append(

@@ -1,9 +1,11 @@
 """Study YAML -> a validated, frozen ``Study``; every mistake is one line naming file, line and field.
 
-Validation happens entirely at load time, before anything is started: each step is imported and its
-signature checked against the stage's ``params`` and ``grid`` (names, required parameters, and values
-against the type hints, in pydantic's strict JSON mode so that ``float`` takes ints but ``int`` does
-not take ``"3"``). Line numbers come from the composed YAML node tree, so errors point into the file.
+Validation happens entirely at load time, before anything is started: the YAML is read within bounds
+(``ablations.studyfile``: size, nesting, alias expansion, UTF-8), each step's module is checked to be the
+project's or listed (``ablations.stepcheck``) before it is imported, and its signature is checked against
+the stage's ``params`` and ``grid`` (``ctx`` first, names, required parameters, and values against the
+type hints, in pydantic's strict JSON mode so that ``float`` takes ints but ``int`` does not take
+``"3"``). Line numbers come from the composed YAML node tree, so errors point into the file.
 """
 
 from __future__ import annotations
@@ -22,14 +24,22 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
 
+from ablations.stepcheck import step_module_problem
+from ablations.studyfile import StudyFileError, parse_yaml, read_text
+
 SCALES: tuple[str, ...] = ("smoke", "cpu", "paper")
 # Names a step never receives as a keyword: the platform passes them through ctx.
 RESERVED_PARAMS: frozenset[str] = frozenset({"ctx", "seed", "scale"})
 _STAGE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
 _STEP_PATH = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
+_MODULE_NAME = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*$")
 # A lost worker or node is the cluster's fault, not the step's: rerun the trial (it resumes from its
 # checkpoint dir). An exception the step raises is retried only when the stage lists it.
 DEFAULT_RETRIES = 2
+# Planned trials at most, unless the study raises it (max_trials): far above any real study (the
+# largest here plans 25), low enough that a typo'd grid is refused in a second, not after minutes of
+# planning gigabytes.
+DEFAULT_MAX_TRIALS = 10_000
 
 Loc = tuple[str | int, ...]
 
@@ -93,6 +103,9 @@ class _StudyModel(_Strict):
     seeds: list[int] = Field(default_factory=lambda: [0], min_length=1)
     stages: dict[str, _StageModel] = Field(min_length=1)
     summary: list[str] | None = None
+    step_modules: list[str] = Field(default_factory=list,
+                                    description="Modules (or packages) outside the project that steps may come from.")
+    max_trials: int = Field(DEFAULT_MAX_TRIALS, ge=1, description="The most trials the study may plan.")
 
 
 def _model_at(loc: Loc) -> type[BaseModel] | None:
@@ -185,6 +198,10 @@ class Study:
     """Stages whose results form the final table."""
     path: Path
     """The file it was loaded from."""
+    step_modules: tuple[str, ...] = ()
+    """Modules (or packages) outside the project that its steps may come from."""
+    max_trials: int = DEFAULT_MAX_TRIALS
+    """The most trials its plan may have (``ablations.plan`` refuses more)."""
 
     def downstream(self, stage: str) -> set[str]:
         """``stage`` and every stage that (transitively) needs it."""
@@ -327,11 +344,17 @@ def _type_hints(fn: Callable[..., Any]) -> dict[str, Any]:
         return hints
 
 
-def _check_value(annotation: Any, value: Any) -> str | None:
-    """None if ``value`` fits ``annotation`` (strict JSON mode), else pydantic's short message."""
+def _adapter(annotation: Any) -> TypeAdapter | None:
+    """pydantic's validator of ``annotation``, or None for a hint it cannot build a schema for."""
     try:
-        adapter = TypeAdapter(annotation)
+        return TypeAdapter(annotation)
     except Exception:  # noqa: BLE001 - a hint pydantic cannot build a schema for is not checked
+        return None
+
+
+def _check_value(adapter: TypeAdapter | None, value: Any) -> str | None:
+    """None if ``value`` fits the adapter's type (strict JSON mode), else pydantic's short message."""
+    if adapter is None:
         return None
     try:
         adapter.validate_json(json.dumps(value), strict=True)
@@ -351,16 +374,11 @@ def load_study(path: Path | str) -> Study:
     """Read and validate a study file; raises ``SpecError`` on the first problem found."""
     path = Path(path)
     try:
-        text = path.read_text()
+        root, data = parse_yaml(read_text(path))
     except OSError as e:
         raise SpecError(file=path, path="", message=f"cannot read study file ({e.strerror})") from None
-    try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        line = mark.line + 1 if mark else None
-        raise SpecError(file=path, path="", line=line, message=f"not valid YAML: {getattr(e, 'problem', e)}") from None
+    except StudyFileError as e:
+        raise SpecError(file=path, path="", line=e.line, message=e.message) from None
     where = _Locator(root)
 
     def fail(loc: Loc, message: str, *, key: bool = False) -> SpecError:
@@ -373,7 +391,7 @@ def load_study(path: Path | str) -> Study:
         raise SpecError(file=path, path=format_loc(dup[0]), line=dup[1], message="duplicate key")
     try:
         json.dumps(data)
-    except TypeError as e:
+    except (TypeError, ValueError) as e:
         raise fail((), f"values must be plain YAML (numbers, strings, lists, mappings): {e}") from None
 
     try:
@@ -386,6 +404,9 @@ def load_study(path: Path | str) -> Study:
             raise fail(loc, f"required field {loc[-1]!r} is missing") from None
         raise fail(loc, _pydantic_message(err, loc), key=err["type"] == "extra_forbidden") from None
 
+    for i, module in enumerate(raw.step_modules):
+        if not _MODULE_NAME.match(module):
+            raise fail(("step_modules", i), f"{module!r} is not a module name; write e.g. 'mylab.steps'")
     stages: dict[str, Stage] = {}
     for name, st in raw.stages.items():
         sloc: Loc = ("stages", name)
@@ -419,7 +440,7 @@ def load_study(path: Path | str) -> Study:
                 resolve_exception(exc)
             except (ImportError, ValueError) as e:
                 raise fail((*sloc, "retry_exceptions", i), f"{e}; use a builtin name or module.Class") from None
-        _check_step(st, sloc, fail)
+        _check_step(st, sloc, fail, listed=tuple(raw.step_modules))
         stages[name] = Stage(
             name=name,
             step=st.step,
@@ -460,12 +481,18 @@ def load_study(path: Path | str) -> Study:
         stages=stages,
         summary=summary,
         path=path.resolve(),
+        step_modules=tuple(raw.step_modules),
+        max_trials=raw.max_trials,
     )
 
 
-def _check_step(st: _StageModel, sloc: Loc, fail: Callable[..., SpecError]) -> None:
+def _check_step(st: _StageModel, sloc: Loc, fail: Callable[..., SpecError], *, listed: tuple[str, ...]) -> None:
     if not _STEP_PATH.match(st.step):
         raise fail((*sloc, "step"), f"{st.step!r} is not an import path; write 'package.module:function'")
+    # Before the import: a module that is not the project's (or listed) must not even be imported.
+    problem = step_module_problem(st.step.partition(":")[0], listed=listed)
+    if problem:
+        raise fail((*sloc, "step"), f"{st.step}: {problem}")
     try:
         fn = import_step(st.step)
     except Exception as e:  # noqa: BLE001 - any import-time failure of user code is a spec error
@@ -473,10 +500,13 @@ def _check_step(st: _StageModel, sloc: Loc, fail: Callable[..., SpecError]) -> N
     try:
         sig = inspect.signature(fn)
     except (TypeError, ValueError):
-        return
+        raise fail((*sloc, "step"), f"{st.step}: its signature cannot be read, so it cannot be checked to be a "
+                                    "step(ctx, ...)") from None  # fmt: skip
     ps = list(sig.parameters.values())
-    if not ps or ps[0].kind not in (ps[0].POSITIONAL_ONLY, ps[0].POSITIONAL_OR_KEYWORD):
-        raise fail((*sloc, "step"), f"{st.step} must take the context as its first positional parameter")
+    if not ps or ps[0].name != "ctx" or ps[0].kind not in (ps[0].POSITIONAL_ONLY, ps[0].POSITIONAL_OR_KEYWORD):
+        first = f"its first parameter is {ps[0].name!r}" if ps else "it takes no parameters"
+        raise fail((*sloc, "step"), f"{st.step} is not a step: {first}; a step is step(ctx, ...), the trial's "
+                                    "context first, then keyword parameters")  # fmt: skip
     by_name = {p.name: p for p in ps[1:] if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
     takes_kwargs = any(p.kind is p.VAR_KEYWORD for p in ps)
     hints = _type_hints(fn)
@@ -492,8 +522,9 @@ def _check_step(st: _StageModel, sloc: Loc, fail: Callable[..., SpecError]) -> N
             allowed = ", ".join(by_name) or "none"
             raise fail(entries[0][0][:4], f"{st.step} has no parameter {key!r}; its parameters: {allowed}", key=True)
         if key in hints:
+            adapter = _adapter(hints[key])  # one per parameter: a long grid checks every value with it
             for loc, value in entries:
-                problem = _check_value(hints[key], value)
+                problem = _check_value(adapter, value)
                 if problem:
                     hint = _hint_name(hints[key])
                     raise fail(loc, f"{value!r} does not fit {key}: {hint} of {st.step} ({problem})")
@@ -509,6 +540,7 @@ def _check_step(st: _StageModel, sloc: Loc, fail: Callable[..., SpecError]) -> N
 def _lineage_grid(stages: Mapping[str, Stage], name: str) -> dict[str, list[Any]]:
     """The grid values a trial of ``name`` carries: its own grid's and its needed ancestors'."""
     out: dict[str, list[Any]] = {}
+    known: dict[str, set[str]] = {}  # canonical JSON of the values kept: linear in a long grid, not quadratic
     pending, seen = [name], set()
     while pending:
         current = pending.pop()
@@ -516,7 +548,12 @@ def _lineage_grid(stages: Mapping[str, Stage], name: str) -> dict[str, list[Any]
             continue
         seen.add(current)
         for key, values in stages[current].grid.items():
-            out.setdefault(key, []).extend(v for v in values if v not in out.get(key, []))
+            kept, canon = out.setdefault(key, []), known.setdefault(key, set())
+            for v in values:
+                text = json.dumps(v, sort_keys=True)
+                if text not in canon:
+                    canon.add(text)
+                    kept.append(v)
         pending.extend(stages[current].needs)
     return out
 
