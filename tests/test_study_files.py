@@ -1,4 +1,4 @@
-"""Hostile and careless study files (issue 18, items 7 and 9), through the real CLI.
+"""Hostile and careless study files and runs dirs (issue 18, items 7 and 9), through the real CLI.
 
 Each bad input must end in one line naming the file, field or value and what is allowed, exit 2, no
 traceback, before the tracking server or Ray starts (the runs dir, which the embedded server would make,
@@ -9,12 +9,16 @@ gets its lost workers retried, while an exception its step raises fails the tria
 from __future__ import annotations
 
 import os
+import shutil
 import signal
+import stat
 import subprocess
 import sys
+import tempfile
 import textwrap
 import threading
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -148,6 +152,65 @@ def test_max_trials_is_configurable_and_counts_upstream_combinations(tmp_path: P
                                          r"and 12 of its own: 6 upstream combinations or seeds x 2 grid points\); "
                                          r"at most max_trials = 17"):  # fmt: skip
         build_plan(load_study(path))
+
+
+@pytest.fixture
+def shared_dir() -> Iterator[Path]:
+    """A directory every user can read: the CLI may run as another user, and pytest's tmp dirs are 0700."""
+    path = Path(tempfile.mkdtemp(prefix="ablations-runs-dir-"))
+    path.chmod(0o755)
+    try:
+        yield path
+    finally:
+        for p in (path, *path.rglob("*")):
+            if p.is_dir():
+                p.chmod(stat.S_IRWXU)
+        shutil.rmtree(path)
+
+
+def _sweep_cli(study: Path, runs_dir: Path, env: dict[str, str], *, read_only: bool = False) -> subprocess.CompletedProcess:
+    """``ablations sweep`` in a subprocess; ``read_only``: with ``runs_dir`` on a read-only mount, in a mount
+    namespace of its own (root writes through any mode bits; the mount goes away with the process)."""
+    env = {k: v for k, v in env.items() if k != "MLFLOW_TRACKING_URI"}
+    command = [ABLATIONS, "sweep", str(study), "--runs-dir", str(runs_dir)]
+    if read_only:
+        command = ["unshare", "--mount", "--propagation", "private", "sh", "-c",
+                   'mount --bind "$1" "$1" && mount -o remount,ro,bind "$1" && shift && exec "$@"', "sh",
+                   str(runs_dir), *command]  # fmt: skip
+    return subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
+
+
+def _one_line_exit_2(out: subprocess.CompletedProcess, *words: str) -> None:
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr and not out.stdout, out.stderr
+    for word in words:
+        assert word in out.stderr, out.stderr
+
+
+def test_runs_dir_that_is_a_file_or_under_one_is_one_line_exit_2(shared_dir: Path, subprocess_env: dict[str, str]) -> None:
+    study = shared_dir / "good.yaml"
+    study.write_text(study_text(name="runs-dir-file"))
+    taken = shared_dir / "notes.txt"
+    taken.write_text("already written")
+    _one_line_exit_2(_sweep_cli(study, taken, subprocess_env), f"--runs-dir {taken}: a file is in the way")
+    _one_line_exit_2(_sweep_cli(study, taken / "runs", subprocess_env),
+                     f"--runs-dir {taken / 'runs'}: cannot create it: Not a directory")  # fmt: skip
+    assert taken.read_text() == "already written"
+
+
+def test_read_only_runs_dir_is_one_line_exit_2(shared_dir: Path, subprocess_env: dict[str, str]) -> None:
+    study = shared_dir / "good.yaml"
+    study.write_text(study_text(name="runs-dir-read-only"))
+    runs = shared_dir / "runs"
+    runs.mkdir()
+    (runs / "mlflow.db").write_text("earlier runs")
+    runs.chmod(0o555)
+    # chmod binds everyone but root; as root, the runs dir is also mounted read-only (EROFS, as on a
+    # read-only volume) for the CLI's process alone.
+    as_root = os.geteuid() == 0
+    _one_line_exit_2(_sweep_cli(study, runs, subprocess_env, read_only=as_root),
+                     f"--runs-dir {runs}: cannot write there: {'Read-only file system' if as_root else 'Permission denied'}")  # fmt: skip
+    assert (runs / "mlflow.db").read_text() == "earlier runs" and sorted(os.listdir(runs)) == ["mlflow.db"]
 
 
 DEFAULT_RETRY = """\

@@ -17,6 +17,7 @@ import importlib
 import os
 import signal
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -49,6 +50,31 @@ def add_tracking_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs-dir", help="runs root of the embedded server (default: $ABLATIONS_RUNS_DIR or ./runs)")
 
 
+def usable_runs_root(runs_dir: str | None) -> Path:
+    """The runs root, made if missing and written to once: a file in its place, a read-only file system or
+    no permission is one line here (exit 2), not a traceback from whatever writes there first."""
+    from ablations.server import RUNS_DIR_ENV, resolve_runs_root
+
+    root = resolve_runs_root(runs_dir)
+    name = "--runs-dir" if runs_dir else (f"${RUNS_DIR_ENV}" if os.environ.get(RUNS_DIR_ENV) else "runs dir")
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise UsageError(f"{name} {root}: a file is in the way; the runs dir must be a directory") from None
+    except OSError as e:
+        raise UsageError(f"{name} {root}: cannot create it: {e.strerror}") from None
+    if not root.is_dir():
+        raise UsageError(f"{name} {root}: not a directory; the runs dir must be a directory")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=root)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise UsageError(f"{name} {root}: cannot write there: {e.strerror}; the runs dir holds the runs, "
+                         "checkpoints and tracking database, so it must be writable") from None  # fmt: skip
+    return root
+
+
 @contextlib.contextmanager
 def tracking(args: argparse.Namespace, *, must_exist: bool = False) -> Iterator[tuple[str, str]]:
     """Yield (tracking URI, how to browse it): the given server, else the embedded one for the runs dir."""
@@ -61,6 +87,7 @@ def tracking(args: argparse.Namespace, *, must_exist: bool = False) -> Iterator[
     root = resolve_runs_root(args.runs_dir)
     if must_exist and not (root / "mlflow.db").exists() and running_server(root) is None:
         raise UsageError(f"no runs under {root} (run a sweep first, or pass --runs-dir / --tracking-uri)")
+    usable_runs_root(args.runs_dir)  # the embedded server writes its database, lock and log there
     hint = "ablations ui" + (f" --runs-dir {args.runs_dir}" if args.runs_dir else "")
     with embedded_server(root) as info:
         yield info.uri, hint
@@ -80,17 +107,17 @@ def _sweep(args: argparse.Namespace) -> int:
         except ValueError as e:
             raise UsageError(f"--scale: {e}") from None
     from ablations.plan import build_plan
-    from ablations.server import resolve_runs_root
     from ablations.sweep import forced_stages, report, run_sweep
 
     forced_stages(study, args.force)  # a bad --force fails before anything starts
     build_plan(study, scale=scale)  # so does a plan past max_trials (or with duplicate trials)
+    runs_root = usable_runs_root(args.runs_dir)
     console = _console()
     with tracking(args) as (uri, browse):
         outcome = run_sweep(
             study,
             tracking_uri=uri,
-            runs_root=resolve_runs_root(args.runs_dir),
+            runs_root=runs_root,
             scale=scale,
             force=args.force,
             address=args.address,
@@ -173,6 +200,7 @@ def _ui(args: argparse.Namespace) -> int:
     if existing is not None:
         print(f"MLflow UI of {root} is already served at {existing.uri}", flush=True)
         return 0
+    usable_runs_root(args.runs_dir)
     port = args.port
     if port is None:
         port = UI_DEFAULT_PORT if port_is_free(UI_DEFAULT_PORT) else free_port()
