@@ -6,11 +6,22 @@ A pick is held open by a gate file so that status queries are asked while a moti
 import json
 import time
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 import ray
 
-from ablations.cell import CellBusy, CellFaulted, CellHost, CellUnavailable, RemoteCell, start_cell_actor, stop_cell_actor
+from ablations.cell import (
+    CellBusy,
+    CellFaulted,
+    CellForbidden,
+    CellHost,
+    CellUnavailable,
+    capability_digest,
+    new_capability,
+    start_cell_actor,
+    stop_cell_actor,
+)
 from grasping.real.calibration import CalibrationError
 from grasping.real.cell import RealCell
 from grasping.real.faults import CellFault, FaultKind
@@ -32,24 +43,23 @@ def gated(ray_session, tmp_path):
     gate.mkdir()
     kwargs = {"gate_dir": str(gate), "factory": "tests.cell_rigs:sim_cell", "kwargs": {"seed": 1},
               "fault_at_picks": [1], "kind": "protective_stop"}
-    actor = start_cell_actor(factory="tests.cell_rigs:GatedCell", kwargs=kwargs, name=f"cell-{uuid.uuid4().hex[:6]}")
-    yield actor, gate
-    stop_cell_actor(actor)
+    cell = start_cell_actor(factory="tests.cell_rigs:GatedCell", kwargs=kwargs, name=f"cell-{uuid.uuid4().hex[:6]}")
+    yield cell, gate
+    stop_cell_actor(cell)
 
 
 def test_status_is_answered_while_a_motion_runs_and_a_second_motion_is_refused(gated):
-    actor, gate = gated
-    cell = RemoteCell(actor)
+    cell, gate = gated
     assert ray.available_resources().get("robot_cell", 0) == 0, "the actor must hold the robot_cell resource"
     (gate / "hold").write_text("1")
-    running = actor.motion.remote("pick", GRASP)
+    running = ThreadPoolExecutor(max_workers=1).submit(cell.pick, GRASP)
     _wait_for(gate / "entered")
     status = cell.status()
     assert status["busy"]["motion"] == "pick" and status["motions"] == 0
     with pytest.raises(CellBusy, match="busy with pick; one motion at a time"):
         cell.observe()
     (gate / "hold").unlink()
-    outcome = ray.get(running)
+    outcome = running.result(timeout=120)
     assert isinstance(outcome, PickOutcome) and outcome.grasp == GRASP
     status = cell.status()
     assert status["busy"] is None and status["motions"] == 1 and status["cell"]["picks"] == 1
@@ -57,8 +67,7 @@ def test_status_is_answered_while_a_motion_runs_and_a_second_motion_is_refused(g
 
 
 def test_a_fault_reaches_the_caller_as_itself_is_latched_and_never_retried(gated):
-    actor, _ = gated
-    cell = RemoteCell(actor)
+    cell, _ = gated
     cell.pick(GRASP)
     with pytest.raises(CellFault, match="protective_stop: drill") as info:
         cell.pick(GRASP)
@@ -73,17 +82,16 @@ def test_a_fault_reaches_the_caller_as_itself_is_latched_and_never_retried(gated
 
 
 def test_a_lost_actor_is_reported_as_unavailable(gated):
-    actor, _ = gated
-    cell = RemoteCell(actor)
+    cell, _ = gated
     cell.status()
-    ray.kill(actor, no_restart=True)
+    ray.kill(cell.actor, no_restart=True)
     with pytest.raises(CellUnavailable, match="hardware actor is gone"):
         cell.pick(GRASP)
 
 
 def test_one_actor_per_name(gated, ray_session):
-    actor, _ = gated
-    name = ray.get(actor.status.remote())["factory"]
+    cell, _ = gated
+    name = ray.get(cell.actor.status.remote())["factory"]
     assert name == "tests.cell_rigs:GatedCell"
     existing = [a for a in ray.util.list_named_actors(all_namespaces=True) if a["name"].startswith("cell-")]
     with pytest.raises(RuntimeError, match="already runs"):
@@ -91,21 +99,24 @@ def test_one_actor_per_name(gated, ray_session):
 
 
 def test_a_non_recoverable_fault_blocks_motions_until_an_operator_clears_it(tmp_path):
-    host = CellHost(factory="grasping.real.drill:FaultDrill",
+    cap = new_capability()
+    host = CellHost(factory="grasping.real.drill:FaultDrill", verifier=capability_digest(cap),
                     kwargs={"factory": "tests.cell_rigs:sim_cell", "fault_at_picks": [0], "kind": "emergency_stop"})
-    host.start()
+    host.start(capability=cap)
     try:
         with pytest.raises(CellFault, match="emergency_stop"):
-            host.motion("pick", GRASP)
+            host.motion("pick", GRASP, capability=cap)
         with pytest.raises(CellFaulted, match="latched a emergency_stop fault"):
-            host.motion("observe")
-        assert host.clear_fault(only_recoverable=True) is None  # the next job may not clear it by itself
-        assert host.clear_fault(only_recoverable=False)["kind"] == "emergency_stop"
-        assert isinstance(host.motion("observe"), Observation)
+            host.motion("observe", capability=cap)
+        assert host.clear_fault(only_recoverable=True, capability=cap) is None  # the next job may not clear it
+        with pytest.raises(CellForbidden, match=r"clear_fault\(only_recoverable=False\) refused.*a wrong capability"):
+            host.clear_fault(only_recoverable=False, capability=new_capability())
+        assert host.clear_fault(only_recoverable=False, capability=cap)["kind"] == "emergency_stop"
+        assert isinstance(host.motion("observe", capability=cap), Observation)
         with pytest.raises(ValueError, match="unknown motion 'stop_all'"):
-            host.motion("stop_all")
+            host.motion("stop_all", capability=cap)
     finally:
-        host.close()
+        host.close(capability=cap)
 
 
 def test_a_corrupt_calibration_is_refused_when_the_actor_starts(ray_session, tmp_path):

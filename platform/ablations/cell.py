@@ -14,6 +14,13 @@ Rules the actor enforces, because a robot is not a function to call again:
   motions until an operator clears it; a recoverable one is cleared by the next job before it starts.
 - The cell is built and entered in ``start()``, so a bad config (a corrupt calibration file) is refused
   when the actor starts, before any motion.
+- It obeys only the service that started it. Any driver attached to the Ray cluster can look the actor up
+  by name, so every call that moves or changes the robot (``start``, ``motion``, ``stop``, ``clear_fault``,
+  ``close``) must carry a capability: 32 random bytes made by ``start_cell_actor`` and kept by the
+  ``RemoteCell`` it returns. The actor gets only the capability's SHA-256 at construction (so not even the
+  creation task Ray stores holds the secret), compares in constant time and refuses with ``CellForbidden``.
+  No method returns it, and Ray's ``__ray_call__`` (run any closure on the actor) is refused, since a
+  closure would reach the cell directly. ``status`` and ``workspace`` only read, and stay open.
 
 ``RemoteCell`` is the cell protocol over the actor, for the job that runs in a booked slot: an exception
 raised by the cell inside the actor is re-raised as itself (a ``CellFault`` stays a ``CellFault``).
@@ -21,8 +28,11 @@ raised by the cell inside the actor is re-raised as itself (a ``CellFault`` stay
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import pickle
 import pkgutil
+import secrets
 import threading
 import time
 import traceback
@@ -35,6 +45,9 @@ NAMESPACE = "ablations"
 DEFAULT_NAME = "robot-cell"
 RESOURCE = "robot_cell"
 MOTIONS = ("observe", "pick", "reset_scene", "home")
+CAPABILITY_BYTES = 32
+GUARDED = frozenset({"start", "motion", "stop", "clear_fault", "close"})
+"""The actor's methods that move or change the robot: each needs the service's capability."""
 
 
 class CellBusy(RuntimeError):
@@ -53,6 +66,34 @@ class CellError(RuntimeError):
     """An error of the cell whose own class could not cross process boundaries (not picklable)."""
 
 
+class CellForbidden(PermissionError):
+    """A call that moves or changes the robot came without the capability of the service that started the actor."""
+
+
+def new_capability() -> bytes:
+    """A fresh secret for one hardware actor (the service keeps it; the actor gets its digest)."""
+    return secrets.token_bytes(CAPABILITY_BYTES)
+
+
+def capability_digest(capability: bytes) -> bytes:
+    """What the actor keeps to check a capability: its SHA-256 (the secret cannot be read back from it)."""
+    return hashlib.sha256(capability).digest()
+
+
+def _authorize(expected_digest: bytes, capability: object, call: str) -> None:
+    """Refuse ``call`` unless ``capability`` hashes to ``expected_digest``; compared in constant time."""
+    presented = capability if isinstance(capability, bytes) else b""
+    if not hmac.compare_digest(hashlib.sha256(presented).digest(), expected_digest):
+        given = "no capability" if capability is None else "a wrong capability"
+        raise CellForbidden(f"{call} refused: this hardware actor obeys only the cell service that started it "
+                            f"({given} was given); book a slot through the cell service instead")
+
+
+def _no_closures(self: object, fn: object, *args: object, **kwargs: object) -> None:
+    raise CellForbidden("__ray_call__ refused: this hardware actor obeys only the cell service that started it; "
+                        "it runs no closures (one would reach the cell without the capability)")
+
+
 def _portable(exc: Exception) -> Exception:
     """``exc`` if it survives pickling (Ray ships it to the caller), else a ``CellError`` with its words."""
     try:
@@ -69,9 +110,20 @@ def _fault_of(exc: BaseException, motion: str) -> dict[str, Any]:
 
 
 class CellHost:
-    """The actor's body (also usable in-process); wrap with ``ray.remote`` through ``start_cell_actor``."""
+    """The actor's body (also usable in-process); wrap with ``ray.remote`` through ``start_cell_actor``.
 
-    def __init__(self, *, factory: str, kwargs: Mapping[str, Any] | None = None) -> None:
+    ``verifier``: ``capability_digest(capability)`` of the capability every guarded call must carry."""
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        # ray.remote wraps the class in a subclass that adds __ray_call__ (run any closure on the
+        # instance, which would reach the cell without the capability): every subclass refuses it.
+        cls.__ray_call__ = _no_closures  # type: ignore[attr-defined]
+
+    def __init__(self, *, factory: str, kwargs: Mapping[str, Any] | None = None, verifier: bytes) -> None:
+        if not isinstance(verifier, bytes) or len(verifier) != hashlib.sha256().digest_size:
+            raise ValueError("verifier: give capability_digest(capability), 32 bytes")
+        self._verifier = verifier  # never returned by any method: status() leaves it out
         self.factory, self.kwargs = factory, dict(kwargs or {})
         self._cell: Any = None
         self._motion_lock = threading.Lock()
@@ -81,8 +133,9 @@ class CellHost:
         self._motions = 0
         self._started = time.time()
 
-    def start(self) -> dict[str, Any]:
+    def start(self, *, capability: bytes | None = None) -> dict[str, Any]:
         """Build and enter the cell (validating its config); returns the status."""
+        _authorize(self._verifier, capability, "start()")
         if self._cell is None:
             if ":" not in self.factory:
                 raise ValueError(f"cell factory {self.factory!r}: write 'package.module:Callable'")
@@ -96,11 +149,6 @@ class CellHost:
                 raise portable from None
             self._cell = cell
         return self.status()
-
-    def _require(self) -> Any:
-        if self._cell is None:
-            raise CellUnavailable("the cell is not started (call start())")
-        return self._cell
 
     # ------------------------------------------------------------------ answered at any time
 
@@ -118,15 +166,17 @@ class CellHost:
                 "fault": fault, "motions": motions, "up_s": round(time.time() - self._started, 1), "cell": cell_status}
 
     def workspace(self) -> Any:
-        return self._require().workspace
+        return _cell_of(self).workspace
 
-    def stop(self) -> None:
+    def stop(self, *, capability: bytes | None = None) -> None:
         """Stop any motion now (not under the motion lock: it must interrupt the one that holds it)."""
+        _authorize(self._verifier, capability, "stop()")
         if self._cell is not None:
             self._cell.stop()
 
-    def clear_fault(self, *, only_recoverable: bool = True) -> dict[str, Any] | None:
+    def clear_fault(self, *, only_recoverable: bool = True, capability: bytes | None = None) -> dict[str, Any] | None:
         """Clear the latched fault (a recoverable one only, unless an operator asks for all); returns what was cleared."""
+        _authorize(self._verifier, capability, f"clear_fault(only_recoverable={only_recoverable})")
         with self._state_lock:
             fault = self._fault
             if fault is None or (only_recoverable and not fault["recoverable"]):
@@ -136,10 +186,11 @@ class CellHost:
 
     # ------------------------------------------------------------------ motions, one at a time
 
-    def motion(self, name: str, *args: Any) -> Any:
+    def motion(self, name: str, *args: Any, capability: bytes | None = None) -> Any:
+        _authorize(self._verifier, capability, f"motion({name!r})")  # first: a stranger learns nothing more
         if name not in MOTIONS:
             raise ValueError(f"unknown motion {name!r}; allowed: {MOTIONS}")
-        cell = self._require()
+        cell = _cell_of(self)
         if not self._motion_lock.acquire(blocking=False):
             busy = self._busy
             raise CellBusy(f"the cell is busy with {busy[0] if busy else 'a motion'}; one motion at a time")
@@ -167,10 +218,18 @@ class CellHost:
                 self._busy = None
             self._motion_lock.release()
 
-    def close(self) -> None:
+    def close(self, *, capability: bytes | None = None) -> None:
+        _authorize(self._verifier, capability, "close()")
         if self._cell is not None:
             cell, self._cell = self._cell, None
             cell.__exit__(None, None, None)
+
+
+def _cell_of(host: CellHost) -> Any:
+    """The host's cell, once started (a function, not a method: Ray would expose a method to every caller)."""
+    if host._cell is None:
+        raise CellUnavailable("the cell is not started (call start())")
+    return host._cell
 
 
 def start_cell_actor(
@@ -182,11 +241,13 @@ def start_cell_actor(
     max_concurrency: int = 4,
     start_timeout_s: float = 300.0,
     release_grace_s: float = 2.0,
-) -> Any:
+) -> RemoteCell:
     """Create the named hardware actor and start its cell; a bad cell config raises its own error here.
 
-    ``resource``: the custom resource that marks the robot's node (None only for a machine without one).
-    Refused at once when no node has that resource or another actor holds it (one cell, one actor)."""
+    Returns the one ``RemoteCell`` that holds the actor's capability (made here, never given to Ray):
+    only calls through it move the robot. ``resource``: the custom resource that marks the robot's node
+    (None only for a machine without one). Refused at once when no node has that resource or another
+    actor holds it (one cell, one actor)."""
     try:
         ray.get_actor(name, namespace=NAMESPACE)
         raise RuntimeError(f"a hardware actor named {name!r} already runs in namespace {NAMESPACE!r}; "
@@ -208,26 +269,28 @@ def start_cell_actor(
                                "max_restarts": 0, "max_task_retries": 0, "num_cpus": 0}
     if resource:
         options["resources"] = {resource: 1}
-    actor = ray.remote(CellHost).options(**options).remote(factory=factory, kwargs=dict(kwargs or {}))
+    capability = new_capability()
+    actor = ray.remote(CellHost).options(**options).remote(factory=factory, kwargs=dict(kwargs or {}),
+                                                           verifier=capability_digest(capability))
     try:
-        ray.get(actor.start.remote(), timeout=start_timeout_s)
+        ray.get(actor.start.remote(capability=capability), timeout=start_timeout_s)
     except ray.exceptions.GetTimeoutError:
         ray.kill(actor, no_restart=True)
         raise CellUnavailable(f"the hardware actor did not start its cell within {start_timeout_s} s") from None
     except BaseException as exc:
         ray.kill(actor, no_restart=True)
         raise _unwrap(exc) from None
-    return actor
+    return RemoteCell(actor, capability=capability)
 
 
-def stop_cell_actor(actor: Any, *, resource: str | None = RESOURCE, wait_s: float = 30.0) -> None:
+def stop_cell_actor(cell: RemoteCell, *, resource: str | None = RESOURCE, wait_s: float = 30.0) -> None:
     """Leave the cell (``__exit__``), end the actor, and return once its resource is free again (so the
     next service for this cell can start at once)."""
     try:
-        ray.get(actor.close.remote(), timeout=60)
+        ray.get(cell.actor.close.remote(capability=cell._capability), timeout=60)
     except Exception:  # noqa: BLE001 - the actor may already be gone; it is killed either way
         pass
-    ray.kill(actor, no_restart=True)
+    ray.kill(cell.actor, no_restart=True)
     if resource and ray.cluster_resources().get(resource, 0) >= 1:
         deadline = time.monotonic() + wait_s
         while ray.available_resources().get(resource, 0) < 1 and time.monotonic() < deadline:
@@ -249,17 +312,28 @@ def _unwrap(exc: BaseException) -> BaseException:
 
 
 class RemoteCell:
-    """The cell protocol over the hardware actor (``with RemoteCell(actor) as cell``: entering does nothing,
-    the actor owns the cell's lifetime)."""
+    """The cell protocol over the hardware actor (``with cell``: entering does nothing, the actor owns the
+    cell's lifetime). Made by ``start_cell_actor`` with the actor's capability, which it adds to every call
+    that moves or changes the robot. It stays in the service's process: it refuses to be pickled (which
+    would put the capability into a Ray task), and its repr names no secret."""
 
-    def __init__(self, actor: Any, *, timeout_s: float | None = None) -> None:
-        self._actor = actor
+    def __init__(self, actor: Any, *, capability: bytes, timeout_s: float | None = None) -> None:
+        self.actor = actor
+        self._capability = capability
         self._timeout = timeout_s
         self._workspace: Any = None
 
+    def __repr__(self) -> str:
+        return f"RemoteCell(actor={self.actor!r})"
+
+    def __reduce__(self) -> Any:
+        raise TypeError("a RemoteCell holds the hardware actor's capability and stays in the cell service's process")
+
     def _call(self, method: str, *args: Any, **kwargs: Any) -> Any:
+        if method in GUARDED:
+            kwargs["capability"] = self._capability
         try:
-            return ray.get(getattr(self._actor, method).remote(*args, **kwargs), timeout=self._timeout)
+            return ray.get(getattr(self.actor, method).remote(*args, **kwargs), timeout=self._timeout)
         except ray.exceptions.GetTimeoutError:
             raise CellUnavailable(f"the hardware actor did not answer {method} within {self._timeout} s") from None
         except (ray.exceptions.RayTaskError, ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError,

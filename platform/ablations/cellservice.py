@@ -92,7 +92,8 @@ class CellService:
             study = load_study(path)
             self.studies[study.name] = study
         self.tokens = config.load_tokens()
-        self.actor: Any = None
+        self.cell: RemoteCell | None = None
+        """The hardware actor, through the one handle that holds its capability (only it moves the robot)."""
         self.runner: JobRunner | None = None
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -115,10 +116,10 @@ class CellService:
         # one service per book: a slot still marked running was left so by a service that died
         for stale in self.book.bookings(states=["running"]):
             self.book.end_run(stale.id, finished=False)
-        self.actor = start_cell_actor(factory=cfg.cell_factory, kwargs=cfg.cell_kwargs, name=cfg.actor_name,
-                                      resource=cfg.resource)
+        self.cell = start_cell_actor(factory=cfg.cell_factory, kwargs=cfg.cell_kwargs, name=cfg.actor_name,
+                                     resource=cfg.resource)
         try:
-            self.runner = JobRunner(book=self.book, cell=RemoteCell(self.actor), studies=self.studies,
+            self.runner = JobRunner(book=self.book, cell=self.cell, studies=self.studies,
                                     tracking_uri=self.tracking_uri, runs_root=self.runs_root,
                                     model_artifact=cfg.model_artifact, stop_margin=timedelta(seconds=cfg.stop_margin_s),
                                     cpus=cfg.cpus)
@@ -128,7 +129,7 @@ class CellService:
             if is_loopback(cfg.host):
                 self._hosts = loopback_hosts(self._http.server_address[1], bound=cfg.host)
         except BaseException:
-            stop_cell_actor(self.actor, resource=self.config.resource)
+            stop_cell_actor(self.cell, resource=self.config.resource)
             raise
         for name, target in (("cell-http", self._http.serve_forever),
                              ("cell-scheduler", lambda: self.runner.serve(self._stop, poll_s=cfg.poll_s))):
@@ -145,9 +146,9 @@ class CellService:
             self._http.server_close()
         for t in self._threads:
             t.join(timeout=timeout_s)
-        if self.actor is not None:
-            stop_cell_actor(self.actor, resource=self.config.resource)
-            self.actor = None
+        if self.cell is not None:
+            stop_cell_actor(self.cell, resource=self.config.resource)
+            self.cell = None
 
     def __enter__(self) -> "CellService":
         self.start()
@@ -196,7 +197,7 @@ class CellService:
         if method == "GET" and parts == ["status"]:
             current = self.runner.current if self.runner else None
             running = None if current is None else {"booking_id": current.id, "job_id": current.job_id}
-            return {"cell": RemoteCell(self.actor).status(), "active": b.active(), "running": running,
+            return {"cell": self.cell.status(), "active": b.active(), "running": running,
                     "studies": sorted(self.studies)}
         if parts == ["windows"] and method == "GET":
             return b.windows()
@@ -228,7 +229,7 @@ class CellService:
             parse_body(EmptyRequest, body)
             if not b.is_operator(user):
                 raise PermissionDenied(f"{user!r} may not clear a cell fault: only an operator may")
-            return {"cleared": RemoteCell(self.actor).clear_fault(only_recoverable=False)}
+            return {"cleared": self.cell.clear_fault(only_recoverable=False)}
         raise CellServiceError(404, "not_found", f"no endpoint {method} /{'/'.join(parts)}")
 
     def _check_models(self, models: list[str]) -> None:

@@ -148,6 +148,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     from ablations.cellservice import CellService
     from ablations.cli import tracking
+    from ablations.runtime import init_local_ray
     from ablations.server import resolve_runs_root
 
     console = Console(highlight=False)
@@ -157,7 +158,10 @@ def _serve(args: argparse.Namespace) -> int:
         extra: dict[str, Any] = {}
         if not args.address and config.resource:
             extra["resources"] = {config.resource: 1}
-        ray.init(address=args.address or "local", include_dashboard=False, logging_level="WARNING", **extra)
+        if args.address:
+            ray.init(address=args.address, include_dashboard=False, logging_level="WARNING", **extra)
+        else:  # the robot's own Ray: no other machine may attach a driver to it (loopback only)
+            init_local_ray(include_dashboard=False, logging_level="WARNING", **extra)
         started_ray = True
     try:
         with tracking(args) as (uri, _):

@@ -8,11 +8,17 @@ On a cluster (``--address`` / ``RAY_ADDRESS``) the driver's checkout travels wit
 environment: ``working_dir`` is the checkout (so ``tests.toy_steps`` or ``grasping.studies`` import on
 any worker) and ``py_modules`` adds ``ablations``, which lives under ``platform/`` and is not importable
 from the checkout's top level. Workers get the tracking URI in their environment.
+
+A local Ray (no address) listens on loopback only (GCS, raylet, agents, workers): ``ray.init`` alone binds
+every interface and advertises the machine's address, so anyone who can reach this machine could attach
+a driver and run code in the sweep's workers. A cluster's exposure is the cluster's (README "Run on a
+cluster").
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import socket
 import urllib.error
@@ -20,8 +26,10 @@ import urllib.parse
 import urllib.request
 from collections.abc import Iterator, Mapping
 from pathlib import Path
+from typing import Any
 
 import ray
+from ray._private import ray_constants
 
 from ablations.server import Unreachable
 
@@ -30,6 +38,29 @@ CONNECT_TIMEOUT_S = 5.0
 RAY_DEFAULT_PORT = 6379
 RAY_CLIENT_DEFAULT_PORT = 10001
 _LOOPBACK = {"127.0.0.1", "localhost", "::1", ""}
+log = logging.getLogger(__name__)
+
+
+def init_local_ray(**init_kwargs: Any) -> Any:
+    """``ray.init(address="local", **init_kwargs)`` with every Ray process bound to loopback.
+
+    Ray 2.61 binds its servers to every interface unless the node's IP is loopback, and for a new local
+    node resolves even ``_node_ip_address="127.0.0.1"`` to the machine's outward address. It keeps loopback
+    only where multi-node clusters are off (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, read once at import),
+    so that switch is off while this node starts, and only then: a local sweep never takes other nodes,
+    and a later ``ray.init(address=...)`` or ``ray start`` from this process is unaffected.
+    """
+    previous = getattr(ray_constants, "ENABLE_RAY_CLUSTER", True)
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        context = ray.init(address="local", **init_kwargs)
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = previous
+    node_ip = context.address_info.get("node_ip_address")
+    if node_ip not in _LOOPBACK and node_ip != "::ffff:127.0.0.1":  # a Ray that moved the switch: say so, run on
+        log.warning("the local Ray listens on %s, not only loopback: this Ray version ignores "
+                    "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0", node_ip)
+    return context
 
 
 def _host(uri_or_address: str) -> str:
@@ -114,7 +145,7 @@ def ray_runtime(*, address: str | None, tracking_uri: str, project_root: Path) -
     if address in (None, "local"):
         # Local workers inherit the driver's environment; no runtime_env needed (it costs startup).
         os.environ.update({k: v for k, v in _worker_env(tracking_uri).items() if k not in os.environ})
-        ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, logging_level="WARNING")
+        init_local_ray(num_cpus=os.cpu_count(), include_dashboard=False, logging_level="WARNING")
     else:
         if _host(tracking_uri) in _LOOPBACK and _host(address) not in _LOOPBACK | {"auto"}:
             raise Unreachable(
