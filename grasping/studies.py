@@ -88,17 +88,41 @@ validation balanced accuracy is kept, not the last. Teacher 3: a teacher whose f
 its epochs is validated ``epochs`` times, not every short epoch (its EMA has as many points as any)."""
 
 
-@functools.lru_cache(maxsize=None)
-def scale_fingerprint(scale: str, step: str) -> str:
-    """Hash of what the named scale sets for ``step`` (sim, networks, training, augmentation): the
-    platform puts it in the step's trial keys, so re-sizing a preset never reuses runs of the old one."""
+def _read_settings(scale: str, step: str) -> dict[str, Any]:
+    """What of the named scale ``step`` reads (every part but its ``_UNREAD_PARTS``) and its version:
+    the one source of both the fingerprint and the description, so the two never disagree."""
     parts = dataclasses.asdict(scale_named(scale))
     unread = _UNREAD_PARTS.get(step, frozenset())
     content = {k: v for k, v in parts.items() if k not in unread}
     if step in _STEP_VERSIONS:
         content["step_version"] = _STEP_VERSIONS[step]
-    blob = json.dumps(content, sort_keys=True)
+    return content
+
+
+@functools.lru_cache(maxsize=None)
+def scale_fingerprint(scale: str, step: str) -> str:
+    """Hash of what the named scale sets for ``step`` (sim, networks, training, augmentation): the
+    platform puts it in the step's trial keys, so re-sizing a preset never reuses runs of the old one."""
+    blob = json.dumps(_read_settings(scale, step), sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def describe_scale(scale: str, step: str) -> dict[str, str | int | float | bool | None]:
+    """The settings of the named scale that ``step`` reads, flat (``student_train.lr``; lists as JSON):
+    exactly what ``scale_fingerprint`` hashes, which the platform logs as the run's ``scale.*`` params."""
+    flat: dict[str, str | int | float | bool | None] = {}
+
+    def walk(value: Any, name: str) -> None:
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(v, f"{name}.{k}" if name else str(k))
+        elif isinstance(value, (list, tuple)):
+            flat[name] = json.dumps(value)
+        else:
+            flat[name] = value
+
+    walk(_read_settings(scale, step), "")
+    return flat
 
 
 def _replicate_salt(replicate: int) -> tuple[int, ...]:

@@ -13,7 +13,9 @@ compute the same thing, which is what lets a finished one be reused across sweep
 and what it means can change (a preset re-sized): a step module that defines
 ``scale_fingerprint(scale: str, step: str) -> str`` (``step``: the function's name) has that
 fingerprint hashed into the step's trial keys as well, so a changed preset gives new keys and no run of
-the old one is reused for it.
+the old one is reused for it. Such a module may also define ``describe_scale(scale: str, step: str) ->
+dict[str, scalar]``, the flat settings the fingerprint hashes: they are logged with the run
+(``ablations.runconfig``), never hashed, so they leave the keys as they are.
 
 A plan has at most the study's ``max_trials`` trials: each stage's count (upstream combinations x grid
 points) is known before its trials are made, so a grid that would plan a million trials is refused at
@@ -88,6 +90,15 @@ def step_scale_fingerprint(step: str, scale: str) -> str | None:
     module_name, _, function = step.partition(":")
     fingerprint = getattr(importlib.import_module(module_name), "scale_fingerprint", None)
     return None if fingerprint is None else str(fingerprint(scale, function))
+
+
+@functools.lru_cache(maxsize=None)
+def step_scale_description(step: str, scale: str) -> tuple[tuple[str, Any], ...]:
+    """``describe_scale(scale, function name)`` of the step's module as (name, value) pairs (a tuple: the
+    cache hands every caller the same object), or () where the module has none."""
+    module_name, _, function = step.partition(":")
+    describe = getattr(importlib.import_module(module_name), "describe_scale", None)
+    return () if describe is None else tuple(dict(describe(scale, function)).items())
 
 
 def format_value(value: Any) -> str:
