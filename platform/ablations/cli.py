@@ -237,22 +237,28 @@ def _register_ui(sub: Any) -> None:
 def _replay(args: argparse.Namespace) -> int:
     import subprocess
 
-    from ablations.record import DEFAULT_GRPC_PORT, fetch_episode, has_display, viewer_launch
+    from ablations.record import (
+        DEFAULT_GRPC_PORT, compare_episodes, describe_episodes, fetch_episode, format_episodes, has_display,
+        viewer_launch,
+    )  # fmt: skip
     from ablations.server import free_port, port_is_free, resolve_runs_root
 
+    cache_root = resolve_runs_root(args.runs_dir) / "cache"
     with tracking(args, must_exist=True) as (uri, _):
-        path = fetch_episode(
-            tracking_uri=uri, run_id=args.run_id, index=args.episode, cache_root=resolve_runs_root(args.runs_dir) / "cache"
-        )
+        if args.list:
+            print(format_episodes(describe_episodes(tracking_uri=uri, run_id=args.run_id, cache_root=cache_root)))
+            return 0
+        if args.compare is not None:
+            path = compare_episodes(tracking_uri=uri, run_id=args.run_id, rows=args.compare, cache_root=cache_root)
+        else:
+            path = fetch_episode(tracking_uri=uri, run_id=args.run_id, index=args.episode or 0, cache_root=cache_root)
     if args.no_open:
         print(path, flush=True)
         return 0
     web = args.web or not has_display()
     grpc_port = DEFAULT_GRPC_PORT if port_is_free(DEFAULT_GRPC_PORT) else free_port()
-    # The episode layout (heightmap, RGB, affordances, 3D scene, success over time) opens with it.
-    from dashboards.blueprint import replay_files
-
-    launch = viewer_launch(path, web=web, port=args.port, grpc_port=grpc_port, also=replay_files(path)[1:])
+    # The recording carries its own layout (its default blueprint): the file is all the viewer needs.
+    launch = viewer_launch(path, web=web, port=args.port, grpc_port=grpc_port)
     if launch.url:
         print(f"rerun web viewer for {path}: {launch.url}  (Ctrl-C to stop)", flush=True)
     else:
@@ -278,11 +284,17 @@ def _replay(args: argparse.Namespace) -> int:
 def _register_replay(sub: Any) -> None:
     p = sub.add_parser("replay", help="open an episode recording a trial logged, in the rerun viewer")
     p.add_argument("run_id", help="MLflow run id of the trial")
-    p.add_argument("--episode", type=int, default=0, help="which episode, 0-based in path order (default 0)")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--episode", type=int, help="which episode, 0-based in the order of --list (default 0: "
+                       "the first model the run names, e.g. the teacher)")  # fmt: skip
+    which.add_argument("--list", action="store_true", help="list the run's episodes (model, episode, picks, "
+                       "successes) and exit")  # fmt: skip
+    which.add_argument("--compare", type=int, nargs="*", metavar="I", help="open episodes I J ... of --list side "
+                       "by side on one timeline (none given: the first, beside the same episode of the next model)")  # fmt: skip
     p.add_argument("--web", action="store_true", help="use the web viewer (default when there is no display)")
     p.add_argument("--port", type=int, default=9090, help="web viewer port on 127.0.0.1 (default 9090)")
     p.add_argument("--no-open", "--print-path", dest="no_open", action="store_true",
-                   help="only download the recording and print its path")  # fmt: skip
+                   help="only download the recording (or make the comparison) and print its path")  # fmt: skip
     add_tracking_options(p)
     p.set_defaults(handler=_replay)
 
