@@ -106,3 +106,38 @@ def test_compare_named_rows_and_bad_input(evaluated, tmp_path, capsys):
     assert main(["replay", "0" * 32, "--list", "--tracking-uri", evaluated["uri"], "--runs-dir", str(tmp_path)]) == 2
     assert "no run" in capsys.readouterr().err
     assert not list((tmp_path / "cache").rglob(".partial*")), "nothing half-written is left in the cache"
+
+
+def _plain_recording(path: Path, *, x: float) -> Path:
+    """A recording with no layout and no properties, as older files and other steps' files are."""
+    import rerun as rr
+
+    rec = rr.RecordingStream("toy-replay")
+    rec.save(str(path))
+    for step in range(3):
+        rec.set_time("step", sequence=step)
+        rec.log("points", rr.Points3D([[x, 0.0, float(step)]]))
+    rec.flush()
+    rec.disconnect()
+    return path
+
+
+def test_recordings_without_a_layout_merge_under_the_viewers_own_layout(tmp_path):
+    from ablations.rrdfile import side_by_side
+
+    a, b = _plain_recording(tmp_path / "a.rrd", x=0.0), _plain_recording(tmp_path / "b.rrd", x=1.0)
+    merged = side_by_side([("left run", a), ("right:run", b)], out=tmp_path / "out" / "ab.rrd")
+    done = subprocess.run([str(RERUN), "rrd", "verify", str(merged)], capture_output=True, text=True, timeout=60,
+                          check=False)
+    assert done.returncode == 0, done.stderr
+    assert {e: n for e, n in _entities(merged).items() if "points" in e} == {"/left_run/points": 3,
+                                                                            "/right_run/points": 3}
+    (blueprint,) = RrdReader(merged).blueprints()
+    viewport = [row for c in RrdReader(merged).stream(store=blueprint) if c.entity_path == "/viewport"
+                for row in c.to_record_batch().to_pylist()]
+    assert viewport[-1]["ViewportBlueprint:auto_views"] == [True]
+    with pytest.raises(ValueError, match="comparing needs two or more"):
+        side_by_side([("a", a)], out=tmp_path / "one.rrd")
+    with pytest.raises(ValueError, match="must differ"):
+        side_by_side([("a b", a), ("a:b", b)], out=tmp_path / "same.rrd")
+    assert sorted(p.name for p in tmp_path.rglob("*.rrd")) == ["a.rrd", "ab.rrd", "b.rrd"]
