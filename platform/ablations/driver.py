@@ -28,6 +28,7 @@ from ablations.track import (
     PENDING,
     REUSED,
     SKIPPED,
+    TAG_DRIVER,
     TAG_GIT,
     TAG_GIT_DIRTY,
     TAG_SCALE,
@@ -70,11 +71,14 @@ class Driver:
         runs_root: Path,
         sync_checkpoints: bool = False,
         forced: frozenset[str] = frozenset(),
+        driver_tag: str = "",
     ) -> None:
-        """``forced``: the stages ``--force`` reruns; their trials start from empty checkpoint dirs."""
+        """``forced``: the stages ``--force`` reruns; their trials start from empty checkpoint dirs.
+        ``driver_tag``: this driver (``ablations.sweeplock.DriverId``) on every run it creates, so that a
+        later driver marks a run it left RUNNING as KILLED only once this driver is proven dead."""
         self.plan, self.tracker, self.exp, self.parent = plan, tracker, experiment_id, parent_id
         self.records, self.progress, self.git, self.runs_root = records, progress, git, runs_root
-        self.sync_checkpoints, self.forced = sync_checkpoints, forced
+        self.sync_checkpoints, self.forced, self.driver_tag = sync_checkpoints, forced, driver_tag
         self.running: dict[ray.ObjectRef, str] = {}
         self.ran = 0
 
@@ -95,7 +99,7 @@ class Driver:
             record=self.records[trial.key],
             params=None if worker_logs_params else trial.logged_params,
             tags={TAG_SWEEP: self.plan.study.name, TAG_SCALE: trial.scale, MLFLOW_GIT: self.git.commit_tag,
-                  TAG_GIT: self.git.commit_tag, TAG_GIT_DIRTY: str(self.git.dirty).lower()},
+                  TAG_GIT: self.git.commit_tag, TAG_GIT_DIRTY: str(self.git.dirty).lower(), TAG_DRIVER: self.driver_tag},
             upstream=dict(trial.upstream),
             upstream_runs={s: self.records[k].run_id or "" for s, k in trial.upstream.items()},
         )  # fmt: skip

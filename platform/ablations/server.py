@@ -3,8 +3,15 @@
 Workers never open the SQLite file (it locks under many writers): every run, metric and artifact goes
 through this one server, which also proxies artifacts (``mlflow-artifacts:/`` URIs) to
 ``<runs>/artifacts``. The server is recorded in ``<runs>/server.json`` so that a second command on the
-same runs root (a sweep while ``ablations ui`` is open, or a rerun) reuses it instead of racing on the
-database. Only the process that started a server stops it.
+same runs root (a sweep while ``ablations ui`` is open, a second sweep, or a rerun) reuses it instead of
+racing on the database.
+
+Its lifetime is its users': each command that uses it holds a shared ``flock`` on ``<runs>/server.users``
+(the kernel drops it when the command dies, ``kill -9`` included). The last user to leave stops it; a
+watchdog process (``python -m ablations.server watch``, recorded in ``server.watch.json``) stops it
+within seconds of its last user dying without leaving, so no server is orphaned for ever. A server
+someone else started and still owns (``ablations ui``, or a command of an older version) is left to its
+owner while that lives. ``server.lock`` serialises starting, adopting and stopping.
 """
 
 from __future__ import annotations
@@ -95,6 +102,33 @@ def _pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def process_start(pid: int) -> int | None:
+    """When ``pid`` started (clock ticks since boot, from ``/proc``), so that a recycled pid is not taken
+    for the process it once named; None if no such process or a zombie; 0 where ``/proc`` is missing."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        if Path("/proc/self/stat").exists():
+            return None
+        return 0 if _pid_alive(pid) else None
+    fields = stat[stat.rindex(")") + 2 :].split()  # the name in parentheses may hold spaces
+    return None if fields[0] in ("Z", "X") else int(fields[19])
+
+
+def alive(pid: int, start: int = 0) -> bool:
+    """True if ``pid`` runs and (when ``start`` is known) is the process that started at ``start``."""
+    now = process_start(pid)
+    return now is not None and (not start or not now or now == start)
+
+
+def _parent(pid: int) -> int | None:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return int(stat[stat.rindex(")") + 2 :].split()[1])
 
 
 def _record(root: Path) -> Path:
@@ -197,21 +231,168 @@ def _locked(root: Path) -> Iterator[None]:
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+USERS = "server.users"
+WATCH = "server.watch.json"
+WATCH_POLL_S = 1.0
+
+
+@contextlib.contextmanager
+def _lease(root: Path) -> Iterator[None]:
+    """Hold a shared lock on ``server.users`` while using the server (the fd is not inherited by children)."""
+    fd = os.open(root / USERS, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH)
+        yield
+    finally:
+        os.close(fd)
+
+
+def in_use(root: Path) -> bool:
+    """True while some live process holds a lease on ``root``'s server."""
+    try:
+        fd = os.open(root / USERS, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+    return False
+
+
+@dataclass(frozen=True)
+class Watch:
+    """The watchdog of a server, as recorded in ``server.watch.json``."""
+
+    server_pid: int
+    server_start: int
+    watchdog_pid: int
+    owner_pid: int = 0
+    """The process that started the server outside ``embedded_server`` and stops it itself (``ablations ui``,
+    an older version's sweep); 0 if the server lives only for its leases."""
+    owner_start: int = 0
+
+
+def _read_watch(root: Path) -> Watch | None:
+    try:
+        return Watch(**json.loads((root / WATCH).read_text()))
+    except (OSError, ValueError, TypeError):
+        return None
+
+
+def _owner_of(pid: int) -> tuple[int, int]:
+    """(pid, start) of the live parent of a server found running, or (0, 0) if it was orphaned."""
+    ppid = _parent(pid) or 0
+    if ppid <= 1 or ppid == pid:  # re-parented to init: whoever started it is gone
+        return 0, 0
+    return ppid, process_start(ppid) or 0
+
+
+def _owned(watch: Watch | None) -> bool:
+    return bool(watch and watch.owner_pid and alive(watch.owner_pid, watch.owner_start))
+
+
+def _ensure_watchdog(root: Path, info: ServerInfo, *, started_here: bool) -> None:
+    """Give the server a live watchdog (one already watching it is kept). Called under ``server.lock``."""
+    start = process_start(info.pid) or 0
+    watch = _read_watch(root)
+    if watch is not None and watch.server_pid == info.pid and watch.server_start == start:
+        if alive(watch.watchdog_pid):
+            return
+        owner = watch.owner_pid, watch.owner_start
+    else:
+        owner = (0, 0) if started_here else _owner_of(info.pid)
+    with open(root / "server.log", "ab") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "ablations.server", "watch", str(root), str(info.pid), str(start), *map(str, owner)],
+            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            start_new_session=True,  # a Ctrl-C or SIGTERM of the command's group must not stop it
+        )  # fmt: skip
+    watch = Watch(server_pid=info.pid, server_start=start, watchdog_pid=proc.pid, owner_pid=owner[0], owner_start=owner[1])
+    (root / WATCH).write_text(json.dumps(asdict(watch)))
+
+
+def _stop_pid(pid: int, start: int, *, timeout_s: float = 15.0) -> None:
+    """Stop a server's process group that is not this process's child (its starter has gone)."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        if not alive(pid, start):
+            break
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(pid, sig)
+        deadline = time.monotonic() + timeout_s
+        while alive(pid, start) and time.monotonic() < deadline:
+            time.sleep(0.1)
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(pid, signal.SIGKILL)  # the uvicorn child may outlive its parent a moment
+
+
+def _forget(root: Path, pid: int) -> None:
+    """Remove the records of a stopped server (only if they still name it)."""
+    with contextlib.suppress(OSError, ValueError):
+        if json.loads(_record(root).read_text()).get("pid") == pid:
+            _record(root).unlink()
+    watch = _read_watch(root)
+    if watch is not None and watch.server_pid == pid:
+        with contextlib.suppress(OSError):
+            (root / WATCH).unlink()
+
+
 @contextlib.contextmanager
 def embedded_server(root: Path, *, host: str = HOST, port: int | None = None) -> Iterator[ServerInfo]:
-    """Yield a healthy server for ``root``: the recorded one if alive, else a new one stopped on exit."""
-    with _locked(root):
-        existing = running_server(root)
-        if existing is None:
-            proc, info = start_server(root, host=host, port=port)
-            _record(root).write_text(json.dumps(asdict(info)))
-    if existing is not None:
-        yield existing
-        return
-    try:
-        yield info
-    finally:
-        stop_server(proc)
-        with _locked(root), contextlib.suppress(OSError, ValueError):
-            if json.loads(_record(root).read_text()).get("pid") == info.pid:
-                _record(root).unlink()
+    """Yield a healthy server for ``root``, the recorded one if alive, else a new one; it is stopped
+    when its last user leaves (or dies: its watchdog), unless an owner that started it still lives."""
+    root.mkdir(parents=True, exist_ok=True)
+    proc: subprocess.Popen | None = None
+    with contextlib.ExitStack() as lease:
+        with _locked(root):
+            lease.enter_context(_lease(root))  # before adopting: a stopper checks leases under this lock
+            info = running_server(root)
+            if info is None:
+                proc, info = start_server(root, host=host, port=port)
+                _record(root).write_text(json.dumps(asdict(info)))
+            _ensure_watchdog(root, info, started_here=proc is not None)
+        start = process_start(info.pid) or 0
+        try:
+            yield info
+        finally:
+            lease.close()  # our own lease must not count as a user
+            with _locked(root):
+                watch = _read_watch(root)
+                if watch is None or watch.server_pid != info.pid:
+                    watch = Watch(info.pid, start, 0, *_owner_of(info.pid)) if proc is None else None
+                if alive(info.pid, start) and not in_use(root) and not _owned(watch):
+                    if proc is not None:
+                        stop_server(proc)
+                    else:
+                        _stop_pid(info.pid, start)
+                    _forget(root, info.pid)
+            if proc is not None and proc.poll() is None and not alive(info.pid, start):
+                proc.wait(timeout=5)  # reap it: stopped by another user or the watchdog
+
+
+def watch(root: Path, *, server_pid: int, server_start: int, owner_pid: int = 0, owner_start: int = 0) -> None:
+    """The watchdog's loop: stop the server once nobody holds a lease and its owner (if any) is gone."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    mine = Watch(server_pid, server_start, os.getpid(), owner_pid, owner_start)
+    while alive(server_pid, server_start):
+        time.sleep(WATCH_POLL_S)
+        if not root.is_dir():  # the runs dir was deleted under it: nothing left to serve
+            _stop_pid(server_pid, server_start)
+            return
+        if _owned(mine) or in_use(root):
+            continue
+        with _locked(root):
+            if alive(server_pid, server_start) and not in_use(root):
+                print(f"ablations.server watch: no live user of server pid {server_pid} is left; stopping it", flush=True)
+                _stop_pid(server_pid, server_start)
+                _forget(root, server_pid)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 5 or sys.argv[1] != "watch":
+        sys.exit("usage: python -m ablations.server watch ROOT SERVER_PID SERVER_START [OWNER_PID OWNER_START]")
+    numbers = [int(a) for a in sys.argv[3:]]
+    watch(Path(sys.argv[2]), server_pid=numbers[0], server_start=numbers[1],
+          owner_pid=numbers[2] if len(numbers) > 2 else 0, owner_start=numbers[3] if len(numbers) > 3 else 0)  # fmt: skip

@@ -11,10 +11,13 @@ Faults: a lost worker is retried by Ray (``max_retries``), as are the exceptions
 multi-node cluster mirrored to the run by ``ablations.checkpoints``) and resumes. ``--force`` trials get a
 new run whose first attempt empties that dir, so a forced stage recomputes instead of resuming the old
 run's last checkpoint. A tracking server that refuses artifacts fails the trial at once (``ablations.track``).
-A driver that is killed leaves child runs RUNNING: the next run of the same command marks them KILLED
-(tag ``ablations.error`` says why) and runs those trials again, so no run stays RUNNING and every trial
-ends with exactly one FINISHED run. Where trials run (local Ray, or a cluster that gets this checkout
-shipped to it) is ``ablations.runtime``.
+One driver per sweep and runs dir runs at a time (``ablations.sweeplock``): a second one is refused with
+the holder's pid and host. SIGTERM ends a sweep as Ctrl-C does (KeyboardInterrupt: running trials
+cancelled, their runs and the parent KILLED), also after ``ray.init``, which installs its own handler. A
+driver that is killed (``kill -9``) leaves child runs RUNNING: the next run of the same command marks them
+KILLED once their driver is proven dead (tag ``ablations.error`` says why) and runs those trials again,
+so no run stays RUNNING and every trial ends with exactly one FINISHED run. Where trials run (local Ray,
+or a cluster that gets this checkout shipped to it) is ``ablations.runtime``.
 """
 
 from __future__ import annotations
@@ -22,7 +25,9 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-from collections.abc import Iterable
+import signal
+import threading
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +43,7 @@ from ablations.progress import Summary, SweepProgress, build_summary, print_summ
 from ablations.pool import cluster_cpus
 from ablations.runtime import alive_nodes, check_ray_address, check_tracking, infeasible, needs_of, ray_runtime
 from ablations.spec import Study
+from ablations.sweeplock import DriverId, LockHeld, describe, proven_dead, sweep_lock, this_driver
 from ablations.track import (
     FAILED,
     MLFLOW_GIT,
@@ -59,6 +65,10 @@ from ablations.track import (
 
 class SweepError(RuntimeError):
     """A sweep that cannot start as asked (unknown ``--force`` stage, resources no node has, ...)."""
+
+
+class SweepBusy(SweepError):
+    """Another live driver runs this sweep on this runs dir (the message names its pid and host)."""
 
 
 @dataclass
@@ -136,6 +146,27 @@ def _reuse_finished(plan: Plan, tracker: Tracker, records: dict[str, TrialRecord
         rec.episodes = int(run.data.tags.get(TAG_EPISODES, "0"))
 
 
+@contextlib.contextmanager
+def _sigterm_kept() -> Iterator[Callable[[], None]]:
+    """Yield how to put the caller's SIGTERM handler back after ``ray.init`` replaced it (Ray's exits with
+    code 15, past the CLI's "interrupted" and exit 130); it is put back when the sweep ends too. A caller
+    with no handler of its own keeps Ray's during the sweep (it still ends the runs). Main thread only."""
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: None
+        return
+    previous = signal.getsignal(signal.SIGTERM)
+
+    def after_ray_init() -> None:
+        if callable(previous):
+            signal.signal(signal.SIGTERM, previous)
+
+    try:
+        yield after_ray_init
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
 def run_sweep(
     study: Study,
     *,
@@ -147,16 +178,39 @@ def run_sweep(
     console: Console | None = None,
 ) -> SweepOutcome:
     """Run (or resume) ``study``; ``console`` gets the live display. Ray is only started if a trial
-    has to run (a fully finished sweep just reads its results back)."""
+    has to run (a fully finished sweep just reads its results back). ``SweepBusy`` if another live driver
+    runs the same sweep on ``runs_root``."""
+    runs_root = Path(runs_root).resolve()
+    me = this_driver(runs_root)
+    try:
+        with sweep_lock(runs_root=runs_root, sweep=study.name, me=me) as taken_over, _sigterm_kept() as after_ray_init:
+            return _run_locked(study, tracking_uri=tracking_uri, runs_root=runs_root, scale=scale, force=force,
+                               address=address, console=console or Console(), me=me, taken_over=taken_over,
+                               after_ray_init=after_ray_init)  # fmt: skip
+    except LockHeld as e:
+        raise SweepBusy(str(e)) from None
+
+
+def _run_locked(
+    study: Study,
+    *,
+    tracking_uri: str,
+    runs_root: Path,
+    scale: str | None,
+    force: Iterable[str],
+    address: str | None,
+    console: Console,
+    me: DriverId,
+    taken_over: dict,
+    after_ray_init: Callable[[], None],
+) -> SweepOutcome:
     quiet_mlflow()
-    console = console or Console()
     # Before any run exists or Ray starts: an unreachable server or cluster is one clear line.
     check_tracking(tracking_uri)
     check_ray_address(address or os.environ.get("RAY_ADDRESS"))
     plan = build_plan(study, scale=scale)
     forced = forced_stages(study, force)
     git = git_info(study.path)
-    runs_root = Path(runs_root).resolve()
     tracker = Tracker(tracking_uri, local_dir=runs_root)
     records = {t.key: TrialRecord(key=t.key, stage=t.stage, name=t.name, labels=dict(t.labels)) for t in plan}
     _reuse_finished(plan, tracker, records, forced)
@@ -169,6 +223,7 @@ def run_sweep(
         if to_run:
             runtime = ray_runtime(address=address, tracking_uri=tracking_uri, project_root=git.root or Path.cwd())
             started_here = stack.enter_context(runtime)
+            after_ray_init()
             problems = infeasible_stages(study, to_run)
             if problems and started_here:
                 raise SweepError("; ".join(problems))
@@ -189,7 +244,9 @@ def run_sweep(
                 "ablations.study_file": str(study.path),
             },
         )
-        stale = tracker.kill_stale_children(parent_id, experiment_id)
+        stale, spared = tracker.kill_stale_children(
+            parent_id, experiment_id, proven_dead=lambda tag: proven_dead(tag, me=me)
+        )
         try:
             tracker.write_trials(parent_id, records.values())
         except ArtifactRejected as e:
@@ -201,6 +258,11 @@ def run_sweep(
             + (f", {stale} left running by a stopped driver will rerun" if stale else "")
             + f"; parent run {parent_id}" + (" (reopened)" if reopened else "")
         )
+        if taken_over.get("pid"):
+            console.print(f"took over the sweep's lock from {escape(describe(taken_over))}, which is no longer running")
+        if spared:
+            console.print(f"[yellow]warning:[/] {len(spared)} runs RUNNING under another driver that may be alive "
+                          "(on another runs dir or host) were left as they are")  # fmt: skip
         for p in problems:
             console.print(f"[yellow]warning:[/] {escape(p)} (waiting for the cluster to provide it)")
 
@@ -208,7 +270,7 @@ def run_sweep(
         driver = Driver(
             plan=plan, tracker=tracker, experiment_id=experiment_id, parent_id=parent_id,
             records=records, progress=progress, git=git, runs_root=runs_root, sync_checkpoints=sync_checkpoints,
-            forced=frozenset(forced),
+            forced=frozenset(forced), driver_tag=me.tag(),
         )  # fmt: skip
         status = "KILLED"
         try:

@@ -20,7 +20,7 @@ import tempfile
 import threading
 import time
 import urllib.parse
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -51,6 +51,8 @@ TAG_STEP_STARTED = "ablations.step_started_ms"
 """When the worker began the step: a run's own start is its launch, which may queue for CPUs first."""
 STEP_SECONDS = "step_seconds"
 """Metric: seconds the step itself took in its worker (a run's duration also counts its wait for CPUs)."""
+TAG_DRIVER = "ablations.driver"
+"""The driver that created a trial run (``ablations.sweeplock.DriverId``): who may mark it KILLED."""
 TAG_ERROR_FILE = "ablations.error_file"
 """Where the driver kept a trial's error when the server refused its ``error.txt`` (a local path)."""
 MLFLOW_PARENT = "mlflow.parentRunId"
@@ -318,17 +320,23 @@ class Tracker:
         self._set_tags(run_id, {TAG_ERROR: _tail(error)})
         self.client.set_terminated(run_id, status="FAILED")
 
-    def kill_stale_children(self, parent_id: str, experiment_id: str) -> int:
-        """Children left RUNNING by a driver that died: mark them KILLED (they will be rerun)."""
+    def kill_stale_children(
+        self, parent_id: str, experiment_id: str, *, proven_dead: Callable[[str | None], bool] = lambda tag: True
+    ) -> tuple[int, list[Run]]:
+        """Children left RUNNING by a driver that died: mark them KILLED (they will be rerun). A child whose
+        driver (tag ``ablations.driver``) ``proven_dead`` cannot prove gone is left as it is: it is returned."""
         stale = self.client.search_runs(
             [experiment_id],
             filter_string=f"tags.`{MLFLOW_PARENT}` = '{parent_id}' and attributes.status = 'RUNNING'",
             max_results=10000,
         )
+        spared = [r for r in stale if not proven_dead(r.data.tags.get(TAG_DRIVER))]
+        left = {r.info.run_id for r in spared}
         for r in stale:
-            self.client.set_tag(r.info.run_id, TAG_ERROR, "left RUNNING by a driver that stopped; rerun")
-            self.client.set_terminated(r.info.run_id, status="KILLED")
-        return len(stale)
+            if r.info.run_id not in left:
+                self.client.set_tag(r.info.run_id, TAG_ERROR, "left RUNNING by a driver that stopped; rerun")
+                self.client.set_terminated(r.info.run_id, status="KILLED")
+        return len(stale) - len(spared), spared
 
     # ------------------------------------------------------------------ trials
 
