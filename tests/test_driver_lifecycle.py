@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 from mlflow import MlflowClient
 
-from ablations.server import alive, embedded_server, healthy, process_start, start_server, stop_server
+from ablations.server import alive, embedded_server, healthy, process_start
 from ablations.sweeplock import proven_dead, this_driver
 from ablations.track import TAG_DRIVER, Tracker
 from tests.test_faults import GATED
@@ -265,7 +265,9 @@ os._exit(0)  # gone without stopping it, as a driver killed by kill -9 is
 """
 
 
-def test_an_orphaned_server_is_adopted_then_stopped_and_an_owned_one_is_left_to_its_owner(tmp_path: Path) -> None:
+def test_an_orphaned_server_is_adopted_then_stopped_by_its_last_user(tmp_path: Path) -> None:
+    # (A server whose starter still owns it, as `ablations ui` does, is left running by the sweeps that use
+    # it: tests/test_cli_ui_replay.py.)
     root = tmp_path / "runs"
     orphan = int(subprocess.run([sys.executable, "-c", ORPHAN, str(root)], capture_output=True, text=True,
                                 check=True, timeout=180).stdout.split()[-1])  # fmt: skip
@@ -277,15 +279,3 @@ def test_an_orphaned_server_is_adopted_then_stopped_and_an_owned_one_is_left_to_
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(orphan, signal.SIGKILL)
-
-    # A server its starter still owns (as `ablations ui` does): a sweep's use does not stop it.
-    proc, info = start_server(root)
-    (root / "server.json").write_text(json.dumps({"host": info.host, "port": info.port, "pid": info.pid,
-                                                  "runs_root": info.runs_root}))  # fmt: skip
-    try:
-        with embedded_server(root) as used:
-            assert used.pid == info.pid
-        assert healthy(info.uri)
-    finally:
-        stop_server(proc)
-    assert wait_nothing_left(session=-1, marker=str(root), timeout_s=SERVER_GONE_S) == []
