@@ -97,35 +97,17 @@ def tracking(args: argparse.Namespace, *, must_exist: bool = False) -> Iterator[
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from ablations.spec import check_scale, load_study
+    from ablations.api import sweep
+    from ablations.spec import check_scale
 
-    study = load_study(args.file)
-    scale = None
     if args.scale:
         try:
-            scale = check_scale(args.scale)
+            check_scale(args.scale)
         except ValueError as e:
             raise UsageError(f"--scale: {e}") from None
-    from ablations.plan import build_plan
-    from ablations.sweep import forced_stages, report, run_sweep
-
-    forced_stages(study, args.force)  # a bad --force fails before anything starts
-    build_plan(study, scale=scale)  # so does a plan past max_trials (or with duplicate trials)
-    runs_root = usable_runs_root(args.runs_dir)
-    console = _console()
-    with tracking(args) as (uri, browse):
-        outcome = run_sweep(
-            study,
-            tracking_uri=uri,
-            runs_root=runs_root,
-            scale=scale,
-            force=args.force,
-            address=args.address,
-            console=console,
-        )
-    where = f" --tracking-uri {args.tracking_uri}" if args.tracking_uri else (
-        f" --runs-dir {args.runs_dir}" if args.runs_dir else "")
-    report(console, outcome, sweep=study.name, browse=browse, where=where)
+    # As ablations.sweep(path) runs it from Python: the study, --force and the plan are checked first.
+    outcome = sweep(args.file, scale=args.scale, force=args.force, address=args.address, runs_dir=args.runs_dir,
+                    tracking_uri=args.tracking_uri, console=_console())  # fmt: skip
     return outcome.exit_code
 
 
@@ -158,27 +140,10 @@ def compare(tracking_uri: str, sweep: str) -> tuple[str, Any] | None:
     return parent.info.run_id, build_summary(stages, records)
 
 
-def _runs(args: argparse.Namespace) -> int:
-    from ablations.progress import print_summary
-
-    console = _console()
-    with tracking(args, must_exist=True) as (uri, _):
-        found = compare(uri, args.sweep)
-    if found is None:
-        raise UsageError(f"no sweep named {args.sweep!r} on {uri}")
-    parent_id, summary = found
-    print_summary(console, summary)
-    console.print(f"parent run: {parent_id}  (experiment {args.sweep})")
-    if summary.replay_run_id:
-        console.print(f"replay:  ablations replay {summary.replay_run_id}")
-    return 0
-
-
 def _register_runs(sub: Any) -> None:
-    p = sub.add_parser("runs", help="print the comparison table of a sweep from MLflow")
-    p.add_argument("sweep", help="sweep name (the study's name)")
-    add_tracking_options(p)
-    p.set_defaults(handler=_runs)
+    from ablations.cli_runs import register  # text, --json and --csv: a module of its own
+
+    register(sub)
 
 
 # ----------------------------------------------------------------------------- ui
@@ -305,6 +270,9 @@ def _register_replay(sub: Any) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ablations", description="Sweeps of step functions on Ray, "
                                      "tracked in MLflow, replayed in rerun.")  # fmt: skip
+    from ablations import version
+
+    parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for register in (_register_sweep, _register_runs, _register_ui, _register_replay):
         register(sub)

@@ -120,28 +120,13 @@ def build_summary(stages: Sequence[str], records: Iterable[TrialRecord]) -> Summ
     return Summary(tables=tuple(tables), replay_run_id=replay)
 
 
-def render_table(table: SummaryTable) -> Table:
-    out = Table(title=f"[bold]{escape(table.stage)}[/]", title_justify="left")
-    out.add_column("trial", style="cyan", no_wrap=True)
-    for c in table.param_columns:
-        out.add_column(escape(c), justify="right")
-    for c in table.value_columns:
-        out.add_column(escape(str(c)), justify="right", style="green")
-    out.add_column("status")
-    for row in table.rows:
-        style = {FAILED: "red", SKIPPED: "yellow"}.get(row.status, "")
-        out.add_row(
-            escape(row.name),
-            *(escape(format_cell(row.params.get(c))) for c in table.param_columns),
-            *(escape(format_cell(row.values[c])) if c in row.values else "" for c in table.value_columns),
-            f"[{style}]{row.status}[/]" if style else row.status,
-        )
-    return out
-
-
 def print_summary(console: Console, summary: Summary) -> None:
+    """Every table, split into blocks of columns that fit the console (``ablations.tablefit``)."""
+    from ablations.tablefit import fitted_tables  # it builds on this module's tables
+
     for table in summary.tables:
-        console.print(render_table(table))
+        for block in fitted_tables(table, width=console.width):
+            console.print(block)
 
 
 class SweepProgress:
