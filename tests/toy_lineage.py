@@ -64,9 +64,13 @@ stages:
   student:
     step: tests.toy_lineage:learn
     needs: [pseudo]
-    params: {{salt: {salt}}}
+    params: {{salt: {salt}, note: {note}, {long_key}: 1}}
 summary: [teacher, student]
 """
+LONG_VALUE = 7000
+"""Characters of the student's ``note`` param: more than MLflow keeps of a value (6000)."""
+LONG_KEY = "k" * 300
+"""A student param named past MLflow's 250 characters of a key."""
 
 
 @functools.lru_cache(maxsize=None)
@@ -83,7 +87,7 @@ def lineage_sweep(tracking_uri: str) -> tuple[Path, Path, Any]:
 
     root = Path(tempfile.mkdtemp(prefix="toy-lineage-"))
     study = root / "lineage.yaml"
-    study.write_text(STUDY.format(salt=uuid.uuid4().hex[:8]))
+    study.write_text(STUDY.format(salt=uuid.uuid4().hex[:8], note="n" * LONG_VALUE, long_key=LONG_KEY))
     outcome = ablations.sweep(study, tracking_uri=tracking_uri, runs_dir=root / "runs",
                               console=Console(file=io.StringIO(), width=160))  # fmt: skip
     return study, root / "runs", outcome

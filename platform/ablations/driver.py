@@ -20,6 +20,7 @@ from ablations.context import TrialTask, UpstreamInfo, cpus_for, run_trial
 from ablations.gitinfo import GitInfo
 from ablations.plan import Plan, Trial
 from ablations.progress import SweepProgress
+from ablations.runconfig import trial_params
 from ablations.spec import resolve_exception
 from ablations.track import (
     FAILED,
@@ -97,7 +98,7 @@ class Driver:
             experiment_id=self.exp,
             parent_id=self.parent,
             record=self.records[trial.key],
-            params=None if worker_logs_params else trial.logged_params,
+            params=None if worker_logs_params else trial_params(trial, study=self.plan.study),
             tags={TAG_SWEEP: self.plan.study.name, TAG_SCALE: trial.scale, MLFLOW_GIT: self.git.commit_tag,
                   TAG_GIT: self.git.commit_tag, TAG_GIT_DIRTY: str(self.git.dirty).lower(), TAG_DRIVER: self.driver_tag},
             upstream=dict(trial.upstream),
@@ -121,7 +122,8 @@ class Driver:
             tracking_uri=self.tracker.uri,
             runs_root=str(self.runs_root),
             upstream=self._upstream_info(trial),
-            logged_params=trial.logged_params,
+            # The whole config (own, inherited grid values, scale.*): what MLflow's compare needs; no key sees it.
+            logged_params=trial_params(trial, study=self.plan.study),
             reserved_cpus=stage.resources.cpus,
             gpus=stage.resources.gpus,
             actors=stage.resources.actors,

@@ -59,6 +59,9 @@ MLFLOW_PARENT = "mlflow.parentRunId"
 MLFLOW_GIT = "mlflow.source.git.commit"
 MLFLOW_NOTE = "mlflow.note.content"
 """A run's description in the MLflow UI."""
+EXPERIMENT_KIND_TAG, EXPERIMENT_KIND = "mlflow.experimentKind", "custom_model_development"
+"""The experiment tag MLflow 3's UI reads to open an experiment in its classic ML view (runs, params,
+metrics, charts) rather than its GenAI one (traces, judges); the value its own "machine learning" choice sets."""
 RESULT_ARTIFACT = "result.json"
 ERROR_ARTIFACT = "error.txt"
 TRIALS_ARTIFACT = "trials.json"
@@ -262,12 +265,17 @@ class Tracker:
     # ------------------------------------------------------------------ experiments and parent runs
 
     def experiment_id(self, name: str, *, create: bool = True) -> str | None:
+        """The experiment ``name`` (restored if deleted), made if missing with ``create``; a sweep's opens
+        in MLflow's classic ML view (an experiment made before that, once a sweep opens it again; a kind
+        someone chose in the UI is left as it is)."""
         exp = self.client.get_experiment_by_name(name)
         if exp is not None:
             if exp.lifecycle_stage == "deleted":
                 self.client.restore_experiment(exp.experiment_id)
+            if create and EXPERIMENT_KIND_TAG not in exp.tags:
+                self.client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
             return exp.experiment_id
-        return self.client.create_experiment(name) if create else None
+        return self.client.create_experiment(name, tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND}) if create else None
 
     def parents(self, sweep: str, experiment_id: str) -> list[Run]:
         """Parent runs of ``sweep``, most recently opened first."""
