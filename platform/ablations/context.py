@@ -75,8 +75,9 @@ class TrialTask:
     upstream: Mapping[str, UpstreamInfo] = field(default_factory=dict)
     logged_params: Mapping[str, Any] | None = None
     """The run's params (``ablations.runconfig``: step params with ``seed``, inherited grid values, the
-    scale's settings), logged by the worker when the attempt starts (None: the driver logged them). Optional fields have class-level defaults, so a task pickled by an older
-    driver still unpickles in a worker running newer code."""
+    scale's settings), logged by the worker when the attempt starts (None: the driver logged them).
+    Optional fields have class-level defaults, so a task pickled by an older driver still unpickles in a
+    worker running newer code."""
     reserved_cpus: float = 1.0
     """The stage's ``resources.cpus`` (``cpus`` is it rounded down): what ``ctx.map``'s pool may use."""
     gpus: float = 0.0
