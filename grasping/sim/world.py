@@ -12,10 +12,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet as p
-from pybullet_utils import bullet_client
 
 from grasping.sim.assets import bin_path
 from grasping.sim.blocks import TOY_COLOURS, BlockGeometry, build_geometry, check_block_type, create_body
+from grasping.sim.bullet import new_client
 from grasping.sim.camera import OrthoCamera, Render
 from grasping.sim.config import BIN_CLEARANCE_M, SimConfig
 from grasping.sim.gripper import Gripper
@@ -115,7 +115,7 @@ class SimWorld:
         self.config = config
         self.seed = int(seed)
         self.workspace = config.workspace
-        self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
+        self.client = new_client()
         self.rng = np.random.default_rng(self.seed)
         self.blocks: dict[int, Block] = {}
         self.output_box: list[Block] = []

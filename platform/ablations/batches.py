@@ -18,10 +18,35 @@ Two things matter on real clusters and small machines alike:
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
+
+# Ray Data's console lines about choices the platform made for the user (progress bars off) and its
+# end-of-run banner: the sweep's display says the same. Ray Data's own log file keeps them.
+_PLATFORM_CHOSEN = ("Progress bars disabled.",)
+_BANNER = " execution finished in "
+_CHATTY_LOGGERS = ("ray.data._internal.progress", "ray.data._internal.execution.streaming_executor")
+
+
+class _OffTheConsole(logging.Filter):
+    """Marks Ray Data's banners ``hide``: its console handler drops such records, its file handler keeps them."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        if message.startswith(_PLATFORM_CHOSEN) or (record.levelno <= logging.INFO and _BANNER in message):
+            record.hide = True
+        return True
+
+
+def quiet_ray_data() -> None:
+    """Keep Ray Data's banners off the trial's console (once per process; the filters live on its loggers)."""
+    for name in _CHATTY_LOGGERS:
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, _OffTheConsole) for f in logger.filters):
+            logger.addFilter(_OffTheConsole())
 
 
 def pool_size(requested: int | None, *, reserved_cpus: float) -> int:
@@ -49,6 +74,7 @@ def map_batches(
     context = ray.data.DataContext.get_current()
     context.enable_progress_bars = False
     context.print_on_execution_start = False
+    quiet_ray_data()
     shards = sorted(path.glob("*.parquet"))
     if not shards:
         raise FileNotFoundError(f"map_batches: no .parquet shards in {path}")

@@ -13,6 +13,10 @@ A local Ray (no address) listens on loopback only (GCS, raylet, agents, workers)
 every interface and advertises the machine's address, so anyone who can reach this machine could attach
 a driver and run code in the sweep's workers. A cluster's exposure is the cluster's (README "Run on a
 cluster").
+
+While a sweep holds Ray, the workers' lines Ray forwards to the driver come without colour codes where
+the driver's output is not a terminal (a file, a pipe, CI), and without one known false alarm
+(``quiet_driver_logs``).
 """
 
 from __future__ import annotations
@@ -20,7 +24,9 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 import socket
+import sys
 import urllib.error
 import urllib.parse
 import urllib.request
@@ -38,6 +44,12 @@ CONNECT_TIMEOUT_S = 5.0
 RAY_DEFAULT_PORT = 6379
 RAY_CLIENT_DEFAULT_PORT = 10001
 _LOOPBACK = {"127.0.0.1", "localhost", "::1", ""}
+# Ray core logs this at error level for every actor of a Ray Data pool (its constructor gets the operator's
+# object refs, and Ray Data gives its actors max_restarts=-1). The operator holds those refs for the pool's
+# life, so the restart it warns about works; nothing is wrong and the user can do nothing. The same line
+# for any other actor class (one of ours) is still shown.
+RAY_DATA_RESTART_FALSE_ALARM = (r"core_worker\.cc:\d+: Actor with class name: 'MapWorker\(.*"
+                                r"has constructor arguments in the object store and max_restarts > 0")
 log = logging.getLogger(__name__)
 
 
@@ -61,6 +73,48 @@ def init_local_ray(**init_kwargs: Any) -> Any:
         log.warning("the local Ray listens on %s, not only loopback: this Ray version ignores "
                     "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0", node_ip)
     return context
+
+
+def _is_terminal() -> bool:
+    return all(getattr(stream, "isatty", lambda: False)() for stream in (sys.stdout, sys.stderr))
+
+
+@contextlib.contextmanager
+def quiet_driver_logs() -> Iterator[None]:
+    """While Ray runs: forwarded worker lines without ANSI codes off a terminal, and without the false alarm.
+
+    Ray colours each forwarded line's ``(stage pid=...)`` prefix unless ``RAY_COLOR_PREFIX=0`` (read per
+    line, so set here); a user's own ``RAY_COLOR_PREFIX`` wins. Ray reads its skip pattern
+    (``RAY_DEDUP_LOGS_SKIP_REGEX``) and builds its deduplicators when ``ray`` is imported, before any sweep,
+    so the pattern is added to those deduplicators here, beside the user's own; the ``[repeated Nx]`` note
+    they add is coloured unconditionally, so off a terminal it is plain. Everything is put back after.
+    """
+    try:
+        from ray._private import ray_logging
+    except ImportError:  # a Ray without these internals: its output stays as it is
+        ray_logging = None
+    saved_env = os.environ.get("RAY_COLOR_PREFIX")
+    dedups = [getattr(ray_logging, name, None) for name in ("stdout_deduplicator", "stderr_deduplicator")]
+    dedups = [d for d in dedups if d is not None and hasattr(d, "skip_re")]
+    saved_skips = [d.skip_re for d in dedups]
+    saved_color = getattr(ray_logging, "_color", None)
+    plain = not _is_terminal()
+    if plain and saved_env is None:
+        os.environ["RAY_COLOR_PREFIX"] = "0"
+    for d, skip in zip(dedups, saved_skips, strict=True):
+        d.skip_re = re.compile(RAY_DATA_RESTART_FALSE_ALARM if skip is None
+                               else f"(?:{skip.pattern})|(?:{RAY_DATA_RESTART_FALSE_ALARM})")
+    if plain and saved_color is not None:
+        ray_logging._color = str
+    try:
+        yield
+    finally:
+        if saved_env is None:
+            os.environ.pop("RAY_COLOR_PREFIX", None)
+        for d, skip in zip(dedups, saved_skips, strict=True):
+            d.skip_re = skip
+        if saved_color is not None:
+            ray_logging._color = saved_color
 
 
 def _host(uri_or_address: str) -> str:
@@ -140,31 +194,33 @@ def ray_runtime(*, address: str | None, tracking_uri: str, project_root: Path) -
     if ray.is_initialized():
         yield False
         return
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    address = address or os.environ.get("RAY_ADDRESS") or None
-    if address in (None, "local"):
-        # Local workers inherit the driver's environment; no runtime_env needed (it costs startup).
-        os.environ.update({k: v for k, v in _worker_env(tracking_uri).items() if k not in os.environ})
-        init_local_ray(num_cpus=os.cpu_count(), include_dashboard=False, logging_level="WARNING")
-    else:
-        if _host(tracking_uri) in _LOOPBACK and _host(address) not in _LOOPBACK | {"auto"}:
-            raise Unreachable(
-                f"Ray cluster {address} cannot reach the tracking server {tracking_uri} on loopback; "
-                "pass --tracking-uri (or MLFLOW_TRACKING_URI) with a server the cluster can reach"
-            )
-        check_ray_address(address)
+    # Quiet from before ray.init to after ray.shutdown, which prints the lines Ray still holds.
+    with quiet_driver_logs():
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        address = address or os.environ.get("RAY_ADDRESS") or None
+        if address in (None, "local"):
+            # Local workers inherit the driver's environment; no runtime_env needed (it costs startup).
+            os.environ.update({k: v for k, v in _worker_env(tracking_uri).items() if k not in os.environ})
+            init_local_ray(num_cpus=os.cpu_count(), include_dashboard=False, logging_level="WARNING")
+        else:
+            if _host(tracking_uri) in _LOOPBACK and _host(address) not in _LOOPBACK | {"auto"}:
+                raise Unreachable(
+                    f"Ray cluster {address} cannot reach the tracking server {tracking_uri} on loopback; "
+                    "pass --tracking-uri (or MLFLOW_TRACKING_URI) with a server the cluster can reach"
+                )
+            check_ray_address(address)
+            try:
+                ray.init(
+                    address=address,
+                    logging_level="WARNING",
+                    runtime_env=shipped_runtime_env(project_root=project_root, tracking_uri=tracking_uri),
+                )
+            except ConnectionError as e:
+                raise Unreachable(f"Ray cluster {address}: ray.init could not connect: {e}") from e
         try:
-            ray.init(
-                address=address,
-                logging_level="WARNING",
-                runtime_env=shipped_runtime_env(project_root=project_root, tracking_uri=tracking_uri),
-            )
-        except ConnectionError as e:
-            raise Unreachable(f"Ray cluster {address}: ray.init could not connect: {e}") from e
-    try:
-        yield address in (None, "local")
-    finally:
-        ray.shutdown()
+            yield address in (None, "local")
+        finally:
+            ray.shutdown()
 
 
 def alive_nodes() -> list[dict[str, float]]:
