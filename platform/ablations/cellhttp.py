@@ -11,7 +11,8 @@ answered 503 at once. One request per connection (``Connection: close``).
 Framing is refused here, before the application sees a request: a Content-Length that is not a whole
 number (400), a body over ``max_body_bytes`` (413), a chunked body (411), a head over ``max_head_bytes``
 (431). Everything else is the application's: ``app(method=, target=, headers=, body=) -> (status, payload)``
-(``ablations.cellservice``), with its checks in ``ablations.cellrequests``.
+(``ablations.cellservice``), with its checks in ``ablations.cellrequests``. A payload is sent as JSON,
+unless it is a ``Raw`` (the calendar page, its script, an iCalendar feed): its bytes, type and headers.
 """
 
 from __future__ import annotations
@@ -51,6 +52,15 @@ class HTTPLimits:
     max_pending: int = 256
     """Connections still sending their request; past it the oldest is dropped (it is the slowest)."""
     write_timeout_s: float = 5.0
+
+
+@dataclass(frozen=True)
+class Raw:
+    """An answer that is not JSON: ``data`` sent as is with ``content_type`` and any extra ``headers``."""
+
+    data: bytes
+    content_type: str
+    headers: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass
@@ -275,9 +285,13 @@ class _Handler(BaseHTTPRequestHandler):
         self._send(code, {"error": "bad_request" if code == 400 else "http", "message": message or explain or ""})
 
     def _send(self, status: int, payload: Any) -> None:
-        data = json.dumps(payload).encode()
+        raw = payload if isinstance(payload, Raw) else Raw(data=json.dumps(payload).encode(),
+                                                           content_type="application/json")
+        data = raw.data
         self.send_response(status)
-        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Type", raw.content_type)
+        for name, value in raw.headers:
+            self.send_header(name, value)
         self.send_header("Content-Length", str(len(data)))
         self.send_header("Connection", "close")
         self.end_headers()

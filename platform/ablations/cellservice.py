@@ -12,8 +12,9 @@ model file. Refusals answer ``{"error": reason, "message": ..., "field": ...}``:
 403 not allowed, 404 unknown, 401 unauthenticated, 421 a Host header of another name on loopback; slow or
 oversized requests are refused by the transport (``ablations.cellhttp``: 408, 411, 413, 431, 503).
 
-API: ``GET /status``, ``GET|POST /windows``, ``GET|POST /bookings``, ``POST /bookings/ID/cancel``,
-``POST /bookings/ID/change``, ``GET /jobs/JOB_ID``, ``POST /operators``, ``POST /fault/clear``.
+API: ``GET /status``, ``GET /me``, ``GET|POST /windows``, ``GET|POST /bookings``, ``POST /bookings/ID/cancel``,
+``POST /bookings/ID/change``, ``GET /jobs/JOB_ID``, ``POST /operators``, ``POST /fault/clear``,
+``GET /calendar.ics?owner=NAME``; the calendar page at ``GET /`` (``ablations.cellpage``).
 ``ablations.cellclient.CellClient`` speaks it (the CLI and the tests use it).
 """
 
@@ -32,8 +33,9 @@ from typing import Any
 from ablations.cell import RemoteCell, start_cell_actor, stop_cell_actor
 from ablations.cellclient import USER_HEADER, CellServiceError
 from ablations.cellconfig import CellServiceConfig, is_loopback
-from ablations.cellhttp import CellHTTPServer, HTTPLimits
+from ablations.cellhttp import CellHTTPServer, HTTPLimits, Raw
 from ablations.celljob import JobRunner, resolve_models
+from ablations.cellpage import FEED_STATES, ical_feed, static_page
 from ablations.cellrequests import (
     BookingsQuery,
     BookRequest,
@@ -165,13 +167,16 @@ class CellService:
         try:
             if self._hosts is not None:
                 check_host(headers.get("Host"), allowed=self._hosts)
+            if method == "GET" and (page := static_page(url.path)) is not None:
+                return 200, page  # the calendar page and its script hold no data: no identity needed
             user = self.identify(headers)
             query = dict(urllib.parse.parse_qsl(url.query))
-            return 200, _jsonable(self.handle(method, url.path, query, body, user))
+            result = self.handle(method, url.path, query, body, user)
+            return 200, result if isinstance(result, Raw) else _jsonable(result)
         except CellServiceError as e:
             return e.status, {"error": e.reason, "message": e.message, "field": e.field}
         except BookingRefused as e:
-            return 409, {"error": e.reason, "message": str(e).split(": ", 1)[-1]}
+            return 409, {"error": e.reason, "message": str(e).split(": ", 1)[-1], "field": _REFUSED_FIELD.get(e.reason)}
         except (PermissionDenied, NotFound) as e:
             return _STATUS[type(e)][0], {"error": _STATUS[type(e)][1], "message": str(e)}
         except SlotBookError as e:
@@ -199,6 +204,12 @@ class CellService:
             running = None if current is None else {"booking_id": current.id, "job_id": current.job_id}
             return {"cell": self.cell.status(), "active": b.active(), "running": running,
                     "studies": sorted(self.studies)}
+        if method == "GET" and parts == ["me"]:  # what the page shows and offers: an operator's view or a user's
+            return {"user": user, "operator": b.is_operator(user)}
+        if method == "GET" and parts == ["calendar.ics"]:
+            owner = parse_query(BookingsQuery, {"owner": query.get("owner") or user, "states": None}).owner
+            return ical_feed(b.bookings(owner=owner, states=list(FEED_STATES)), owner=owner,
+                             service=self.url.split("://", 1)[1])
         if parts == ["windows"] and method == "GET":
             return b.windows()
         if parts == ["windows"] and method == "POST":
@@ -244,4 +255,6 @@ class CellService:
                               job_id=req.job_id, new_job=req.new_job, note=req.note)
 
 
+# the request field a refusal of the book is about, so a form (the calendar page) can point at it
+_REFUSED_FIELD = {"overlap": "start", "outside_window": "start", "unknown_model": "models", "unknown_study": "study"}
 _STATUS = {BookingRefused: (409, None), PermissionDenied: (403, "forbidden"), NotFound: (404, "not_found")}
