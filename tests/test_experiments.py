@@ -41,7 +41,7 @@ def test_simulated_studies_share_the_dataset_proxy_and_teachers():
     assert not at("top_n", "student", "top_n", 1) & at("angles_sampled", "student", "angles_sampled", 16)
     assert {t.params.get("label_draw") for t in plans["top_n"].trials if t.stage.startswith("student")} == {"one_per_scene"}
     # every study judged by paired picks judges on the one bank (built once), its own stage's models
-    judged = ("label_fraction", "angles_sampled", "top_n")
+    judged = ("label_fraction", "label_fraction_replicates", "angles_sampled", "top_n")
     assert len({t.key for name in (*judged, "sim_eval") for t in plans[name].of_stage("bank")}) == 1
     for name in judged:
         (evaluation,) = plans[name].of_stage("judged")
