@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ablations.plan import format_value
+from rates.intervals import wilson_interval  # the one interval the whole project reports
 
 from dashboards.collect import EVALUATION, GRASP_METRIC, STUDENT, TEACHER, SweepData, TrialRun
 
@@ -85,8 +86,6 @@ def sort_key(value: Any) -> tuple[int, float, str]:
 
 def pooled(*, series: str, x: Any, counts: list[tuple[int, int]], ema: list[float] | None = None) -> Estimate:
     """``counts``: (successes, attempts) of each run."""
-    from grasping.stats import wilson_interval  # the one interval the whole project reports
-
     successes, trials = sum(c[0] for c in counts), sum(c[1] for c in counts)
     low, high = wilson_interval(successes, trials)
     ema_mean = sum(ema) / len(ema) if ema else None

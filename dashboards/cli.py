@@ -1,4 +1,5 @@
-"""The ``ablations report`` command group (plugged into ``ablations.cli`` by ``COMMAND_MODULES``).
+"""The ``ablations report`` command group (plugged into ``ablations.cli`` as the ``report`` entry point of
+the ``ablations.commands`` group, in pyproject.toml).
 
 ``ablations report SWEEP`` writes the sweep's HTML report (default ``<runs>/reports/<sweep>.html``),
 logs it to the sweep's parent run, prints what it drew and what it could not, and where the page is.
@@ -15,7 +16,7 @@ from typing import Any
 
 
 def _report(args: argparse.Namespace) -> int:
-    # Heavy imports (mlflow, matplotlib, torch for the maps) only when the command runs.
+    # Heavy imports (mlflow, matplotlib) only when the command runs; the maps are read, no model runs.
     from ablations.cli import UsageError, tracking
     from ablations.server import resolve_runs_root
     from rich.console import Console
@@ -68,7 +69,7 @@ def register(sub: Any) -> None:
     p = sub.add_parser("report", help="HTML report of a sweep: tables, figures with intervals, affordance maps")
     p.add_argument("sweep", help="sweep name (the study's name)")
     p.add_argument("--out", type=Path, help="folder for the page (default: <runs dir>/reports)")
-    p.add_argument("--scenes", type=int, default=3, help="scenes in the affordance-map figure (default 3; 0: none)")
+    p.add_argument("--scenes", type=int, default=3, help="scenes of the logged affordance maps to draw (default 3; 0: none)")
     p.add_argument("--figures", type=Path, metavar="DIR", help="also write each drawn figure there as a PNG file")
     p.add_argument("--no-log", action="store_true", help="do not log the page to the sweep's parent run")
     add_tracking_options(p)

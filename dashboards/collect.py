@@ -1,8 +1,9 @@
 """One sweep read back from MLflow: its trials with params, final metrics, results and lineage.
 
 The report never trusts stage names to say what a stage computed: a study may call its teacher stage
-``teacher`` or ``imitation``. Roles come from what the runs logged, as the step functions of
-``grasping.studies`` log it: a stage whose runs log ``proxy_success_rate`` trains a grasp network, and
+``teacher`` or ``imitation``. Roles come from what the runs logged: the ``role`` a step declares in its
+result (``teacher``, ``student``, ``affordance_maps``, ...) where it says one, else from the metrics the
+step functions of ``grasping.studies`` log: a stage whose runs log ``proxy_success_rate`` trains a grasp network, and
 is a *student* when it reads a stage with an ``angles_sampled`` parameter (the pseudo-labeller), else a
 *teacher*; a stage whose runs log ``<model>_success_rate`` with ``<model>_ci_low`` is a simulated
 *evaluation*; a stage with ``balanced_accuracy`` results is the affordance *proxy*.
@@ -34,6 +35,8 @@ from ablations.track import (
 from mlflow.entities import Run, ViewType
 
 TEACHER, STUDENT, PSEUDO, EVALUATION, PROXY, OTHER = "teacher", "student", "pseudo_labels", "evaluation", "proxy", "other"
+MAPS = "affordance_maps"
+"""The role of a step that logs models' affordance maps as arrays (``affordance_maps/maps.npz``)."""
 GRASP_METRIC = "proxy_success_rate"
 PSEUDO_PARAM = "angles_sampled"
 
@@ -89,7 +92,8 @@ class SweepData:
     stages: tuple[str, ...]
     """Stages in plan order."""
     roles: Mapping[str, str]
-    """Stage -> role (``teacher``, ``student``, ``pseudo_labels``, ``evaluation``, ``proxy``, ``other``)."""
+    """Stage -> role (``teacher``, ``student``, ``pseudo_labels``, ``evaluation``, ``proxy``,
+    ``affordance_maps``, ``other``)."""
     summary: Summary
     """The comparison tables of ``ablations runs``, one per stage."""
     by_run: Mapping[str, TrialRun] = field(default_factory=dict)
@@ -136,7 +140,7 @@ def sweep_names(tracker: Tracker) -> list[str]:
 def _roles(stages: list[str], runs: dict[str, list[Run]], params: dict[str, list[Mapping[str, Any]]],
            results: dict[str, list[Mapping[str, Any]]]) -> dict[str, str]:
     roles: dict[str, str] = {}
-    declared_roles = (TEACHER, STUDENT, PSEUDO, EVALUATION, PROXY)
+    declared_roles = (TEACHER, STUDENT, PSEUDO, EVALUATION, PROXY, MAPS)
     for stage in stages:
         metric_names = {k for r in runs[stage] for k in r.data.metrics}
         declared = {r.get("role") for r in results[stage]} - {None}

@@ -114,7 +114,7 @@ def figure_items(data: SweepData, *, workdir: Path, scenes: int) -> list[Item]:
     try:
         maps = Missing("not asked for (--scenes 0)") if scenes < 1 else affordance_figure(data, workdir=workdir, scenes=scenes)
     except (MlflowException, OSError, ValueError) as e:  # an artifact that cannot be fetched or read
-        maps = Missing(f"could not read the models or the dataset: {e}")
+        maps = Missing(f"could not read the logged affordance maps: {e}")
     items.append(Item(TITLE, missing=maps.reason) if isinstance(maps, Missing) else Item(TITLE, figure=maps))
     return items
 

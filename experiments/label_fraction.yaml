@@ -31,6 +31,10 @@ stages:
   student:
     step: grasping.studies:train_student
     needs: [data, proxy, teacher, pseudo_labels]
+  maps:
+    step: grasping.studies:affordance_maps
+    needs: [data, teacher, student]
+    # each student's and its teacher's maps on the same validation scenes, for the report to draw
   bank:
     step: grasping.studies:bank_states
     params: {n_states: 1000, stride: 3}

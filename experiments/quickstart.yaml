@@ -28,6 +28,10 @@ stages:
   student:
     step: grasping.studies:train_student
     needs: [data, proxy, teacher, pseudo_labels]
+  maps:
+    step: grasping.studies:affordance_maps
+    needs: [data, teacher, student]
+    # each student's and its teacher's maps on the same validation scenes, for the report to draw
   evaluate:
     step: grasping.studies:evaluate_in_sim
     needs: [teacher, student]

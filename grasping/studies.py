@@ -8,7 +8,8 @@ Data flow of the paper: ``collect_sim_dataset`` -> ``train_affordance`` (all rob
 ``train_teacher`` (a fraction of the human-labelled picks) -> ``pseudo_label`` (every training scene,
 labels from the teacher) -> ``train_student`` -> ``evaluate_in_sim`` (picks in the pybullet cell).
 Studies that compare label sets of one teacher label once with ``label_sets`` and take each set out
-of it with ``select_pseudo_labels``.
+of it with ``select_pseudo_labels``. ``affordance_maps`` (after a student) logs what a teacher and its
+student see on the same scenes, as arrays the report draws.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ from grasping.learning.training import (
 )
 from grasping.presets import Scale, scale as scale_named
 from grasping.evaluation_steps import bank_states, check_stage, evaluate_in_sim
+from grasping.affordance_maps import affordance_maps
 from grasping.step_base import MODEL_FILE, begin as _begin, derived_seed as _seed
 
 SPLITS = {"train": 0.8, "val": 0.1, "test": 0.1}
@@ -77,6 +79,8 @@ _UNREAD_PARTS: dict[str, frozenset[str]] = {
     "evaluate_in_sim": frozenset({"grasp_net", "proxy_net", "grasp_train", "student_train", "proxy_train", "augment"}),
     "bank_states": frozenset({"grasp_net", "proxy_net", "grasp_train", "student_train", "proxy_train", "augment",
                               "n_angles_deploy"}),
+    "affordance_maps": frozenset({"sim", "grasp_net", "proxy_net", "grasp_train", "student_train", "proxy_train",
+                                  "augment", "n_angles"}),
 }  # fmt: skip
 
 
@@ -476,4 +480,4 @@ def _at_teacher_angles(ctx: StepContext, scale: Scale, val: GraspTable, *, teach
                            angles=cols["angle_index"][rows].astype(np.int64), success=True, source="teacher")
 
 
-__all__ = ["bank_states", "check_stage", "evaluate_in_sim"]  # the evaluation steps, named here in study files
+__all__ = ["affordance_maps", "bank_states", "check_stage", "evaluate_in_sim"]  # steps of other modules, named here in study files

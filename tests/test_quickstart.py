@@ -45,7 +45,7 @@ def test_quickstart_runs_every_stage_and_tracks_it(first_run, mlflow_server):
     )
     stages = sorted(run.data.tags["ablations.stage"] for run in children)
     assert stages == sorted(["data", "proxy", "teacher", "teacher", "pseudo_labels", "pseudo_labels",
-                             "student", "student", "evaluate", "evaluate", "bank", "paired", "paired"])
+                             "student", "student", "maps", "maps", "evaluate", "evaluate", "bank", "paired", "paired"])
     assert {run.info.status for run in children} == {"FINISHED"}
     for run in children:
         assert run.data.tags.get("ablations.git_commit"), "every trial is tagged with the commit"
@@ -109,7 +109,7 @@ def test_second_run_reuses_every_trial_and_prints_the_same_table(first_run, mlfl
     # through the CLI too: it says so and prints the table
     assert main(["sweep", str(STUDY), "--runs-dir", str(runs), "--scale", "smoke"]) == 0
     out = capsys.readouterr().out
-    assert "reused 13 finished trials" in out and "evaluate" in out and "ablations replay" in out
+    assert "reused 15 finished trials" in out and "evaluate" in out and "ablations replay" in out
 
 
 def _download(client: MlflowClient, run_id: str, path: str, dest: Path) -> Path:
@@ -162,4 +162,5 @@ def test_report_of_the_quickstart_renders_in_chromium(first_run, mlflow_server, 
     out = build_report(tracking_uri=mlflow_server, sweep="quickstart", out_dir=tmp_path)
     shown = check_page(out.path)
     assert len(out.drawn) >= 3, out
+    assert "Affordance maps: teacher vs student on the same scenes" in out.drawn, out.missing  # the maps stage's
     assert shown.loaded == shown.total == len(out.drawn) and not shown.failed

@@ -3,8 +3,9 @@ Chromium renders with every figure; missing data is named on the page; unknown s
 
 The sweeps are laid out by the platform's own planner (``build_plan``) and logged by its own tracker
 (parent run, child runs, tags, ``result.json``, ``trials.json``) with metrics of known values, so the
-pooled numbers can be checked; the models and the dataset behind the affordance maps are real (an
-untrained smoke-scale network, pybullet scenes).
+pooled numbers can be checked; the affordance maps are real: the ``affordance_maps`` step run on a
+real dataset (pybullet scenes) and two untrained smoke-scale networks, its artifact logged to the maps
+trials. The report draws them from that artifact alone: it runs with ``grasping`` made unimportable.
 """
 
 from __future__ import annotations
@@ -13,13 +14,15 @@ import base64
 import contextlib
 import io
 import json
+import os
 import re
+import subprocess
+import sys
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
-import torch
 from ablations.cli import main
 from ablations.plan import build_plan
 from ablations.spec import load_study
@@ -27,7 +30,8 @@ from ablations.track import FINISHED, TrialRecord, Tracker, log_metrics
 from mlflow import MlflowClient
 
 from dashboards.browser import check_page
-from grasping.stats import mcnemar_exact_p, paired_interval, paired_mdd, wilson_interval
+from rates.intervals import mcnemar_exact_p, paired_interval, paired_mdd, wilson_interval
+from tests.test_affordance_maps import make_maps_inputs, run_maps_step
 
 FULL = """\
 name: {name}
@@ -41,6 +45,7 @@ stages:
     needs: [data, teacher]
     grid: {{angles_sampled: [4, 16], top_n: [1, 2]}}
   student: {{step: "grasping.studies:train_student", needs: [data, proxy, teacher, pseudo_labels]}}
+  maps: {{step: "grasping.studies:affordance_maps", needs: [data, teacher, student]}}
   evaluate:
     step: grasping.studies:evaluate_in_sim
     needs: [teacher, student, proxy]
@@ -61,6 +66,35 @@ stages:
   teacher: {{step: "grasping.studies:train_teacher", needs: [data], grid: {{label_fraction: [0.25, 1.0]}}}}
   pseudo_labels: {{step: "grasping.studies:pseudo_label", needs: [data, teacher], params: {{angles_sampled: 16}}}}
   student: {{step: "grasping.studies:train_student", needs: [data, teacher, pseudo_labels]}}
+"""
+# A study whose maps trials finished but logged no maps: runs from before the step logged its artifact.
+MAPS_WITHOUT_ARTIFACT = """\
+name: {name}
+scale: smoke
+stages:
+  data: {{step: "grasping.studies:collect_sim_dataset"}}
+  teacher: {{step: "grasping.studies:train_teacher", needs: [data], grid: {{label_fraction: [0.5]}}}}
+  pseudo_labels: {{step: "grasping.studies:pseudo_label", needs: [data, teacher]}}
+  student: {{step: "grasping.studies:train_student", needs: [data, teacher, pseudo_labels]}}
+  maps: {{step: "grasping.studies:affordance_maps", needs: [data, teacher, student]}}
+"""
+# `ablations report` in a process where grasping cannot be imported; it says what heavy modules it loaded.
+WITHOUT_GRASPING = """\
+import sys
+
+
+class NoGrasping:
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] == "grasping":
+            raise ImportError(f"{name}: grasping is unimportable in this process")
+
+
+sys.meta_path.insert(0, NoGrasping())
+from ablations.cli import main
+
+code = main(sys.argv[1:])
+print("imported:", sorted(m for m in ("grasping", "torch", "pybullet") if m in sys.modules))
+sys.exit(code)
 """
 TITLES = [
     "Proxy success vs label fraction",
@@ -99,24 +133,13 @@ def _grasp_metrics(successes: int, *, entropy: float | None) -> dict[str, float]
 
 @pytest.fixture(scope="module")
 def artifacts(tmp_path_factory) -> dict[str, Path]:
-    """A real dataset of pybullet picks and two real (untrained) smoke-scale grasp networks."""
-    from grasping.data import write_dataset
-    from grasping.episode import collect_attempts
-    from grasping.learning.persist import save_model
-    from grasping.nets.rotation import RotationNet
-    from grasping.presets import scale
-
+    """A real dataset of pybullet picks, two real (untrained) smoke-scale grasp networks, and the maps
+    the ``affordance_maps`` step makes of them."""
     root = tmp_path_factory.mktemp("report-artifacts")
-    smoke = scale("smoke")
-    attempts = collect_attempts(config=smoke.sim, seed=0, n_attempts=4, labeller="human", scene_prefix="h")
-    write_dataset(root / "dataset", attempts, workspace=smoke.sim.workspace, n_angles=smoke.n_angles)
-    ids = sorted({a.scene_id for a in attempts})
-    (root / "splits.json").write_text(json.dumps({"train": ids[1:], "val": ids[:1], "test": []}))
-    for i, role in enumerate(("teacher", "student")):
-        torch.manual_seed(i)
-        save_model(RotationNet.from_config(smoke.grasp_net), root / role / "model.pt", meta={"role": role, "scale": "smoke"})
-    return {"dataset": root / "dataset", "splits": root / "splits.json", "teacher": root / "teacher" / "model.pt",
-            "student": root / "student" / "model.pt"}  # fmt: skip
+    inputs = make_maps_inputs(root)
+    ctx, result = run_maps_step(root, inputs)
+    (root / "maps-result.json").write_text(json.dumps(result))
+    return {**inputs, "maps": ctx.artifact_root / "affordance_maps" / "maps.npz", "maps_result": root / "maps-result.json"}
 
 
 def log_sweep(uri: str, study_file: Path, *, artifacts: dict[str, Path] | None, student_entropy: bool = True) -> str:
@@ -173,6 +196,10 @@ def log_sweep(uri: str, study_file: Path, *, artifacts: dict[str, Path] | None, 
             tracker.client.log_artifact(rec.run_id, str(artifacts["splits"]))
         if artifacts and trial.stage in ("teacher", "student") and labels["seed"] == 0:
             tracker.client.log_artifact(rec.run_id, str(artifacts[trial.stage]), "model")
+        if trial.stage == "maps":  # the role the step declares; the artifact where the step made one
+            result = json.loads(artifacts["maps_result"].read_text()) if artifacts else {"role": "affordance_maps"}
+            if artifacts:
+                tracker.client.log_artifact(rec.run_id, str(artifacts["maps"]), "affordance_maps")
         tracker.finish_trial(rec.run_id, result=result or {k: v for k, v in metrics.items() if k == "proxy_success_rate"})
         rec.status = FINISHED
         return rec
@@ -291,7 +318,8 @@ def test_missing_metrics_are_named_and_the_rest_still_renders(mlflow_server, tmp
     assert "Not drawn: no finished simulated evaluation scored its picks with the proxy" in text
     assert "Not drawn: no finished simulated evaluation in bank mode" in text
     assert "Not drawn: no finished runs of stage student with metric entropy" in text
-    assert "Not drawn: no student run with a teacher ancestor, both with a model/model.pt artifact" in text
+    assert ("Not drawn: no affordance maps logged (the sweep has no finished stage of step "
+            "grasping.studies:affordance_maps, as sweeps that predate it have none)") in text
     assert "stage teacher (teacher)" in text and "stage student (student)" in text
 
 
@@ -317,3 +345,28 @@ def test_unknown_sweep_exits_2_with_the_names_there_are(mlflow_server, tmp_path,
     err = capsys.readouterr().err
     assert "no sweep named 'no-such-sweep'" in err and known in err
     assert not list(tmp_path.iterdir())
+
+
+def test_the_report_draws_the_logged_maps_with_grasping_unimportable(full_report, mlflow_server, tmp_path):
+    """The maps come from the maps step's artifact alone: no model runs, nothing of grasping (or torch,
+    or pybullet) is imported, and the figure is the same one the in-process report drew."""
+    sweep = full_report[1].stem
+    done = subprocess.run([sys.executable, "-c", WITHOUT_GRASPING, "report", sweep, "--tracking-uri", mlflow_server,
+                           "--out", str(tmp_path), "--no-log"], capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "COLUMNS": "200"})  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "imported: []" in done.stdout, done.stdout
+    shown = check_page(tmp_path / f"{sweep}.html")
+    assert shown.titles == TITLES and shown.loaded == shown.total == 8 and "Not drawn" not in shown.text
+    assert "Softmax3D over 16 angles" in shown.text and "validation scenes of data[seed=0]" in shown.text
+
+
+def test_maps_runs_that_predate_the_artifact_are_named(mlflow_server, tmp_path, capsys):
+    name, study = _study(tmp_path, MAPS_WITHOUT_ARTIFACT)
+    log_sweep(mlflow_server, study, artifacts=None)
+    code, page, err = _report(mlflow_server, name, tmp_path, capsys)
+    assert code == 0 and page is not None, err
+    text = check_page(page).text
+    found = re.search(r"Not drawn: no affordance maps logged \(run (\w+) of stage maps has no "
+                      r"affordance_maps/maps.npz: it predates that artifact\)", text)  # fmt: skip
+    assert found, text

@@ -1,9 +1,10 @@
 """``ablations``: the command line of the platform (``sweep``, ``runs``, ``ui``, ``replay``).
 
 Each command group registers its own subparser and handler (``handler(args) -> exit code``); another
-group (``report``, ``cell``) plugs in by adding its module to ``COMMAND_MODULES``, a module with
-``register(subparsers)``. Handlers import heavy libraries (ray, mlflow) lazily, and a sweep validates
-its study file before anything is started.
+group (``report``, ``cell``) plugs in as an entry point of the ``ablations.commands`` group (a package's
+``[project.entry-points."ablations.commands"]`` in its pyproject.toml, naming its ``register(subparsers)``),
+so the platform never names the packages that extend it. Handlers import heavy libraries (ray, mlflow)
+lazily, and a sweep validates its study file before anything is started.
 
 Exit codes: 0 ok, 1 some trial failed (or the tracking server would not start), 2 bad input,
 130 interrupted.
@@ -13,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib
 import os
 import signal
 import sys
@@ -25,8 +25,8 @@ from typing import Any
 
 from rich.console import Console
 
-# Modules that add command groups: each defines ``register(subparsers: argparse._SubParsersAction)``.
-COMMAND_MODULES: tuple[str, ...] = ("dashboards.cli", "ablations.cli_cell")
+COMMAND_GROUP = "ablations.commands"
+"""Entry-point group of the command groups that plug in: each names ``register(subparsers)``."""
 UI_DEFAULT_PORT = 5000
 
 Handler = Callable[[argparse.Namespace], int]
@@ -276,9 +276,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for register in (_register_sweep, _register_runs, _register_ui, _register_replay):
         register(sub)
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+    for register in plugged_commands():
+        register(sub)
     return parser
+
+
+def plugged_commands() -> list[Callable[[Any], None]]:
+    """The ``register`` functions of the installed ``ablations.commands`` entry points, by name (an
+    entry point installed twice, e.g. by two copies of one package on the path, registers once)."""
+    from importlib.metadata import entry_points
+
+    found = {point.name: point for point in entry_points(group=COMMAND_GROUP)}
+    return [found[name].load() for name in sorted(found)]
 
 
 @contextlib.contextmanager
