@@ -90,6 +90,17 @@ class StepContext(Protocol):
         """Log a rerun recording of an episode, so that ``ablations replay`` finds it."""
         ...
 
+    def log_model(self, model: Any, *, name: str, **kwargs: Any) -> str:
+        """Log a torch module as an MLflow model named ``name`` (``mlflow.pytorch.log_model``'s keywords:
+        ``metadata``...; ``signature`` as plain data, ``{"inputs": [{"name", "dtype", "shape"}, ...],
+        "outputs": [...]}``); its URI. The platform registers it under the study and stage."""
+        ...
+
+    def registered_model(self, uri: str, *, field: str = "models") -> Upstream:
+        """The trial behind a registered model ``models:/NAME@ALIAS``, read as an upstream trial; a
+        ``ValueError`` naming ``field`` and the value where it names no model."""
+        ...
+
     def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None = None) -> list[R]:
         """Apply a picklable ``fn`` to every item, possibly in parallel on a pool; results in item order."""
         ...

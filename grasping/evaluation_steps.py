@@ -146,9 +146,14 @@ def evaluate_in_sim(
 
 def _models(ctx: StepContext, models: tuple[str, ...] | list[str]) -> dict[str, Any]:
     """Model name -> the upstream trial holding it: a needed stage is one model named by the stage; a
-    gathered stage gives one model per trial, named by its grid values (``teacher:label_fraction:0.1``)."""
+    gathered stage gives one model per trial, named by its grid values (``teacher:label_fraction:0.1``);
+    a registered model ``models:/NAME@ALIAS`` is the trial its alias names, named ``NAME:ALIAS``."""
     out: dict[str, Any] = {}
-    for stage in models:
+    for i, stage in enumerate(models):
+        if stage.startswith(REGISTERED_PREFIX):
+            up = ctx.registered_model(stage, field=f"evaluate_in_sim models[{i}]")
+            out[registered_label(stage)] = up
+            continue
         try:
             out[stage] = ctx.upstream(stage)
             continue
@@ -200,6 +205,25 @@ def _evaluate(ctx: StepContext, setup: EvalSetup, *, mode: str, picks: int | Non
 
 MODEL_STEPS = ("train_teacher", "train_student", "train_student_online", "train_affordance")
 """Steps whose runs hold a model (``model/model.pt``): what an evaluation may name in ``models``."""
+REGISTERED_PREFIX = "models:/"
+_NOT_ALIAS = re.compile(r"[^\w\-]")
+"""An evaluation's ``models`` entry that names a registered model, ``models:/NAME@ALIAS`` (resolved when the
+trial runs: ``ctx.registered_model``), rather than a stage."""
+
+
+def registered_label(model: str) -> str:
+    """How an evaluation names ``models:/NAME@ALIAS`` in its metrics and ``pairs``: ``NAME:ALIAS``, the alias
+    in the characters MLflow allows it (``.`` as ``_``: ``label_fraction-student:f0_2``)."""
+    name, _, alias = model[len(REGISTERED_PREFIX):].rpartition("@")
+    return f"{name}:{_NOT_ALIAS.sub('_', alias)}"
+
+
+def _registered_problem(model: str) -> str | None:
+    """Why a ``models:/`` entry is not ``models:/NAME@ALIAS``, or None."""
+    name, at, alias = model[len(REGISTERED_PREFIX):].rpartition("@")
+    if at and name and alias:
+        return None
+    return f"{model!r}: a registered model is named models:/NAME@ALIAS, e.g. models:/label_fraction-student@f0.2"
 
 
 def _values(params: Mapping[str, Any], grid: Mapping[str, list], name: str, default: Any) -> list[tuple[str, Any]]:
@@ -224,6 +248,8 @@ def _pair_problem(name: Any, *, models: list[str], gather: tuple[str, ...], grid
     gathered one with values of its grid), or None."""
     if not isinstance(name, str):
         return f"{name!r} is not a model name"
+    if name in {registered_label(m) for m in models if m.startswith(REGISTERED_PREFIX)}:
+        return None
     stage, *rest = name.split(":")
     if stage not in models:
         return f"{name!r}: {stage!r} is not one of the models {models}"
@@ -273,6 +299,11 @@ def check_stage(*, step: str, params: Mapping[str, Any], grid: Mapping[str, list
                                   "record_episodes": rec_at, "inference": inf_at}.get(problem[0], f"params.{problem[0]}")
                             return at, problem[1]
                 for i, model in enumerate(models):
+                    if isinstance(model, str) and model.startswith(REGISTERED_PREFIX):
+                        problem = _registered_problem(model)
+                        if problem:
+                            return f"{models_at}.{i}", problem
+                        continue
                     if model not in needs:
                         return f"{models_at}.{i}", (f"model {model!r} is not a stage this one needs; needs: "
                                                     f"{', '.join(needs) or 'none'}")

@@ -315,7 +315,8 @@ def evaluation_problem(*, mode: Any, picks: Any, models: Any, record_episodes: A
     if mode == "episodes" and picks is None:
         return "picks", "episodes mode needs picks (picks per model, e.g. 25000 as in the paper)"
     if not isinstance(models, (list, tuple)) or not models or len(set(models)) != len(models):
-        return "models", f"{models!r}: must be a non-empty list of distinct upstream stage names"
+        return "models", (f"{models!r}: must be a non-empty list of distinct upstream stage names "
+                          "(or registered models, models:/NAME@ALIAS)")
     if isinstance(record_episodes, bool) or not isinstance(record_episodes, int) or record_episodes < 0:
         return "record_episodes", f"{record_episodes!r}: must be an integer >= 0"
     return None

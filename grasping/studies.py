@@ -30,6 +30,7 @@ from grasping.data.torch_dataset import GraspDataset
 from grasping.episode import collect_attempts, episode_id
 from grasping.learning.config import TrainConfig
 from grasping.learning.persist import load_model, save_model
+from grasping.model_card import log_network
 from grasping.learning.batch_labeller import (
     INPUT_COLUMNS,
     TeacherBatchLabeller,
@@ -163,8 +164,11 @@ def _log_history(ctx: StepContext, history: list[dict[str, float]]) -> None:
 
 
 def _save(ctx: StepContext, model: torch.nn.Module, *, role: str, meta: dict[str, Any]) -> None:
-    path = save_model(model, ctx.workdir / MODEL_FILE, meta={"role": role, **meta})
+    """The project's model file (what every loader reads) and the same network as an MLflow model."""
+    meta = {"role": role, **meta}
+    path = save_model(model, ctx.workdir / MODEL_FILE, meta=meta)
     ctx.log_artifact(path, "model")
+    log_network(ctx, model, role=role, meta=meta)
 
 
 def collect_sim_dataset(ctx: StepContext, *, n_human: int = 2000, n_robot: int = 3000) -> dict[str, Any]:

@@ -35,6 +35,10 @@ class InlineContext:
     params: dict[str, Any] = field(default_factory=dict)
     metrics: list[tuple[dict[str, float], int | None]] = field(default_factory=list)
     episodes: list[Path] = field(default_factory=list)
+    models: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """What ``log_model`` was given, by name: the module and the keywords (signature, metadata)."""
+    registered: dict[str, InlineUpstream] = field(default_factory=dict)
+    """``models:/NAME@ALIAS`` -> the trial it names, for ``registered_model``."""
 
     def __post_init__(self) -> None:
         for sub in ("work", "checkpoints", "artifacts"):
@@ -79,6 +83,15 @@ class InlineContext:
     def log_episode(self, rrd_path: Path) -> None:
         self.log_artifact(rrd_path, "episodes")
         self.episodes.append(self.artifact_root / "episodes" / Path(rrd_path).name)
+
+    def log_model(self, model: Any, *, name: str, **kwargs: Any) -> str:
+        self.models[name] = {"model": model, **kwargs}
+        return f"models:/inline-{name}"
+
+    def registered_model(self, uri: str, *, field: str = "models") -> InlineUpstream:
+        if uri not in self.registered:
+            raise ValueError(f"{field}: {uri!r}: no such registered model alias")
+        return self.registered[uri]
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any], *, num_workers: int | None = None) -> list[Any]:
         return [fn(item) for item in items]

@@ -1,9 +1,10 @@
 """Booked slots become jobs: the scheduler that runs each booking in its slot, and the job's ``ctx``.
 
 A booking names a study the cell service knows (a study file with one stage whose step drives the
-cell), the models to judge (MLflow run ids, ``name=RUN_ID`` or bare) and how much work the job wants in
-all. When its slot begins the scheduler marks it running, fetches the model files from MLflow, reopens
-the job's one MLflow run (tag ``ablations.cell_job``; a job spans its owner's slots) and calls the step
+cell), the models to judge (MLflow run ids or registered models ``models:/NAME@ALIAS``, as ``name=REF``
+or bare) and how much work the job wants in all. When its slot begins the scheduler marks it running,
+resolves each alias to its run (so a job judges what the alias names when its slot starts), fetches the
+model files from MLflow, reopens the job's one MLflow run (tag ``ablations.cell_job``; a job spans its owner's slots) and calls the step
 with a ``CellJobContext``: a trial context plus ``cell`` (the hardware actor) and ``keep_going``, which
 records progress in the slot book and answers False once the slot is about to end or was cancelled.
 The step stops between picks, returns, and the booking ends ``done`` or ``interrupted`` (resumable).
@@ -27,6 +28,7 @@ from mlflow.exceptions import MlflowException
 
 from ablations.cell import RemoteCell, describe_error
 from ablations.context import TrialContext, TrialTask, UpstreamInfo, UpstreamRun
+from ablations.registry import MODELS_SCHEME, UnknownModel, resolve_alias
 from ablations.slotbook import Booking, BookingRefused, SlotBook
 from ablations.spec import Study, import_step
 from ablations.track import RESULT_ARTIFACT, TAG_EPISODES, TAG_ERROR, TAG_ROLE, TAG_STAGE, Tracker, log_params
@@ -39,18 +41,24 @@ log = logging.getLogger("ablations.cell")
 
 
 def parse_model_ref(ref: str) -> tuple[str | None, str]:
-    """``name=RUN_ID`` -> (name, run id); a bare run id -> (None, run id)."""
+    """``name=RUN_ID`` or ``name=models:/NAME@ALIAS`` -> (name, run id or reference); bare -> (None, it)."""
     name, sep, run_id = ref.partition("=")
     return (name.strip(), run_id.strip()) if sep else (None, ref.strip())
 
 
 def resolve_models(client: MlflowClient, models: Sequence[str], *, artifact: str) -> dict[str, str]:
     """Model name -> run id, each run checked on the tracking server to exist and hold ``artifact``;
-    refused with reason ``unknown_model`` otherwise. A bare run id is named by its run's stage tag."""
+    refused with reason ``unknown_model`` otherwise. A registered model ``models:/NAME@ALIAS`` is the run of
+    the version its alias names now (``ablations.registry``). A bare one is named by its run's stage tag."""
     out: dict[str, str] = {}
     folder, _, file = artifact.rpartition("/")
-    for ref in models:
+    for i, ref in enumerate(models):
         name, run_id = parse_model_ref(ref)
+        if run_id.startswith(MODELS_SCHEME):
+            try:
+                run_id = str(resolve_alias(client, run_id, field=f"models[{i}]").run_id)
+            except UnknownModel as e:
+                raise BookingRefused("unknown_model", str(e)) from None
         try:
             run = client.get_run(run_id)
         except MlflowException:

@@ -214,7 +214,9 @@ def register(sub: Any) -> None:
     clients.append(p)
     p = csub.add_parser("book", help="book a slot of cell time for a study")
     p.add_argument("study", help="a study the cell runs, e.g. real_eval")
-    p.add_argument("--models", nargs="+", required=True, metavar="NAME=RUN_ID", help="MLflow runs of the models, in order")
+    p.add_argument("--models", nargs="+", required=True, metavar="NAME=RUN_ID",
+                   help="the models, in order: MLflow run ids or registered models models:/NAME@ALIAS "
+                        "(e.g. models:/label_fraction-student@f0.2), each bare or as name=REF")
     p.add_argument("--start", required=True, help="ISO time, now or now+10m")
     p.add_argument("--length", required=True, type=parse_length, help="e.g. 90s, 30m, 4h")
     p.add_argument("--picks", type=int, help="picks the job wants in all (over all its slots)")

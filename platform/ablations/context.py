@@ -2,15 +2,17 @@
 
 ``TrialContext`` satisfies the step-context protocol structurally (the platform does not import the
 science): ``scale``, ``seed``, ``cpus``, ``workdir``, ``checkpoint_dir``, ``upstream(stage)``,
-``log_params``, ``log_metrics``, ``log_artifact``, ``log_episode`` and ``map``. It logs into the trial's
-child run through the tracking server whose URI the driver passed in, so workers on any node write to
-the same place and never touch the database behind it.
+``log_params``, ``log_metrics``, ``log_artifact``, ``log_episode``, ``log_model``, ``registered_model`` and
+``map``. It logs into the trial's child run through the tracking server whose URI the driver passed in, so
+workers on any node write to the same place and never touch the database behind it. A Parquet dataset a
+step logs or reads from an upstream trial becomes a dataset input of the run (``ablations.datasets``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import math
 import os
 import shutil
@@ -18,20 +20,26 @@ import tempfile
 import time
 import uuid
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 import mlflow.artifacts
 from mlflow import MlflowClient
+from mlflow.entities import LoggedModelInput
 
 from ablations.checkpoints import CheckpointSync
+from ablations.datasets import INPUT, PRODUCED, log_parquet_input
 from ablations.pool import PoolMapper, PoolStats
+from ablations.registry import TAG_MODEL, TAG_REGISTERED, AliasRef, parse_alias_ref, resolve_alias
 from ablations.spec import import_step
 from ablations.track import (
     EPISODES_DIR,
+    RESULT_ARTIFACT,
     STEP_SECONDS,
     TAG_EPISODES,
+    TAG_KEY,
+    TAG_STAGE,
     TAG_STEP_STARTED,
     ArtifactRejected,
     guard_uploads,
@@ -43,6 +51,7 @@ from ablations.track import (
 
 T = TypeVar("T")
 R = TypeVar("R")
+_log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -107,10 +116,13 @@ class InProcessMapper:
 class UpstreamRun:
     """A finished upstream trial: its stage, params (seed included), result and artifacts."""
 
-    def __init__(self, info: UpstreamInfo, *, tracking_uri: str, cache_root: Path) -> None:
+    def __init__(self, info: UpstreamInfo, *, tracking_uri: str, cache_root: Path,
+                 on_read: Callable[[UpstreamRun, str, Path], None] | None = None) -> None:
+        """``on_read(self, path, local)``: told of every artifact read (the trial logs Parquet ones as inputs)."""
         self._info = info
         self._uri = tracking_uri
         self._cache = cache_root
+        self._on_read = on_read
 
     @property
     def stage(self) -> str:
@@ -139,6 +151,12 @@ class UpstreamRun:
 
     def artifact(self, path: str) -> Path:
         """A local copy of artifact ``path`` of the upstream run, cached by run id and path."""
+        target = self._fetch(path)
+        if self._on_read is not None:
+            self._on_read(self, path.strip("/"), target)
+        return target
+
+    def _fetch(self, path: str) -> Path:
         rel = path.strip("/")
         target = self._cache / self.run_id / rel
         if target.exists():
@@ -186,9 +204,11 @@ class TrialContext:
         self._checkpoint_dir.mkdir(parents=True, exist_ok=True)
         self._workdir = Path(tempfile.mkdtemp(prefix=f"ablations-{task.key}-"))
         self._upstream = {
-            stage: UpstreamRun(info, tracking_uri=task.tracking_uri, cache_root=root / "cache")
+            stage: UpstreamRun(info, tracking_uri=task.tracking_uri, cache_root=root / "cache",
+                               on_read=self._log_input)
             for stage, info in task.upstream.items()
         }
+        self._inputs: set[tuple[str, str]] = set()
         if pooled:
             mapper = PoolMapper(cpus=task.reserved_cpus, gpus=task.gpus, actors=task.actors, on_stats=self.record_pool)
         self._mapper = mapper or InProcessMapper()
@@ -246,10 +266,50 @@ class TrialContext:
         local_path = Path(local_path)
         if local_path.is_dir():
             self._client.log_artifacts(self.run_id, str(local_path), artifact_path)
+            logged_at = artifact_path or ""
         elif local_path.is_file():
             self._client.log_artifact(self.run_id, str(local_path), artifact_path)
+            logged_at = f"{artifact_path.strip('/')}/{local_path.name}" if artifact_path else local_path.name
         else:
             raise FileNotFoundError(f"log_artifact: {local_path} does not exist")
+        if logged_at:  # a Parquet dataset is also a dataset input of the run that made it (ablations.datasets)
+            self._log_dataset(local_path, source_run_id=self.run_id, artifact_path=logged_at, context=PRODUCED)
+
+    def _log_input(self, upstream: UpstreamRun, path: str, local: Path) -> None:
+        """An upstream artifact this trial read: a Parquet dataset becomes one of its dataset inputs, once."""
+        if (upstream.run_id, path) in self._inputs:
+            return
+        self._inputs.add((upstream.run_id, path))
+        self._log_dataset(local, source_run_id=upstream.run_id, artifact_path=path, context=INPUT)
+
+    def _log_dataset(self, local: Path, *, source_run_id: str, artifact_path: str, context: str) -> None:
+        try:
+            log_parquet_input(self._client, run_id=self.run_id, local_path=local, source_run_id=source_run_id,
+                              artifact_path=artifact_path, context=context)
+        except Exception as e:  # noqa: BLE001 - lineage is a courtesy: an hour of training never fails for it
+            _log.warning("dataset input %s of run %s not logged: %s", artifact_path, source_run_id, e)
+
+    def registered_model(self, uri: str, *, field: str = "models") -> UpstreamRun:
+        """The finished run behind ``models:/NAME@ALIAS`` (``ablations.registry``), read as an upstream trial:
+        its stage, params, result and artifacts (``model/model.pt``); ``UnknownModel`` naming ``field`` and
+        the value where the alias names nothing."""
+        version = resolve_alias(self._client, uri, field=field)
+        run_id = str(version.run_id)
+        run = self._client.get_run(run_id)
+        ref = parse_alias_ref(uri)
+        assert isinstance(ref, AliasRef)  # resolve_alias refused anything else
+        # What the alias meant when this trial read it (an alias moves; the trial's key does not).
+        self._client.set_tag(self.run_id, f"{TAG_REGISTERED}.{ref.label}", f"{run_id} (version {version.version})")
+        if getattr(version, "model_id", None):  # the logged model as an input: MLflow links the two runs
+            with contextlib.suppress(Exception):
+                self._client.log_inputs(self.run_id, models=[LoggedModelInput(model_id=version.model_id)])
+        info = UpstreamInfo(stage=run.data.tags.get(TAG_STAGE, ref.name), key=run.data.tags.get(TAG_KEY, run_id),
+                            run_id=run_id, params=dict(run.data.params), result={}, name=ref.label)
+        cache = self._root / "cache"
+        result = json.loads(UpstreamRun(info, tracking_uri=self._task.tracking_uri, cache_root=cache)
+                            .artifact(RESULT_ARTIFACT).read_text())
+        return UpstreamRun(replace(info, result=result), tracking_uri=self._task.tracking_uri, cache_root=cache,
+                           on_read=self._log_input)
 
     def log_episode(self, rrd_path: Path) -> None:
         rrd_path = Path(rrd_path)
@@ -289,19 +349,38 @@ class TrialContext:
 
         ``pip_requirements`` defaults to this torch version: inferring them would load the model again
         in a subprocess, seconds per model on a small machine. Without an ``input_example`` the model is
-        pickled (MLflow's traced ``pt2`` format needs one to trace ``forward``).
+        pickled (MLflow's traced ``pt2`` format needs one to trace ``forward``); pass a ``signature``
+        (MLflow's, or as plain data: ``tensor_signature``).
+        The run is tagged with the URI (``ablations.registry.TAG_MODEL``): the driver registers the model
+        as ``<study>-<stage>@<alias>`` when the sweep ends.
         """
         import mlflow.pytorch  # lazily: only steps that log models pay for importing the flavour
         import torch
 
         kwargs.setdefault("pip_requirements", [f"torch=={torch.__version__.split('+')[0]}"])
+        if isinstance(kwargs.get("signature"), Mapping):
+            kwargs["signature"] = tensor_signature(kwargs["signature"])
         if kwargs.get("input_example") is None:
             kwargs.setdefault("serialization_format", "pickle")
         info = mlflow.pytorch.log_model(model, name=name, run_id=self.run_id, **kwargs)
+        self._client.set_tag(self.run_id, TAG_MODEL, str(info.model_uri))
         return str(info.model_uri)
 
     def close(self) -> None:
         shutil.rmtree(self._workdir, ignore_errors=True)
+
+
+def tensor_signature(spec: Mapping[str, Any]) -> Any:
+    """MLflow's signature from plain data: ``{"inputs": [{"name", "dtype", "shape"}, ...], "outputs": [...]}``
+    (a step describes its tensors without importing mlflow)."""
+    import numpy as np
+    from mlflow.models import ModelSignature
+    from mlflow.types.schema import Schema, TensorSpec
+
+    def schema(specs: Any) -> Schema:
+        return Schema([TensorSpec(np.dtype(s["dtype"]), tuple(s["shape"]), s.get("name")) for s in specs])
+
+    return ModelSignature(inputs=schema(spec["inputs"]), outputs=schema(spec["outputs"]) if "outputs" in spec else None)
 
 
 def _writable_root(root: Path) -> Path:

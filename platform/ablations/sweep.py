@@ -40,6 +40,7 @@ from ablations.driver import Driver
 from ablations.gitinfo import git_info
 from ablations.plan import Plan, Trial, build_plan
 from ablations.progress import Summary, SweepProgress, build_summary, print_summary
+from ablations.registry import register_sweep_models
 from ablations.pool import cluster_cpus
 from ablations.runtime import alive_nodes, check_ray_address, check_tracking, infeasible, needs_of, ray_runtime
 from ablations.spec import Study
@@ -279,6 +280,7 @@ def _run_locked(
             status = "FAILED" if any(r.status == FAILED for r in records.values()) else "FINISHED"
         finally:
             tracker.close_parent(parent_id, status=status, records=records.values())
+        register_sweep_models(tracker, study=study.name, records=records.values(), console=console)
 
     ordered = [records[t.key] for t in plan]
     failed = [r for r in ordered if r.status == FAILED]
