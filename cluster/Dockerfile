@@ -15,7 +15,6 @@ COPY pyproject.toml README.md ./
 COPY grasping grasping
 COPY platform platform
 COPY dashboards dashboards
-COPY rates rates
 COPY experiments experiments
 # psycopg2: MLflow's PostgreSQL backend store. boto3: its S3 (MinIO) artifact store.
 RUN pip install --no-cache-dir -e . "psycopg2-binary>=2.9" "boto3>=1.34" \

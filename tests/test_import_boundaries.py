@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-ROOTS = {"grasping": REPO / "grasping", "dashboards": REPO / "dashboards", "rates": REPO / "rates",
+ROOTS = {"grasping": REPO / "grasping", "dashboards": REPO / "dashboards", "rates": REPO / "platform" / "rates",
          "ablations": REPO / "platform" / "ablations"}  # fmt: skip
 
 FORBIDDEN = {
