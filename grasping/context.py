@@ -80,7 +80,18 @@ class StepContext(Protocol):
 
     def log_params(self, params: Mapping[str, Any]) -> None: ...
 
-    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None: ...
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None, *, batched: bool = False) -> None:
+        """Metrics at ``step``, readable while the trial runs; ``batched``: frequent points (a loss every few
+        steps) sent together within seconds rather than one request each."""
+        ...
+
+    def report_progress(self, *, done: float, total: float, unit: str) -> None:
+        """How far the step is, e.g. ``done=3, total=8, unit="epoch"``: the sweep shows it with an ETA."""
+        ...
+
+    def log_system_metrics(self) -> None:
+        """Record this machine's CPU, memory, disk and GPU use into the run until the step ends (training)."""
+        ...
 
     def log_artifact(self, local_path: Path, artifact_path: str | None = None) -> None:
         """Log a file or a directory (its contents) under ``artifact_path``."""
@@ -101,8 +112,10 @@ class StepContext(Protocol):
         ``ValueError`` naming ``field`` and the value where it names no model."""
         ...
 
-    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None = None) -> list[R]:
-        """Apply a picklable ``fn`` to every item, possibly in parallel on a pool; results in item order."""
+    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None = None,
+            on_done: Callable[[T, R], None] | None = None) -> list[R]:
+        """Apply a picklable ``fn`` to every item, possibly in parallel on a pool; results in item order.
+        ``on_done(item, result)`` runs in the step's process as each item finishes (to count progress)."""
         ...
 
     def serve(self, factory: Callable[[], Callable[[list], list]], *, max_batch: int = 64,

@@ -186,8 +186,11 @@ def _evaluate(ctx: StepContext, setup: EvalSetup, *, mode: str, picks: int | Non
               record_episodes: int, score_with_proxy: bool, pairs: list[list[str]] | None,
               trained: dict[str, Any], proxy: tuple[Sequence[str], Sequence[str]]) -> dict[str, Any]:
     started = time.perf_counter()
+    per_model = int(picks) if mode == "episodes" else len(states or [])
+    # Each finished job's picks count towards the trial's progress while the pool still works.
+    map_fn = functools.partial(ctx.map, on_done=PickMeter(ctx, total=per_model * len(setup.models)))
     if mode == "episodes":
-        by_model, recordings, jobs = run_episodes(setup=setup, picks=int(picks), map_fn=ctx.map,
+        by_model, recordings, jobs = run_episodes(setup=setup, picks=int(picks), map_fn=map_fn,
                                                   record_episodes=record_episodes)
         for (name, episode), blob in sorted(recordings.items()):
             path = ctx.workdir / "episodes" / f"{name}-episode{episode:03d}.rrd"
@@ -195,12 +198,25 @@ def _evaluate(ctx: StepContext, setup: EvalSetup, *, mode: str, picks: int | Non
             path.write_bytes(blob)
             ctx.log_episode(path)
     else:
-        by_model, jobs = run_bank(setup=setup, states=states or [], map_fn=ctx.map)
+        by_model, jobs = run_bank(setup=setup, states=states or [], map_fn=map_fn)
     wall = time.perf_counter() - started
     return report_evaluation(ctx, mode=mode, by_model=by_model, jobs=jobs, wall_s=wall,
                              score_with_proxy=score_with_proxy,
                              compare=None if pairs is None else [(str(a), str(b)) for a, b in pairs],
                              trained=trained, proxy_protocols=proxy[0], proxy_statistics=proxy[1])
+
+
+class PickMeter:
+    """The picks done of all the models' ``total``, reported as the trial's progress (``on_done`` of its map)."""
+
+    def __init__(self, ctx: StepContext, *, total: int) -> None:
+        self._ctx, self.total, self.done = ctx, total, 0
+        ctx.report_progress(done=0, total=total, unit="picks")
+
+    def __call__(self, _job: Any, result: Any) -> None:
+        # an episode may end past the picks asked of its model: those are not counted in the result either
+        self.done = min(self.total, self.done + len(result.records))
+        self._ctx.report_progress(done=self.done, total=self.total, unit="picks")
 
 
 MODEL_STEPS = ("train_teacher", "train_student", "train_student_online", "train_affordance")

@@ -30,6 +30,7 @@ from grasping.data.torch_dataset import GraspDataset
 from grasping.episode import collect_attempts, episode_id
 from grasping.learning.config import TrainConfig
 from grasping.learning.persist import load_model, save_model
+from grasping.live_training import LiveTraining
 from grasping.model_card import log_network
 from grasping.learning.batch_labeller import (
     INPUT_COLUMNS,
@@ -158,11 +159,6 @@ def _part(table: GraspTable, splits: dict[str, list[str]], name: str, *, source:
     return part.select(source=source) if source is not None else part
 
 
-def _log_history(ctx: StepContext, history: list[dict[str, float]]) -> None:
-    for epoch, metrics in enumerate(history):
-        ctx.log_metrics({k: float(v) for k, v in metrics.items() if np.isfinite(v)}, step=epoch)
-
-
 def _save(ctx: StepContext, model: torch.nn.Module, *, role: str, meta: dict[str, Any]) -> None:
     """The project's model file (what every loader reads) and the same network as an MLflow model."""
     meta = {"role": role, **meta}
@@ -212,11 +208,12 @@ def train_affordance(ctx: StepContext, *, epochs: int | None = None) -> dict[str
     table, splits = _dataset(ctx)
     train = GraspDataset(_part(table, splits, "train"), n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 10))
     val = GraspDataset(_part(table, splits, "val"), n_angles=scale.n_angles, augment=None, seed=0)
+    live = LiveTraining(ctx)  # epochs, step losses, progress and system metrics as it trains
     model, history = train_proxy(
         train, val_ds=val, net_config=scale.proxy_net, train_config=_train_config(scale.proxy_train, epochs),
-        seed=_seed(ctx, 11), checkpoint_dir=ctx.checkpoint_dir, progress=False,
+        seed=_seed(ctx, 11), checkpoint_dir=ctx.checkpoint_dir, progress=False, hooks=live.hooks,
     )
-    _log_history(ctx, history)
+    live.finish(history)
     _save(ctx, model, role="proxy", meta={"scale": scale.name})
     kept = history[int(history[-1].get("best_epoch", len(history) - 1))]  # the epoch whose weights it keeps
     return {
@@ -257,12 +254,14 @@ def train_teacher(
     train = GraspDataset(labelled, n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 21, *salt))
     val = GraspDataset(_part(table, splits, "val", source="human"), n_angles=scale.n_angles, augment=None, seed=0)
     proxy = load_model(ctx.upstream("proxy").artifact(MODEL_FILE))
+    live = LiveTraining(ctx)  # epochs, step losses, progress and system metrics as it trains
     model, history = fit_teacher(
         train, val_ds=val, proxy=proxy, net_config=scale.grasp_net,
         train_config=_train_config(scale.grasp_train, epochs), seed=_seed(ctx, 22, *salt),
         checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
+        hooks=live.hooks,
     )
-    _log_history(ctx, history)
+    live.finish(history)
     _save(ctx, model, role="teacher", meta={"label_fraction": label_fraction, "scale": scale.name})
     return {**_grasp_result(history, len(train), role="teacher"), "n_labels": len(labelled)}
 
@@ -410,14 +409,16 @@ def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str
                                top_n=int(upstream.params.get("top_n", 1))),
             n_angles=scale.n_angles, augment=None, seed=0)
     proxy = load_model(ctx.upstream("proxy").artifact(MODEL_FILE))
+    live = LiveTraining(ctx)  # epochs, step losses, progress and system metrics as it trains
     model, history = fit_student(
         train, val_ds=val, proxy=proxy, net_config=scale.grasp_net,
         train_config=_train_config(scale.student_train, epochs), seed=_seed(ctx, 41, *salt),
         checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
+        hooks=live.hooks,
         sample_weights=weights, groups=list(labels.scene_id) if label_draw == "one_per_scene" else None,
         teacher_angle_ds=at_teacher,
     )
-    _log_history(ctx, history)
+    live.finish(history)
     _save(ctx, model, role="student", meta={"scale": scale.name, "weighting": weighting, "label_draw": label_draw})
     return _grasp_result(history, len(train), role="student")
 
@@ -448,14 +449,16 @@ def train_student_online(ctx: StepContext, *, angles_sampled: int = 16, top_n: i
         _at_teacher_angles(ctx, scale, val_table, teacher_path=teacher.artifact(MODEL_FILE),
                            angles_sampled=angles_sampled, top_n=top_n),
         n_angles=scale.n_angles, augment=None, seed=0)
+    live = LiveTraining(ctx)  # epochs, step losses, progress and system metrics as it trains
     model, history = fit_student_online(
         train, teacher=load_model(teacher.artifact(MODEL_FILE)), angles_sampled=angles_sampled, top_n=top_n,
         val_ds=val, proxy=load_model(ctx.upstream("proxy").artifact(MODEL_FILE)), net_config=scale.grasp_net,
         train_config=_train_config(scale.student_train, epochs), seed=_seed(ctx, 41, *salt),
         checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
+        hooks=live.hooks,
         teacher_angle_ds=at_teacher,
     )
-    _log_history(ctx, history)
+    live.finish(history)
     _save(ctx, model, role="student", meta={"scale": scale.name, "labels": "online", "angles_sampled": angles_sampled,
                                              "top_n": top_n})
     return _grasp_result(history, len(train), role="student")

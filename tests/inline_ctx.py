@@ -35,6 +35,9 @@ class InlineContext:
     params: dict[str, Any] = field(default_factory=dict)
     metrics: list[tuple[dict[str, float], int | None]] = field(default_factory=list)
     episodes: list[Path] = field(default_factory=list)
+    progress: list[tuple[float, float, str]] = field(default_factory=list)
+    """Every ``report_progress`` as (done, total, unit)."""
+    system_metrics: bool = False
     models: dict[str, dict[str, Any]] = field(default_factory=dict)
     """What ``log_model`` was given, by name: the module and the keywords (signature, metadata)."""
     registered: dict[str, InlineUpstream] = field(default_factory=dict)
@@ -68,8 +71,14 @@ class InlineContext:
     def log_params(self, params: Mapping[str, Any]) -> None:
         self.params.update(params)
 
-    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None, *, batched: bool = False) -> None:
         self.metrics.append((dict(metrics), step))
+
+    def report_progress(self, *, done: float, total: float, unit: str) -> None:
+        self.progress.append((done, total, unit))
+
+    def log_system_metrics(self) -> None:
+        self.system_metrics = True
 
     def log_artifact(self, local_path: Path, artifact_path: str | None = None) -> None:
         local_path = Path(local_path)
@@ -93,8 +102,13 @@ class InlineContext:
             raise ValueError(f"{field}: {uri!r}: no such registered model alias")
         return self.registered[uri]
 
-    def map(self, fn: Callable[[Any], Any], items: Iterable[Any], *, num_workers: int | None = None) -> list[Any]:
-        return [fn(item) for item in items]
+    def map(self, fn: Callable[[Any], Any], items: Iterable[Any], *, num_workers: int | None = None,
+            on_done: Callable[[Any, Any], None] | None = None) -> list[Any]:
+        items = list(items)
+        out = [fn(item) for item in items]
+        for item, result in zip(items, out) if on_done is not None else ():
+            on_done(item, result)
+        return out
 
     def serve(self, factory: Callable[[], Callable[[list], list]], *, max_batch: int = 64,
               max_wait_ms: float = 2.0) -> Any:

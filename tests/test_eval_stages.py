@@ -123,6 +123,9 @@ def test_gathered_models_of_every_grid_point_are_judged_on_one_bank(tmp_path):
     assert pair["n"] == 3 and out["teacher:label_fraction:1_attempts"] == 3
     logged = {k for metrics, _ in ctx.metrics for k in metrics}
     assert "paired/teacher:label_fraction:1 vs teacher:label_fraction:0.1/diff" in logged
+    # the picks counted as each job finished: the trial's progress in the sweep's display
+    assert ctx.progress[0] == (0, 6, "picks") and ctx.progress[-1] == (6, 6, "picks")
+    assert [done for done, _, _ in ctx.progress] == sorted(done for done, _, _ in ctx.progress)
     # the same stage loads with the models gathered instead of needed
     text = STUDY.replace("needs: [teacher, proxy, bank]", "needs: [proxy, bank]\n    gather: [teacher]")
     assert load_study(_write(tmp_path, text)).stages["evaluate"].gather == ("teacher",)

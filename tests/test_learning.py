@@ -403,10 +403,15 @@ def tiny_net() -> RotationNet:
     return RotationNet(backbone)
 
 
-def test_a_restarted_fit_continues_from_its_last_checkpoint(tmp_path: Path) -> None:
+def noise_items(n: int) -> list:
+    """``n`` training items of faint noise with random labels (seeded)."""
     rng = np.random.default_rng(0)
-    data = [item((rng.random((16, 16)) * 0.03).astype(np.float32), int(rng.integers(16)), int(rng.integers(16)),
-                 int(rng.integers(64)), float(rng.random() < 0.5)) for _ in range(24)]
+    return [item((rng.random((16, 16)) * 0.03).astype(np.float32), int(rng.integers(16)), int(rng.integers(16)),
+                 int(rng.integers(64)), float(rng.random() < 0.5)) for _ in range(n)]
+
+
+def test_a_restarted_fit_continues_from_its_last_checkpoint(tmp_path: Path) -> None:
+    data = noise_items(24)
     config = smoke(epochs=3, batch_size=4)
     torch.manual_seed(0)
     whole = tiny_net()
@@ -442,6 +447,60 @@ def test_a_restarted_fit_continues_from_its_last_checkpoint(tmp_path: Path) -> N
     with pytest.raises(ValueError, match="seed=7"):
         fit(tiny_net(), data, loss_fn=ImitationLoss(), config=config, seed=8, checkpoint_dir=tmp_path / "b",
             progress=False)
+
+
+class _Crash(Exception):
+    """A training run that stops after an epoch, its checkpoint written."""
+
+
+def test_fit_tells_its_hooks_each_epoch_the_loss_every_few_steps_and_the_epochs_done(tmp_path: Path) -> None:
+    from grasping.learning.hooks import TrainHooks
+
+    data = noise_items(24)
+    config = smoke(epochs=3, batch_size=4)  # 6 steps an epoch, 18 in all
+    seen: dict[str, list] = {"epoch": [], "step": [], "progress": []}
+    hooks = TrainHooks(on_epoch=lambda r: seen["epoch"].append(r["epoch"]),
+                       on_step=lambda step, loss: seen["step"].append((step, loss)),
+                       on_progress=lambda done, total: seen["progress"].append((done, total)), every=4)
+
+    def crash_after_second(record: dict[str, float]) -> None:
+        if record["epoch"] == 1:
+            raise _Crash
+
+    torch.manual_seed(0)
+    with pytest.raises(_Crash):
+        fit(tiny_net(), data, loss_fn=ImitationLoss(), config=config, seed=7, checkpoint_dir=tmp_path, progress=False,
+            on_epoch=crash_after_second, hooks=hooks)
+    assert seen["epoch"] == [0.0] and seen["progress"] == [(0, 3), (1, 3)]
+    assert [s for s, _ in seen["step"]] == [4, 8, 12]  # global steps, every 4th, across the epoch boundary
+    assert all(np.isfinite(loss) and loss > 0 for _, loss in seen["step"])
+    # Resumed after the checkpointed epochs: the count starts there and the steps count on.
+    seen.update(epoch=[], step=[], progress=[])
+    history = fit(tiny_net(), data, loss_fn=ImitationLoss(), config=config, seed=7, checkpoint_dir=tmp_path,
+                  progress=False, hooks=hooks)
+    assert seen["epoch"] == [2.0] and seen["progress"] == [(2, 3), (3, 3)] and len(history) == 3
+    assert [s for s, _ in seen["step"]] == [16]
+    with pytest.raises(ValueError, match="every"):
+        TrainHooks(every=0)
+
+
+def test_a_training_step_logs_its_epochs_as_they_end_and_switches_system_metrics_on(tmp_path: Path) -> None:
+    from grasping.live_training import STEP_LOSS, LiveTraining
+    from tests.inline_ctx import InlineContext
+
+    ctx = InlineContext(tmp_path / "live")
+    live = LiveTraining(ctx, every=2)
+    assert ctx.system_metrics
+    hooks = live.hooks
+    hooks.on_progress(0, 2)
+    hooks.on_step(2, 0.5)
+    hooks.on_epoch({"epoch": 0.0, "train_loss": 0.4, "val_loss": float("nan")})
+    hooks.on_progress(1, 2)
+    assert ctx.metrics == [({STEP_LOSS: 0.5}, 2), ({"epoch": 0.0, "train_loss": 0.4}, 0)]  # NaN left out
+    assert ctx.progress == [(0, 2, "epoch"), (1, 2, "epoch")]
+    # At the end only the epochs not logged as they ran (a resumed run's checkpointed ones) are logged.
+    live.finish([{"epoch": 0.0, "train_loss": 0.4}, {"epoch": 1.0, "train_loss": 0.3}])
+    assert ctx.metrics[2:] == [({"epoch": 1.0, "train_loss": 0.3}, 1)]
 
 
 def test_a_saved_model_describes_itself(tmp_path: Path) -> None:

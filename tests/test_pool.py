@@ -49,13 +49,17 @@ def test_killed_actor_items_are_redone_elsewhere_and_counted_once(tmp_path: Path
 
     killer = threading.Thread(target=kill_victim, daemon=True)
     killer.start()
-    out = run_pool(KillableItem(str(tmp_path), victim=victim), list(range(6)), config=PoolConfig(num_workers=2))
+    told: list[tuple[int, int]] = []
+    out = run_pool(KillableItem(str(tmp_path), victim=victim), list(range(6)), config=PoolConfig(num_workers=2),
+                   on_result=lambda item, result: told.append((item, result["square"])))
     killer.join(timeout=5)
     killed = int((tmp_path / "victim.pid").read_text())
 
     assert [r["square"] for r in out.ordered()] == [x * x for x in range(6)]
     assert out.stats.restarts == 1 and out.stats.requeued == 1 and out.stats.duplicates_dropped == 0
     assert out.stats.items == 6
+    # Each item's result was told as it arrived, once, the lost attempt not at all: a step's progress count.
+    assert sorted(told) == [(x, x * x) for x in range(6)]
     # The victim's item was attempted twice (the second time on another process), completed once.
     attempts = [line.split() for line in (tmp_path / "attempts.txt").read_text().splitlines()]
     victim_pids = [int(pid) for x, pid, _ in attempts if int(x) == victim]

@@ -99,6 +99,33 @@ def test_episodes_are_valid_rrd_files_and_replay_fetches_them(first_run, capsys)
     subprocess.run([str(RERUN), "rrd", "verify", str(path)], check=True, capture_output=True)
 
 
+def test_training_runs_logged_each_epoch_as_it_ended_with_progress_and_system_metrics(first_run, mlflow_server):
+    """Issue 17: live curves (each epoch sent when it ends, the loss every few steps), the progress the
+    sweep showed, and MLflow's system metrics on every training trial, at smoke scale."""
+    from ablations.trialprogress import PROGRESS_TAG, TrialProgress
+
+    outcome, _ = first_run
+    client = MlflowClient(mlflow_server)
+    trainers = [r for r in outcome.records if r.stage in ("proxy", "teacher", "student")]
+    assert len(trainers) == 5
+    for rec in trainers:
+        run = client.get_run(rec.run_id)
+        assert any(k.startswith("system/cpu_utilization") for k in run.data.metrics), sorted(run.data.metrics)
+        assert any(k.startswith("system/system_memory") for k in run.data.metrics)
+        epochs = client.get_metric_history(rec.run_id, "train_loss")
+        assert [m.step for m in epochs] == list(range(len(epochs)))  # every epoch once, at its index
+        # one request per epoch as it ended, not the whole history at the end
+        stamps = [m.timestamp for m in epochs]
+        assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+        progress = TrialProgress.from_tag(run.data.tags[PROGRESS_TAG])
+        assert progress is not None and progress.unit == "epoch" and progress.done == progress.total == len(epochs)
+    steps = [m.step for r in trainers for m in client.get_metric_history(r.run_id, "step_loss")]
+    assert steps and all(s % 10 == 0 for s in steps)  # the loss every 10 optimizer steps, at the global step
+    for rec in (r for r in outcome.records if r.stage in ("evaluate", "paired")):
+        picks = TrialProgress.from_tag(client.get_run(rec.run_id).data.tags[PROGRESS_TAG])
+        assert picks is not None and picks.unit == "picks" and picks.done == picks.total > 0
+
+
 def test_second_run_reuses_every_trial_and_prints_the_same_table(first_run, mlflow_server, capsys):
     outcome, runs = first_run
     again = run_sweep(load_study(STUDY), tracking_uri=mlflow_server, runs_root=runs, scale="smoke")

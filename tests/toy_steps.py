@@ -310,3 +310,18 @@ def resume_elsewhere(ctx: Any, salt: Salt = "") -> dict[str, Any]:
 def gathered_losses(ctx: Any, stage: str = "train", salt: Salt = "") -> dict[str, Any]:
     """Every gathered trial of ``stage``: its name, its lr and the loss it returned."""
     return {"losses": {up.name: [up.params["lr"], up.result["loss"]] for up in ctx.gathered(stage)}}
+
+
+def live(ctx: Any, signal_dir: str, salt: Salt = "") -> dict[str, Any]:
+    """Log an epoch's metric (sent at once), then loss points and progress (queued), then wait for ``go``:
+    what a reader sees of a trial that is still running."""
+    sig = Path(signal_dir)
+    ctx.report_progress(done=1, total=8, unit="epoch")
+    ctx.log_metrics({"val_score": 0.5}, step=2)
+    for step in range(1, 31):
+        ctx.log_metrics({"step_loss": 1.0 / step}, step=step, batched=True)
+    time.sleep(0.3)  # the count moves over time: the display has a rate to give an ETA from
+    ctx.report_progress(done=3, total=8, unit="epoch")
+    announce(sig / "logged", str(os.getpid()))
+    wait_for(sig / "go")
+    return {"waited": True}

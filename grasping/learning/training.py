@@ -23,6 +23,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler, WeightedRandomSampler
 from tqdm.auto import tqdm
 
 from grasping.learning.config import NetConfig, TrainConfig
+from grasping.learning.hooks import TrainHooks
 from grasping.learning.metrics import ema, evaluate_with_proxy
 from grasping.learning.online_labels import LossFn, OnlineLabelLoss
 from grasping.learning.proxy import ProxyLoss, balanced_accuracy_from, balanced_weights, predict_at_labels, success_labels
@@ -78,6 +79,7 @@ def fit(
     ema_keys: Sequence[str] = (),
     ema_alpha: float = 0.8,
     keep_best: str | None = None,
+    hooks: TrainHooks | None = None,
 ) -> list[dict[str, float]]:
     """Train ``model`` in place on ``train_ds`` (data-contract items) and return the per-epoch history.
 
@@ -90,7 +92,8 @@ def fit(
     runs after each epoch's checkpoint is written (log metrics there). ``config.min_steps`` raises the
     epochs of a small training set until they hold that many gradient steps. ``keep_best`` (a metric of
     ``val_fn``, higher is better) leaves ``model`` with the weights of the epoch where it was highest, not
-    the last; every record's ``best_epoch`` says which that is so far.
+    the last; every record's ``best_epoch`` says which that is so far. ``hooks`` (``TrainHooks``) see
+    every epoch, the loss every few steps and the epochs done, as they happen.
     """
     n = len(train_ds)
     if n == 0:
@@ -139,6 +142,10 @@ def fit(
     best_path = None if ckpt_path is None else ckpt_path.with_name(BEST_NAME)
     if keep_best is not None and best_path is not None and best_path.exists() and start_epoch > 0:
         best = torch.load(best_path, map_location=device, weights_only=True)
+    hooks = hooks or TrainHooks()
+    if hooks.on_progress is not None:
+        hooks.on_progress(start_epoch, epochs)
+    window: list[float] = []  # the losses since the last on_step
 
     for epoch in range(start_epoch, epochs):
         # A dataset that draws its augmentation from (seed, epoch, index) must be told the epoch, or every
@@ -179,6 +186,11 @@ def fit(
             scheduler.step()
             losses.append(float(loss.detach()))
             seen += int(batch["depth"].shape[0])
+            window.append(losses[-1])
+            global_step = epoch * steps_per_epoch + step + 1
+            if hooks.on_step is not None and global_step % hooks.every == 0:
+                hooks.on_step(global_step, float(np.mean(window)))
+                window.clear()
             bar.set_postfix(loss=f"{losses[-1]:.4f}")
         bar.close()
         elapsed = time.perf_counter() - t0
@@ -222,6 +234,10 @@ def fit(
             )
         if on_epoch is not None:
             on_epoch(dict(record))
+        if hooks.on_epoch is not None:
+            hooks.on_epoch(dict(record))
+        if hooks.on_progress is not None:
+            hooks.on_progress(epoch + 1, epochs)
         if progress:
             shown = ", ".join(f"{k}={v:.4g}" for k, v in record.items() if k != "epoch")
             tqdm.write(f"epoch {epoch + 1}/{epochs}: {shown}")
@@ -292,6 +308,7 @@ def _train_grasp_net(
     groups: Sequence[object] | np.ndarray | None = None,
     teacher_angle_ds: Dataset | None = None,
     wrap_loss: Callable[[LossFn], LossFn] | None = None,
+    hooks: TrainHooks | None = None,
 ) -> tuple[RotationNet, list[dict[str, float]]]:
     _seed_all(seed)
     model = RotationNet.from_config(net_config)
@@ -302,7 +319,7 @@ def _train_grasp_net(
         seed=seed, checkpoint_dir=checkpoint_dir,
         val_fn=_grasp_val_fn(val_ds, proxy, loss_fn, train_config, seed, allowed_mask, teacher_angle_ds),
         on_epoch=on_epoch, progress=progress, ema_keys=("proxy_success_rate", f"{TEACHER_ANGLE}proxy_success_rate"),
-        sample_weights=sample_weights, groups=groups,
+        sample_weights=sample_weights, groups=groups, hooks=hooks,
     )
     return model, history
 
@@ -319,12 +336,14 @@ def train_teacher(
     progress: bool = True,
     on_epoch: Callable[[dict[str, float]], None] | None = None,
     allowed_mask: np.ndarray | None = None,
+    hooks: TrainHooks | None = None,
 ) -> tuple[RotationNet, list[dict[str, float]]]:
     """Algorithm 1 on labelled attempts. With ``val_ds`` each epoch logs ``val_loss``; with a ``proxy``
     too, the proxy metrics at the dataset's angles and ``proxy_success_rate_ema`` (alpha 0.8)."""
     return _train_grasp_net(
         train_ds, val_ds=val_ds, proxy=proxy, net_config=net_config, train_config=train_config, seed=seed,
         checkpoint_dir=checkpoint_dir, progress=progress, on_epoch=on_epoch, allowed_mask=allowed_mask,
+        hooks=hooks,
     )
 
 
@@ -343,6 +362,7 @@ def train_student(
     sample_weights: Sequence[float] | np.ndarray | None = None,
     groups: Sequence[object] | np.ndarray | None = None,
     teacher_angle_ds: Dataset | None = None,
+    hooks: TrainHooks | None = None,
 ) -> tuple[RotationNet, list[dict[str, float]]]:
     """Algorithm 2's second half: a fresh net trained exactly as the teacher on pseudo-labelled scenes
     (a ``PseudoLabelDataset`` of labelled and unlabelled scenes). ``val_ds`` holds the validation scenes
@@ -358,7 +378,7 @@ def train_student(
     return _train_grasp_net(
         train_ds, val_ds=val_ds, proxy=proxy, net_config=net_config, train_config=train_config, seed=seed,
         checkpoint_dir=checkpoint_dir, progress=progress, on_epoch=on_epoch, allowed_mask=allowed_mask,
-        sample_weights=sample_weights, groups=groups, teacher_angle_ds=teacher_angle_ds,
+        sample_weights=sample_weights, groups=groups, teacher_angle_ds=teacher_angle_ds, hooks=hooks,
     )
 
 
@@ -378,6 +398,7 @@ def train_student_online(
     on_epoch: Callable[[dict[str, float]], None] | None = None,
     allowed_mask: np.ndarray | None = None,
     teacher_angle_ds: Dataset | None = None,
+    hooks: TrainHooks | None = None,
 ) -> tuple[RotationNet, list[dict[str, float]]]:
     """The released code's student: ``train_ds``'s scenes (their own labels unused) labelled by ``teacher``
     on every augmented batch, ``angles_sampled`` angles and the n-th of ``top_n`` drawn per batch
@@ -392,7 +413,7 @@ def train_student_online(
     return _train_grasp_net(
         train_ds, val_ds=val_ds, proxy=proxy, net_config=net_config, train_config=train_config, seed=seed,
         checkpoint_dir=checkpoint_dir, progress=progress, on_epoch=on_epoch, allowed_mask=allowed_mask,
-        teacher_angle_ds=teacher_angle_ds, wrap_loss=online,
+        teacher_angle_ds=teacher_angle_ds, wrap_loss=online, hooks=hooks,
     )
 
 
@@ -406,6 +427,7 @@ def train_proxy(
     checkpoint_dir: Path | str | None = None,
     progress: bool = True,
     on_epoch: Callable[[dict[str, float]], None] | None = None,
+    hooks: TrainHooks | None = None,
 ) -> tuple[RotationNet, list[dict[str, float]]]:
     """Algorithm 3 with balanced resampling; with ``val_ds`` each epoch logs ``val_loss``,
     ``val_accuracy`` and ``val_balanced_accuracy`` (the paper: 80%), and the model returned is the
@@ -428,6 +450,6 @@ def train_proxy(
     history = fit(
         model, train_ds, loss_fn=loss_fn, config=train_config, seed=seed, checkpoint_dir=checkpoint_dir,
         val_fn=val_fn, on_epoch=on_epoch, progress=progress, sample_weights=balanced_weights(success_labels(train_ds)),
-        keep_best="val_balanced_accuracy" if val_fn is not None else None,
+        keep_best="val_balanced_accuracy" if val_fn is not None else None, hooks=hooks,
     )
     return model, history

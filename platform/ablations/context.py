@@ -30,8 +30,9 @@ from mlflow.entities import LoggedModelInput
 
 from ablations.checkpoints import CheckpointSync
 from ablations.datasets import INPUT, PRODUCED, log_parquet_input
-from ablations.pool import PoolMapper, PoolStats
+from ablations.pool import PoolMapper, PoolStats, in_process
 from ablations.registry import TAG_MODEL, TAG_REGISTERED, AliasRef, parse_alias_ref, resolve_alias
+from ablations.runlog import RunLog
 from ablations.spec import import_step
 from ablations.track import (
     EPISODES_DIR,
@@ -48,6 +49,7 @@ from ablations.track import (
     log_result,
     quiet_mlflow,
 )
+from ablations.trialprogress import PROGRESS_TAG, TrialProgress
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -103,14 +105,16 @@ class TrialTask:
 class Mapper(Protocol):
     """How ``ctx.map`` spreads work; the seam where an actor pool plugs in."""
 
-    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None) -> list[R]: ...
+    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None,
+            on_done: Callable[[T, R], None] | None = None) -> list[R]: ...
 
 
 class InProcessMapper:
     """Runs ``fn`` over the items here, in order (no Ray: a ctx built outside a worker)."""
 
-    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None) -> list[R]:
-        return [fn(item) for item in items]
+    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None,
+            on_done: Callable[[T, R], None] | None = None) -> list[R]:
+        return in_process(fn, items, on_done=on_done)
 
 
 class UpstreamRun:
@@ -216,6 +220,10 @@ class TrialContext:
         self._maps = 0
         self.pool_stats: list[PoolStats] = []
         """Stats of every pool ``ctx.map`` ran in this attempt (also logged as ``pool_*`` metrics)."""
+        # Metrics and the progress tag as they happen, frequent ones in batches (ablations.runlog).
+        self._runlog = RunLog(self._client, task.run_id)
+        self._progress: TrialProgress | None = None
+        self._system: Any = None
 
     @property
     def scale(self) -> str:
@@ -259,8 +267,27 @@ class TrialContext:
     def log_params(self, params: Mapping[str, Any]) -> None:
         log_params(self._client, self.run_id, params)
 
-    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
-        log_metrics(self._client, self.run_id, metrics, step=step)
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None, *, batched: bool = False) -> None:
+        """Sent now; ``batched``: queued and sent within a few seconds with other queued points (a loss
+        every few steps), which a hard kill of the worker may lose."""
+        self._runlog.log(metrics, step=step, batched=batched)
+
+    def report_progress(self, *, done: float, total: float, unit: str) -> None:
+        """How far the step is (``done`` of ``total`` ``unit``): the sweep shows it with an ETA."""
+        self._progress = TrialProgress.report(self._progress, done=done, total=total, unit=unit,
+                                              now_ms=int(time.time() * 1000))
+        self._runlog.set_tag(PROGRESS_TAG, self._progress.to_tag())
+
+    def log_system_metrics(self) -> None:
+        """MLflow's system metrics (``system/*``: CPU, memory, disk, network, GPU) for the rest of the attempt."""
+        if self._system is None:
+            from ablations.sysmetrics import start_system_metrics
+
+            self._system = start_system_metrics(run_id=self.run_id, tracking_uri=self._task.tracking_uri) or False
+
+    def flush_logs(self) -> None:
+        """Send the queued points now (raising what a background send failed with)."""
+        self._runlog.flush()
 
     def log_artifact(self, local_path: Path, artifact_path: str | None = None) -> None:
         local_path = Path(local_path)
@@ -319,8 +346,11 @@ class TrialContext:
         self.episodes += 1
         self._client.set_tag(self.run_id, TAG_EPISODES, str(self.episodes))
 
-    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None = None) -> list[R]:
-        return self._mapper.map(fn, items, num_workers=num_workers)
+    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None = None,
+            on_done: Callable[[T, R], None] | None = None) -> list[R]:
+        if on_done is None:  # a Mapper from before on_done keeps working
+            return self._mapper.map(fn, items, num_workers=num_workers)
+        return self._mapper.map(fn, items, num_workers=num_workers, on_done=on_done)
 
     def serve(self, factory: Callable[[], Callable[[list], list]], *, max_batch: int = 64,
               max_wait_ms: float = 2.0) -> Any:
@@ -367,6 +397,10 @@ class TrialContext:
         return str(info.model_uri)
 
     def close(self) -> None:
+        if self._system:
+            self._system.stop()
+        with contextlib.suppress(Exception):  # best effort: run_trial flushes (and raises) before it closes
+            self._runlog.close()
         shutil.rmtree(self._workdir, ignore_errors=True)
 
 
@@ -436,7 +470,10 @@ def run_trial(task: TrialTask) -> dict[str, Any]:
         sync.start()
     try:
         result = fn(ctx, **task.params)
+        ctx.flush_logs()  # a trial whose metrics did not reach the server fails, as when they were sent at once
     except BaseException:
+        with contextlib.suppress(Exception):  # the curve up to the failure, for whoever reads why it failed
+            ctx.flush_logs()
         if sync is not None:
             with contextlib.suppress(Exception):  # the step's error matters more than a failed upload
                 sync.push()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import re
+import time
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +38,7 @@ from ablations.track import (
     Tracker,
     TrialRecord,
 )
+from ablations.trialprogress import running_progress
 
 
 @ray.remote
@@ -45,6 +47,8 @@ def _trial_task(task: TrialTask) -> dict[str, Any]:
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
+PROGRESS_POLL_S = 5.0
+"""Seconds between two reads of the running trials' progress (one search of the tracking server each)."""
 
 
 def failure_text(error: BaseException) -> str:
@@ -82,6 +86,7 @@ class Driver:
         self.sync_checkpoints, self.forced, self.driver_tag = sync_checkpoints, forced, driver_tag
         self.running: dict[ray.ObjectRef, str] = {}
         self.ran = 0
+        self._next_poll = 0.0
 
     def _upstream_info(self, trial: Trial) -> dict[str, UpstreamInfo]:
         out = {}
@@ -168,6 +173,18 @@ class Driver:
             self.tracker.finish_trial(rec.run_id or "", result=None)  # the worker logged result.json
         self.progress.ended(key)
 
+    def _poll_progress(self) -> None:
+        """Show how far each running trial's step is (its ``ctx.report_progress``), every few seconds."""
+        if not self.running or time.monotonic() < self._next_poll:
+            return
+        self._next_poll = time.monotonic() + PROGRESS_POLL_S
+        try:
+            found = running_progress(self.tracker.client, experiment_id=self.exp, parent_id=self.parent)
+        except Exception:  # noqa: BLE001 - the display only: a slow or busy server must not stop the sweep
+            return
+        keys = {self.records[k].run_id: k for k in self.running.values()}
+        self.progress.trial_progress({keys[run_id]: p for run_id, p in found.items() if run_id in keys})
+
     def _ready(self) -> list[Trial]:
         busy: dict[str, int] = {}
         for key in self.running.values():
@@ -198,6 +215,7 @@ class Driver:
                 done, _ = ray.wait(list(self.running), num_returns=1, timeout=1.0)
                 for ref in done:
                     self._settle(ref)
+                self._poll_progress()
                 self.progress.refresh()
         except BaseException:
             # Interrupted (Ctrl-C) or the driver broke: stop the work and leave no run RUNNING.

@@ -132,9 +132,13 @@ class _PoolActor:
 
 
 def run_pool(
-    fn: Callable[[T], R], items: Sequence[T] | Mapping[Hashable, T], *, config: PoolConfig
+    fn: Callable[[T], R], items: Sequence[T] | Mapping[Hashable, T], *, config: PoolConfig,
+    on_result: Callable[[Hashable, R], None] | None = None,
 ) -> PoolResult[R]:
-    """Apply a picklable ``fn`` to every item on a pool of actors; see the module docstring."""
+    """Apply a picklable ``fn`` to every item on a pool of actors; see the module docstring.
+
+    ``on_result(item_id, result)`` runs here, once per item, as its result arrives (in no set order):
+    how a step counts what is done while the pool works."""
     work: dict[Hashable, T] = dict(items) if isinstance(items, Mapping) else dict(enumerate(items))
     if not work:
         return PoolResult({}, PoolStats(0, 0, 0, 0, 0, 0.0, 0.0))
@@ -201,6 +205,8 @@ def run_pool(
                     done[item_id] = out
                     busy += item_busy
                     nodes.add(node)
+                    if on_result is not None:
+                        on_result(item_id, out)
             if queue:
                 submit(slot)
             else:
@@ -241,18 +247,31 @@ class PoolMapper:
                  actors: int | str = 0) -> None:
         self._cpus, self._gpus, self._on_stats, self._actors = cpus, gpus, on_stats, actors
 
-    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None) -> list[R]:
+    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None,
+            on_done: Callable[[T, R], None] | None = None) -> list[R]:
+        """``on_done(item, result)`` as each item finishes (``run_pool``'s ``on_result``)."""
         work = list(items)
         own = self._actors == "auto" or (isinstance(self._actors, int) and self._actors > 0)
         wanted = num_workers or (cluster_cpus() if self._actors == "auto" else self._actors if own else 0)
         n = min(wanted or max(1, math.floor(self._cpus)), len(work))
         if n <= 1:
-            return [fn(item) for item in work]
+            return in_process(fn, work, on_done=on_done)
         threads = 1 if own else max(1, math.floor(self._cpus / n))
         config = PoolConfig(
             num_workers=n, num_cpus=1.0 if own else self._cpus / n, num_gpus=0.0 if own else self._gpus / n,
             env_vars={"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)},
         )  # fmt: skip
-        out = run_pool(fn, work, config=config)
+        out = run_pool(fn, work, config=config,
+                       on_result=None if on_done is None else lambda i, result: on_done(work[i], result))
         self._on_stats(out.stats)
         return out.ordered()
+
+
+def in_process(fn: Callable[[T], R], items: Iterable[T], *, on_done: Callable[[T, R], None] | None = None) -> list[R]:
+    """``fn`` over the items here, in order, ``on_done`` after each (a map too small for a pool)."""
+    out = []
+    for item in items:
+        out.append(fn(item))
+        if on_done is not None:
+            on_done(item, out[-1])
+    return out

@@ -19,6 +19,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from ablations.track import FAILED, FINISHED, REUSED, RUNNING, SKIPPED, TrialRecord
+from ablations.trialprogress import TrialProgress
 
 _DONE = (FINISHED, REUSED, FAILED, SKIPPED)
 
@@ -137,6 +138,8 @@ class SweepProgress:
         self.stages = list(stages)
         self.console = console
         self._started: dict[str, float] = {}
+        self._progress: dict[str, TrialProgress] = {}
+        """Running trials' last reported progress (``trial_progress``), by key."""
         self._bar = Progress(
             TextColumn("[bold]trials"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
         )
@@ -162,11 +165,22 @@ class SweepProgress:
             n = {s: sum(r.status == s for r in rs) for s in (FINISHED, REUSED, RUNNING, FAILED, SKIPPED)}
             done = n[FINISHED] + n[REUSED]
             table.add_row(stage, f"{done}/{len(rs)}", str(n[RUNNING]), str(n[FAILED]), str(n[SKIPPED]))
-        running = [r.name for r in self.records.values() if r.status == RUNNING]
-        lines = "\n".join(f"  [cyan]▶[/] {escape(name)}" for name in running[:12])
+        running = [r for r in self.records.values() if r.status == RUNNING]
+        lines = "\n".join(f"  [cyan]▶[/] {escape(self.running_line(r.key))}" for r in running[:12])
         if len(running) > 12:
             lines += f"\n  … and {len(running) - 12} more"
         return Group(self._bar, table, lines) if lines else Group(self._bar, table)
+
+    def running_line(self, key: str, *, now_ms: int | None = None) -> str:
+        """A running trial's line: its name, then ``epoch 3/8 · ETA 2m10s`` once its step reported any."""
+        progress = self._progress.get(key)
+        name = self.records[key].name
+        return name if progress is None else f"{name}  {progress.describe(now_ms or int(time.time() * 1000))}"
+
+    def trial_progress(self, progress: Mapping[str, TrialProgress]) -> None:
+        """The running trials' latest progress by key (the driver reads it from their runs)."""
+        self._progress.update(progress)
+        self.refresh()
 
     def refresh(self) -> None:
         done = sum(r.status in _DONE for r in self.records.values())
@@ -183,6 +197,7 @@ class SweepProgress:
 
     def ended(self, key: str) -> None:
         rec = self.records[key]
+        self._progress.pop(key, None)
         if key in self._started:
             rec.duration_s = time.monotonic() - self._started[key]
         took = f" in {rec.duration_s:.1f} s" if rec.duration_s is not None else ""
