@@ -62,7 +62,8 @@ class CellServiceConfig(BaseModel):
     poll_s: float = Field(1.0, gt=0, description="How often the scheduler looks for a slot that has begun, seconds.")
     cpus: int = Field(1, ge=1, description="Threads the job's step may use (policy inference).")
     request_timeout_s: float = Field(5.0, gt=0, le=300, description="A request's head and body must arrive within "
-                                     "this many seconds of connecting, or the connection is dropped (slow clients).")
+                                     "this many seconds of its first byte (of connecting, for a connection's first request), or it is "
+                                     "answered 408 and the connection closed (slow clients).")
     max_body_bytes: int = Field(65536, ge=1024, le=16 * 2**20, description="Largest request body accepted, bytes.")
     handlers: int = Field(8, ge=1, le=256, description="Threads answering requests; more wait briefly, then get 503.")
     operators: list[str] = Field(default_factory=list, description="Users made operators of the slot book when the "

@@ -1,7 +1,9 @@
-"""The cell service's calendar page and iCalendar feed: what a user of the shared robot sees besides the CLI.
+"""The cell service's calendar page, its API page and iCalendar feed: what a user of the shared robot sees
+besides the CLI.
 
 ``GET /`` and ``GET /calendar`` answer the page (``static/calendar.html``) and ``GET /calendar.js`` its
-script; they need no identity (a browser cannot send one when it opens a page), and hold no data: the
+script; ``GET /docs`` the API's page (``static/docs.html``, drawn by ``docs.js`` from ``/openapi.json``,
+with no script from elsewhere, so the CSP below holds for it too). They need no identity (a browser cannot send one when it opens a page), and hold no data: the
 script asks the JSON API for windows, bookings and status with the user and token typed into the page,
 as ``X-Cell-User`` and ``Authorization`` headers, so the page has exactly the CLI's rights and the
 service's checks. A page of another site cannot do the same: custom headers need a CORS preflight, which
@@ -18,13 +20,18 @@ from collections.abc import Iterable
 from datetime import datetime, timezone
 from pathlib import Path
 
-from ablations.cellhttp import Raw
+from starlette.responses import Response
+
 from ablations.slots import Booking
 
 STATIC = Path(__file__).with_name("static")
 _PAGES = {"/": ("calendar.html", "text/html; charset=utf-8"),
           "/calendar": ("calendar.html", "text/html; charset=utf-8"),
-          "/calendar.js": ("calendar.js", "text/javascript; charset=utf-8")}
+          "/calendar.js": ("calendar.js", "text/javascript; charset=utf-8"),
+          "/docs": ("docs.html", "text/html; charset=utf-8"),
+          "/docs.js": ("docs.js", "text/javascript; charset=utf-8")}
+PAGES = tuple(_PAGES)
+"""The paths of the static pages and scripts."""
 # the page runs only its own script and talks only to this service; no other site may frame it (its
 # buttons book and cancel, so a framing page could trick a click)
 _PAGE_HEADERS = (("Content-Security-Policy", "default-src 'none'; script-src 'self'; connect-src 'self'; "
@@ -36,13 +43,10 @@ FEED_STATES = ("booked", "running", "interrupted", "done")
 """States a feed lists: every booking still meant or already run; a cancelled slot leaves the calendar."""
 
 
-def static_page(path: str) -> Raw | None:
-    """The page or its script for ``path``, or None when ``path`` is an API route."""
-    found = _PAGES.get(path)
-    if found is None:
-        return None
-    name, content_type = found
-    return Raw(data=(STATIC / name).read_bytes(), content_type=content_type, headers=_PAGE_HEADERS)
+def static_page(path: str) -> Response:
+    """The page or script at ``path``, one of ``PAGES``."""
+    name, content_type = _PAGES[path]
+    return Response((STATIC / name).read_bytes(), media_type=content_type, headers=dict(_PAGE_HEADERS))
 
 
 def _escape(text: str) -> str:
@@ -68,7 +72,7 @@ def _utc(value: datetime) -> str:
     return value.astimezone(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
 
 
-def ical_feed(bookings: Iterable[Booking], *, owner: str, service: str) -> Raw:
+def ical_feed(bookings: Iterable[Booking], *, owner: str, service: str) -> Response:
     """The calendar of ``owner``'s ``bookings``; ``service`` (host:port) makes each event's UID unique to
     this cell, so two cells' booking 7 stay two events in one calendar app."""
     lines = ["BEGIN:VCALENDAR", "VERSION:2.0", "PRODID:-//grasping-student//ablations cell//EN",
@@ -83,6 +87,6 @@ def ical_feed(bookings: Iterable[Booking], *, owner: str, service: str) -> Raw:
                   f"DESCRIPTION:{_escape(description)}", "STATUS:CONFIRMED", "END:VEVENT"]
     lines.append("END:VCALENDAR")
     text = "".join(_fold(line) + "\r\n" for line in lines)
-    return Raw(data=text.encode(), content_type="text/calendar; charset=utf-8",
-               headers=(("Content-Disposition", f'inline; filename="cell-{_SAFE.sub("_", owner)}.ics"'),
-                        ("Cache-Control", "no-store")))
+    return Response(text.encode(), media_type="text/calendar; charset=utf-8",
+                    headers={"Content-Disposition": f'inline; filename="cell-{_SAFE.sub("_", owner)}.ics"',
+                             "Cache-Control": "no-store"})

@@ -3,10 +3,11 @@ here, field by field, before anything runs: types, ranges, lengths, finite numbe
 hold, JSON nesting, the Host header. A refusal names the field and what it allows (HTTP 400, or 421 for a
 Host of another name), never an internal error.
 
-Transport-free on purpose: the standard-library server (``ablations.cellhttp``) feeds it bytes and headers
-today; a web framework could take the pydantic models below as its request schemas and call the same
-checks. The limits themselves are the slot book's (``ablations.slots``), so the book refuses the same
-values when it is called directly.
+The pydantic models below are the FastAPI app's request schemas (``ablations.cellapi``, so they are the
+OpenAPI page's too); a body is parsed by ``parse_body`` rather than by FastAPI, because FastAPI would parse
+it with ``json.loads`` (NaN, lone surrogates and any nesting accepted, a deep one a RecursionError) and
+validate in Python mode, where a strict model takes no ISO time. The limits themselves are the slot
+book's (``ablations.slots``), so the book refuses the same values when it is called directly.
 """
 
 from __future__ import annotations
@@ -14,12 +15,13 @@ from __future__ import annotations
 import json
 import re
 from datetime import datetime
-from typing import Annotated, Any, Literal, Protocol, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import (
     AfterValidator,
     AwareDatetime,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     StringConstraints,
@@ -43,12 +45,6 @@ MAX_DEPTH = 8
 MAX_SECONDS = 366 * 86400
 """Longest length a request may give; the book then applies its own min and max slot."""
 USER_FIELD = "X-Cell-User"
-
-
-class Headers(Protocol):
-    """A request's headers as any server gives them (``email.message.Message``, a framework's mapping)."""
-
-    def get(self, name: str, default: None = None) -> str | None: ...
 
 
 def _in_book_range(value: datetime) -> datetime:
@@ -125,11 +121,21 @@ class EmptyRequest(_Request):
     """A request that takes no fields (``POST /fault/clear``)."""
 
 
+def _comma_list(value: Any) -> Any:
+    return value.split(",") if isinstance(value, str) and value else value or None
+
+
 class BookingsQuery(_Request):
-    """``GET /bookings?owner=NAME&states=booked,running``."""
+    """``GET /bookings?owner=NAME&states=booked,running`` (and the owner of ``GET /calendar.ics``)."""
 
     owner: Name | None = Field(None, description=_NAME)
-    states: list[Literal[STATES]] | None = Field(None, description=f"a comma-separated list of {', '.join(STATES)}")
+    states: Annotated[list[Literal[STATES]] | None, BeforeValidator(_comma_list)] = Field(
+        None, description=f"a comma-separated list of {', '.join(STATES)}")
+
+
+PATH_PARAMS = {"booking_id": ("booking id", f"a whole number from 1 to {MAX_ID}"), "job_id": ("job id", _NAME)}
+"""A path parameter's name in a refusal and what it allows; FastAPI checks them by the constraints the
+routes declare (``ablations.cellapi``) and ``param_refusal`` words its error."""
 
 
 # the reason codes the slot book uses for the same fields, so a client sees one vocabulary
@@ -232,17 +238,13 @@ def check_user(value: str | None) -> str:
     return user
 
 
-def booking_id(text: str) -> int:
-    """A booking id from the path: a whole number from 1 to SQLite's largest row id."""
-    if not (text.isascii() and text.isdigit() and 0 < int(text[:20]) <= MAX_ID):
-        raise refuse("booking id", f"booking id {_shown(text)}: allowed: a whole number from 1 to {MAX_ID}")
-    return int(text)
-
-
-def job_id(text: str) -> str:
-    if not 0 < len(text) <= MAX_NAME:
-        raise refuse("job id", f"job id {_shown(text)}: allowed: {_NAME}")
-    return text
+def param_refusal(errors: list[dict[str, Any]]) -> CellServiceError:
+    """A 400 naming the path or query parameter that FastAPI's checks refused, and what it allows."""
+    err = errors[0]
+    name = str(err["loc"][-1])
+    field, allowed = PATH_PARAMS.get(name, (name, None))
+    msg = err["msg"].removeprefix("Value error, ")
+    return refuse(field, f"{field} {_shown(err.get('input'))}: {msg}" + (f"; allowed: {allowed}" if allowed else ""))
 
 
 def loopback_hosts(port: int, *, bound: str = "127.0.0.1") -> frozenset[str]:
