@@ -1,9 +1,9 @@
 """The sweep driver's launch/wait loop over one plan: Ray tasks in, MLflow statuses out.
 
 Each ready trial (upstreams done, under its stage's ``max_concurrent``) gets its child run and then its
-Ray task, with the stage's resources and retry policy. The worker logs the run's params and
-``result.json``; the driver sets the terminal status when the task returns, so a run's status is the
-truth about its trial. A failed trial skips its dependants (KILLED, tag ``ablations.skipped_because``).
+Ray task, with the stage's resources and retry policy. The worker logs the run's params, ``result.json``
+and the digests of its artifacts (``ablations.manifest``); the driver sets the terminal status when the
+task returns, so a run's status is the truth about its trial. A failed trial skips its dependants (KILLED, tag ``ablations.skipped_because``).
 If the loop itself is interrupted, running tasks are cancelled and their runs marked KILLED.
 """
 
@@ -16,9 +16,11 @@ from pathlib import Path
 from typing import Any
 
 import ray
+from mlflow import MlflowClient
 
 from ablations.context import TrialTask, UpstreamInfo, cpus_for, run_trial
 from ablations.gitinfo import GitInfo
+from ablations.manifest import write_manifest
 from ablations.plan import Plan, Trial
 from ablations.progress import SweepProgress
 from ablations.runconfig import trial_params
@@ -43,7 +45,11 @@ from ablations.trialprogress import running_progress
 
 @ray.remote
 def _trial_task(task: TrialTask) -> dict[str, Any]:
-    return run_trial(task)
+    out = run_trial(task)
+    # In the worker that uploaded the artifacts (their digests are this process's), before the driver
+    # marks the run FINISHED: a later sweep reuses the run only if they still match (ablations.reuse).
+    write_manifest(client=MlflowClient(tracking_uri=task.tracking_uri), run_id=task.run_id)
+    return out
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")

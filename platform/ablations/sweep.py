@@ -1,9 +1,9 @@
 """Run a study's plan on Ray, tracked in MLflow: reuse what is finished, run what is ready, report.
 
 The driver (this process) owns the bookkeeping: it opens the sweep's parent run, looks up a FINISHED run
-for every trial key (those are reused, not rerun), and hands the rest to ``ablations.driver``, which
-creates each child run before launching its Ray task and sets its terminal status when the task
-returns. Trials start as soon as their upstreams are done, within each stage's ``max_concurrent``; a
+for every trial key (reused, not rerun, if ``ablations.reuse`` verifies it), and hands the rest to
+``ablations.driver``, which creates each child run before launching its Ray task and sets its terminal
+status when the task returns. Trials start as soon as their upstreams are done, within each stage's ``max_concurrent``; a
 failed trial skips its dependants and nothing else.
 
 Faults: a lost worker is retried by Ray (``max_retries``), as are the exceptions a stage lists
@@ -28,20 +28,19 @@ import os
 import signal
 import threading
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from rich.console import Console
 from rich.markup import escape
 
 from ablations.driver import Driver
 from ablations.gitinfo import git_info
-from ablations.plan import Plan, Trial, build_plan
+from ablations.plan import build_plan
+from ablations.pool import cluster_cpus
 from ablations.progress import Summary, SweepProgress, build_summary, print_summary
 from ablations.registry import register_sweep_models
-from ablations.pool import cluster_cpus
+from ablations.reuse import reuse_finished
 from ablations.runtime import alive_nodes, check_ray_address, check_tracking, infeasible, needs_of, ray_runtime
 from ablations.spec import Study
 from ablations.sweeplock import DriverId, LockHeld, describe, proven_dead, sweep_lock, this_driver
@@ -51,7 +50,6 @@ from ablations.track import (
     PENDING,
     REUSED,
     SKIPPED,
-    TAG_EPISODES,
     TAG_GIT,
     TAG_GIT_DIRTY,
     TAG_SCALE,
@@ -116,35 +114,6 @@ def infeasible_stages(study: Study, stages: Iterable[str]) -> list[str]:
             problems.append(f"stage {s!r}: resources.actors={actors} needs {actors} CPUs, one per pool actor; "
                             f"the cluster has {total}")
     return problems
-
-
-LOOKUP_THREADS = 8
-
-
-def _reuse_finished(plan: Plan, tracker: Tracker, records: dict[str, TrialRecord], forced: set[str]) -> None:
-    """Mark every trial that has a FINISHED run (any experiment) as reused, with its result read back.
-
-    One search (and one result download) per trial, several at once: a 2 000-trial sweep resumes in
-    seconds rather than minutes of one-by-one requests.
-    """
-    exp_ids = tracker.experiment_ids()
-
-    def lookup(trial: Trial) -> tuple[str, Any, dict[str, Any]] | None:
-        run = tracker.finished_run(trial.key, experiment_ids=exp_ids)
-        if run is None:
-            return None
-        try:
-            return trial.key, run, tracker.read_result(run.info.run_id)
-        except Exception:  # noqa: BLE001 - a finished run whose result is gone is simply rerun
-            return None
-
-    wanted = [t for t in plan if t.stage not in forced]
-    with ThreadPoolExecutor(max_workers=LOOKUP_THREADS, thread_name_prefix="ablations-reuse") as pool:
-        found = [f for f in pool.map(lookup, wanted) if f is not None]
-    for key, run, result in found:
-        rec = records[key]
-        rec.status, rec.run_id, rec.result = REUSED, run.info.run_id, result
-        rec.episodes = int(run.data.tags.get(TAG_EPISODES, "0"))
 
 
 @contextlib.contextmanager
@@ -214,7 +183,7 @@ def _run_locked(
     git = git_info(study.path)
     tracker = Tracker(tracking_uri, local_dir=runs_root)
     records = {t.key: TrialRecord(key=t.key, stage=t.stage, name=t.name, labels=dict(t.labels)) for t in plan}
-    _reuse_finished(plan, tracker, records, forced)
+    notes = reuse_finished(plan=plan, tracker=tracker, records=records, forced=forced)
     reused = sum(r.status == REUSED for r in records.values())
     to_run = sorted({t.stage for t in plan if records[t.key].status == PENDING})
 
@@ -259,6 +228,11 @@ def _run_locked(
             + (f", {stale} left running by a stopped driver will rerun" if stale else "")
             + f"; parent run {parent_id}" + (" (reopened)" if reopened else "")
         )
+        for line in notes.refused:
+            console.print(f"[yellow]warning:[/] {escape(line)}")
+        if notes.legacy:
+            console.print(f"{notes.legacy} reused runs finished before content digests were logged: their artifacts "
+                          "were not verified (--force STAGE recomputes a stage)")  # fmt: skip
         if taken_over.get("pid"):
             console.print(f"took over the sweep's lock from {escape(describe(taken_over))}, which is no longer running")
         if spared:

@@ -2,8 +2,9 @@
 
 Everything goes through ``MlflowClient(tracking_uri=...)`` against a tracking server (the embedded one
 or a cluster's), never a local store, so that the driver and any number of Ray workers can write at
-once. A trial's identity is its content key (tag ``ablations.trial_key``): a FINISHED run with that key,
-in any experiment, is a result that can be reused. The driver owns each run's lifecycle (create,
+once. A trial's identity is its content key (tag ``ablations.trial_key``): a FINISHED run with that key
+is a result that can be reused, if it passes ``ablations.reuse``'s checks (a platform experiment, the
+artifacts verify against the digests logged at finish). The driver owns each run's lifecycle (create,
 ``result.json``, terminal status); workers only log params, metrics and artifacts into it.
 
 An artifact the server refuses to store (a read-only or full store: HTTP 500) fails at once with the
@@ -13,6 +14,7 @@ local file, and still ends every run, so no run stays RUNNING because its store 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -26,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from mlflow import MlflowClient
-from mlflow.entities import Metric, Param, Run, RunTag, ViewType
+from mlflow.entities import Experiment, Metric, Param, Run, RunTag, ViewType
 from mlflow.exceptions import MlflowException
 
 from ablations.server import ServerError
@@ -53,6 +55,8 @@ STEP_SECONDS = "step_seconds"
 """Metric: seconds the step itself took in its worker (a run's duration also counts its wait for CPUs)."""
 TAG_DRIVER = "ablations.driver"
 """The driver that created a trial run (``ablations.sweeplock.DriverId``): who may mark it KILLED."""
+TAG_PLATFORM = "ablations.experiment"
+"""Experiment tag: a sweep of this platform made (or opened) it, so its trial runs may be reused."""
 TAG_ERROR_FILE = "ablations.error_file"
 """Where the driver kept a trial's error when the server refused its ``error.txt`` (a local path)."""
 MLFLOW_PARENT = "mlflow.parentRunId"
@@ -93,6 +97,9 @@ _ARTIFACTS_ROUTE = "/mlflow-artifacts/artifacts/"
 _EXCEPTION_LINE = re.compile(r"^[\w.]*(Error|Exception): .+$", re.MULTILINE)
 _server_logs: dict[str, Path] = {}
 _guard_lock = threading.Lock()
+_RUN_ARTIFACT = re.compile(r"/([0-9a-f]{32})/artifacts/(.+)$")  # MLflow's <run id>/artifacts/<path>
+_uploaded: dict[str, dict[str, str]] = {}
+"""Run id -> artifact path -> SHA-256 of what this process uploaded there (``ablations.manifest``)."""
 
 
 class ArtifactRejected(ServerError):
@@ -148,11 +155,31 @@ def _rejection(host: str, endpoint: str, response: Any, log: Path | None, offset
     return text + (f"; its log {log} says: {reason}" if reason else "; the cause is in the tracking server's log")
 
 
+def _record_upload(url: str, local_file: Any) -> None:
+    """Remember the digest of a file just stored at ``url``, if it is a run's artifact."""
+    found = _RUN_ARTIFACT.search(urllib.parse.unquote(urllib.parse.urlparse(url).path))
+    if found is None or not isinstance(local_file, str | os.PathLike):
+        return
+    h = hashlib.sha256()
+    with open(local_file, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    with _guard_lock:
+        _uploaded.setdefault(found.group(1), {})[found.group(2)] = h.hexdigest()
+
+
+def uploaded_digests(run_id: str) -> dict[str, str]:
+    """Artifact path -> SHA-256 of each file this process uploaded to run ``run_id``, forgotten once read."""
+    with _guard_lock:
+        return _uploaded.pop(run_id, {})
+
+
 def guard_uploads(*, tracking_uri: str, runs_root: Path | None = None) -> None:
     """Make every artifact upload of this process fail at once, with the server's reason, on a 500.
 
     MLflow's artifact client has no per-call retry setting, so its module's ``http_request`` is wrapped
-    (once per process) to upload without retrying 500 and to raise ``ArtifactRejected`` then. The
+    (once per process) to upload without retrying 500 and to raise ``ArtifactRejected`` then; each file
+    it stores is digested on the way (``uploaded_digests``). The
     server answers only "Internal Server Error": with ``runs_root`` (the embedded server's, on this
     machine) the reason is read from its log. Other requests keep MLflow's retries.
     """
@@ -174,6 +201,8 @@ def guard_uploads(*, tracking_uri: str, runs_root: Path | None = None) -> None:
             response = original(host_creds, endpoint, method, *args, **kwargs)
             if response.status_code >= 500:
                 raise ArtifactRejected(_rejection(host_creds.host, endpoint, response, log, offset))
+            if response.status_code < 300:  # what was stored, digested for the run's manifest
+                _record_upload(host_creds.host + endpoint, getattr(kwargs.get("data"), "name", None))
             return response
 
         http_request.ablations_guard = True  # type: ignore[attr-defined]
@@ -267,15 +296,18 @@ class Tracker:
     def experiment_id(self, name: str, *, create: bool = True) -> str | None:
         """The experiment ``name`` (restored if deleted), made if missing with ``create``; a sweep's opens
         in MLflow's classic ML view (an experiment made before that, once a sweep opens it again; a kind
-        someone chose in the UI is left as it is)."""
+        someone chose in the UI is left as it is) and is tagged as the platform's (``TAG_PLATFORM``)."""
         exp = self.client.get_experiment_by_name(name)
         if exp is not None:
             if exp.lifecycle_stage == "deleted":
                 self.client.restore_experiment(exp.experiment_id)
             if create and EXPERIMENT_KIND_TAG not in exp.tags:
                 self.client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
+            if create and TAG_PLATFORM not in exp.tags:
+                self.client.set_experiment_tag(exp.experiment_id, TAG_PLATFORM, "sweep")
             return exp.experiment_id
-        return self.client.create_experiment(name, tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND}) if create else None
+        tags = {EXPERIMENT_KIND_TAG: EXPERIMENT_KIND, TAG_PLATFORM: "sweep"}
+        return self.client.create_experiment(name, tags=tags) if create else None
 
     def parents(self, sweep: str, experiment_id: str) -> list[Run]:
         """Parent runs of ``sweep``, most recently opened first."""
@@ -348,19 +380,29 @@ class Tracker:
 
     # ------------------------------------------------------------------ trials
 
-    def experiment_ids(self) -> list[str]:
-        return [e.experiment_id for e in self.client.search_experiments(view_type=ViewType.ACTIVE_ONLY)]
+    def experiments(self) -> list[Experiment]:
+        """Every active experiment of the server (page by page: a shared server may have thousands)."""
+        found: list[Experiment] = []
+        token = None
+        while True:
+            page = self.client.search_experiments(view_type=ViewType.ACTIVE_ONLY, page_token=token)
+            found += page
+            token = page.token
+            if not token:
+                return found
 
-    def finished_run(self, key: str, *, experiment_ids: list[str] | None = None) -> Run | None:
-        """The newest FINISHED run with trial key ``key``, in any experiment."""
-        ids = experiment_ids or self.experiment_ids()
-        runs = self.client.search_runs(
-            ids,
+    def experiment_ids(self) -> list[str]:
+        return [e.experiment_id for e in self.experiments()]
+
+    def finished_runs(self, key: str, *, experiment_ids: list[str], limit: int = 10) -> list[Run]:
+        """The newest ``limit`` FINISHED runs with trial key ``key`` in those experiments, newest first
+        (which of them may be reused is ``ablations.reuse``'s to say)."""
+        return list(self.client.search_runs(
+            experiment_ids,
             filter_string=f"tags.`{TAG_KEY}` = '{_q(key)}' and attributes.status = 'FINISHED'",
             order_by=["attributes.start_time DESC"],
-            max_results=1,
-        )
-        return runs[0] if runs else None
+            max_results=limit,
+        ))  # fmt: skip
 
     def create_trial_run(
         self,
