@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import re
-import time
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +39,7 @@ from ablations.track import (
     Tracker,
     TrialRecord,
 )
-from ablations.trialprogress import running_progress
+from ablations.trialprogress import ProgressPoller
 
 
 @ray.remote
@@ -92,7 +91,7 @@ class Driver:
         self.sync_checkpoints, self.forced, self.driver_tag = sync_checkpoints, forced, driver_tag
         self.running: dict[ray.ObjectRef, str] = {}
         self.ran = 0
-        self._next_poll = 0.0
+        self._poller: ProgressPoller | None = None
 
     def _upstream_info(self, trial: Trial) -> dict[str, UpstreamInfo]:
         out = {}
@@ -180,14 +179,13 @@ class Driver:
         self.progress.ended(key)
 
     def _poll_progress(self) -> None:
-        """Show how far each running trial's step is (its ``ctx.report_progress``), every few seconds."""
-        if not self.running or time.monotonic() < self._next_poll:
+        """Show how far each running trial's step is (its ``ctx.report_progress``), as last read."""
+        if not self.running:
             return
-        self._next_poll = time.monotonic() + PROGRESS_POLL_S
-        try:
-            found = running_progress(self.tracker.client, experiment_id=self.exp, parent_id=self.parent)
-        except Exception:  # noqa: BLE001 - the display only: a slow or busy server must not stop the sweep
-            return
+        if self._poller is None:  # started with the first trial: a sweep that reuses everything polls nothing
+            self._poller = ProgressPoller(self.tracker.client, experiment_id=self.exp, parent_id=self.parent,
+                                          interval_s=PROGRESS_POLL_S)
+        found = self._poller.latest()
         keys = {self.records[k].run_id: k for k in self.running.values()}
         self.progress.trial_progress({keys[run_id]: p for run_id, p in found.items() if run_id in keys})
 
@@ -234,3 +232,6 @@ class Driver:
                     with contextlib.suppress(Exception):
                         self.tracker.fail_trial(rec.run_id, error="interrupted: the sweep driver stopped", status="KILLED")
             raise
+        finally:
+            if self._poller is not None:
+                self._poller.stop()

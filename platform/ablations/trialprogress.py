@@ -3,7 +3,8 @@
 The worker keeps the count in one tag of the trial's run (``ablations.trial_progress``, JSON), rewritten
 as it advances and sent with the run's queued points (``ablations.runlog``): any reader of the run sees
 it, on any node, with no channel of its own. The driver reads the tags of every running trial of its
-sweep in one search every few seconds and the display shows ``epoch 3/8 · ETA 2m10s`` beside the trial.
+sweep in one search every few seconds, on a thread of its own (``ProgressPoller``: a slow or flaky server,
+whose requests MLflow retries for minutes, never holds up the launch/wait loop), and the display shows ``epoch 3/8 · ETA 2m10s`` beside the trial.
 
 The ETA extrapolates the rate since the count started in this attempt (a resumed training starts past
 zero, so its rate counts only the epochs it ran), from the time of the last report.
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -97,3 +99,27 @@ def running_progress(client: MlflowClient, *, experiment_id: str, parent_id: str
     found = {r.info.run_id: TrialProgress.from_tag(r.data.tags.get(PROGRESS_TAG)) for r in runs}
     return {run_id: p for run_id, p in found.items() if p is not None}
 
+
+
+class ProgressPoller:
+    """``running_progress`` every ``interval_s`` on a daemon thread; ``latest()`` is the last answer."""
+
+    def __init__(self, client: MlflowClient, *, experiment_id: str, parent_id: str, interval_s: float = 5.0) -> None:
+        self._client, self._exp, self._parent, self._interval = client, experiment_id, parent_id, interval_s
+        self._latest: dict[str, TrialProgress] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="trial-progress", daemon=True)
+        self._thread.start()
+
+    def latest(self) -> dict[str, TrialProgress]:
+        return self._latest
+
+    def stop(self) -> None:
+        self._stop.set()  # not joined: a request in flight ends on its own, the thread is a daemon
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self._interval):
+            try:
+                self._latest = running_progress(self._client, experiment_id=self._exp, parent_id=self._parent)
+            except Exception:  # noqa: BLE001 - the display only: the next poll tries again
+                continue
