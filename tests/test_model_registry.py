@@ -99,7 +99,7 @@ def test_the_alias_of_a_smoke_sweeps_model_resolves_to_its_runs_model(trained: d
         alias = "base" if stage == "proxy" else "f0_5"
         version = client.get_model_version_by_alias(name, alias)
         assert version.run_id == runs[stage]
-        assert client.get_run(runs[stage]).data.tags[TAG_MODEL] == f"models:/{version.model_id}"
+        assert version.source == client.get_run(runs[stage]).data.tags[TAG_MODEL]  # the run's logged model
     # as the issue writes it (a dot, which an MLflow alias may not hold), the same version
     ref = parse_alias_ref(f"models:/{study}-student@f0.5")
     assert ref is not None and (ref.name, ref.alias) == (f"{study}-student", "f0_5")
@@ -154,7 +154,7 @@ def test_an_evaluation_stage_judges_a_registered_model_and_names_an_unknown_one(
     assert out.exit_code == 0, [r.error for r in out.failed]
     (rec,) = out.records
     label = f"{study}-teacher:f0_5"
-    assert rec.result["models"] == [label] and rec.result[f"{label}_picks"] == 3
+    assert rec.result["models"] == [label] and rec.result[f"{label}_attempts"] == 3
     tags = MlflowClient(mlflow_server).get_run(rec.run_id).data.tags
     assert tags[f"ablations.registered.{label}"].startswith(trained["runs"]["teacher"])
     ghost = _study(tmp_path, JUDGE, name=f"{study}-ghost", models=f"models:/{study}-teacher@f0.9")

@@ -31,7 +31,14 @@ from mlflow.entities import LoggedModelInput
 from ablations.checkpoints import CheckpointSync
 from ablations.datasets import INPUT, PRODUCED, log_parquet_input
 from ablations.pool import PoolMapper, PoolStats, in_process
-from ablations.registry import TAG_MODEL, TAG_REGISTERED, AliasRef, parse_alias_ref, resolve_alias
+from ablations.registry import (
+    TAG_MODEL,
+    TAG_REGISTERED,
+    AliasRef,
+    logged_model_id,
+    parse_alias_ref,
+    resolve_alias,
+)
 from ablations.runlog import RunLog
 from ablations.spec import import_step
 from ablations.track import (
@@ -327,9 +334,10 @@ class TrialContext:
         assert isinstance(ref, AliasRef)  # resolve_alias refused anything else
         # What the alias meant when this trial read it (an alias moves; the trial's key does not).
         self._client.set_tag(self.run_id, f"{TAG_REGISTERED}.{ref.label}", f"{run_id} (version {version.version})")
-        if getattr(version, "model_id", None):  # the logged model as an input: MLflow links the two runs
+        model_id = logged_model_id(version)
+        if model_id:  # the logged model as an input: MLflow links the two runs
             with contextlib.suppress(Exception):
-                self._client.log_inputs(self.run_id, models=[LoggedModelInput(model_id=version.model_id)])
+                self._client.log_inputs(self.run_id, models=[LoggedModelInput(model_id=model_id)])
         info = UpstreamInfo(stage=run.data.tags.get(TAG_STAGE, ref.name), key=run.data.tags.get(TAG_KEY, run_id),
                             run_id=run_id, params=dict(run.data.params), result={}, name=ref.label)
         cache = self._root / "cache"

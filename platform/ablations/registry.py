@@ -130,6 +130,16 @@ def resolve_alias(client: MlflowClient, ref: str, *, field: str) -> ModelVersion
     return version
 
 
+def logged_model_id(version: ModelVersion) -> str | None:
+    """The logged model (``m-...``) behind a version: its ``model_id``, or read from its ``models:/m-...``
+    source (a server that does not keep the field)."""
+    found = getattr(version, "model_id", None)
+    if found:
+        return str(found)
+    source = str(version.source or "")
+    return source[len(MODELS_SCHEME):] if source.startswith(f"{MODELS_SCHEME}m-") else None
+
+
 def _missing(client: MlflowClient, ref: AliasRef) -> str:
     """What the tracking server has instead of ``ref``: the model's aliases, or that there is no such model."""
     try:
