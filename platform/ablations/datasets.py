@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from pathlib import Path
 
 from mlflow import MlflowClient
+from mlflow.exceptions import MlflowException
 from mlflow.entities import Dataset, DatasetInput, InputTag
 
 SOURCE_TYPE = "mlflow_artifact"
@@ -24,6 +26,11 @@ PRODUCED, INPUT = "produced", "input"
 DIGEST_HEX = 32
 """Hex digits of the digest kept (MLflow stores at most 36)."""
 _CHUNK = 1 << 20
+_ATTEMPTS = 4
+"""Tries of one dataset input: MLflow's stores look the dataset up, then insert it, so two trials that log
+the same dataset at the same moment race, and the loser's insert breaks the unique (experiment, name,
+digest) constraint; on the next try it finds the winner's row and only links it."""
+_DUPLICATE = ("UNIQUE constraint failed", "duplicate key value violates unique constraint", "Duplicate entry")
 
 
 def parquet_files(path: Path) -> list[Path]:
@@ -74,5 +81,13 @@ def log_parquet_input(client: MlflowClient, *, run_id: str, local_path: Path, so
         source_type=SOURCE_TYPE, source=json.dumps({"uri": f"runs:/{source_run_id}/{rel}"}),
         profile=_profile(files),
     )
-    client.log_inputs(run_id, datasets=[DatasetInput(dataset=dataset, tags=[InputTag(key=CONTEXT_TAG, value=context)])])
+    inputs = [DatasetInput(dataset=dataset, tags=[InputTag(key=CONTEXT_TAG, value=context)])]
+    for attempt in range(_ATTEMPTS):
+        try:
+            client.log_inputs(run_id, datasets=inputs)
+            return True
+        except MlflowException as e:
+            if attempt == _ATTEMPTS - 1 or not any(text in str(e) for text in _DUPLICATE):
+                raise
+            time.sleep(0.05 * (attempt + 1))
     return True
