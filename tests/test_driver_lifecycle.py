@@ -55,8 +55,11 @@ class Driver:
     def spawn(self, log: Path | None = None) -> subprocess.Popen:
         """The same command again (another driver of the same sweep, or a rerun)."""
         with open(log or self.log, "ab") as out:
+            # A driver started from a terminal gets Ctrl-C; one started by a background job inherits SIGINT
+            # ignored (POSIX), which Python keeps: reset it so the SIGINT case tests the driver, not the shell.
             self.procs.append(subprocess.Popen(self.command, env=self.env, stdout=out, stderr=subprocess.STDOUT,
-                                               start_new_session=True))  # fmt: skip
+                                               start_new_session=True,
+                                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)))  # fmt: skip
         return self.procs[-1]
 
     def parked(self, timeout_s: float = 240.0) -> None:
