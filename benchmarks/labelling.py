@@ -66,14 +66,21 @@ def main(argv: list[str] | None = None) -> dict[str, float | int | str]:
     common = {"top_n": TOP_N, "n_angles": 64, "ban_radius_px": 2, "batch_size": batch}
 
     def per_count() -> dict[int, list]:
-        return {k: pseudo_label(model, depths, angles_sampled=k, angle_sets=scene_angle_sets(ids, k, n_angles=64, seed=0),
-                                **common) for k in COUNTS}
+        return {
+            k: pseudo_label(
+                model, depths, angles_sampled=k, angle_sets=scene_angle_sets(ids, k, n_angles=64, seed=0), **common
+            )
+            for k in COUNTS
+        }
 
     def shared(chunk: int | None) -> dict[int, list]:
         return pseudo_label_sets(model, depths, angle_orders=orders, angle_counts=COUNTS, chunk_size=chunk, **common)
 
-    ways = {"per_count": per_count, "shared_chunked": lambda: shared(LABEL_CHUNK_IMAGES),
-            "shared_unchunked": lambda: shared(None)}
+    ways = {
+        "per_count": per_count,
+        "shared_chunked": lambda: shared(LABEL_CHUNK_IMAGES),
+        "shared_unchunked": lambda: shared(None),
+    }
     best = {name: float("inf") for name in ways}
     out: dict[str, dict[int, list]] = {}
     for rep in range(args.repeats):
@@ -84,14 +91,18 @@ def main(argv: list[str] | None = None) -> dict[str, float | int | str]:
             log(f"  run {rep + 1}: {name:17s} {best[name]:6.1f} s")
 
     def grasps(labels: dict[int, list]) -> dict[int, list[tuple[int, int, int, int, int]]]:
-        return {k: [(lab.scene_index, lab.rank, lab.row, lab.col, lab.angle_index) for lab in v] for k, v in labels.items()}
+        return {
+            k: [(lab.scene_index, lab.rank, lab.row, lab.col, lab.angle_index) for lab in v] for k, v in labels.items()
+        }
 
     a, b = grasps(out["per_count"]), grasps(out["shared_chunked"])
     same = sum(x == y for k in COUNTS for x, y in zip(a[k], b[k]))
     total = sum(len(a[k]) for k in COUNTS)
     images = args.scenes * sum(COUNTS)
-    log(f"  {args.scenes} scenes, K = {COUNTS}, top-{TOP_N}: per-count passes score {images} images, the shared "
-        f"pass {args.scenes * max(COUNTS)}; same labels {same}/{total}")
+    log(
+        f"  {args.scenes} scenes, K = {COUNTS}, top-{TOP_N}: per-count passes score {images} images, the shared "
+        f"pass {args.scenes * max(COUNTS)}; same labels {same}/{total}"
+    )
     return {
         "per_count_s": round(best["per_count"], 2),
         "shared_chunked_s": round(best["shared_chunked"], 2),

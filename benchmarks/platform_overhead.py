@@ -39,10 +39,9 @@ def noop(ctx: Any, i: int, tag: str) -> dict[str, Any]:
 
 
 def _sweep(root: Path, uri: str, tag: str, n: int) -> tuple[float, Any]:
-    from rich.console import Console
-
     from ablations.spec import load_study
     from ablations.sweep import run_sweep
+    from rich.console import Console
 
     study = root / f"{tag}.yaml"
     study.write_text(STUDY.format(tag=tag, grid=list(range(n))))
@@ -59,9 +58,8 @@ def _metrics_rate(uri: str, *, steps: int, width: int, clients: int = 1) -> floa
     """Metrics per second that ``clients`` concurrent writers (one run each) get through the server."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from mlflow import MlflowClient
-
     from ablations.track import log_metrics
+    from mlflow import MlflowClient
 
     client = MlflowClient(uri)
     exp = client.create_experiment(f"metrics-{time.time_ns()}")
@@ -90,15 +88,19 @@ def main() -> None:
     sys.path.insert(0, str(HERE))
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     import ray
-
     from ablations.server import start_server, stop_server
 
     with tempfile.TemporaryDirectory(prefix="overhead-") as tmp:
         root = Path(tmp)
         proc, info = start_server(root / "server")
         try:
-            ray.init(address="local", num_cpus=args.cpus, include_dashboard=False, logging_level="WARNING",
-                     log_to_driver=False)  # fmt: skip
+            ray.init(
+                address="local",
+                num_cpus=args.cpus,
+                include_dashboard=False,
+                logging_level="WARNING",
+                log_to_driver=False,
+            )
             tag = f"{os.getpid()}-{time.time_ns()}"
             warm_wall, _ = _sweep(root, info.uri, f"warm-{tag}", 2 * args.cpus)
             wall, _ = _sweep(root, info.uri, f"main-{tag}", args.trials)

@@ -54,8 +54,10 @@ def loop_scores(policy: GraspPolicy, depth: np.ndarray) -> torch.Tensor:
     """The released code's way: one backbone call per angle; the (16, H, W) raw maps."""
     x = torch.from_numpy(depth).to(policy._device)[None, None]
     with torch.inference_mode():
-        maps = [policy.model(x, torch.tensor([[k]], device=policy._device), policy.n_angles_model)[0, 0]
-                for k in policy.model_indices]
+        maps = [
+            policy.model(x, torch.tensor([[k]], device=policy._device), policy.n_angles_model)[0, 0]
+            for k in policy.model_indices
+        ]
     return torch.stack(maps)
 
 
@@ -123,10 +125,13 @@ def deployment(preset: str, size: int, *, repeats: int, device: torch.device) ->
     if (grasp.angle_index, grasp.row, grasp.col) != loop_grasp:
         # Equal maths, different batch shapes: only a near-tie may flip the argmax.
         log(f"  note: wrapper chose {(grasp.angle_index, grasp.row, grasp.col)}, loop chose {loop_grasp}")
-    wrapper_ms, loop_ms = time_pair_ms(lambda: policy(obs), lambda: per_angle_loop(policy, depth),
-                                       repeats=repeats, device=device)
-    log(f"  {preset}: {size} px, {count_parameters(model) / 1e6:.1f} M params: wrapper {wrapper_ms:.0f} ms, "
-        f"loop {loop_ms:.0f} ms per scene (16 angles)")
+    wrapper_ms, loop_ms = time_pair_ms(
+        lambda: policy(obs), lambda: per_angle_loop(policy, depth), repeats=repeats, device=device
+    )
+    log(
+        f"  {preset}: {size} px, {count_parameters(model) / 1e6:.1f} M params: wrapper {wrapper_ms:.0f} ms, "
+        f"loop {loop_ms:.0f} ms per scene (16 angles)"
+    )
     return {"wrapper": wrapper_ms, "loop": loop_ms}
 
 
@@ -160,17 +165,33 @@ def training_speed(preset: str, size: int, *, steps: int, device: torch.device) 
 
 def main(argv: list[str] | None = None) -> dict[str, float | int | str]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cpu-size", type=int, default=SimConfig.preset("cpu").image_px,
-                        help="heightmap side at the cpu preset (px; default: the cpu cell's)")
-    parser.add_argument("--paper-size", type=int, default=SimConfig.preset("paper").image_px,
-                        help="heightmap side at the paper preset (px; default: the paper cell's)")
+    parser.add_argument(
+        "--cpu-size",
+        type=int,
+        default=SimConfig.preset("cpu").image_px,
+        help="heightmap side at the cpu preset (px; default: the cpu cell's)",
+    )
+    parser.add_argument(
+        "--paper-size",
+        type=int,
+        default=SimConfig.preset("paper").image_px,
+        help="heightmap side at the paper preset (px; default: the paper cell's)",
+    )
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per cpu-preset measurement (fastest kept)")
-    parser.add_argument("--paper-repeats", type=int, default=2,
-                        help="timed runs per paper-preset measurement (tens of seconds each on 2 CPU cores)")
+    parser.add_argument(
+        "--paper-repeats",
+        type=int,
+        default=2,
+        help="timed runs per paper-preset measurement (tens of seconds each on 2 CPU cores)",
+    )
     parser.add_argument("--train-steps", type=int, default=5, help="timed training steps (fastest kept)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
-    parser.add_argument("--agreement-scenes", type=int, default=100,
-                        help="random scenes on which wrapper and loop are compared (cpu preset)")
+    parser.add_argument(
+        "--agreement-scenes",
+        type=int,
+        default=100,
+        help="random scenes on which wrapper and loop are compared (cpu preset)",
+    )
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     args = parser.parse_args(argv)
     if args.threads:

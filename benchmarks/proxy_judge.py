@@ -32,10 +32,9 @@ def main() -> None:
     ap.add_argument("--tracking-uri", help="an MLflow server instead of the runs dir's")
     args = ap.parse_args()
     import pandas as pd
-    from mlflow import MlflowClient
-
     from ablations.server import embedded_server
     from ablations.track import FINISHED, REUSED, Tracker
+    from mlflow import MlflowClient
 
     def measure(uri: str) -> dict:
         client = MlflowClient(uri)
@@ -58,20 +57,28 @@ def main() -> None:
                 if len(df):
                     frames.append(df.assign(run=rec.name))
         if not frames:
-            print(f"proxy_judge: sweep {args.sweep!r} has no evaluation with proxy-scored picks "
-                  "(score_with_proxy: true)", file=sys.stderr)
+            print(
+                f"proxy_judge: sweep {args.sweep!r} has no evaluation with proxy-scored picks (score_with_proxy: true)",
+                file=sys.stderr,
+            )
             raise SystemExit(2)
         picks = pd.concat(frames)
-        per_run = {name: round(balanced_accuracy(g.proxy_prob.to_numpy(), g.success.to_numpy()), 4)
-                   for name, g in picks.groupby("run")}
+        per_run = {
+            name: round(balanced_accuracy(g.proxy_prob.to_numpy(), g.success.to_numpy()), 4)
+            for name, g in picks.groupby("run")
+        }
         for name, value in per_run.items():
             print(f"{name}: balanced accuracy {value:.3f} on its picks", file=sys.stderr)
         return {
-            "proxy_bacc_policy_picks": round(balanced_accuracy(picks.proxy_prob.to_numpy(), picks.success.to_numpy()), 4),
+            "proxy_bacc_policy_picks": round(
+                balanced_accuracy(picks.proxy_prob.to_numpy(), picks.success.to_numpy()), 4
+            ),
             "proxy_bacc_validation": round(float(np.mean(validation)), 4) if validation else None,
             "proxy_bacc_by_run": per_run,
             "picks": int(len(picks)),
-            "target_met_ge_0_70": bool(balanced_accuracy(picks.proxy_prob.to_numpy(), picks.success.to_numpy()) >= 0.70),
+            "target_met_ge_0_70": bool(
+                balanced_accuracy(picks.proxy_prob.to_numpy(), picks.success.to_numpy()) >= 0.70
+            ),
         }
 
     if args.tracking_uri:

@@ -48,6 +48,7 @@ def model_file(path: str | None, tmp: Path) -> bytes:
 
 def pool_run(setup, picks: int, actors: int) -> dict:  # noqa: ANN001
     from ablations.pool import PoolConfig, run_pool
+
     from grasping.sim_eval import costs, run_episodes
 
     stats = []
@@ -67,13 +68,24 @@ def pool_run(setup, picks: int, actors: int) -> dict:  # noqa: ANN001
         per_pid.setdefault(j.pid, []).append(j)
     per_cpu = sum(sum(len(j.records) for j in js) / max(1e-9, sum(j.cpu_s for j in js)) for js in per_pid.values())
     spent = costs(jobs)
-    log(f"  {actors} actor(s): {done} picks in {wall:.1f} s ({done / wall:.2f}/s), {per_cpu:.2f} per CPU s, "
+    log(
+        f"  {actors} actor(s): {done} picks in {wall:.1f} s ({done / wall:.2f}/s), {per_cpu:.2f} per CPU s, "
         f"policy {spent['ms_per_pick_policy']:.0f} ms, sim {spent['ms_per_pick_sim']:.0f} ms per pick, "
-        f"success {np.mean([r.success for rows in by_model.values() for r in rows]):.2f}")
-    return {"picks": n, "done": done, "wall_s": wall, "picks_per_s": done / wall, "picks_per_cpu_s": per_cpu,
-            "policy_share": spent["policy_share"], "rss": max(j.peak_rss_mb for j in jobs),
-            "pss": max(j.pss_mb for j in jobs),
-            "waves": len(stats), "ms_policy": spent["ms_per_pick_policy"], "ms_sim": spent["ms_per_pick_sim"]}
+        f"success {np.mean([r.success for rows in by_model.values() for r in rows]):.2f}"
+    )
+    return {
+        "picks": n,
+        "done": done,
+        "wall_s": wall,
+        "picks_per_s": done / wall,
+        "picks_per_cpu_s": per_cpu,
+        "policy_share": spent["policy_share"],
+        "rss": max(j.peak_rss_mb for j in jobs),
+        "pss": max(j.pss_mb for j in jobs),
+        "waves": len(stats),
+        "ms_policy": spent["ms_per_pick_policy"],
+        "ms_sim": spent["ms_per_pick_sim"],
+    }
 
 
 def paper_policy_ms(repeats: int) -> dict:
@@ -124,9 +136,14 @@ def paper_policy_ms(repeats: int) -> dict:
     log(f"  paper, per-angle loop: {loop_ms:.0f} ms per scene")
     chosen = deploy_chunk(device="cpu", image_px=size)
     same = all(np.array_equal(np.argmax(maps[c]), np.argmax(maps[None])) for c in choices)
-    return {"paper_ms_wrapper": chunks["all" if chosen is None else str(chosen)], "paper_ms_loop": round(loop_ms, 1),
-            "paper_ms_by_chunk": chunks, "paper_chunk_chosen": chosen or 16,
-            "paper_best_chunk": min(chunks, key=chunks.get), "paper_same_argmax_every_chunk": bool(same)}
+    return {
+        "paper_ms_wrapper": chunks["all" if chosen is None else str(chosen)],
+        "paper_ms_loop": round(loop_ms, 1),
+        "paper_ms_by_chunk": chunks,
+        "paper_chunk_chosen": chosen or 16,
+        "paper_best_chunk": min(chunks, key=chunks.get),
+        "paper_same_argmax_every_chunk": bool(same),
+    }
 
 
 def main() -> None:
@@ -175,7 +192,11 @@ def main() -> None:
     result["targets_met"] = {
         "scaling_ge_1_8": result["scaling_2actors"] >= 1.8,
         "policy_share_le_0_33": result["policy_share"] <= 0.33,
-        **({"paper_wrapper_le_loop": result["paper_ms_wrapper"] <= result["paper_ms_loop"]} if not args.skip_paper else {}),
+        **(
+            {"paper_wrapper_le_loop": result["paper_ms_wrapper"] <= result["paper_ms_loop"]}
+            if not args.skip_paper
+            else {}
+        ),
     }
     result["load_avg_1min_before"] = round(load_before, 2)
     result["load_avg_1min_after"] = round(os.getloadavg()[0], 2)

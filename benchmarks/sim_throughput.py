@@ -54,33 +54,36 @@ def worker(preset: str, n_picks: int, seed: int, barrier: object, results: objec
             failures = 0
             continue
         grasp = oracle(obs)
-        outcome = timed(lambda: cell.pick(grasp))
+        outcome = timed(lambda grasp=grasp: cell.pick(grasp))
         picks += 1
         successes += outcome.success
         failures = 0 if outcome.success else failures + 1
     timings, counts = dict(cell.timings), dict(cell.counts)
     cell.close()
-    results.put({
-        "preset": preset,
-        "picks": picks,
-        "successes": successes,
-        "sim_s": sim_s,
-        "sim_cpu_s": sim_cpu_s,
-        "wall_s": time.perf_counter() - t0,
-        "picks_per_s": picks / sim_s,
-        "picks_per_cpu_s": picks / sim_cpu_s,
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "timings_s": timings,
-        "counts": counts,
-    })
+    results.put(
+        {
+            "preset": preset,
+            "picks": picks,
+            "successes": successes,
+            "sim_s": sim_s,
+            "sim_cpu_s": sim_cpu_s,
+            "wall_s": time.perf_counter() - t0,
+            "picks_per_s": picks / sim_s,
+            "picks_per_cpu_s": picks / sim_cpu_s,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "timings_s": timings,
+            "counts": counts,
+        }
+    )
 
 
 def run(preset: str, n_picks: int, n_procs: int, seed: int) -> list[dict]:
     """``n_procs`` fresh processes (spawned: each one's memory is its own), one worker each, at once."""
     ctx = mp.get_context("spawn")
     barrier, results = ctx.Barrier(n_procs), ctx.Queue()
-    procs = [ctx.Process(target=worker, args=(preset, n_picks, seed + 1000 * i, barrier, results))
-             for i in range(n_procs)]
+    procs = [
+        ctx.Process(target=worker, args=(preset, n_picks, seed + 1000 * i, barrier, results)) for i in range(n_procs)
+    ]
     for p in procs:
         p.start()
     out = [results.get() for _ in procs]
@@ -136,9 +139,11 @@ def main() -> None:
     paper2 = run("paper", args.paper_picks, 2, args.seed)
     for name, res in (("cpu x1", cpu1), ("cpu x2", cpu2), ("paper x1", paper1), ("paper x2", paper2)):
         for r in res:
-            print(f"{name}: {r['picks']} picks, {r['picks_per_s']:.2f} picks/s, {r['picks_per_cpu_s']:.2f} per CPU s "
-                  f"(sim {r['sim_s']:.1f} s, wall "
-                  f"{r['wall_s']:.1f} s), success {r['successes'] / r['picks']:.2f}, rss {r['peak_rss_mb']:.0f} MB")
+            print(
+                f"{name}: {r['picks']} picks, {r['picks_per_s']:.2f} picks/s, {r['picks_per_cpu_s']:.2f} per CPU s "
+                f"(sim {r['sim_s']:.1f} s, wall "
+                f"{r['wall_s']:.1f} s), success {r['successes'] / r['picks']:.2f}, rss {r['peak_rss_mb']:.0f} MB"
+            )
     cpu_1 = cpu1[0]["picks_per_s"]
     cpu_2 = sum(r["picks_per_s"] for r in cpu2)
     cpu_1_cpu = cpu1[0]["picks_per_cpu_s"]
@@ -161,10 +166,14 @@ def main() -> None:
         "cpu_picks_per_cpu_s_1proc": round(cpu_1_cpu, 2),
         "cpu_picks_per_cpu_s_2proc": round(cpu_2_cpu, 2),
         "steps_per_pick_cpu": round(sum(r["counts"].get("pick_steps", 0) for r in cpu1) / cpu1[0]["picks"], 1),
-        "steps_per_reset_cpu": round(sum(r["counts"].get("reset_steps", 0) for r in cpu1)
-                                     / max(1, sum(r["counts"].get("resets", 0) for r in cpu1)), 1),
+        "steps_per_reset_cpu": round(
+            sum(r["counts"].get("reset_steps", 0) for r in cpu1)
+            / max(1, sum(r["counts"].get("resets", 0) for r in cpu1)),
+            1,
+        ),
         "frozen_blocks_per_pick_cpu": round(
-            sum(r["counts"].get("frozen_blocks", 0) for r in cpu1) / cpu1[0]["picks"], 1),
+            sum(r["counts"].get("frozen_blocks", 0) for r in cpu1) / cpu1[0]["picks"], 1
+        ),
         "ms_per_step_cpu": per_step_ms(cpu1),
         "render_ms_cpu": render_ms(cpu1[0]),
         "render_ms_paper": render_ms(paper1[0]),

@@ -74,8 +74,7 @@ def model_maps(policy: GraspPolicy, depths: np.ndarray) -> dict[str, np.ndarray]
         p_max.append(float(probs.max()))
         entropy.append(_entropy(probs))
         strips.append(np.stack(grasp_strips_px(grasp, policy.workspace)))
-    return {"best": np.stack(best), "p_max": np.array(p_max), "entropy": np.array(entropy),
-            "strips": np.stack(strips)}  # fmt: skip
+    return {"best": np.stack(best), "p_max": np.array(p_max), "entropy": np.array(entropy), "strips": np.stack(strips)}
 
 
 def affordance_maps(ctx: StepContext, *, models: list[str] | None = None, scenes: int = 3) -> dict[str, Any]:
@@ -100,8 +99,9 @@ def affordance_maps(ctx: StepContext, *, models: list[str] | None = None, scenes
     for i, stage in enumerate(stages):
         upstream = ctx.upstream(stage)
         model = load_model(upstream.artifact(MODEL_FILE))
-        policy = GraspPolicy(model, workspace=table.workspace, n_angles_deploy=scale.n_angles_deploy,
-                             n_angles_model=table.n_angles)  # fmt: skip
+        policy = GraspPolicy(
+            model, workspace=table.workspace, n_angles_deploy=scale.n_angles_deploy, n_angles_model=table.n_angles
+        )
         maps = model_maps(policy, depths)
         arrays.update({f"model{i}_{k}": v for k, v in maps.items()})
         described.append({"stage": stage, "name": upstream.name, "role": str(model.meta.get("role", stage))})

@@ -22,8 +22,16 @@ from grasping.types import Grasp, Observation
 class BatchScorer:
     """``scorer([(model, depth), ...]) -> [Grasp, ...]``: argmax grasps on the deployed angles."""
 
-    def __init__(self, *, models: Mapping[str, bytes], workspace: Workspace, n_angles: int = 64,
-                 n_angles_deploy: int = 16, device: str | None = None, max_images: int = 256) -> None:
+    def __init__(
+        self,
+        *,
+        models: Mapping[str, bytes],
+        workspace: Workspace,
+        n_angles: int = 64,
+        n_angles_deploy: int = 16,
+        device: str | None = None,
+        max_images: int = 256,
+    ) -> None:
         from grasping.evaluation import _load_bytes
 
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -53,8 +61,13 @@ class BatchScorer:
                     scores = _activate(raw, "softmax").cpu().numpy()
                 for i, s in zip(part, scores):
                     k, r, c = np.unravel_index(int(np.argmax(s)), s.shape)
-                    out[i] = Grasp(row=int(r), col=int(c), angle_index=int(k), n_angles=self.n_angles_deploy,
-                                   score=float(s[k, r, c]))
+                    out[i] = Grasp(
+                        row=int(r),
+                        col=int(c),
+                        angle_index=int(k),
+                        n_angles=self.n_angles_deploy,
+                        score=float(s[k, r, c]),
+                    )
         return out  # type: ignore[return-value]
 
 
@@ -66,6 +79,7 @@ class RemotePolicy:
 
     def __call__(self, obs: Observation) -> Grasp:
         if obs.workspace.size_px != self.workspace.size_px:
-            raise ValueError(f"RemotePolicy: observation is {obs.workspace.size_px} px, the policy's "
-                             f"{self.workspace.size_px} px")
+            raise ValueError(
+                f"RemotePolicy: observation is {obs.workspace.size_px} px, the policy's {self.workspace.size_px} px"
+            )
         return self.served([(self.model, obs.depth_m)])[0]

@@ -28,16 +28,26 @@ def signature() -> dict[str, list[dict[str, Any]]]:
     (B, K) int64 of an ``n_angles`` grid -> raw scores (B, K, H, W) float32; any image size. Plain data
     (name, dtype, shape; -1 any size): the platform turns it into MLflow's signature (the science imports
     no mlflow)."""
-    return {"inputs": [{"name": "depth", "dtype": "float32", "shape": [-1, 1, -1, -1]},
-                       {"name": "angle_indices", "dtype": "int64", "shape": [-1, -1]}],
-            "outputs": [{"name": "scores", "dtype": "float32", "shape": [-1, -1, -1, -1]}]}
+    return {
+        "inputs": [
+            {"name": "depth", "dtype": "float32", "shape": [-1, 1, -1, -1]},
+            {"name": "angle_indices", "dtype": "int64", "shape": [-1, -1]},
+        ],
+        "outputs": [{"name": "scores", "dtype": "float32", "shape": [-1, -1, -1, -1]}],
+    }
 
 
 def metadata(model: torch.nn.Module, *, meta: dict[str, Any]) -> dict[str, Any]:
     """The MLmodel metadata of a network: the project's file and loader, its config and ``meta`` (JSON-safe)."""
     config = getattr(model, "config", None)
-    card = {"grasping_format": FORMAT, "grasping_version": VERSION, "model_file": MODEL_FILE, "loader": LOADER,
-            "net_config": config.to_dict() if config is not None else None, "meta": meta}
+    card = {
+        "grasping_format": FORMAT,
+        "grasping_version": VERSION,
+        "model_file": MODEL_FILE,
+        "loader": LOADER,
+        "net_config": config.to_dict() if config is not None else None,
+        "meta": meta,
+    }
     return json.loads(json.dumps(card, default=str))  # YAML-safe: plain dicts, lists and scalars
 
 

@@ -66,7 +66,9 @@ class GraspPolicy:
         self.n_angles_deploy = n_angles_deploy
         self.n_angles_model = n_angles_model
         self.score = score
-        if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
+        if chunk_size is not None and (
+            isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1
+        ):
             raise ValueError(f"GraspPolicy: chunk_size={chunk_size!r} must be None or an integer >= 1")
         self.chunk_size = chunk_size
         self.model_indices = AngleGrid(n_angles_model).subgrid(n_angles_deploy)
@@ -89,20 +91,30 @@ class GraspPolicy:
                 raw = self.model(x, self._angles, self.n_angles_model)
             else:  # whole wrapper calls of a few angles each: at chunk 1 exactly the per-angle loop
                 c = self.chunk_size
-                raw = torch.cat([self.model(x, self._angles[:, i : i + c], self.n_angles_model)
-                                 for i in range(0, self._angles.shape[1], c)], dim=1)
+                raw = torch.cat(
+                    [
+                        self.model(x, self._angles[:, i : i + c], self.n_angles_model)
+                        for i in range(0, self._angles.shape[1], c)
+                    ],
+                    dim=1,
+                )
             raw = raw.float().masked_fill(self._banned, float("-inf"))
             return _activate(raw, self.score)[0].cpu().numpy()
 
     def __call__(self, obs: Observation) -> Grasp:
         if obs.workspace.size_px != self.workspace.size_px:
             raise ValueError(
-                f"GraspPolicy: observation workspace is {obs.workspace.size_px} px, the policy's {self.workspace.size_px} px"
+                f"GraspPolicy: observation workspace is {obs.workspace.size_px} px, "
+                f"the policy's {self.workspace.size_px} px"
             )
         scores = self.scores(obs.depth_m)
         k, row, col = np.unravel_index(int(np.argmax(scores)), scores.shape)
         return Grasp(
-            row=int(row), col=int(col), angle_index=int(k), n_angles=self.n_angles_deploy, score=float(scores[k, row, col])
+            row=int(row),
+            col=int(col),
+            angle_index=int(k),
+            n_angles=self.n_angles_deploy,
+            score=float(scores[k, row, col]),
         )
 
 

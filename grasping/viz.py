@@ -34,8 +34,9 @@ _GREEN, _RED = (40, 200, 80), (230, 50, 40)
 _NAMED_EPISODE = re.compile(r"^(?P<model>.+?)[\s_-]+(?:episode|epoch)[\s_-]*(?P<episode>\d+)")
 
 
-def grasp_strips_px(grasp: Grasp, workspace: Workspace, *, opening_m: float = STROKE_M,
-                    pad_width_m: float = PAD_WIDTH_M) -> list[np.ndarray]:
+def grasp_strips_px(
+    grasp: Grasp, workspace: Workspace, *, opening_m: float = STROKE_M, pad_width_m: float = PAD_WIDTH_M
+) -> list[np.ndarray]:
     """Line strips in image coordinates (x = col, y = row): the closing stroke and the two finger pads."""
     phi = AngleGrid(grasp.n_angles).angle(grasp.angle_index)
     d_row, d_col = closing_axis_px(phi)
@@ -45,7 +46,11 @@ def grasp_strips_px(grasp: Grasp, workspace: Workspace, *, opening_m: float = ST
     u = np.array([d_col, d_row])  # (x, y) = (col, row)
     v = np.array([-u[1], u[0]])
     left, right = c - half * u, c + half * u
-    return [np.stack([left, right]), np.stack([left - pad * v, left + pad * v]), np.stack([right - pad * v, right + pad * v])]
+    return [
+        np.stack([left, right]),
+        np.stack([left - pad * v, left + pad * v]),
+        np.stack([right - pad * v, right + pad * v]),
+    ]
 
 
 def gripper_boxes(pose: tuple[float, float, float, float], *, opening_m: float = STROKE_M) -> dict[str, np.ndarray]:
@@ -79,8 +84,16 @@ class EpisodeRecorder:
     ``model`` and ``episode`` go into the recording's properties (default: read from ``name``, e.g.
     ``"teacher episode 3"``), with the picks and successes counted here."""
 
-    def __init__(self, path: Path, *, workspace: Workspace, application_id: str = layout.APPLICATION_ID,
-                 name: str | None = None, model: str | None = None, episode: int | None = None) -> None:
+    def __init__(
+        self,
+        path: Path,
+        *,
+        workspace: Workspace,
+        application_id: str = layout.APPLICATION_ID,
+        name: str | None = None,
+        model: str | None = None,
+        episode: int | None = None,
+    ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.workspace = workspace
@@ -101,15 +114,28 @@ class EpisodeRecorder:
         ws = self.workspace
         half = ws.side_m / 2
         cx, cy = ws.centre_m
-        self._rec.log(layout.WORKSPACE, rr.Boxes3D(centers=[[cx, cy, 0.0]], half_sizes=[[half, half, 0.0005]],
-                                                    colors=[(120, 120, 120)]), static=True)
+        self._rec.log(
+            layout.WORKSPACE,
+            rr.Boxes3D(centers=[[cx, cy, 0.0]], half_sizes=[[half, half, 0.0005]], colors=[(120, 120, 120)]),
+            static=True,
+        )
         m = ws.margin_m
-        self._rec.log(layout.GRASPABLE, rr.Boxes3D(centers=[[cx, cy, 0.0]],
-                                                    half_sizes=[[half - m, half - m, 0.0005]],
-                                                    colors=[(200, 200, 60)]), static=True)
+        self._rec.log(
+            layout.GRASPABLE,
+            rr.Boxes3D(centers=[[cx, cy, 0.0]], half_sizes=[[half - m, half - m, 0.0005]], colors=[(200, 200, 60)]),
+            static=True,
+        )
 
-    def log_pick(self, *, index: int, obs: Observation, grasp: Grasp, outcome: PickOutcome,
-                 affordance: np.ndarray | None = None, scene: Any | None = None) -> None:
+    def log_pick(
+        self,
+        *,
+        index: int,
+        obs: Observation,
+        grasp: Grasp,
+        outcome: PickOutcome,
+        affordance: np.ndarray | None = None,
+        scene: Any | None = None,
+    ) -> None:
         """Log one pick; ``scene`` is the simulator's ``SceneSnapshot`` (or anything with ``to_mesh()``)."""
         if self._closed:
             raise RuntimeError(f"EpisodeRecorder {self.path}: already closed")
@@ -129,13 +155,20 @@ class EpisodeRecorder:
         label = f"k={grasp.angle_index}/{grasp.n_angles} {'ok' if outcome.success else 'fail'}"
         for target in (layout.GRASP_LINES, layout.RGB_GRASP):
             rec.log(target, rr.LineStrips2D(strips, colors=[colour], radii=[0.6]))
-        rec.log(layout.GRASP_CENTRE, rr.Points2D([[grasp.col + 0.5, grasp.row + 0.5]], colors=[colour],
-                                                        radii=[1.5], labels=[label]))
+        rec.log(
+            layout.GRASP_CENTRE,
+            rr.Points2D([[grasp.col + 0.5, grasp.row + 0.5]], colors=[colour], radii=[1.5], labels=[label]),
+        )
         boxes = gripper_boxes(outcome.pose)
-        rec.log(layout.GRIPPER, rr.Boxes3D(centers=boxes["centres"], half_sizes=boxes["half_sizes"],
-                                            rotation_axis_angles=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=a)
-                                                                  for a in boxes["yaw"]],
-                                            colors=[colour, (40, 40, 40), (40, 40, 40)]))
+        rec.log(
+            layout.GRIPPER,
+            rr.Boxes3D(
+                centers=boxes["centres"],
+                half_sizes=boxes["half_sizes"],
+                rotation_axis_angles=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=a) for a in boxes["yaw"]],
+                colors=[colour, (40, 40, 40), (40, 40, 40)],
+            ),
+        )
         if scene is not None:
             verts, tris, cols = scene.to_mesh()
             if len(verts):
@@ -152,8 +185,12 @@ class EpisodeRecorder:
             self._closed = True
             # Written at close, when the counts are final (a recording cut short has no such property).
             identity = {"model": self.model, "episode": self.episode}
-            self._rec.send_property(layout.EPISODE_PROPERTY, rr.AnyValues(
-                **{k: v for k, v in identity.items() if v is not None}, picks=self.picks, successes=self.successes))
+            self._rec.send_property(
+                layout.EPISODE_PROPERTY,
+                rr.AnyValues(
+                    **{k: v for k, v in identity.items() if v is not None}, picks=self.picks, successes=self.successes
+                ),
+            )
             self._rec.flush()
             self._rec.disconnect()
 

@@ -1,6 +1,15 @@
-"""Grasp datasets: the on-disk Parquet format, importers of the paper's formats, splits, augmentation, torch datasets."""
+"""Grasp datasets: the on-disk Parquet format, importers of the paper's formats, splits, augmentation,
+torch datasets."""
 
-from grasping.data.augment import AugmentConfig, GraspImage, add_depth_noise, augment, rigid_transform, rotate, translate
+from grasping.data.augment import (
+    AugmentConfig,
+    GraspImage,
+    add_depth_noise,
+    augment,
+    rigid_transform,
+    rotate,
+    translate,
+)
 from grasping.data.format import (
     DatasetError,
     DatasetInfo,

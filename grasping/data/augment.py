@@ -53,17 +53,15 @@ class AugmentConfig:
         if not (isinstance(self.max_shift_fraction, (int, float)) and 0 <= self.max_shift_fraction <= 1):
             raise ValueError(f"AugmentConfig.max_shift_fraction={self.max_shift_fraction!r}: must be in [0, 1]")
         if not (isinstance(self.depth_noise_sigma_m, (int, float)) and 0 <= self.depth_noise_sigma_m <= 0.1):
-            raise ValueError(f"AugmentConfig.depth_noise_sigma_m={self.depth_noise_sigma_m!r}: must be in [0, 0.1] metres")
+            raise ValueError(
+                f"AugmentConfig.depth_noise_sigma_m={self.depth_noise_sigma_m!r}: must be in [0, 0.1] metres"
+            )
 
     @classmethod
     def preset(cls, name: str) -> AugmentConfig:
         """``paper``: the released code's augmentation; ``cpu`` the same (it costs a few ms per sample at any
         scale); ``smoke``: the same geometry with a smaller shift, so tiny test images keep their content."""
-        presets = {
-            "smoke": cls(max_shift_fraction=0.25),
-            "cpu": cls(),
-            "paper": cls(),
-        }
+        presets = {"smoke": cls(max_shift_fraction=0.25), "cpu": cls(), "paper": cls()}
         if name not in presets:
             raise ValueError(f"AugmentConfig.preset: unknown name {name!r}; allowed: {', '.join(presets)}")
         return presets[name]
@@ -80,7 +78,9 @@ def _cos_sin(steps: int, n_angles: int) -> tuple[float, float]:
     return c, s
 
 
-def _moved_pixel(row: int, col: int, shape: tuple[int, int], cos_sin: tuple[float, float], shift: tuple[int, int]) -> tuple[int, int]:
+def _moved_pixel(
+    row: int, col: int, shape: tuple[int, int], cos_sin: tuple[float, float], shift: tuple[int, int]
+) -> tuple[int, int]:
     c, s = cos_sin
     cr, cc = (shape[0] - 1) / 2, (shape[1] - 1) / 2
     dr, dc = row - cr, col - cc
@@ -91,7 +91,14 @@ def _moved_pixel(row: int, col: int, shape: tuple[int, int], cos_sin: tuple[floa
 
 
 def rigid_transform(
-    depth: np.ndarray, row: int, col: int, angle_index: int, n_angles: int, *, steps: int, shift: tuple[int, int] = (0, 0)
+    depth: np.ndarray,
+    row: int,
+    col: int,
+    angle_index: int,
+    n_angles: int,
+    *,
+    steps: int,
+    shift: tuple[int, int] = (0, 0),
 ) -> GraspImage:
     """Turn ``depth`` counter-clockwise by ``steps`` grid angles about its centre, then shift it by ``shift``
     (rows, cols) pixels; the grasp moves alike (its pixel may land outside the image: the caller decides)."""
@@ -115,15 +122,14 @@ def rigid_transform(
     cr, cc = (h - 1) / 2, (w - 1) / 2
     # Inverse map in OpenCV's (x = col, y = row) order: for each destination pixel, the source pixel it shows
     # (the forward map of _moved_pixel, inverted). cv2's nearest rounds to the nearest source pixel.
-    inverse = np.array(
-        [
-            [c, -s, -c * (cc + sc) + s * (cr + sr) + cc],
-            [s, c, -s * (cc + sc) - c * (cr + sr) + cr],
-        ]
-    )
+    inverse = np.array([[c, -s, -c * (cc + sc) + s * (cr + sr) + cc], [s, c, -s * (cc + sc) - c * (cr + sr) + cr]])
     out = cv2.warpAffine(
-        np.ascontiguousarray(depth, dtype=np.float32), inverse, (w, h),
-        flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0,
+        np.ascontiguousarray(depth, dtype=np.float32),
+        inverse,
+        (w, h),
+        flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0.0,
     )
     return GraspImage(out, new_row, new_col, new_angle)
 

@@ -100,15 +100,21 @@ class DatasetInfo:
         if not isinstance(data, dict) or data.get("format") != FORMAT_NAME:
             raise DatasetError(f"not a {FORMAT_NAME} dataset description", file=file, field="format")
         if data.get("version") != FORMAT_VERSION:
-            raise DatasetError(f"version {data.get('version')!r}: this code reads version {FORMAT_VERSION}", file=file, field="version")
+            raise DatasetError(
+                f"version {data.get('version')!r}: this code reads version {FORMAT_VERSION}", file=file, field="version"
+            )
         try:
             info = cls(workspace=Workspace(**data["workspace"]), n_angles=int(data["n_angles"]))
             AngleGrid(info.n_angles)
         except (KeyError, TypeError, ValueError) as exc:
             raise DatasetError(f"bad workspace or n_angles: {exc}", file=file, field="workspace/n_angles") from exc
         if (data.get("height"), data.get("width")) != (info.height, info.width):
-            raise DatasetError(f"height/width {data.get('height')}x{data.get('width')} do not match workspace.size_px "
-                               f"{info.workspace.size_px}", file=file, field="height/width")
+            raise DatasetError(
+                f"height/width {data.get('height')}x{data.get('width')} do not match workspace.size_px "
+                f"{info.workspace.size_px}",
+                file=file,
+                field="height/width",
+            )
         return info
 
 
@@ -205,8 +211,11 @@ def write_dataset(
             raise FileExistsError(f"write_dataset: {path} already holds files; pass append=True to add shards")
         old = dataset_info(path)
         if old != info:
-            raise DatasetError(f"appending with workspace={workspace}, n_angles={n_angles} to a dataset with "
-                               f"workspace={old.workspace}, n_angles={old.n_angles}", file=path / INFO_FILE)
+            raise DatasetError(
+                f"appending with workspace={workspace}, n_angles={n_angles} to a dataset with "
+                f"workspace={old.workspace}, n_angles={old.n_angles}",
+                file=path / INFO_FILE,
+            )
         existing = shard_paths(path)
     path.mkdir(parents=True, exist_ok=True)
     if not (path / INFO_FILE).exists():
@@ -226,12 +235,17 @@ def write_dataset(
             if has_rgb is None:
                 has_rgb = table.rgb is not None
             elif has_rgb != (table.rgb is not None):
-                raise ValueError(f"write_dataset({path}): attempts from #{offset} {'lack' if has_rgb else 'have'} rgb "
-                                 f"while the dataset's earlier attempts {'have' if has_rgb else 'lack'} it")
+                raise ValueError(
+                    f"write_dataset({path}): attempts from #{offset} {'lack' if has_rgb else 'have'} rgb "
+                    f"while the dataset's earlier attempts {'have' if has_rgb else 'lack'} it"
+                )
             tmp = path / f".part-tmp-{os.getpid()}-{len(temps):05d}.parquet"
             temps.append(tmp)
             pq.write_table(
-                _shard_table(table, info), tmp, compression="zstd", row_group_size=64,
+                _shard_table(table, info),
+                tmp,
+                compression="zstd",
+                row_group_size=64,
                 use_dictionary=["scene_id", "source"],
             )
             with open(tmp, "rb+") as f:
@@ -268,12 +282,12 @@ def _publish(path: Path, temps: list[Path]) -> list[Path]:
 # -- reading ----------------------------------------------------------------------------------------------
 
 
-def _images(
-    col: pa.ChunkedArray, *, out: np.ndarray, dtype: str, file: Path, field: str
-) -> None:
+def _images(col: pa.ChunkedArray, *, out: np.ndarray, dtype: str, file: Path, field: str) -> None:
     """Decode a binary image column into ``out`` (n, *shape), naming the first bad row."""
     if not (pa.types.is_binary(col.type) or pa.types.is_large_binary(col.type)):
-        raise DatasetError(f"type {col.type}: must be binary ({dtype} bytes of shape {out.shape[1:]})", file=file, field=field)
+        raise DatasetError(
+            f"type {col.type}: must be binary ({dtype} bytes of shape {out.shape[1:]})", file=file, field=field
+        )
     nbytes = int(np.prod(out.shape[1:])) * np.dtype(dtype).itemsize
     start = 0
     for chunk in col.chunks:
@@ -286,8 +300,12 @@ def _images(
         lengths = np.diff(offsets)
         if (lengths != nbytes).any():
             bad = int(np.flatnonzero(lengths != nbytes)[0])
-            raise DatasetError(f"{lengths[bad]} bytes: a {out.shape[1:]} {np.dtype(dtype).name} image needs {nbytes}",
-                               file=file, row=start + bad, field=field)
+            raise DatasetError(
+                f"{lengths[bad]} bytes: a {out.shape[1:]} {np.dtype(dtype).name} image needs {nbytes}",
+                file=file,
+                row=start + bad,
+                field=field,
+            )
         data = np.frombuffer(chunk.buffers()[2], dtype=np.uint8)[offsets[0] : offsets[-1]]
         out[start : start + m] = data.view(dtype).reshape(m, *out.shape[1:])
         start += m
@@ -343,7 +361,9 @@ def _shard_footer(file: Path, info: DatasetInfo) -> tuple[int, bool, list[str]]:
         raise DatasetError(f"schema metadata is not JSON: {exc}", file=file, field="metadata") from exc
     shard_info = DatasetInfo.from_json(data, file=file)
     if shard_info != info:
-        raise DatasetError(f"shard metadata {shard_info} differs from {INFO_FILE}'s {info}", file=file, field="metadata")
+        raise DatasetError(
+            f"shard metadata {shard_info} differs from {INFO_FILE}'s {info}", file=file, field="metadata"
+        )
     has_rgb = bool(data.get("has_rgb", False))
     if has_rgb and "rgb" not in schema.names:
         raise DatasetError("metadata says has_rgb but the column is missing", file=file, field="rgb")
@@ -378,14 +398,20 @@ def read_dataset(path: Path, *, load_rgb: bool = True) -> GraspTable:
             _images(table.column("rgb"), out=rgb[start : start + n], dtype="u1", file=file, field="rgb")
         part = _label_values(table, file, info)
         del table
-        problem = first_problem(depth=depth[start : start + n], rgb=None, **part, height=h, width=w, n_angles=info.n_angles)
+        problem = first_problem(
+            depth=depth[start : start + n], rgb=None, **part, height=h, width=w, n_angles=info.n_angles
+        )
         if problem is not None:
             r, field, msg = problem
             raise DatasetError(msg, file=file, row=r, field=field)
         labels.append(part)
         start += n
-    joined = {k: np.concatenate([p[k] for p in labels]) if labels else np.zeros(0, dtype=object if k in ("scene_id", "source")
-              else bool if k == "success" else np.int64) for k in ("row", "col", "angle_index", "success", "scene_id", "source")}
+    joined = {
+        k: np.concatenate([p[k] for p in labels])
+        if labels
+        else np.zeros(0, dtype=object if k in ("scene_id", "source") else bool if k == "success" else np.int64)
+        for k in ("row", "col", "angle_index", "success", "scene_id", "source")
+    }
     return GraspTable._unchecked(depth=depth, rgb=rgb, **joined, workspace=info.workspace, n_angles=info.n_angles)
 
 

@@ -61,7 +61,9 @@ def _label(
     elif isinstance(grasping_index, (list, tuple)) and len(grasping_index) == 3:
         raw = tuple(grasping_index)  # their GraspingIndex named tuple: (angle_index, row, col)
     else:
-        raise ImportFormatError(f"{grasping_index!r}: expected {{row, col, angle_index}}", file=file, field="grasping_index")
+        raise ImportFormatError(
+            f"{grasping_index!r}: expected {{row, col, angle_index}}", file=file, field="grasping_index"
+        )
     k = _int_field(raw[0], file=file, field="grasping_index.angle_index")
     row = _int_field(raw[1], file=file, field="grasping_index.row")
     col = _int_field(raw[2], file=file, field="grasping_index.col")
@@ -69,9 +71,13 @@ def _label(
     if n_from < 1:
         raise ImportFormatError(f"{n_from}: must be at least 1", file=file, field="num_rotations")
     if not 0 <= k <= n_from:
-        raise ImportFormatError(f"{k} outside [0, {n_from}] for num_rotations={n_from}", file=file, field="grasping_index.angle_index")
+        raise ImportFormatError(
+            f"{k} outside [0, {n_from}] for num_rotations={n_from}", file=file, field="grasping_index.angle_index"
+        )
     if not (0 <= row < shape[0] and 0 <= col < shape[1]):
-        raise ImportFormatError(f"pixel ({row}, {col}) outside the {shape[0]}x{shape[1]} heightmap", file=file, field="grasping_index")
+        raise ImportFormatError(
+            f"pixel ({row}, {col}) outside the {shape[0]}x{shape[1]} heightmap", file=file, field="grasping_index"
+        )
     if isinstance(successful, (np.bool_, np.integer)):
         successful = successful.item()
     if not isinstance(successful, bool) and successful not in (0, 1):
@@ -79,16 +85,22 @@ def _label(
     return row, col, AngleGrid(n_angles).rescale_from(k % n_from, n_from), bool(successful)
 
 
-def _clean_depth(depth: np.ndarray, *, file: Path, field: str, depth_scale: float, fill_nan: float | None) -> np.ndarray:
+def _clean_depth(
+    depth: np.ndarray, *, file: Path, field: str, depth_scale: float, fill_nan: float | None
+) -> np.ndarray:
     if depth.ndim == 3 and depth.shape[0] == 1:
         depth = depth[0]
     if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.number):
-        raise ImportFormatError(f"shape {depth.shape} dtype {depth.dtype}: expected a numeric (H, W) heightmap", file=file, field=field)
+        raise ImportFormatError(
+            f"shape {depth.shape} dtype {depth.dtype}: expected a numeric (H, W) heightmap", file=file, field=field
+        )
     depth = depth.astype(np.float32) * np.float32(depth_scale)
     holes = ~np.isfinite(depth)
     if holes.any():
         if fill_nan is None:
-            raise ImportFormatError(f"{int(holes.sum())} NaN/infinite pixels; pass fill_nan= to fill them", file=file, field=field)
+            raise ImportFormatError(
+                f"{int(holes.sum())} NaN/infinite pixels; pass fill_nan= to fill them", file=file, field=field
+            )
         depth[holes] = fill_nan
     return depth
 
@@ -135,10 +147,27 @@ def import_triples(
         rgb = None
         if load_rgb:
             rgb = _read_png(folder / f"img_{t}.png", shape=depth.shape)
-        row, col, k, ok = _label(desc["grasping_index"], desc["successful"], desc["num_rotations"],
-                                 shape=depth.shape, n_angles=n_angles, file=desc_path)
-        out.append(Attempt(scene_id=f"{prefix}{t}", depth_m=depth, row=row, col=col, angle_index=k,
-                           n_angles=n_angles, success=ok, source=source, rgb=rgb))
+        row, col, k, ok = _label(
+            desc["grasping_index"],
+            desc["successful"],
+            desc["num_rotations"],
+            shape=depth.shape,
+            n_angles=n_angles,
+            file=desc_path,
+        )
+        out.append(
+            Attempt(
+                scene_id=f"{prefix}{t}",
+                depth_m=depth,
+                row=row,
+                col=col,
+                angle_index=k,
+                n_angles=n_angles,
+                success=ok,
+                source=source,
+                rgb=rgb,
+            )
+        )
     return out
 
 
@@ -168,8 +197,15 @@ def _to_numpy(value: Any) -> np.ndarray:
 
 
 def _record_to_attempt(
-    rec: Any, *, file: Path, scene_id: str, n_angles: int, source: str, default_num_rotations: int | None,
-    depth_scale: float, fill_nan: float | None,
+    rec: Any,
+    *,
+    file: Path,
+    scene_id: str,
+    n_angles: int,
+    source: str,
+    default_num_rotations: int | None,
+    depth_scale: float,
+    fill_nan: float | None,
 ) -> Attempt | None:
     if not isinstance(rec, dict):
         raise ImportFormatError(f"record of type {type(rec).__name__}: expected a dict", file=file)
@@ -182,19 +218,36 @@ def _record_to_attempt(
     if h.ndim == 3 and h.shape[0] == 4:
         colour = h[:3].astype(np.float32)
         if colour.min() < -1e-6 or colour.max() > 1 + 1e-6:
-            raise ImportFormatError(f"RGB channels span [{colour.min():.3g}, {colour.max():.3g}], expected [0, 1] "
-                                    "(was this heightmap normalised?)", file=file, field="heightmap")
+            raise ImportFormatError(
+                f"RGB channels span [{colour.min():.3g}, {colour.max():.3g}], expected [0, 1] "
+                "(was this heightmap normalised?)",
+                file=file,
+                field="heightmap",
+            )
         rgb = np.ascontiguousarray(np.round(np.clip(colour, 0, 1) * 255).astype(np.uint8).transpose(1, 2, 0))
         h = h[3]
     elif h.ndim == 3 and h.shape[0] != 1 or h.ndim not in (2, 3):
-        raise ImportFormatError(f"shape {h.shape}: expected (4, H, W) RGB+depth, (1, H, W) or (H, W)", file=file, field="heightmap")
+        raise ImportFormatError(
+            f"shape {h.shape}: expected (4, H, W) RGB+depth, (1, H, W) or (H, W)", file=file, field="heightmap"
+        )
     depth = _clean_depth(h, file=file, field="heightmap", depth_scale=depth_scale, fill_nan=fill_nan)
     num_rotations = rec.get("num_rotations") if rec.get("num_rotations") is not None else default_num_rotations
     if num_rotations is None:
         raise ImportFormatError("missing; pass default_num_rotations=", file=file, field="num_rotations")
-    row, col, k, ok = _label(rec["grasping_index"], rec["successful"], num_rotations, shape=depth.shape, n_angles=n_angles, file=file)
-    return Attempt(scene_id=scene_id, depth_m=depth, row=row, col=col, angle_index=k, n_angles=n_angles,
-                   success=ok, source=source, rgb=rgb)
+    row, col, k, ok = _label(
+        rec["grasping_index"], rec["successful"], num_rotations, shape=depth.shape, n_angles=n_angles, file=file
+    )
+    return Attempt(
+        scene_id=scene_id,
+        depth_m=depth,
+        row=row,
+        col=col,
+        angle_index=k,
+        n_angles=n_angles,
+        success=ok,
+        source=source,
+        rgb=rgb,
+    )
 
 
 def import_pickles(
@@ -224,9 +277,16 @@ def import_pickles(
         records = content if isinstance(content, list) else [content]
         for i, rec in enumerate(records):
             scene = f"{prefix}{file.stem}" if len(records) == 1 else f"{prefix}{file.stem}/{i}"
-            attempt = _record_to_attempt(rec, file=file, scene_id=scene, n_angles=n_angles, source=source,
-                                         default_num_rotations=default_num_rotations, depth_scale=depth_scale,
-                                         fill_nan=fill_nan)
+            attempt = _record_to_attempt(
+                rec,
+                file=file,
+                scene_id=scene,
+                n_angles=n_angles,
+                source=source,
+                default_num_rotations=default_num_rotations,
+                depth_scale=depth_scale,
+                fill_nan=fill_nan,
+            )
             if attempt is not None:
                 out.append(attempt)
     return out

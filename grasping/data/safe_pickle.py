@@ -44,7 +44,6 @@ class UnsafePickleError(pickle.UnpicklingError):
         )
 
 
-
 def _latin1_encode(text: str, encoding: str = "utf-8") -> bytes:
     # Protocol-2 pickles spell bytes as _codecs.encode(str, "latin1"); no other codec is needed.
     if encoding not in ("latin1", "latin-1"):
@@ -75,7 +74,9 @@ def _allowed_globals(file: Path) -> dict[str, Any]:
         allowed[f"{mod}.multiarray.scalar"] = multiarray.scalar
         allowed[f"{mod}.numeric._frombuffer"] = numeric._frombuffer
 
-    def rebuild_tensor(storage: Any, offset: int, size: tuple, stride: tuple, requires_grad: bool, hooks: Any, *rest: Any) -> Any:
+    def rebuild_tensor(
+        storage: Any, offset: int, size: tuple, stride: tuple, requires_grad: bool, hooks: Any, *rest: Any
+    ) -> Any:
         import torch
         from torch._utils import _rebuild_tensor_v2
 
@@ -130,7 +131,9 @@ def _torch_load(stream: Any, *, file: Path) -> Any:
         raise
     except pickle.UnpicklingError as exc:
         text = str(exc)
-        found = re.search(r"unsupported (?:global: )?GLOBAL ([^\s]+)", text, re.I) or re.search(r"but got <class '([^']+)'>", text)
+        found = re.search(r"unsupported (?:global: )?GLOBAL ([^\s]+)", text, re.I) or re.search(
+            r"but got <class '([^']+)'>", text
+        )
         # torch wraps the reason in boilerplate paragraphs (first: "weights only load failed", last: docs link).
         paragraphs = [p.strip() for p in text.split("\n\n") if p.strip()]
         raise UnsafePickleError(
@@ -139,7 +142,9 @@ def _torch_load(stream: Any, *, file: Path) -> Any:
             detail="" if found else " ".join(paragraphs[1:-1] or paragraphs)[:300],
         ) from None
     except (RuntimeError, EOFError, ValueError, OSError) as exc:
-        raise UnreadablePickleError(f"not a readable torch file: {type(exc).__name__}: {str(exc)[:200]}", file=file) from exc
+        raise UnreadablePickleError(
+            f"not a readable torch file: {type(exc).__name__}: {str(exc)[:200]}", file=file
+        ) from exc
 
 
 def safe_load_pickle(path: Path) -> Any:

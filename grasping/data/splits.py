@@ -63,8 +63,10 @@ def split_by_scene(
     scenes = np.unique(keys)
     positive = sum(1 for f in fractions.values() if f > 0)
     if len(scenes) < positive:
-        raise ValueError(f"split_by_scene: the table has {len(scenes)} scene(s), fewer than the {positive} splits "
-                         "with a positive fraction")
+        raise ValueError(
+            f"split_by_scene: the table has {len(scenes)} scene(s), fewer than the {positive} splits "
+            "with a positive fraction"
+        )
     order = np.random.default_rng([int(seed), _SPLIT_STREAM]).permutation(len(scenes))
     counts = _scene_counts(fractions, len(scenes))
     part_of_scene = np.empty(len(scenes), dtype=np.int64)

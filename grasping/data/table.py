@@ -49,7 +49,11 @@ def first_problem(
             found.append((i, field, problem(i) if callable(problem) else problem))
 
     if depth is not None:
-        first(~np.isfinite(depth).all(axis=(1, 2)), "depth", "contains NaN or infinite values (holes must be filled before storing)")
+        first(
+            ~np.isfinite(depth).all(axis=(1, 2)),
+            "depth",
+            "contains NaN or infinite values (holes must be filled before storing)",
+        )
     if rgb is not None and rgb.dtype != np.uint8:
         found.append((0, "rgb", f"dtype {rgb.dtype}: must be uint8"))
     first((row < 0) | (row >= height), "row", lambda i: f"{int(row[i])} outside the image rows [0, {height - 1}]")
@@ -128,10 +132,14 @@ class GraspTable:
     def __post_init__(self) -> None:
         depth = np.asarray(self.depth)
         if depth.ndim != 3 or depth.dtype != np.float32:
-            raise ValueError(f"GraspTable field 'depth': shape {depth.shape} dtype {depth.dtype}, expected float32 (N, H, W)")
+            raise ValueError(
+                f"GraspTable field 'depth': shape {depth.shape} dtype {depth.dtype}, expected float32 (N, H, W)"
+            )
         n, h, w = depth.shape
         if (h, w) != (self.workspace.size_px, self.workspace.size_px):
-            raise ValueError(f"GraspTable field 'depth': images {h}x{w} do not match workspace.size_px={self.workspace.size_px}")
+            raise ValueError(
+                f"GraspTable field 'depth': images {h}x{w} do not match workspace.size_px={self.workspace.size_px}"
+            )
         AngleGrid(self.n_angles)
         rgb = None if self.rgb is None else np.asarray(self.rgb)
         if rgb is not None and rgb.shape != (n, h, w, 3):
@@ -203,13 +211,17 @@ class GraspTable:
             if not isinstance(a.success, (bool, np.bool_)) and a.success not in (0, 1):
                 raise ValueError(f"{where(i)}, field 'success': {a.success!r}, must be a bool")
             if (a.rgb is not None) != has_rgb:
-                raise ValueError(f"{where(i)}, field 'rgb': {'missing' if has_rgb else 'present'} while attempt "
-                                 f"#{first_index}'s is {'present' if has_rgb else 'missing'}; "
-                                 "a dataset has colour for all attempts or none")
+                raise ValueError(
+                    f"{where(i)}, field 'rgb': {'missing' if has_rgb else 'present'} while attempt "
+                    f"#{first_index}'s is {'present' if has_rgb else 'missing'}; "
+                    "a dataset has colour for all attempts or none"
+                )
             if rgb is not None:
                 if np.shape(a.rgb) != (size, size, 3) or np.asarray(a.rgb).dtype != np.uint8:
-                    raise ValueError(f"{where(i)}, field 'rgb': shape {np.shape(a.rgb)} dtype {np.asarray(a.rgb).dtype}, "
-                                     f"expected uint8 ({size}, {size}, 3)")
+                    raise ValueError(
+                        f"{where(i)}, field 'rgb': shape {np.shape(a.rgb)} dtype {np.asarray(a.rgb).dtype}, "
+                        f"expected uint8 ({size}, {size}, 3)"
+                    )
                 rgb[i] = a.rgb
             angles[i] = rescale_exact(a.angle_index, n_from=a.n_angles, n_to=n_angles, where=where(i))
         cols = dict(
@@ -236,12 +248,18 @@ class GraspTable:
         first = tables[0]
         for i, t in enumerate(tables[1:], start=1):
             if t.workspace != first.workspace:
-                raise ValueError(f"GraspTable.concat: table #{i} workspace {t.workspace} differs from table #0's {first.workspace}")
+                raise ValueError(
+                    f"GraspTable.concat: table #{i} workspace {t.workspace} differs from table #0's {first.workspace}"
+                )
             if t.n_angles != first.n_angles:
-                raise ValueError(f"GraspTable.concat: table #{i} has n_angles={t.n_angles}, table #0 has {first.n_angles}")
+                raise ValueError(
+                    f"GraspTable.concat: table #{i} has n_angles={t.n_angles}, table #0 has {first.n_angles}"
+                )
             if (t.rgb is None) != (first.rgb is None):
-                raise ValueError(f"GraspTable.concat: table #{i} {'lacks' if t.rgb is None else 'has'} rgb unlike table #0; "
-                                 "call without_rgb() on the tables first")
+                raise ValueError(
+                    f"GraspTable.concat: table #{i} {'lacks' if t.rgb is None else 'has'} rgb unlike table #0; "
+                    "call without_rgb() on the tables first"
+                )
         joined = {
             name: np.concatenate([getattr(t, name) for t in tables])
             for name in ("depth", "row", "col", "angle_index", "success", "scene_id", "source")
@@ -251,9 +269,11 @@ class GraspTable:
 
     def __repr__(self) -> str:
         sources = dict(zip(*np.unique(self.source.astype(str), return_counts=True))) if len(self) else {}
-        return (f"GraspTable({len(self)} attempts, {len(self.scenes())} scenes, {self.height}x{self.width}, "
-                f"n_angles={self.n_angles}, rgb={self.rgb is not None}, success={int(self.success.sum())}, "
-                f"sources={ {str(k): int(v) for k, v in sources.items()} })")
+        return (
+            f"GraspTable({len(self)} attempts, {len(self.scenes())} scenes, {self.height}x{self.width}, "
+            f"n_angles={self.n_angles}, rgb={self.rgb is not None}, success={int(self.success.sum())}, "
+            f"sources={ {str(k): int(v) for k, v in sources.items()} })"
+        )
 
     # -- access ---------------------------------------------------------------------------------------
 
@@ -312,7 +332,10 @@ class GraspTable:
             raise ValueError(f"GraspTable.subset: indices must be integers or a boolean mask, got dtype {idx.dtype}")
         if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
             raise IndexError(f"GraspTable.subset: index out of range for {len(self)} rows")
-        picked = {name: getattr(self, name)[idx] for name in ("depth", "row", "col", "angle_index", "success", "scene_id", "source")}
+        picked = {
+            name: getattr(self, name)[idx]
+            for name in ("depth", "row", "col", "angle_index", "success", "scene_id", "source")
+        }
         return self._derive(rgb=None if self.rgb is None else self.rgb[idx], **picked)
 
     def select(
@@ -371,7 +394,9 @@ class GraspTable:
             success=succ,
             source=_str_column(source, n, "source"),
         )
-        problem = first_problem(depth=None, rgb=None, scene_id=None, **labels, height=self.height, width=self.width, n_angles=grid)
+        problem = first_problem(
+            depth=None, rgb=None, scene_id=None, **labels, height=self.height, width=self.width, n_angles=grid
+        )
         if problem is not None:
             r, field, msg = problem
             raise ValueError(f"GraspTable.with_labels row {r}, field '{field}': {msg}")
@@ -390,6 +415,8 @@ def rescale_exact(k: int, *, n_from: int, n_to: int, where: str) -> int:
     if n_from == n_to:
         return int(k)
     if n_from < 1 or n_to % n_from:
-        raise ValueError(f"{where}, field 'n_angles': grid {n_from} does not divide the dataset's grid {n_to}; "
-                         "rescale the attempt explicitly (AngleGrid.rescale_from) before storing it")
+        raise ValueError(
+            f"{where}, field 'n_angles': grid {n_from} does not divide the dataset's grid {n_to}; "
+            "rescale the attempt explicitly (AngleGrid.rescale_from) before storing it"
+        )
     return int(k) * (n_to // n_from)

@@ -34,7 +34,9 @@ class GraspDataset(torch.utils.data.Dataset):
         self.seed = int(seed)
         self.epoch = 0
         # Labels on the output grid, computed once (the released loader's rescale rule).
-        self._angles = np.array([self.grid.rescale_from(int(k), table.n_angles) for k in table.angle_index], dtype=np.int64)
+        self._angles = np.array(
+            [self.grid.rescale_from(int(k), table.n_angles) for k in table.angle_index], dtype=np.int64
+        )
 
     @property
     def n_angles(self) -> int:
@@ -63,7 +65,9 @@ class GraspDataset(torch.utils.data.Dataset):
         depth = t.depth[i]
         row, col, angle = int(t.row[i]), int(t.col[i]), int(self._angles[i])
         if self.augment is not None:
-            depth, row, col, angle = augment(depth, row, col, angle, self.n_angles, config=self.augment, rng=self.rng(i))
+            depth, row, col, angle = augment(
+                depth, row, col, angle, self.n_angles, config=self.augment, rng=self.rng(i)
+            )
         else:
             depth = depth.copy()  # the table's arrays are read-only and shared
         return {

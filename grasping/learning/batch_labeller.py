@@ -70,9 +70,16 @@ class TeacherBatchLabeller:
         kept_ids = [ids[i] for i in keep]
         orders = scene_angle_orders(kept_ids, self.angle_counts[-1], n_angles=self.n_angles, seed=self.seed)
         sets = pseudo_label_sets(
-            self.model, depths, angle_orders=orders, angle_counts=self.angle_counts, top_n=self.top_n,
-            n_angles=self.n_angles, ban_radius_px=self.ban_radius_px, batch_size=self.batch_size,
-            chunk_size=self.chunk_size, allowed_mask=self.allowed_mask,
+            self.model,
+            depths,
+            angle_orders=orders,
+            angle_counts=self.angle_counts,
+            top_n=self.top_n,
+            n_angles=self.n_angles,
+            ban_radius_px=self.ban_radius_px,
+            batch_size=self.batch_size,
+            chunk_size=self.chunk_size,
+            allowed_mask=self.allowed_mask,
         )
         return concat_columns([labels_to_columns(labels, kept_ids, angles_sampled=k) for k, labels in sets.items()])
 
@@ -90,10 +97,15 @@ def labels_to_columns(labels: list[PseudoLabel], scene_ids: list[str], *, angles
     }
 
 
-def label_dataset_inline(dataset_dir: Path, *, rows_per_batch: int = 64, **labeller: Any) -> list[dict[str, np.ndarray]]:
+def label_dataset_inline(
+    dataset_dir: Path, *, rows_per_batch: int = 64, **labeller: Any
+) -> list[dict[str, np.ndarray]]:
     """The labeller over every row batch of ``dataset_dir`` in this process (one column dict per batch)."""
     fn = TeacherBatchLabeller(**labeller)
-    return [fn(batch) for batch in iter_row_batches(Path(dataset_dir), columns=list(INPUT_COLUMNS), rows_per_batch=rows_per_batch)]
+    return [
+        fn(batch)
+        for batch in iter_row_batches(Path(dataset_dir), columns=list(INPUT_COLUMNS), rows_per_batch=rows_per_batch)
+    ]
 
 
 def concat_columns(parts: list[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -102,14 +114,15 @@ def concat_columns(parts: list[Mapping[str, np.ndarray]]) -> dict[str, np.ndarra
     if not parts:
         return {name: np.array([]) for name in LABEL_COLUMNS}
     cols = {name: np.concatenate([np.asarray(p[name]) for p in parts]) for name in LABEL_COLUMNS}
-    order = np.lexsort((cols["rank"].astype(np.int64), cols["scene_id"].astype(str),
-                        cols["angles_sampled"].astype(np.int64)))
+    order = np.lexsort(
+        (cols["rank"].astype(np.int64), cols["scene_id"].astype(str), cols["angles_sampled"].astype(np.int64))
+    )
     return {name: values[order] for name, values in cols.items()}
 
 
 def select_labels(cols: Mapping[str, np.ndarray], *, angles_sampled: int, top_n: int) -> dict[str, np.ndarray]:
     """The labels of one angle count K and the first ``top_n`` ranks, in (scene id, rank) order."""
     keep = (np.asarray(cols["angles_sampled"]).astype(np.int64) == int(angles_sampled)) & (
-        np.asarray(cols["rank"]).astype(np.int64) < int(top_n))
+        np.asarray(cols["rank"]).astype(np.int64) < int(top_n)
+    )
     return {name: np.asarray(values)[keep] for name, values in cols.items()}
-

@@ -73,7 +73,7 @@ class NetConfig:
             raise ValueError(f"NetConfig.pad_noise_m={self.pad_noise_m}: must be >= 0")
 
     @classmethod
-    def preset(cls, name: str, *, role: str = "grasp") -> "NetConfig":
+    def preset(cls, name: str, *, role: str = "grasp") -> NetConfig:
         """The named preset for ``role`` ``grasp`` (teacher/student) or ``proxy`` (affordance net)."""
         _check_preset("NetConfig", name, role)
         arch = "fpn" if role == "grasp" else "unet"
@@ -92,7 +92,7 @@ class NetConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "NetConfig":
+    def from_dict(cls, data: dict[str, Any]) -> NetConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
@@ -169,7 +169,7 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.device={self.device!r}: must be auto, cpu or cuda[:i]")
 
     @classmethod
-    def preset(cls, name: str, *, role: str = "grasp") -> "TrainConfig":
+    def preset(cls, name: str, *, role: str = "grasp") -> TrainConfig:
         """The named preset for ``role`` ``grasp`` (teacher/student) or ``proxy`` (affordance net)."""
         _check_preset("TrainConfig", name, role)
         batch = 8 if role == "grasp" else 16

@@ -67,13 +67,19 @@ class OnlineLabelLoss:
                 scores = scores.masked_fill(banned, float("-inf"))
             slot, row, col, value = top_n_with_ban(scores, top_n=nth, ban_radius_px=self.ban_radius_px)
         # where the bans left nothing for the n-th pick, fall back to the best the scene has
-        pick = torch.where(torch.isfinite(value[:, -1]), torch.full((size,), nth - 1, device=device),
-                           torch.zeros(size, dtype=torch.long, device=device))
+        pick = torch.where(
+            torch.isfinite(value[:, -1]),
+            torch.full((size,), nth - 1, device=device),
+            torch.zeros(size, dtype=torch.long, device=device),
+        )
         at = pick[:, None]
-        return {**batch,
-                "row": row.gather(1, at)[:, 0].clone(), "col": col.gather(1, at)[:, 0].clone(),
-                "angle_index": angles[slot.gather(1, at)[:, 0]].clone(),
-                "success": torch.ones(size, dtype=torch.float32, device=device)}
+        return {
+            **batch,
+            "row": row.gather(1, at)[:, 0].clone(),
+            "col": col.gather(1, at)[:, 0].clone(),
+            "angle_index": angles[slot.gather(1, at)[:, 0]].clone(),
+            "success": torch.ones(size, dtype=torch.float32, device=device),
+        }
 
     def __call__(self, model: nn.Module, batch: dict[str, Tensor]) -> Tensor:
         return self.base(model, self.label(batch))

@@ -29,8 +29,13 @@ def save_model(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    payload = {"format": FORMAT, "version": VERSION, "net_config": config.to_dict(), "meta": dict(meta or {}),
-               "state_dict": state}
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "net_config": config.to_dict(),
+        "meta": dict(meta or {}),
+        "state_dict": state,
+    }
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)
     tmp.replace(path)

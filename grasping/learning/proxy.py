@@ -37,7 +37,7 @@ class ProxyLoss:
     """Angle grid of the labels and of the model."""
 
     @classmethod
-    def from_config(cls, config: TrainConfig) -> "ProxyLoss":
+    def from_config(cls, config: TrainConfig) -> ProxyLoss:
         return cls(n_angles=config.n_angles)
 
     def __call__(self, model: nn.Module, batch: dict[str, Tensor]) -> Tensor:
@@ -81,7 +81,9 @@ def predict_at_labels(
     try:
         with torch.inference_mode():
             for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False):
-                maps = logits_at_angle(model, batch["depth"].to(device), batch["angle_index"].to(device), n_angles=n_angles)
+                maps = logits_at_angle(
+                    model, batch["depth"].to(device), batch["angle_index"].to(device), n_angles=n_angles
+                )
                 probs.append(torch.sigmoid(pick_pixels(maps, batch["row"].to(device), batch["col"].to(device))).cpu())
                 labels.append(batch["success"].float())
     finally:

@@ -131,8 +131,16 @@ def pseudo_label(
     if angle_sets.shape != (len(depths), angles_sampled):
         raise ValueError(f"pseudo_label: angle_sets shape {angle_sets.shape} != {(len(depths), angles_sampled)}")
     return pseudo_label_sets(
-        model, depths, angle_orders=angle_sets, angle_counts=[angles_sampled], top_n=top_n, n_angles=n_angles,
-        ban_radius_px=ban_radius_px, batch_size=batch_size, chunk_size=chunk_size, allowed_mask=allowed_mask,
+        model,
+        depths,
+        angle_orders=angle_sets,
+        angle_counts=[angles_sampled],
+        top_n=top_n,
+        n_angles=n_angles,
+        ban_radius_px=ban_radius_px,
+        batch_size=batch_size,
+        chunk_size=chunk_size,
+        allowed_mask=allowed_mask,
     )[angles_sampled]
 
 
@@ -170,8 +178,10 @@ def pseudo_label_sets(
     orders = np.asarray(angle_orders, dtype=np.int64)
     k_max = counts[-1]
     if counts[0] < 1 or orders.shape != (n, k_max):
-        raise ValueError(f"pseudo_label: angle_orders shape {orders.shape} must be {(n, k_max)} for "
-                         f"angle counts {counts} (each at least 1)")
+        raise ValueError(
+            f"pseudo_label: angle_orders shape {orders.shape} must be {(n, k_max)} for "
+            f"angle counts {counts} (each at least 1)"
+        )
     if orders.size and (orders.min() < 0 or orders.max() >= n_angles):
         raise ValueError(f"pseudo_label: angle_orders must lie in [0, {n_angles - 1}]")
     if allowed_mask is not None and np.asarray(allowed_mask).shape != (height, width):
@@ -191,14 +201,19 @@ def pseudo_label_sets(
                 if banned is not None:
                     scores = scores.masked_fill(banned, float("-inf"))
                 for k in counts:
-                    labels[k].extend(_top_labels(scores[:, :k], angles[:, :k], first_scene=start, top_n=top_n,
-                                                 ban_radius_px=ban_radius_px))
+                    labels[k].extend(
+                        _top_labels(
+                            scores[:, :k], angles[:, :k], first_scene=start, top_n=top_n, ban_radius_px=ban_radius_px
+                        )
+                    )
     finally:
         model.train(was_training)
     return labels
 
 
-def _top_labels(scores: Tensor, angles: Tensor, *, first_scene: int, top_n: int, ban_radius_px: int) -> list[PseudoLabel]:
+def _top_labels(
+    scores: Tensor, angles: Tensor, *, first_scene: int, top_n: int, ban_radius_px: int
+) -> list[PseudoLabel]:
     """Top-n labels of a batch of (B, K, H, W) maps whose slots are the grid angles ``angles`` (B, K)."""
     _, _, height, width = scores.shape
     log_prob = log_softmax3d(scores)
@@ -211,9 +226,16 @@ def _top_labels(scores: Tensor, angles: Tensor, *, first_scene: int, top_n: int,
         for rank in range(top_n):
             if not torch.isfinite(value[b, rank]):
                 break
-            out.append(PseudoLabel(scene_index=first_scene + b, rank=rank, row=int(row[b, rank]),
-                                   col=int(col[b, rank]), angle_index=int(angle[b, rank]),
-                                   score=float(prob[b, rank])))
+            out.append(
+                PseudoLabel(
+                    scene_index=first_scene + b,
+                    rank=rank,
+                    row=int(row[b, rank]),
+                    col=int(col[b, rank]),
+                    angle_index=int(angle[b, rank]),
+                    score=float(prob[b, rank]),
+                )
+            )
     return out
 
 

@@ -21,8 +21,13 @@ class OnePerGroup(Sampler[int]):
     """Per epoch: the groups in random order, one member of each, drawn by ``weights`` within its group
     (uniformly without them). ``groups[i]`` is item ``i``'s group (any hashable label, e.g. a scene id)."""
 
-    def __init__(self, groups: Sequence[object] | np.ndarray, *, generator: torch.Generator,
-                 weights: Sequence[float] | np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        groups: Sequence[object] | np.ndarray,
+        *,
+        generator: torch.Generator,
+        weights: Sequence[float] | np.ndarray | None = None,
+    ) -> None:
         if len(groups) == 0:
             raise ValueError("OnePerGroup: no items")
         _, inverse = np.unique(np.asarray(groups, dtype=object).astype(str), return_inverse=True)

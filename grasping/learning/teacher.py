@@ -99,7 +99,7 @@ class ImitationLoss:
     """Measure that distance around the circle of angles."""
 
     @classmethod
-    def from_config(cls, config: TrainConfig) -> "ImitationLoss":
+    def from_config(cls, config: TrainConfig) -> ImitationLoss:
         return cls(n_angles=config.n_angles, min_steps=config.distant_min_steps, wrap=config.distant_wrap)
 
     def __call__(self, model: nn.Module, batch: dict[str, Tensor]) -> Tensor:

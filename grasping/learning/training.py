@@ -26,7 +26,13 @@ from grasping.learning.config import NetConfig, TrainConfig
 from grasping.learning.hooks import TrainHooks
 from grasping.learning.metrics import ema, evaluate_with_proxy
 from grasping.learning.online_labels import LossFn, OnlineLabelLoss
-from grasping.learning.proxy import ProxyLoss, balanced_accuracy_from, balanced_weights, predict_at_labels, success_labels
+from grasping.learning.proxy import (
+    ProxyLoss,
+    balanced_accuracy_from,
+    balanced_weights,
+    predict_at_labels,
+    success_labels,
+)
 from grasping.learning.sampling import OnePerGroup
 from grasping.learning.teacher import ImitationLoss
 from grasping.nets.rotation import RotationNet
@@ -209,11 +215,16 @@ def fit(
                 record[f"{key}_ema"] = ema(past, ema_alpha)[-1]
         if keep_best is not None and (val_fn is None or epoch in validated):
             if keep_best not in record:
-                raise ValueError(f"fit keep_best={keep_best!r}: the epoch's metrics have no such key; "
-                                 f"they have {', '.join(sorted(record))}")
+                raise ValueError(
+                    f"fit keep_best={keep_best!r}: the epoch's metrics have no such key; "
+                    f"they have {', '.join(sorted(record))}"
+                )
             if best is None or record[keep_best] > best["value"]:
-                best = {"epoch": epoch, "value": float(record[keep_best]),
-                        "model": {k: v.detach().clone() for k, v in model.state_dict().items()}}
+                best = {
+                    "epoch": epoch,
+                    "value": float(record[keep_best]),
+                    "model": {k: v.detach().clone() for k, v in model.state_dict().items()},
+                }
                 if best_path is not None:
                     _save_atomic(best, best_path)
             record["best_epoch"] = float(best["epoch"])
@@ -277,16 +288,28 @@ TEACHER_ANGLE = "teacher_angle_"
 
 
 def _grasp_val_fn(
-    val_ds: Dataset | None, proxy: nn.Module | None, loss_fn: LossFn, config: TrainConfig, seed: int,
-    allowed_mask: np.ndarray | None, teacher_angle_ds: Dataset | None = None,
+    val_ds: Dataset | None,
+    proxy: nn.Module | None,
+    loss_fn: LossFn,
+    config: TrainConfig,
+    seed: int,
+    allowed_mask: np.ndarray | None,
+    teacher_angle_ds: Dataset | None = None,
 ) -> Callable[[nn.Module], dict[str, float]] | None:
     if val_ds is None or len(val_ds) == 0:
         return None
     side = int(val_ds[0]["depth"].shape[-1])
 
     def judged(model: nn.Module, ds: Dataset) -> dict[str, float]:
-        return evaluate_with_proxy(model, proxy, ds, batch_size=config.eval_batch_size, n_angles=config.n_angles,
-                                   ban_radius_px=config.ban_radius_px(side), allowed_mask=allowed_mask)
+        return evaluate_with_proxy(
+            model,
+            proxy,
+            ds,
+            batch_size=config.eval_batch_size,
+            n_angles=config.n_angles,
+            ban_radius_px=config.ban_radius_px(side),
+            allowed_mask=allowed_mask,
+        )
 
     def val_fn(model: nn.Module) -> dict[str, float]:
         out = {"val_loss": _mean_loss(model, val_ds, loss_fn, batch_size=config.eval_batch_size, seed=seed)}
@@ -301,9 +324,17 @@ def _grasp_val_fn(
 
 
 def _train_grasp_net(
-    train_ds: Dataset, *, val_ds: Dataset | None, proxy: nn.Module | None, net_config: NetConfig,
-    train_config: TrainConfig, seed: int, checkpoint_dir: Path | str | None, progress: bool,
-    on_epoch: Callable[[dict[str, float]], None] | None, allowed_mask: np.ndarray | None,
+    train_ds: Dataset,
+    *,
+    val_ds: Dataset | None,
+    proxy: nn.Module | None,
+    net_config: NetConfig,
+    train_config: TrainConfig,
+    seed: int,
+    checkpoint_dir: Path | str | None,
+    progress: bool,
+    on_epoch: Callable[[dict[str, float]], None] | None,
+    allowed_mask: np.ndarray | None,
     sample_weights: Sequence[float] | np.ndarray | None = None,
     groups: Sequence[object] | np.ndarray | None = None,
     teacher_angle_ds: Dataset | None = None,
@@ -315,11 +346,19 @@ def _train_grasp_net(
     loss_fn = ImitationLoss.from_config(train_config)
     # validation keeps the plain loss on the human labels, whatever labels the training batches get
     history = fit(
-        model, train_ds, loss_fn=loss_fn if wrap_loss is None else wrap_loss(loss_fn), config=train_config,
-        seed=seed, checkpoint_dir=checkpoint_dir,
+        model,
+        train_ds,
+        loss_fn=loss_fn if wrap_loss is None else wrap_loss(loss_fn),
+        config=train_config,
+        seed=seed,
+        checkpoint_dir=checkpoint_dir,
         val_fn=_grasp_val_fn(val_ds, proxy, loss_fn, train_config, seed, allowed_mask, teacher_angle_ds),
-        on_epoch=on_epoch, progress=progress, ema_keys=("proxy_success_rate", f"{TEACHER_ANGLE}proxy_success_rate"),
-        sample_weights=sample_weights, groups=groups, hooks=hooks,
+        on_epoch=on_epoch,
+        progress=progress,
+        ema_keys=("proxy_success_rate", f"{TEACHER_ANGLE}proxy_success_rate"),
+        sample_weights=sample_weights,
+        groups=groups,
+        hooks=hooks,
     )
     return model, history
 
@@ -341,8 +380,16 @@ def train_teacher(
     """Algorithm 1 on labelled attempts. With ``val_ds`` each epoch logs ``val_loss``; with a ``proxy``
     too, the proxy metrics at the dataset's angles and ``proxy_success_rate_ema`` (alpha 0.8)."""
     return _train_grasp_net(
-        train_ds, val_ds=val_ds, proxy=proxy, net_config=net_config, train_config=train_config, seed=seed,
-        checkpoint_dir=checkpoint_dir, progress=progress, on_epoch=on_epoch, allowed_mask=allowed_mask,
+        train_ds,
+        val_ds=val_ds,
+        proxy=proxy,
+        net_config=net_config,
+        train_config=train_config,
+        seed=seed,
+        checkpoint_dir=checkpoint_dir,
+        progress=progress,
+        on_epoch=on_epoch,
+        allowed_mask=allowed_mask,
         hooks=hooks,
     )
 
@@ -376,9 +423,20 @@ def train_student(
     if not np.all(labels == 1):
         raise ValueError(f"train_student: pseudo-labels are successes; train_ds has {int((labels != 1).sum())} others")
     return _train_grasp_net(
-        train_ds, val_ds=val_ds, proxy=proxy, net_config=net_config, train_config=train_config, seed=seed,
-        checkpoint_dir=checkpoint_dir, progress=progress, on_epoch=on_epoch, allowed_mask=allowed_mask,
-        sample_weights=sample_weights, groups=groups, teacher_angle_ds=teacher_angle_ds, hooks=hooks,
+        train_ds,
+        val_ds=val_ds,
+        proxy=proxy,
+        net_config=net_config,
+        train_config=train_config,
+        seed=seed,
+        checkpoint_dir=checkpoint_dir,
+        progress=progress,
+        on_epoch=on_epoch,
+        allowed_mask=allowed_mask,
+        sample_weights=sample_weights,
+        groups=groups,
+        teacher_angle_ds=teacher_angle_ds,
+        hooks=hooks,
     )
 
 
@@ -406,14 +464,30 @@ def train_student_online(
     side = int(train_ds[0]["depth"].shape[-1])
 
     def online(base: LossFn) -> LossFn:
-        return OnlineLabelLoss(base=base, teacher=teacher, angles_sampled=angles_sampled, top_n=top_n,
-                               n_angles=train_config.n_angles, ban_radius_px=train_config.ban_radius_px(side),
-                               allowed_mask=allowed_mask)
+        return OnlineLabelLoss(
+            base=base,
+            teacher=teacher,
+            angles_sampled=angles_sampled,
+            top_n=top_n,
+            n_angles=train_config.n_angles,
+            ban_radius_px=train_config.ban_radius_px(side),
+            allowed_mask=allowed_mask,
+        )
 
     return _train_grasp_net(
-        train_ds, val_ds=val_ds, proxy=proxy, net_config=net_config, train_config=train_config, seed=seed,
-        checkpoint_dir=checkpoint_dir, progress=progress, on_epoch=on_epoch, allowed_mask=allowed_mask,
-        teacher_angle_ds=teacher_angle_ds, wrap_loss=online, hooks=hooks,
+        train_ds,
+        val_ds=val_ds,
+        proxy=proxy,
+        net_config=net_config,
+        train_config=train_config,
+        seed=seed,
+        checkpoint_dir=checkpoint_dir,
+        progress=progress,
+        on_epoch=on_epoch,
+        allowed_mask=allowed_mask,
+        teacher_angle_ds=teacher_angle_ds,
+        wrap_loss=online,
+        hooks=hooks,
     )
 
 
@@ -439,8 +513,9 @@ def train_proxy(
     if val_ds is not None and len(val_ds) > 0:
 
         def val_fn(net: nn.Module) -> dict[str, float]:
-            probs, labels = predict_at_labels(net, val_ds, batch_size=train_config.eval_batch_size,
-                                              n_angles=train_config.n_angles)
+            probs, labels = predict_at_labels(
+                net, val_ds, batch_size=train_config.eval_batch_size, n_angles=train_config.n_angles
+            )
             return {
                 "val_loss": _mean_loss(net, val_ds, loss_fn, batch_size=train_config.eval_batch_size, seed=seed),
                 "val_accuracy": float(((probs > 0.5) == (labels > 0.5)).mean()),
@@ -448,8 +523,17 @@ def train_proxy(
             }
 
     history = fit(
-        model, train_ds, loss_fn=loss_fn, config=train_config, seed=seed, checkpoint_dir=checkpoint_dir,
-        val_fn=val_fn, on_epoch=on_epoch, progress=progress, sample_weights=balanced_weights(success_labels(train_ds)),
-        keep_best="val_balanced_accuracy" if val_fn is not None else None, hooks=hooks,
+        model,
+        train_ds,
+        loss_fn=loss_fn,
+        config=train_config,
+        seed=seed,
+        checkpoint_dir=checkpoint_dir,
+        val_fn=val_fn,
+        on_epoch=on_epoch,
+        progress=progress,
+        sample_weights=balanced_weights(success_labels(train_ds)),
+        keep_best="val_balanced_accuracy" if val_fn is not None else None,
+        hooks=hooks,
     )
     return model, history

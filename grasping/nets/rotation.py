@@ -76,7 +76,7 @@ class RotationNet(nn.Module):
         """The NetConfig this net was built from (None for a hand-made backbone); persisted with it."""
 
     @classmethod
-    def from_config(cls, config: NetConfig) -> "RotationNet":
+    def from_config(cls, config: NetConfig) -> RotationNet:
         return cls(
             build_backbone(config),
             depth_mean_m=config.depth_mean_m,

@@ -28,12 +28,19 @@ from grasping.real.faults import CellFault, FaultKind
 
 # UR safety modes (RTDE "safety_mode"): which need a person and which clear after a pause.
 _SAFETY_MODES = {
-    1: ("normal", None), 2: ("reduced", None),
-    3: ("protective_stop", FaultKind.PROTECTIVE_STOP), 4: ("recovery", FaultKind.SAFETY_FAULT),
-    5: ("safeguard_stop", FaultKind.PROTECTIVE_STOP), 6: ("system_emergency_stop", FaultKind.EMERGENCY_STOP),
-    7: ("robot_emergency_stop", FaultKind.EMERGENCY_STOP), 8: ("violation", FaultKind.SAFETY_FAULT),
-    9: ("fault", FaultKind.SAFETY_FAULT), 10: ("validate_joint_id", None), 11: ("undefined", None),
-    12: ("automatic_mode_safeguard_stop", FaultKind.PROTECTIVE_STOP), 13: ("system_three_position_enabling_stop", FaultKind.PROTECTIVE_STOP),
+    1: ("normal", None),
+    2: ("reduced", None),
+    3: ("protective_stop", FaultKind.PROTECTIVE_STOP),
+    4: ("recovery", FaultKind.SAFETY_FAULT),
+    5: ("safeguard_stop", FaultKind.PROTECTIVE_STOP),
+    6: ("system_emergency_stop", FaultKind.EMERGENCY_STOP),
+    7: ("robot_emergency_stop", FaultKind.EMERGENCY_STOP),
+    8: ("violation", FaultKind.SAFETY_FAULT),
+    9: ("fault", FaultKind.SAFETY_FAULT),
+    10: ("validate_joint_id", None),
+    11: ("undefined", None),
+    12: ("automatic_mode_safeguard_stop", FaultKind.PROTECTIVE_STOP),
+    13: ("system_three_position_enabling_stop", FaultKind.PROTECTIVE_STOP),
 }
 
 
@@ -42,8 +49,12 @@ class MotionRefused(ValueError):
 
 
 def _check_interval(name: str, pair: tuple[float, float]) -> None:
-    if not (isinstance(pair, tuple) and len(pair) == 2 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in pair)
-            and pair[0] < pair[1]):
+    if not (
+        isinstance(pair, tuple)
+        and len(pair) == 2
+        and all(isinstance(v, (int, float)) and math.isfinite(v) for v in pair)
+        and pair[0] < pair[1]
+    ):
         raise ValueError(f"MotionLimits.{name}={pair!r}: must be a (min, max) tuple of finite metres with min < max")
 
 
@@ -70,7 +81,9 @@ class MotionLimits:
         if not 0 < self.max_tilt_rad <= math.pi:
             raise ValueError(f"MotionLimits.max_tilt_rad={self.max_tilt_rad!r}: must be in (0, pi]")
         if not 0 < self.max_speed_m_s <= 3.0:
-            raise ValueError(f"MotionLimits.max_speed_m_s={self.max_speed_m_s!r}: must be in (0, 3] (UR5e tool speed limit)")
+            raise ValueError(
+                f"MotionLimits.max_speed_m_s={self.max_speed_m_s!r}: must be in (0, 3] (UR5e tool speed limit)"
+            )
         if not 0 < self.max_accel_m_s2 <= 10.0:
             raise ValueError(f"MotionLimits.max_accel_m_s2={self.max_accel_m_s2!r}: must be in (0, 10]")
 
@@ -81,11 +94,15 @@ class MotionLimits:
             raise MotionRefused(f"target {pose!r}: must be 6 finite numbers (x, y, z, rx, ry, rz)")
         for axis, value, (lo, hi) in zip("xyz", p[:3], (self.x_m, self.y_m, self.z_m)):
             if not lo <= value <= hi:
-                raise MotionRefused(f"target {axis}={value:.4f} m is outside the cell's limits [{lo}, {hi}]; nothing was sent")
+                raise MotionRefused(
+                    f"target {axis}={value:.4f} m is outside the cell's limits [{lo}, {hi}]; nothing was sent"
+                )
         tilt = tool_tilt(p)
         if tilt > self.max_tilt_rad + 1e-9:
-            raise MotionRefused(f"target tilt {math.degrees(tilt):.1f} deg from straight down exceeds "
-                                f"{math.degrees(self.max_tilt_rad):.1f} deg; nothing was sent")
+            raise MotionRefused(
+                f"target tilt {math.degrees(tilt):.1f} deg from straight down exceeds "
+                f"{math.degrees(self.max_tilt_rad):.1f} deg; nothing was sent"
+            )
         if speed is not None and not 0 < speed <= self.max_speed_m_s:
             raise MotionRefused(f"speed={speed} m/s: must be in (0, {self.max_speed_m_s}]; nothing was sent")
         if accel is not None and not 0 < accel <= self.max_accel_m_s2:
@@ -93,11 +110,17 @@ class MotionLimits:
         return p
 
     def to_dict(self) -> dict[str, Any]:
-        return {"x_m": list(self.x_m), "y_m": list(self.y_m), "z_m": list(self.z_m), "max_tilt_rad": self.max_tilt_rad,
-                "max_speed_m_s": self.max_speed_m_s, "max_accel_m_s2": self.max_accel_m_s2}
+        return {
+            "x_m": list(self.x_m),
+            "y_m": list(self.y_m),
+            "z_m": list(self.z_m),
+            "max_tilt_rad": self.max_tilt_rad,
+            "max_speed_m_s": self.max_speed_m_s,
+            "max_accel_m_s2": self.max_accel_m_s2,
+        }
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "MotionLimits":
+    def from_dict(cls, data: dict[str, Any]) -> MotionLimits:
         kw = dict(data)
         for k in ("x_m", "y_m", "z_m"):
             if k in kw and isinstance(kw[k], list):
@@ -137,9 +160,13 @@ class UR5eArm:
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if not 0 < speed_m_s <= limits.max_speed_m_s:
-            raise ValueError(f"speed_m_s={speed_m_s!r}: must be in (0, {limits.max_speed_m_s}] (MotionLimits.max_speed_m_s)")
+            raise ValueError(
+                f"speed_m_s={speed_m_s!r}: must be in (0, {limits.max_speed_m_s}] (MotionLimits.max_speed_m_s)"
+            )
         if not 0 < accel_m_s2 <= limits.max_accel_m_s2:
-            raise ValueError(f"accel_m_s2={accel_m_s2!r}: must be in (0, {limits.max_accel_m_s2}] (MotionLimits.max_accel_m_s2)")
+            raise ValueError(
+                f"accel_m_s2={accel_m_s2!r}: must be in (0, {limits.max_accel_m_s2}] (MotionLimits.max_accel_m_s2)"
+            )
         self.control, self.receive = control, receive
         self.limits = limits
         self.speed_m_s, self.accel_m_s2 = speed_m_s, accel_m_s2
@@ -158,7 +185,7 @@ class UR5eArm:
         tcp_offset: Sequence[float] | None = None,
         payload_kg: float | None = None,
         **kwargs: Any,
-    ) -> "UR5eArm":
+    ) -> UR5eArm:
         """Open both ur-rtde interfaces to the controller at ``host`` (needs the ``real`` extra)."""
         rtde_control = import_driver("rtde_control", package="ur-rtde", purpose="UR5e motion")
         rtde_receive = import_driver("rtde_receive", package="ur-rtde", purpose="UR5e state")
@@ -183,7 +210,9 @@ class UR5eArm:
 
     def check_faults(self) -> None:
         """Raise ``CellFault`` if the controller is stopped, faulted or unreachable; cheap (RTDE reads)."""
-        if not self._call("isConnected", self.receive.isConnected) or not self._call("isConnected", self.control.isConnected):
+        if not self._call("isConnected", self.receive.isConnected) or not self._call(
+            "isConnected", self.control.isConnected
+        ):
             raise CellFault(FaultKind.CONNECTION_LOST, "the RTDE link to the UR5e is down")
         if self._call("isEmergencyStopped", self.receive.isEmergencyStopped):
             raise CellFault(FaultKind.EMERGENCY_STOP, "the UR5e is emergency-stopped; release the e-stop and restart")
@@ -202,29 +231,36 @@ class UR5eArm:
     def status(self) -> dict[str, Any]:
         """Connected, safety mode and TCP pose; never raises."""
         try:
-            return {"connected": bool(self.receive.isConnected()) and bool(self.control.isConnected()),
-                    "safety_mode": int(self.receive.getSafetyMode()),
-                    "protective_stop": bool(self.receive.isProtectiveStopped()),
-                    "emergency_stop": bool(self.receive.isEmergencyStopped()),
-                    "tcp_pose": [float(v) for v in self.receive.getActualTCPPose()],
-                    "moving": self._moving.locked()}
+            return {
+                "connected": bool(self.receive.isConnected()) and bool(self.control.isConnected()),
+                "safety_mode": int(self.receive.getSafetyMode()),
+                "protective_stop": bool(self.receive.isProtectiveStopped()),
+                "emergency_stop": bool(self.receive.isEmergencyStopped()),
+                "tcp_pose": [float(v) for v in self.receive.getActualTCPPose()],
+                "moving": self._moving.locked(),
+            }
         except RuntimeError as exc:
             return {"connected": False, "error": str(exc)}
 
     # --------------------------------------------------------------------------------- motion
 
     def move_to(self, pose: Sequence[float], *, speed: float | None = None, accel: float | None = None) -> list[float]:
-        """Straight-line TCP motion (moveL); inside the convex limit box when both ends are. Returns the reached pose."""
+        """Straight-line TCP motion (moveL); inside the convex limit box when both ends are.
+        Returns the reached pose."""
         v = self.speed_m_s if speed is None else speed
         a = self.accel_m_s2 if accel is None else accel
         target = self.limits.check(pose, speed=v, accel=a)
         return self._run("moveL", target, lambda: self.control.moveL(target, v, a, True), v)
 
-    def move_joints_to(self, pose: Sequence[float], *, speed_rad_s: float = 0.8, accel_rad_s2: float = 1.0) -> list[float]:
+    def move_joints_to(
+        self, pose: Sequence[float], *, speed_rad_s: float = 0.8, accel_rad_s2: float = 1.0
+    ) -> list[float]:
         """Joint-space motion to a TCP pose (moveJ_IK), for long transfers; the target is checked the same way."""
         target = self.limits.check(pose)
         # 0.1 m/s is a floor on the TCP's mean speed in a joint move at these joint speeds: it sizes the timeout only
-        return self._run("moveJ_IK", target, lambda: self.control.moveJ_IK(target, speed_rad_s, accel_rad_s2, True), 0.1)
+        return self._run(
+            "moveJ_IK", target, lambda: self.control.moveJ_IK(target, speed_rad_s, accel_rad_s2, True), 0.1
+        )
 
     def stop(self) -> None:
         """Halt now. Safe from any thread: a running motion sees the request within one poll and decelerates."""
@@ -275,15 +311,19 @@ class UR5eArm:
                     raise
                 if self._clock() > deadline:
                     self._stop_quietly(stop_fn)
-                    raise CellFault(FaultKind.MOTION_FAILED, f"{kind} to {_fmt(target)} did not finish within "
-                                                             f"{deadline - t0:.1f} s")
+                    raise CellFault(
+                        FaultKind.MOTION_FAILED, f"{kind} to {_fmt(target)} did not finish within {deadline - t0:.1f} s"
+                    )
                 time.sleep(self.poll_s)
             self.check_faults()
             reached = self.tcp_pose()
             miss = math.dist(reached[:3], target[:3])
             if miss > self.position_tolerance_m:
-                raise CellFault(FaultKind.MOTION_FAILED, f"{kind} ended {miss * 1000:.1f} mm from its target {_fmt(target)}",
-                                detail={"reached": reached, "target": target})
+                raise CellFault(
+                    FaultKind.MOTION_FAILED,
+                    f"{kind} ended {miss * 1000:.1f} mm from its target {_fmt(target)}",
+                    detail={"reached": reached, "target": target},
+                )
             return reached
 
     def _stop_quietly(self, stop_fn: Callable[[float], Any]) -> None:

@@ -19,7 +19,7 @@ import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -89,8 +89,10 @@ class Calibration:
         if not _is_number(self.depth_scale) or not lo <= self.depth_scale <= hi:
             raise InvalidCalibrationField("depth_scale", f"{self.depth_scale!r} must be a number in [{lo}, {hi}]")
         if not _is_number(self.rms_residual_m) or not 0 <= self.rms_residual_m <= MAX_RMS_M:
-            raise InvalidCalibrationField("rms_residual_m", f"{self.rms_residual_m!r} must be in [0, {MAX_RMS_M}] "
-                                          "(a worse fit means a bad calibration; redo it)")
+            raise InvalidCalibrationField(
+                "rms_residual_m",
+                f"{self.rms_residual_m!r} must be in [0, {MAX_RMS_M}] (a worse fit means a bad calibration; redo it)",
+            )
         if not isinstance(self.n_observations, int) or isinstance(self.n_observations, bool) or self.n_observations < 0:
             raise InvalidCalibrationField("n_observations", f"{self.n_observations!r} must be a non-negative integer")
         if not isinstance(self.camera_serial, str):
@@ -123,8 +125,17 @@ def _is_number(v: object) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-_FIELDS = {"format", "version", "cam_to_base", "depth_scale", "rms_residual_m", "n_observations",
-           "camera_serial", "intrinsics", "created_utc"}
+_FIELDS = {
+    "format",
+    "version",
+    "cam_to_base",
+    "depth_scale",
+    "rms_residual_m",
+    "n_observations",
+    "camera_serial",
+    "intrinsics",
+    "created_utc",
+}
 
 
 def save_calibration(calibration: Calibration, path: str | os.PathLike[str]) -> Path:
@@ -147,7 +158,9 @@ def load_calibration(path: str | os.PathLike[str]) -> Calibration:
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise CalibrationError(file=path, field="<file>", message=f"is not valid JSON (line {exc.lineno}: {exc.msg})") from None
+        raise CalibrationError(
+            file=path, field="<file>", message=f"is not valid JSON (line {exc.lineno}: {exc.msg})"
+        ) from None
     if not isinstance(data, dict):
         raise CalibrationError(file=path, field="<file>", message="must hold a JSON object")
     for name in sorted(set(data) - _FIELDS):
@@ -155,12 +168,18 @@ def load_calibration(path: str | os.PathLike[str]) -> Calibration:
     if data.get("format") != FORMAT:
         raise CalibrationError(file=path, field="format", message=f"is {data.get('format')!r}, must be {FORMAT!r}")
     if data.get("version") != VERSION:
-        raise CalibrationError(file=path, field="version", message=f"is {data.get('version')!r}, this code reads {VERSION}")
+        raise CalibrationError(
+            file=path, field="version", message=f"is {data.get('version')!r}, this code reads {VERSION}"
+        )
     if "cam_to_base" not in data:
         raise CalibrationError(file=path, field="cam_to_base", message="is missing")
     m = data["cam_to_base"]
-    if not (isinstance(m, list) and len(m) == 4 and all(isinstance(r, list) and len(r) == 4 for r in m)
-            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for r in m for v in r)):
+    if not (
+        isinstance(m, list)
+        and len(m) == 4
+        and all(isinstance(r, list) and len(r) == 4 for r in m)
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for r in m for v in r)
+    ):
         raise CalibrationError(file=path, field="cam_to_base", message="must be a 4x4 list of numbers")
     intr = data.get("intrinsics")
     if intr is not None:
@@ -170,7 +189,11 @@ def load_calibration(path: str | os.PathLike[str]) -> Calibration:
             intr = Intrinsics(**intr)
         except (TypeError, ValueError) as exc:
             raise CalibrationError(file=path, field="intrinsics", message=str(exc)) from None
-    kwargs = {k: data[k] for k in ("depth_scale", "rms_residual_m", "n_observations", "camera_serial", "created_utc") if k in data}
+    kwargs = {
+        k: data[k]
+        for k in ("depth_scale", "rms_residual_m", "n_observations", "camera_serial", "created_utc")
+        if k in data
+    }
     try:
         return Calibration(cam_to_base=tuple(tuple(r) for r in m), intrinsics=intr, **kwargs)
     except InvalidCalibrationField as exc:
@@ -232,8 +255,10 @@ def calibrate(
         raise ValueError("calibrate: observations contain NaN or infinite coordinates")
     spread = np.linalg.svd(dst - dst.mean(axis=0), compute_uv=False) / math.sqrt(len(dst))
     if spread[1] < 0.01:
-        raise ValueError(f"calibrate: the marker positions lie on a line (spread {spread.round(4).tolist()} m); "
-                         "use a grid of poses spanning at least 2 cm in two directions")
+        raise ValueError(
+            f"calibrate: the marker positions lie on a line (spread {spread.round(4).tolist()} m); "
+            "use a grid of poses spanning at least 2 cm in two directions"
+        )
     used = np.ones(len(src), dtype=bool)
     for _ in range(2):
         r, t, s = umeyama(src[used], dst[used])
@@ -249,12 +274,22 @@ def calibrate(
     pose[:3, 3] = t
     rms = float(np.sqrt((resid[used] ** 2).mean()))
     if rms > MAX_RMS_M:
-        raise ValueError(f"calibrate: RMS residual {rms * 1000:.1f} mm exceeds {MAX_RMS_M * 1000:.0f} mm; "
-                         "check the marker offset, the detector and that the camera did not move")
-    cal = Calibration(cam_to_base=tuple(map(tuple, pose)), depth_scale=s, rms_residual_m=rms,
-                      n_observations=int(used.sum()), camera_serial=camera_serial, intrinsics=intrinsics,
-                      created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"))
-    return CalibrationFit(calibration=cal, residuals_m=tuple(float(x) for x in resid), used=tuple(bool(u) for u in used))
+        raise ValueError(
+            f"calibrate: RMS residual {rms * 1000:.1f} mm exceeds {MAX_RMS_M * 1000:.0f} mm; "
+            "check the marker offset, the detector and that the camera did not move"
+        )
+    cal = Calibration(
+        cam_to_base=tuple(map(tuple, pose)),
+        depth_scale=s,
+        rms_residual_m=rms,
+        n_observations=int(used.sum()),
+        camera_serial=camera_serial,
+        intrinsics=intrinsics,
+        created_utc=datetime.now(UTC).isoformat(timespec="seconds"),
+    )
+    return CalibrationFit(
+        calibration=cal, residuals_m=tuple(float(x) for x in resid), used=tuple(bool(u) for u in used)
+    )
 
 
 # --------------------------------------------------------------------------------------------- procedure
@@ -340,11 +375,15 @@ def run_calibration(
     camera_serial: str = "",
 ) -> CalibrationFit:
     """The whole procedure: collect over the grid, fit, and write the file the cell loads at start."""
-    observations = collect_calibration(robot, camera, grid_poses, marker_detector,
-                                       marker_offset_tool=marker_offset_tool, settle_s=settle_s)
+    observations = collect_calibration(
+        robot, camera, grid_poses, marker_detector, marker_offset_tool=marker_offset_tool, settle_s=settle_s
+    )
     intrinsics = getattr(camera, "intrinsics", None)
-    fit = calibrate(observations, camera_serial=camera_serial or str(getattr(camera, "serial", "") or ""),
-                    intrinsics=intrinsics if isinstance(intrinsics, Intrinsics) else None)
+    fit = calibrate(
+        observations,
+        camera_serial=camera_serial or str(getattr(camera, "serial", "") or ""),
+        intrinsics=intrinsics if isinstance(intrinsics, Intrinsics) else None,
+    )
     save_calibration(fit.calibration, path)
     return fit
 

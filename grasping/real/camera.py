@@ -50,8 +50,10 @@ class CameraConfig:
 
     def __post_init__(self) -> None:
         if (self.width, self.height) not in {(1280, 720), (848, 480), (640, 480), (640, 360), (424, 240)}:
-            raise ValueError(f"CameraConfig.width x height={self.width}x{self.height}: not a D415 depth mode; "
-                             "allowed 1280x720, 848x480, 640x480, 640x360, 424x240")
+            raise ValueError(
+                f"CameraConfig.width x height={self.width}x{self.height}: not a D415 depth mode; "
+                "allowed 1280x720, 848x480, 640x480, 640x360, 424x240"
+            )
         if self.fps not in (6, 15, 30, 60, 90):
             raise ValueError(f"CameraConfig.fps={self.fps}: must be one of 6, 15, 30, 60, 90")
         if not 0 <= self.warmup_frames <= 300:
@@ -72,7 +74,7 @@ class D415Camera:
         self._intrinsics: Intrinsics | None = None
         self.serial = self.config.serial
 
-    def start(self) -> "D415Camera":
+    def start(self) -> D415Camera:
         if self._pipeline is not None:
             return self
         rs = import_driver("pyrealsense2", package="pyrealsense2", purpose="the D415 camera")
@@ -86,13 +88,16 @@ class D415Camera:
         try:
             profile = pipeline.start(rs_config)
         except RuntimeError as exc:
-            raise CellFault(FaultKind.CAMERA, f"cannot start the D415 ({cfg.width}x{cfg.height}@{cfg.fps}): {exc}") from None
+            raise CellFault(
+                FaultKind.CAMERA, f"cannot start the D415 ({cfg.width}x{cfg.height}@{cfg.fps}): {exc}"
+            ) from None
         device = profile.get_device()
         self.serial = device.get_info(rs.camera_info.serial_number)
         self._depth_unit_m = float(device.first_depth_sensor().get_depth_scale())
         colour = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
-        self._intrinsics = Intrinsics(width=colour.width, height=colour.height, fx=colour.fx, fy=colour.fy,
-                                      cx=colour.ppx, cy=colour.ppy)
+        self._intrinsics = Intrinsics(
+            width=colour.width, height=colour.height, fx=colour.fx, fy=colour.fy, cx=colour.ppx, cy=colour.ppy
+        )
         self._rs, self._pipeline, self._align = rs, pipeline, rs.align(rs.stream.color)
         for _ in range(cfg.warmup_frames):
             self._wait()
@@ -105,7 +110,7 @@ class D415Camera:
             finally:
                 self._pipeline = None
 
-    def __enter__(self) -> "D415Camera":
+    def __enter__(self) -> D415Camera:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
@@ -121,7 +126,9 @@ class D415Camera:
         try:
             return self._pipeline.wait_for_frames(self.config.timeout_ms)
         except RuntimeError as exc:
-            raise CellFault(FaultKind.CAMERA, f"no frame from the D415 within {self.config.timeout_ms} ms: {exc}") from None
+            raise CellFault(
+                FaultKind.CAMERA, f"no frame from the D415 within {self.config.timeout_ms} ms: {exc}"
+            ) from None
 
     def capture(self) -> Frame:
         """Colour plus the median of ``average_frames`` aligned depth frames (0 where no frame had a return)."""

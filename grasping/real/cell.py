@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, fields
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +39,11 @@ _PRESETS: dict[str, dict[str, Any]] = {"smoke": {"image_px": 64}, "cpu": {"image
 
 
 def _pose6(name: str, pose: Any) -> tuple[float, ...]:
-    if not (isinstance(pose, (list, tuple)) and len(pose) == 6 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in pose)):
+    if not (
+        isinstance(pose, (list, tuple))
+        and len(pose) == 6
+        and all(isinstance(v, (int, float)) and math.isfinite(v) for v in pose)
+    ):
         raise ValueError(f"RealCellConfig.{name}={pose!r}: must be a UR pose of 6 finite numbers (x, y, z, rx, ry, rz)")
     return tuple(float(v) for v in pose)
 
@@ -96,9 +100,14 @@ class RealCellConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.image_px, int) or not 8 <= self.image_px <= 1024:
             raise ValueError(f"RealCellConfig.image_px={self.image_px!r}: must be an integer in [8, 1024]")
-        for name, lo, hi in (("workspace_side_m", 0.05, 1.5), ("margin_m", 0.0, self.workspace_side_m / 2 - 0.01),
-                             ("approach_m", 0.02, 0.4), ("grasp_depth_m", 0.0, 0.05), ("min_tip_height_m", 0.0, 0.05),
-                             ("descend_speed_m_s", 0.005, self.limits.max_speed_m_s)):
+        for name, lo, hi in (
+            ("workspace_side_m", 0.05, 1.5),
+            ("margin_m", 0.0, self.workspace_side_m / 2 - 0.01),
+            ("approach_m", 0.02, 0.4),
+            ("grasp_depth_m", 0.0, 0.05),
+            ("min_tip_height_m", 0.0, 0.05),
+            ("descend_speed_m_s", 0.005, self.limits.max_speed_m_s),
+        ):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
                 raise ValueError(f"RealCellConfig.{name}={v!r}: must be a number in [{lo}, {hi}]")
@@ -116,7 +125,7 @@ class RealCellConfig:
             raise ValueError(f"RealCellConfig.gripper_port={self.gripper_port!r}: must be a TCP port in [1, 65535]")
 
     @classmethod
-    def preset(cls, name: str) -> "RealCellConfig":
+    def preset(cls, name: str) -> RealCellConfig:
         """The cell at a named scale: only the heightmap resolution differs."""
         if name not in _PRESETS:
             raise ValueError(f"unknown RealCellConfig preset {name!r}; allowed: {sorted(_PRESETS)}")
@@ -124,11 +133,16 @@ class RealCellConfig:
 
     @property
     def workspace(self) -> Workspace:
-        return Workspace(size_px=self.image_px, x_min_m=self.workspace_x_min_m, y_min_m=self.workspace_y_min_m,
-                         side_m=self.workspace_side_m, margin_m=self.margin_m)
+        return Workspace(
+            size_px=self.image_px,
+            x_min_m=self.workspace_x_min_m,
+            y_min_m=self.workspace_y_min_m,
+            side_m=self.workspace_side_m,
+            margin_m=self.margin_m,
+        )
 
     @classmethod
-    def from_file(cls, path: str | Path, *, scale: str | None = None) -> "RealCellConfig":
+    def from_file(cls, path: str | Path, *, scale: str | None = None) -> RealCellConfig:
         """JSON or YAML; ``calibration_path`` and a ``reset`` given as a file name are relative to this file."""
         path = Path(path)
         text = path.read_text()
@@ -152,7 +166,11 @@ class RealCellConfig:
                 elif k == "limits":
                     kw[k] = MotionLimits.from_dict(v)
                 elif k == "reset":
-                    kw[k] = ResetSequence.from_file(path.parent / v) if isinstance(v, str) else ResetSequence.from_dict(v, source=f"{path}: reset")
+                    kw[k] = (
+                        ResetSequence.from_file(path.parent / v)
+                        if isinstance(v, str)
+                        else ResetSequence.from_dict(v, source=f"{path}: reset")
+                    )
                 elif k == "calibration_path":
                     kw[k] = str((path.parent / v).resolve())
                 elif k in ("home_pose", "drop_pose", "tcp_offset") and isinstance(v, list):
@@ -181,9 +199,12 @@ class RealCell:
         self.calibration = calibration if calibration is not None else load_calibration(config.calibration_path)
         intr = self.calibration.intrinsics
         if intr is not None and (intr.width, intr.height) != (config.camera.width, config.camera.height):
-            raise CalibrationError(file=config.calibration_path, field="intrinsics",
-                                   message=f"calibrated at {intr.width}x{intr.height}, but the camera is set to stream "
-                                           f"{config.camera.width}x{config.camera.height}; recalibrate or change the camera mode")
+            raise CalibrationError(
+                file=config.calibration_path,
+                field="intrinsics",
+                message=f"calibrated at {intr.width}x{intr.height}, but the camera is set to stream "
+                f"{config.camera.width}x{config.camera.height}; recalibrate or change the camera mode",
+            )
         self._check_reachable()
         self.arm, self.gripper, self.camera = arm, gripper, camera
         self._owned: list[str] = []
@@ -193,7 +214,7 @@ class RealCell:
         self.last_fault: str | None = None
 
     @classmethod
-    def from_file(cls, path: str, *, scale: str | None = None) -> "RealCell":
+    def from_file(cls, path: str, *, scale: str | None = None) -> RealCell:
         """The cell of a config file (the form a cell service config names: ``grasping.real.cell:RealCell.from_file``);
         the calibration is loaded and checked here, before anything connects or moves."""
         return cls(RealCellConfig.from_file(path, scale=scale))
@@ -223,12 +244,14 @@ class RealCell:
     def workspace(self) -> Workspace:
         return self._workspace
 
-    def __enter__(self) -> "RealCell":
+    def __enter__(self) -> RealCell:
         cfg = self.config
         try:
             if self.arm is None:
                 if not cfg.robot_host:
-                    raise ValueError("RealCellConfig.robot_host is empty: set the UR controller's address in the cell config")
+                    raise ValueError(
+                        "RealCellConfig.robot_host is empty: set the UR controller's address in the cell config"
+                    )
                 self.arm = UR5eArm.connect(cfg.robot_host, limits=cfg.limits, tcp_offset=cfg.tcp_offset)
                 self._owned.append("arm")
             if self.gripper is None:
@@ -266,19 +289,38 @@ class RealCell:
     def _check_live_intrinsics(self) -> None:
         cal = self.calibration.intrinsics
         live = self.camera.intrinsics
-        if cal is not None and max(abs(cal.fx - live.fx), abs(cal.fy - live.fy), abs(cal.cx - live.cx), abs(cal.cy - live.cy)) > 2.0:
-            raise CalibrationError(file=self.config.calibration_path, field="intrinsics",
-                                   message=f"the connected camera's intrinsics {live.to_dict()} differ from the calibrated "
-                                           f"{cal.to_dict()} by more than 2 px: a different camera or mode; recalibrate")
+        if (
+            cal is not None
+            and max(abs(cal.fx - live.fx), abs(cal.fy - live.fy), abs(cal.cx - live.cx), abs(cal.cy - live.cy)) > 2.0
+        ):
+            raise CalibrationError(
+                file=self.config.calibration_path,
+                field="intrinsics",
+                message=f"the connected camera's intrinsics {live.to_dict()} differ from the calibrated "
+                f"{cal.to_dict()} by more than 2 px: a different camera or mode; recalibrate",
+            )
 
     def observe(self) -> Observation:
         frame = self.camera.capture()
-        depth, rgb = rgbd_to_heightmap(frame.depth_m, frame.rgb, intrinsics=frame.intrinsics,
-                                       cam_to_base=self.calibration.pose, workspace=self._workspace,
-                                       depth_scale=self.calibration.depth_scale, table_z_m=self.config.table_z_m)
-        self._last = Observation(depth_m=depth, workspace=self._workspace, rgb=rgb,
-                                 info={"cell": "real", "captured_utc": datetime.now(timezone.utc).isoformat(),
-                                       "camera_timestamp_ms": getattr(frame, "timestamp_ms", None)})
+        depth, rgb = rgbd_to_heightmap(
+            frame.depth_m,
+            frame.rgb,
+            intrinsics=frame.intrinsics,
+            cam_to_base=self.calibration.pose,
+            workspace=self._workspace,
+            depth_scale=self.calibration.depth_scale,
+            table_z_m=self.config.table_z_m,
+        )
+        self._last = Observation(
+            depth_m=depth,
+            workspace=self._workspace,
+            rgb=rgb,
+            info={
+                "cell": "real",
+                "captured_utc": datetime.now(UTC).isoformat(),
+                "camera_timestamp_ms": getattr(frame, "timestamp_ms", None),
+            },
+        )
         return self._last
 
     def grasp_pose(self, grasp: Grasp) -> tuple[float, float, float, float]:
@@ -286,8 +328,10 @@ class RealCell:
         ws = self._workspace
         AngleGrid(grasp.n_angles).check(grasp.angle_index)
         if not ws.in_graspable(grasp.row, grasp.col):
-            raise ValueError(f"grasp at (row={grasp.row}, col={grasp.col}) is outside the graspable area "
-                             f"[{ws.margin_px}, {ws.size_px - ws.margin_px}) of the {ws.size_px} px workspace")
+            raise ValueError(
+                f"grasp at (row={grasp.row}, col={grasp.col}) is outside the graspable area "
+                f"[{ws.margin_px}, {ws.size_px - ws.margin_px}) of the {ws.size_px} px workspace"
+            )
         if self._last is None:
             self.observe()
         depth = self._last.depth_m
@@ -328,9 +372,18 @@ class RealCell:
         self.successes += int(success)
         self._last = None  # the scene changed: the next pick needs a new observation
         closing = math.remainder(yaw - cfg.gripper_yaw_offset_rad, math.pi)
-        return PickOutcome(grasp=grasp, success=bool(success), pose=(x, y, z, closing),
-                           info={"tool_yaw": yaw, "closed_position": closed.position, "opening_m": closed.opening_m,
-                                 "object_status": closed.object_status.name, "after_lift": after.name})
+        return PickOutcome(
+            grasp=grasp,
+            success=bool(success),
+            pose=(x, y, z, closing),
+            info={
+                "tool_yaw": yaw,
+                "closed_position": closed.position,
+                "opening_m": closed.opening_m,
+                "object_status": closed.object_status.name,
+                "after_lift": after.name,
+            },
+        )
 
     def reset_scene(self) -> None:
         try:
@@ -360,4 +413,3 @@ class RealCell:
             "last_fault": self.last_fault,
             "calibration": self.config.calibration_path,
         }
-

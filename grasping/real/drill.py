@@ -45,7 +45,8 @@ class FaultDrill:
         kind: str = FaultKind.PROTECTIVE_STOP.value,
     ) -> None:
         if isinstance(fault_at_picks, (str, bytes)) or not all(
-                isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in fault_at_picks):
+            isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in fault_at_picks
+        ):
             raise ValueError(f"FaultDrill fault_at_picks={fault_at_picks!r}: must be a list of pick numbers >= 0")
         try:
             self.kind = FaultKind(kind)
@@ -60,7 +61,7 @@ class FaultDrill:
     def workspace(self) -> Workspace:
         return self.inner.workspace
 
-    def __enter__(self) -> "FaultDrill":
+    def __enter__(self) -> FaultDrill:
         self.inner.__enter__()
         return self
 
@@ -88,5 +89,12 @@ class FaultDrill:
         self.inner.stop()
 
     def status(self) -> dict[str, Any]:
-        return {**self.inner.status(), "drill": {"pick_calls": self.pick_calls, "faults_raised": self.faults_raised,
-                                                 "fault_at_picks": sorted(self.fault_at), "kind": self.kind.value}}
+        return {
+            **self.inner.status(),
+            "drill": {
+                "pick_calls": self.pick_calls,
+                "faults_raised": self.faults_raised,
+                "fault_at_picks": sorted(self.fault_at),
+                "kind": self.kind.value,
+            },
+        }

@@ -12,7 +12,7 @@ import enum
 from typing import Any
 
 
-class FaultKind(str, enum.Enum):
+class FaultKind(enum.StrEnum):
     """What went wrong, coarse enough for a loop to act on."""
 
     PROTECTIVE_STOP = "protective_stop"

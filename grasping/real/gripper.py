@@ -75,7 +75,9 @@ class Robotiq2F85:
         poll_s: float = 0.01,
     ) -> None:
         if not 0 <= open_position < closed_position <= 255:
-            raise ValueError(f"open_position={open_position}, closed_position={closed_position}: need 0 <= open < closed <= 255")
+            raise ValueError(
+                f"open_position={open_position}, closed_position={closed_position}: need 0 <= open < closed <= 255"
+            )
         self.host, self.port = host, port
         self.timeout_s = timeout_s
         self.stroke_m = stroke_m
@@ -86,12 +88,14 @@ class Robotiq2F85:
 
     # ------------------------------------------------------------------ connection
 
-    def connect(self) -> "Robotiq2F85":
+    def connect(self) -> Robotiq2F85:
         if self._sock is None:
             try:
                 self._sock = socket.create_connection((self.host, self.port), timeout=self.timeout_s)
             except OSError as exc:
-                raise CellFault(FaultKind.CONNECTION_LOST, f"cannot reach the gripper URCap at {self.host}:{self.port}: {exc}") from None
+                raise CellFault(
+                    FaultKind.CONNECTION_LOST, f"cannot reach the gripper URCap at {self.host}:{self.port}: {exc}"
+                ) from None
             self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         return self
 
@@ -106,7 +110,7 @@ class Robotiq2F85:
     def connected(self) -> bool:
         return self._sock is not None
 
-    def __enter__(self) -> "Robotiq2F85":
+    def __enter__(self) -> Robotiq2F85:
         return self.connect()
 
     def __exit__(self, *exc: object) -> None:
@@ -121,9 +125,11 @@ class Robotiq2F85:
             try:
                 self._sock.sendall(line.encode("ascii") + b"\n")
                 return self._read_reply(self._sock)
-            except (OSError, socket.timeout) as exc:
+            except (TimeoutError, OSError) as exc:
                 self.disconnect()
-                raise CellFault(FaultKind.CONNECTION_LOST, f"gripper link to {self.host}:{self.port} failed during {line!r}: {exc}") from None
+                raise CellFault(
+                    FaultKind.CONNECTION_LOST, f"gripper link to {self.host}:{self.port} failed during {line!r}: {exc}"
+                ) from None
 
     def _read_reply(self, sock: socket.socket) -> str:
         # The URCap answers without a trailing newline; a reply is complete at a newline or when it parses
@@ -143,7 +149,7 @@ class Robotiq2F85:
             if not ready:
                 return buf.strip().decode("ascii", "replace")
             if time.monotonic() > deadline:
-                raise socket.timeout(f"incomplete reply {buf!r}")
+                raise TimeoutError(f"incomplete reply {buf!r}")
 
     def set(self, **values: int) -> None:
         """``SET`` one or more variables in one command; refuses anything but ``ack``."""
@@ -223,8 +229,13 @@ class Robotiq2F85:
         if self._sock is None:
             return {"connected": False}
         try:
-            return {"connected": True, "active": self.is_active(), "position": self.position(),
-                    "object": self.object_status().name, "fault": self.fault_code()}
+            return {
+                "connected": True,
+                "active": self.is_active(),
+                "position": self.position(),
+                "object": self.object_status().name,
+                "fault": self.fault_code(),
+            }
         except CellFault as exc:
             return {"connected": self._sock is not None, "error": str(exc)}
 

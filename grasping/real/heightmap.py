@@ -80,8 +80,10 @@ def back_project(depth_m: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
 def project(points_cam: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
     """(..., 3) camera-frame points -> (..., 2) pixel coordinates (u, v)."""
     p = np.asarray(points_cam, dtype=np.float64)
-    return np.stack([p[..., 0] / p[..., 2] * intrinsics.fx + intrinsics.cx,
-                     p[..., 1] / p[..., 2] * intrinsics.fy + intrinsics.cy], axis=-1)
+    return np.stack(
+        [p[..., 0] / p[..., 2] * intrinsics.fx + intrinsics.cx, p[..., 1] / p[..., 2] * intrinsics.fy + intrinsics.cy],
+        axis=-1,
+    )
 
 
 def check_pose(pose: np.ndarray, *, name: str = "cam_to_base") -> np.ndarray:
@@ -126,7 +128,9 @@ def rgbd_to_heightmap(
     if depth.ndim != 2:
         raise ValueError(f"depth_m: must be a 2-D (h, w) array, got shape {depth.shape}")
     if depth.shape != (intrinsics.height, intrinsics.width):
-        raise ValueError(f"depth_m: shape {depth.shape} does not match the intrinsics' {(intrinsics.height, intrinsics.width)}")
+        raise ValueError(
+            f"depth_m: shape {depth.shape} does not match the intrinsics' {(intrinsics.height, intrinsics.width)}"
+        )
     if rgb is not None and (rgb.shape[:2] != depth.shape or rgb.ndim != 3 or rgb.shape[2] != 3):
         raise ValueError(f"rgb: must be (h, w, 3) aligned with depth {depth.shape}, got {rgb.shape}")
     if not (math.isfinite(depth_scale) and depth_scale > 0):

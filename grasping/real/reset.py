@@ -25,9 +25,11 @@ from grasping.real.arm import MotionLimits, MotionRefused, top_down_pose
 from grasping.real.faults import CellFault, FaultKind
 
 OPS = ("move", "gripper", "wait")
-_STEP_FIELDS = {"move": {"op", "pose", "at", "joint", "speed", "note"},
-                "gripper": {"op", "position", "speed", "force", "expect", "note"},
-                "wait": {"op", "seconds", "note"}}
+_STEP_FIELDS = {
+    "move": {"op", "pose", "at", "joint", "speed", "note"},
+    "gripper": {"op", "position", "speed", "force", "expect", "note"},
+    "wait": {"op", "seconds", "note"},
+}
 
 
 class ResetArm(Protocol):
@@ -64,8 +66,11 @@ class ResetStep:
     """What the step is for, shown in errors and logs."""
 
     def to_dict(self) -> dict[str, Any]:
-        keys = {"move": ("pose", "joint", "speed"), "gripper": ("position", "speed", "force", "expect"),
-                "wait": ("seconds",)}[self.op]
+        keys = {
+            "move": ("pose", "joint", "speed"),
+            "gripper": ("position", "speed", "force", "expect"),
+            "wait": ("seconds",),
+        }[self.op]
         d: dict[str, Any] = {"op": self.op}
         for k in keys:
             v = getattr(self, k)
@@ -103,19 +108,23 @@ def _step_from_dict(i: int, raw: Any) -> ResetStep:
         speed = raw.get("speed")
         if speed is not None and not (_num(speed) and speed > 0):
             raise ValueError(f"{where}: field 'speed'={speed!r}: must be a positive number of m/s")
-        return ResetStep(op="move", pose=tuple(float(v) for v in pose), joint=bool(raw.get("joint", False)),
-                         speed=speed, note=note)
+        return ResetStep(
+            op="move", pose=tuple(float(v) for v in pose), joint=bool(raw.get("joint", False)), speed=speed, note=note
+        )
     if op == "gripper":
         position = raw.get("position")
         position = {"open": 0, "close": 255}.get(position, position) if isinstance(position, str) else position
         for k, v in (("position", position), ("speed", raw.get("speed", 255)), ("force", raw.get("force", 150))):
             if not (isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 255):
-                raise ValueError(f"{where}: field {k!r}={v!r}: must be an integer in [0, 255] (position also 'open'/'close')")
+                raise ValueError(
+                    f"{where}: field {k!r}={v!r}: must be an integer in [0, 255] (position also 'open'/'close')"
+                )
         expect = raw.get("expect")
         if expect not in (None, "holding", "empty"):
             raise ValueError(f"{where}: field 'expect'={expect!r}: must be 'holding', 'empty' or absent")
-        return ResetStep(op="gripper", position=position, speed=raw.get("speed"), force=raw.get("force"),
-                         expect=expect, note=note)
+        return ResetStep(
+            op="gripper", position=position, speed=raw.get("speed"), force=raw.get("force"), expect=expect, note=note
+        )
     seconds = raw.get("seconds")
     if not (_num(seconds) and 0 <= seconds <= 60):
         raise ValueError(f"{where}: field 'seconds'={seconds!r}: must be a number in [0, 60]")
@@ -140,7 +149,7 @@ class ResetSequence:
             raise ValueError("ResetSequence.steps: must hold at least one step")
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any], *, source: str = "<dict>") -> "ResetSequence":
+    def from_dict(cls, data: Mapping[str, Any], *, source: str = "<dict>") -> ResetSequence:
         if not isinstance(data, Mapping) or not isinstance(data.get("steps"), list):
             raise ValueError(f"{source}: a reset sequence must be a mapping with a list 'steps'")
         extra = set(data) - {"steps", "name"}
@@ -153,7 +162,7 @@ class ResetSequence:
         return cls(steps=steps, name=str(data.get("name", "reset")))
 
     @classmethod
-    def from_file(cls, path: str | Path) -> "ResetSequence":
+    def from_file(cls, path: str | Path) -> ResetSequence:
         """JSON, or YAML for ``.yaml``/``.yml`` files."""
         path = Path(path)
         text = path.read_text()
@@ -175,7 +184,9 @@ class ResetSequence:
                 try:
                     limits.check(s.pose, speed=None if s.joint else s.speed)
                 except MotionRefused as exc:
-                    raise MotionRefused(f"reset {self.name!r} step {i}{' (' + s.note + ')' if s.note else ''}: {exc}") from None
+                    raise MotionRefused(
+                        f"reset {self.name!r} step {i}{' (' + s.note + ')' if s.note else ''}: {exc}"
+                    ) from None
 
     def run(self, arm: ResetArm, gripper: ResetGripper) -> None:
         """Execute the steps; a gripper expectation that fails raises ``CellFault`` (the box slipped)."""
@@ -190,8 +201,11 @@ class ResetSequence:
                 result = gripper.move(s.position, **kw)
                 holding = bool(getattr(result, "holding", False))
                 if (s.expect == "holding" and not holding) or (s.expect == "empty" and holding):
-                    raise CellFault(FaultKind.GRIPPER, f"reset {self.name!r} step {i} ({s.note or 'gripper'}): expected "
-                                    f"the gripper to be {s.expect}, it is {'holding' if holding else 'empty'}")
+                    raise CellFault(
+                        FaultKind.GRIPPER,
+                        f"reset {self.name!r} step {i} ({s.note or 'gripper'}): expected "
+                        f"the gripper to be {s.expect}, it is {'holding' if holding else 'empty'}",
+                    )
             else:
                 time.sleep(s.seconds)
 
@@ -239,7 +253,9 @@ def two_box_reset(layout: TwoBoxLayout = TwoBoxLayout()) -> ResetSequence:
         ResetStep(op="move", pose=at(ox, oy, layout.carry_z), speed=v, note="carry over the workspace"),
         ResetStep(op="move", pose=at(ox, oy, oz), speed=v, note="lower into the left box"),
         ResetStep(op="move", pose=at(ox + dx, oy + dy, oz + dz), speed=0.05, note="slide the bottom open"),
-        ResetStep(op="move", pose=at(ox + dx, oy + dy, layout.lift_z), speed=layout.spill_speed_m_s, note="lift: blocks spill"),
+        ResetStep(
+            op="move", pose=at(ox + dx, oy + dy, layout.lift_z), speed=layout.spill_speed_m_s, note="lift: blocks spill"
+        ),
         ResetStep(op="wait", seconds=layout.settle_s, note="let the pile settle"),
         ResetStep(op="move", pose=at(hx, hy, layout.carry_z), speed=v, note="back over the right box"),
         ResetStep(op="move", pose=at(hx, hy, hz), speed=v, note="set the box down (its bottom closes on the floor)"),

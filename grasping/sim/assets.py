@@ -37,8 +37,13 @@ def _box_inertia(mass: float, sx: float, sy: float, sz: float) -> str:
     return f'<inertia ixx="{ixx:.3e}" iyy="{iyy:.3e}" izz="{izz:.3e}" ixy="0" ixz="0" iyz="0"/>'
 
 
-def _link(name: str, mass: float, box: tuple[float, float, float] | None, origin: tuple[float, float, float],
-          rgba: str = "0.3 0.3 0.32 1") -> str:
+def _link(
+    name: str,
+    mass: float,
+    box: tuple[float, float, float] | None,
+    origin: tuple[float, float, float],
+    rgba: str = "0.3 0.3 0.32 1",
+) -> str:
     size = box or (0.01, 0.01, 0.01)
     xyz = " ".join(f"{v:.5f}" for v in origin)
     inertial = f'<inertial><origin xyz="{xyz}"/><mass value="{mass}"/>{_box_inertia(mass, *size)}</inertial>'
@@ -52,8 +57,9 @@ def _link(name: str, mass: float, box: tuple[float, float, float] | None, origin
     )
 
 
-def _joint(name: str, kind: str, parent: str, child: str, axis: str, lower: float, upper: float,
-           effort: float, velocity: float) -> str:
+def _joint(
+    name: str, kind: str, parent: str, child: str, axis: str, lower: float, upper: float, effort: float, velocity: float
+) -> str:
     return (
         f'<joint name="{name}" type="{kind}"><parent link="{parent}"/><child link="{child}"/>'
         f'<origin xyz="0 0 0"/><axis xyz="{axis}"/>'
@@ -88,19 +94,18 @@ def gripper_urdf(config: SimConfig) -> str:
     return "\n".join(parts)
 
 
-def bin_urdf(config: SimConfig, *, clearance_m: float = BIN_CLEARANCE_M, wall_m: float = 0.01,
-             height_m: float = 0.12) -> str:
+def bin_urdf(
+    config: SimConfig, *, clearance_m: float = BIN_CLEARANCE_M, wall_m: float = 0.01, height_m: float = 0.12
+) -> str:
     """URDF text of the bin: four walls just outside the camera's view, so they never show in the heightmap."""
     inner = config.workspace_m / 2 + clearance_m
     walls = []
-    for i, (cx, cy, sx, sy) in enumerate(
-        [
-            (inner + wall_m / 2, 0.0, wall_m, 2 * inner + 2 * wall_m),
-            (-inner - wall_m / 2, 0.0, wall_m, 2 * inner + 2 * wall_m),
-            (0.0, inner + wall_m / 2, 2 * inner, wall_m),
-            (0.0, -inner - wall_m / 2, 2 * inner, wall_m),
-        ]
-    ):
+    for cx, cy, sx, sy in [
+        (inner + wall_m / 2, 0.0, wall_m, 2 * inner + 2 * wall_m),
+        (-inner - wall_m / 2, 0.0, wall_m, 2 * inner + 2 * wall_m),
+        (0.0, inner + wall_m / 2, 2 * inner, wall_m),
+        (0.0, -inner - wall_m / 2, 2 * inner, wall_m),
+    ]:
         geom = f'<geometry><box size="{sx:.5f} {sy:.5f} {height_m:.5f}"/></geometry>'
         origin = f'<origin xyz="{cx:.5f} {cy:.5f} {height_m / 2:.5f}"/>'
         walls.append(f"<visual>{origin}{geom}</visual><collision>{origin}{geom}</collision>")

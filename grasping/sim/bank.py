@@ -60,13 +60,15 @@ def sim_fingerprint(config: SimConfig) -> str:
 
 def _state_digest(blocks: Sequence[BlockRecord]) -> str:
     # repr of floats round-trips exactly, so the digest of a rebuilt state equals the captured one's
-    blob = json.dumps([[b.block_type, b.scale, *b.position, *b.quaternion, b.mass_kg, b.friction, *b.rgba]
-                       for b in blocks])
+    blob = json.dumps(
+        [[b.block_type, b.scale, *b.position, *b.quaternion, b.mass_kg, b.friction, *b.rgba] for b in blocks]
+    )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def collect_episode(*, config: SimConfig, seed: int, episode: int, stride: int, labeller: str = "human",
-                    n_angles: int = 64) -> list[BankState]:
+def collect_episode(
+    *, config: SimConfig, seed: int, episode: int, stride: int, labeller: str = "human", n_angles: int = 64
+) -> list[BankState]:
     """The states of one labeller episode (scene ``episode`` of ``seed``) before every ``stride``-th pick;
     their ``index`` is -1 until a bank numbers them."""
     from grasping.episode import run_epoch
@@ -166,8 +168,9 @@ def read_bank(path: Path) -> Bank:
         raise BankError(f"bank {path}: format {raw.get('format')!r}, expected {FORMAT!r} (not a bank file?)")
     try:
         n = int(raw["n_states"])
-        sizes, episodes, picks, digests = (json.loads(raw[k]) for k in ("state_blocks", "state_episodes",
-                                                                        "state_picks", "digests"))
+        sizes, episodes, picks, digests = (
+            json.loads(raw[k]) for k in ("state_blocks", "state_episodes", "state_picks", "digests")
+        )
     except (KeyError, ValueError) as e:
         raise BankError(f"bank {path}: damaged metadata ({e})") from None
     if not (len(sizes) == len(episodes) == len(picks) == len(digests) == n):
@@ -189,13 +192,18 @@ def read_bank(path: Path) -> Bank:
                 raise BankError(f"bank {path}: state {i}: a block has a missing or non-finite value")
             scale, px, py, pz, qx, qy, qz, qw, mass, friction, *rgba = v
             if abs(math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw) - 1) > 1e-4 or mass <= 0 or friction < 0:
-                raise BankError(f"bank {path}: state {i}: a block has a non-unit quaternion, mass <= 0 or "
-                                "friction < 0")
-            blocks.append(BlockRecord(cols["block_type"][r], scale, (px, py, pz), (qx, qy, qz, qw), mass, friction,
-                                      tuple(rgba)))  # type: ignore[arg-type]
+                raise BankError(f"bank {path}: state {i}: a block has a non-unit quaternion, mass <= 0 or friction < 0")
+            blocks.append(
+                BlockRecord(cols["block_type"][r], scale, (px, py, pz), (qx, qy, qz, qw), mass, friction, tuple(rgba))
+            )  # type: ignore[arg-type]
         if _state_digest(blocks) != digest:
             raise BankError(f"bank {path}: state {i} does not match its digest (the file was changed or damaged)")
         states.append(BankState(index=i, episode=int(episode), pick=int(pick), blocks=tuple(blocks)))
         start += size
-    return Bank(path=path, states=tuple(states), sim_fingerprint=raw["sim_fingerprint"], seed=int(raw["seed"]),
-                labeller=raw.get("labeller", ""))
+    return Bank(
+        path=path,
+        states=tuple(states),
+        sim_fingerprint=raw["sim_fingerprint"],
+        seed=int(raw["seed"]),
+        labeller=raw.get("labeller", ""),
+    )

@@ -250,6 +250,12 @@ def create_body(
         useMaximalCoordinates=True,
     )
     client.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING)
-    client.changeDynamics(body, -1, lateralFriction=friction, rollingFriction=ROLLING_FRICTION, spinningFriction=SPINNING_FRICTION,
-                         angularDamping=ANGULAR_DAMPING)
+    client.changeDynamics(
+        body,
+        -1,
+        lateralFriction=friction,
+        rollingFriction=ROLLING_FRICTION,
+        spinningFriction=SPINNING_FRICTION,
+        angularDamping=ANGULAR_DAMPING,
+    )
     return body

@@ -36,8 +36,15 @@ class Render:
 class OrthoCamera:
     """Renders one pybullet client's scene as a heightmap of ``workspace``."""
 
-    def __init__(self, client: object, workspace: Workspace, *, height_m: float = 1.0, depth_range_m: float = 0.6,
-                 render_rgb: bool = True) -> None:
+    def __init__(
+        self,
+        client: object,
+        workspace: Workspace,
+        *,
+        height_m: float = 1.0,
+        depth_range_m: float = 0.6,
+        render_rgb: bool = True,
+    ) -> None:
         self._client = client
         self.workspace = workspace
         self.height_m = float(height_m)
@@ -70,7 +77,7 @@ class OrthoCamera:
     def render(self) -> Render:
         n = self.workspace.size_px
         _, _, rgba, depth, seg = self._client.getCameraImage(
-            n, n, self._view, self._proj, renderer=p.ER_TINY_RENDERER, shadow=0,
+            n, n, self._view, self._proj, renderer=p.ER_TINY_RENDERER, shadow=0
         )
         d = np.asarray(depth, dtype=np.float64).reshape(n, n)
         ne, fe = self._near_eff, self._far_eff

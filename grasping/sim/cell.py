@@ -53,8 +53,10 @@ def check_grasp(grasp: Grasp, workspace: Workspace) -> None:
     for name in ("row", "col"):
         v = int(getattr(grasp, name))
         if not 0 <= v < n:
-            raise ValueError(f"Grasp.{name}={v}: outside the {n}x{n} image [0, {n - 1}]; grasps must lie in "
-                             f"[{m}, {n - m - 1}] (inside the margins)")
+            raise ValueError(
+                f"Grasp.{name}={v}: outside the {n}x{n} image [0, {n - 1}]; grasps must lie in "
+                f"[{m}, {n - m - 1}] (inside the margins)"
+            )
         if not m <= v < n - m:
             raise ValueError(
                 f"Grasp.{name}={v}: inside the {workspace.margin_m * 100:.0f} cm margin where grasping is not "
@@ -86,7 +88,7 @@ class SimCell:
         """Physics steps per phase (``<phase>_steps``), renders, resets and frozen blocks summed over picks."""
 
     # -- lifecycle -------------------------------------------------------------------------------------
-    def open(self) -> "SimCell":
+    def open(self) -> SimCell:
         if self._world is None:
             self._world = SimWorld(self.config, seed=self.seed)
             self.reset_scene()
@@ -98,7 +100,7 @@ class SimCell:
             self._world = None
             self._render = None
 
-    def __enter__(self) -> "SimCell":
+    def __enter__(self) -> SimCell:
         return self.open()
 
     def __exit__(self, *exc: object) -> None:
@@ -184,8 +186,9 @@ class SimCell:
         self.picks += 1
         self.picks_in_scene += 1
         self.successes += int(outcome_info["success"])
-        return PickOutcome(grasp=grasp, success=bool(outcome_info.pop("success")), pose=(x, y, tip_target, yaw),
-                           info=outcome_info)
+        return PickOutcome(
+            grasp=grasp, success=bool(outcome_info.pop("success")), pose=(x, y, tip_target, yaw), info=outcome_info
+        )
 
     def _execute(self, x: float, y: float, yaw: float, tip_target: float) -> dict[str, Any]:
         w, cfg = self.world, self.config
@@ -227,8 +230,13 @@ class SimCell:
         tm["settle"] += t5 - t4
         steps = down.steps + closed.steps + up.steps + hold_steps + settle_steps
         self.counts["pick_steps"] += steps
-        for phase, n in (("descend", down.steps), ("close", closed.steps), ("lift", up.steps), ("hold", hold_steps),
-                         ("settle", settle_steps)):
+        for phase, n in (
+            ("descend", down.steps),
+            ("close", closed.steps),
+            ("lift", up.steps),
+            ("hold", hold_steps),
+            ("settle", settle_steps),
+        ):
             self.counts[f"{phase}_steps"] += n
         self.counts["frozen_blocks"] += frozen
         return {
@@ -249,8 +257,11 @@ class SimCell:
         g = w.gripper
         assert g is not None
         risen = {b for b in w.blocks if w.block_bottom_z(b) > bottoms[b] + 0.5 * cfg.lift_m}
-        held = {pt[2] for j in (JOINT_FINGER_LEFT, JOINT_FINGER_RIGHT)
-                for pt in w.client.getContactPoints(bodyA=g.body, linkIndexA=j)} & risen
+        held = {
+            pt[2]
+            for j in (JOINT_FINGER_LEFT, JOINT_FINGER_RIGHT)
+            for pt in w.client.getContactPoints(bodyA=g.body, linkIndexA=j)
+        } & risen
         frontier = set(held)
         while frontier:
             touching = {pt[2] for b in frontier for pt in w.client.getContactPoints(bodyA=b)} & risen

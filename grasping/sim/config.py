@@ -170,7 +170,7 @@ class SimConfig:
             )
 
     @classmethod
-    def preset(cls, name: str, **overrides: Any) -> "SimConfig":
+    def preset(cls, name: str, **overrides: Any) -> SimConfig:
         """The named preset (``smoke``, ``cpu``, ``paper``), with optional field overrides."""
         if name not in _PRESETS:
             raise ValueError(f"SimConfig.preset: unknown preset {name!r}; allowed: {sorted(_PRESETS)}")
@@ -186,4 +186,3 @@ class SimConfig:
         return Workspace(
             size_px=self.image_px, x_min_m=-half, y_min_m=-half, side_m=self.workspace_m, margin_m=self.margin_m
         )
-

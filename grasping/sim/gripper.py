@@ -45,13 +45,21 @@ class Gripper:
         self.body = client.loadURDF(str(gripper_path(config)), useFixedBase=True)
         self.half_stroke_m = config.stroke_m / 2
         for j in _FINGERS:
-            client.changeDynamics(self.body, j, lateralFriction=config.finger_friction, spinningFriction=1e-3,
-                                  frictionAnchor=True)
+            client.changeDynamics(
+                self.body, j, lateralFriction=config.finger_friction, spinningFriction=1e-3, frictionAnchor=True
+            )
         # the 2F-85's fingers hang on one actuator through a linkage and always move symmetrically: when
         # one finger meets a neighbouring block, the other stops too
-        gear = client.createConstraint(self.body, JOINT_FINGER_LEFT, self.body, JOINT_FINGER_RIGHT,
-                                       jointType=p.JOINT_GEAR, jointAxis=[1, 0, 0],
-                                       parentFramePosition=[0, 0, 0], childFramePosition=[0, 0, 0])
+        gear = client.createConstraint(
+            self.body,
+            JOINT_FINGER_LEFT,
+            self.body,
+            JOINT_FINGER_RIGHT,
+            jointType=p.JOINT_GEAR,
+            jointAxis=[1, 0, 0],
+            parentFramePosition=[0, 0, 0],
+            childFramePosition=[0, 0, 0],
+        )
         client.changeConstraint(gear, gearRatio=-1, erp=0.2, maxForce=200)
         self._targets = {JOINT_X: home[0], JOINT_Y: home[1], JOINT_Z: home[2], JOINT_YAW: 0.0}
         self.teleport(x=home[0], y=home[1], z=home[2], yaw=0.0, opening=1.0)
@@ -76,18 +84,31 @@ class Gripper:
     # -- control -------------------------------------------------------------------------------------
     def _hold(self, joints: tuple[int, ...] = _AXES) -> None:
         for j in joints:
-            self._c.setJointMotorControl2(self.body, j, p.POSITION_CONTROL, targetPosition=self._targets[j],
-                                          force=500.0)
+            self._c.setJointMotorControl2(
+                self.body, j, p.POSITION_CONTROL, targetPosition=self._targets[j], force=500.0
+            )
 
     def _drive_z(self, target: float, speed: float) -> None:
         self._targets[JOINT_Z] = target
-        self._c.setJointMotorControl2(self.body, JOINT_Z, p.POSITION_CONTROL, targetPosition=target,
-                                      force=self.config.z_force_n, maxVelocity=speed)
+        self._c.setJointMotorControl2(
+            self.body,
+            JOINT_Z,
+            p.POSITION_CONTROL,
+            targetPosition=target,
+            force=self.config.z_force_n,
+            maxVelocity=speed,
+        )
 
     def _drive_fingers(self, half_opening: float, force: float) -> None:
         for j in _FINGERS:
-            self._c.setJointMotorControl2(self.body, j, p.POSITION_CONTROL, targetPosition=half_opening,
-                                          force=force, maxVelocity=self.config.close_speed_m_s)
+            self._c.setJointMotorControl2(
+                self.body,
+                j,
+                p.POSITION_CONTROL,
+                targetPosition=half_opening,
+                force=force,
+                maxVelocity=self.config.close_speed_m_s,
+            )
 
     def teleport(self, *, x: float, y: float, z: float, yaw: float, opening: float = 1.0) -> None:
         """Put the gripper at a pose with no physics on the way; ``opening`` in [0, 1] of the stroke."""

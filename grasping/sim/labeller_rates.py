@@ -54,7 +54,7 @@ class Rate:
         if not outcome.success:
             self.failures[failure_kind(outcome)] += 1
 
-    def merge(self, other: "Rate") -> None:
+    def merge(self, other: Rate) -> None:
         self.attempts += other.attempts
         self.successes += other.successes
         self.epochs += other.epochs
@@ -62,9 +62,15 @@ class Rate:
 
     def as_dict(self) -> dict:
         lo, hi = self.interval
-        return {"labeller": self.labeller, "attempts": self.attempts, "successes": self.successes,
-                "rate": round(self.rate, 4), "wilson95": [round(lo, 4), round(hi, 4)], "epochs": self.epochs,
-                "failures": dict(self.failures)}
+        return {
+            "labeller": self.labeller,
+            "attempts": self.attempts,
+            "successes": self.successes,
+            "rate": round(self.rate, 4),
+            "wilson95": [round(lo, 4), round(hi, 4)],
+            "epochs": self.epochs,
+            "failures": dict(self.failures),
+        }
 
 
 def failure_kind(outcome: PickOutcome) -> str:
@@ -85,8 +91,11 @@ def measure(*, config: SimConfig, labeller: str, attempts: int, seed: int, n_ang
     rate = Rate(labeller)
     rng = np.random.default_rng([seed, 7919])  # the labellers' own stream, as in collect_attempts
     with SimCell(config, seed=seed) as cell:
-        policy = HumanLikeOracle(cell, rng=rng, n_angles=n_angles) if labeller == "human" \
+        policy = (
+            HumanLikeOracle(cell, rng=rng, n_angles=n_angles)
+            if labeller == "human"
             else ExploringPolicy(cell, rng=rng, n_angles=n_angles)
+        )
         while rate.attempts < attempts:
             for outcome in run_epoch(cell, policy, max_picks=attempts - rate.attempts):
                 rate.add(outcome)
@@ -119,8 +128,14 @@ def main(argv: list[str] | None = None) -> None:
         table.add_column(col)
     for t in totals.values():
         lo, hi = t.interval
-        table.add_row(t.labeller, str(t.attempts), f"{t.rate:.3f}", f"[{lo:.3f}, {hi:.3f}]", str(t.epochs),
-                      ", ".join(f"{k} {v}" for k, v in sorted(t.failures.items())))
+        table.add_row(
+            t.labeller,
+            str(t.attempts),
+            f"{t.rate:.3f}",
+            f"[{lo:.3f}, {hi:.3f}]",
+            str(t.epochs),
+            ", ".join(f"{k} {v}" for k, v in sorted(t.failures.items())),
+        )
     Console().print(table)
     print(json.dumps({"scale": args.scale, "seeds": args.seeds, **{n: t.as_dict() for n, t in totals.items()}}))
 

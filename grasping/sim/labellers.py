@@ -71,8 +71,10 @@ def grasp_axes(points_xy: np.ndarray) -> list[tuple[float, float, float, float]]
     p_hi, p_lo, a_hi, a_lo = proj.max(axis=0), proj.min(axis=0), across.max(axis=0), across.min(axis=0)
     widths = p_hi - p_lo
     centres = u * ((p_hi + p_lo) / 2)[:, None] + v * ((a_hi + a_lo) / 2)[:, None]
-    return [(float(centres[k, 0]), float(centres[k, 1]), float(_WIDTH_ANGLES[k]), float(widths[k]))
-            for k in np.argsort(widths, kind="stable")]
+    return [
+        (float(centres[k, 0]), float(centres[k, 1]), float(_WIDTH_ANGLES[k]), float(widths[k]))
+        for k in np.argsort(widths, kind="stable")
+    ]
 
 
 def narrow_side(points_xy: np.ndarray) -> tuple[float, float, float, float]:
@@ -89,15 +91,29 @@ def image_angle_of_yaw(yaw: float) -> float:
 class HumanLikeOracle:
     """A person's grasp proposals, simulated from ground truth (see the module docstring)."""
 
-    def __init__(self, source: object, *, rng: np.random.Generator, n_angles: int = 64,
-                 position_noise_m: float = 0.003, angle_noise_deg: float = 7.0, top_k: int = 3,
-                 min_exposure: float = 0.6, max_width_m: float = 0.075, room_tolerance_m: float = 0.004) -> None:
+    def __init__(
+        self,
+        source: object,
+        *,
+        rng: np.random.Generator,
+        n_angles: int = 64,
+        position_noise_m: float = 0.003,
+        angle_noise_deg: float = 7.0,
+        top_k: int = 3,
+        min_exposure: float = 0.6,
+        max_width_m: float = 0.075,
+        room_tolerance_m: float = 0.004,
+    ) -> None:
         self.world = _world_of(source)
         self.rng = rng
         self.grid = AngleGrid(_check_n_angles(n_angles))
-        for name, v in (("position_noise_m", position_noise_m), ("angle_noise_deg", angle_noise_deg),
-                        ("min_exposure", min_exposure), ("max_width_m", max_width_m),
-                        ("room_tolerance_m", room_tolerance_m)):
+        for name, v in (
+            ("position_noise_m", position_noise_m),
+            ("angle_noise_deg", angle_noise_deg),
+            ("min_exposure", min_exposure),
+            ("max_width_m", max_width_m),
+            ("room_tolerance_m", room_tolerance_m),
+        ):
             if not math.isfinite(v) or v < 0:
                 raise ValueError(f"HumanLikeOracle {name}={v!r}: must be a finite number >= 0")
         if top_k < 1:
@@ -112,8 +128,7 @@ class HumanLikeOracle:
         self._last: tuple[int, int, tuple[float, float, float]] | None = None
         self._given_up: set[tuple[int, int]] = set()
 
-    def _fingers_have_room(self, obs: Observation, cx: float, cy: float, yaw: float, width: float,
-                           top: float) -> bool:
+    def _fingers_have_room(self, obs: Observation, cx: float, cy: float, yaw: float, width: float, top: float) -> bool:
         """Whether the fingers could come down and close on the block without meeting anything on the way,
         judged from the heightmap as a person judges it by eye: nothing in the strips that the open fingers
         sweep, from full stroke in to the block's sides, may stand above the fingertips' depth."""
@@ -141,7 +156,7 @@ class HumanLikeOracle:
             seg = self.world.render().segmentation
         mask = ws.graspable_mask()
         ids, counts = np.unique(seg[mask], return_counts=True)
-        px_area = ws.res_m_per_px ** 2
+        px_area = ws.res_m_per_px**2
         scene = self.world.scene_index
         found = []
         for body, n_px in zip(ids.tolist(), counts.tolist()):
@@ -208,8 +223,9 @@ class ExploringPolicy:
 
     MODES = ("heuristic", "random")
 
-    def __init__(self, source: object | None = None, *, rng: np.random.Generator, n_angles: int = 64,
-                 mode: str = "heuristic") -> None:
+    def __init__(
+        self, source: object | None = None, *, rng: np.random.Generator, n_angles: int = 64, mode: str = "heuristic"
+    ) -> None:
         if mode not in self.MODES:
             raise ValueError(f"ExploringPolicy mode={mode!r}: allowed: {self.MODES}")
         self.rng = rng

@@ -25,8 +25,12 @@ _MAX_PLACE_HEIGHT_M = 0.5
 
 
 def _finite_in(v: object, lo: float, hi: float) -> bool:
-    return isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and math.isfinite(float(v)) \
+    return (
+        isinstance(v, (int, float, np.number))
+        and not isinstance(v, bool)
+        and math.isfinite(float(v))
         and lo <= float(v) <= hi
+    )
 
 
 @dataclass
@@ -135,14 +139,19 @@ class SimWorld:
         self._frozen = []
         self.version += 1
         c.setGravity(0, 0, -9.81)
-        c.setPhysicsEngineParameter(fixedTimeStep=cfg.time_step_s, numSolverIterations=cfg.solver_iterations,
-                                    deterministicOverlappingPairs=1)
+        c.setPhysicsEngineParameter(
+            fixedTimeStep=cfg.time_step_s, numSolverIterations=cfg.solver_iterations, deterministicOverlappingPairs=1
+        )
         half = cfg.workspace_m / 2 + 0.1
         table = c.createMultiBody(
             0,
             c.createCollisionShape(p.GEOM_PLANE),
-            c.createVisualShape(p.GEOM_BOX, halfExtents=[half, half, 0.005], visualFramePosition=[0, 0, -0.005],
-                                rgbaColor=[0.42, 0.40, 0.38, 1]),
+            c.createVisualShape(
+                p.GEOM_BOX,
+                halfExtents=[half, half, 0.005],
+                visualFramePosition=[0, 0, -0.005],
+                rgbaColor=[0.42, 0.40, 0.38, 1],
+            ),
         )
         c.changeDynamics(table, -1, lateralFriction=0.6)
         c.loadURDF(str(bin_path(cfg)), useFixedBase=True)
@@ -186,13 +195,28 @@ class SimWorld:
             friction = float(rng.uniform(*cfg.block_friction))
             rgba = (*TOY_COLOURS[int(rng.integers(len(TOY_COLOURS)))], 1.0)
             mass = density * geom.volume_m3
-            body = create_body(self.client, geom, position=(x, y, z), orientation=_random_quaternion(rng),
-                               mass_kg=mass, friction=friction, rgba=rgba)
+            body = create_body(
+                self.client,
+                geom,
+                position=(x, y, z),
+                orientation=_random_quaternion(rng),
+                mass_kg=mass,
+                friction=friction,
+                rgba=rgba,
+            )
             self.blocks[body] = Block(body, geom, rgba, mass, friction, scale)
 
-    def add_block(self, block_type: str, *, position: tuple[float, float, float], yaw: float = 0.0,
-                  scale: float = 1.0, friction: float = 0.6, density_kg_m3: float = 600.0,
-                  rgba: tuple[float, float, float, float] = (0.85, 0.15, 0.12, 1.0)) -> int:
+    def add_block(
+        self,
+        block_type: str,
+        *,
+        position: tuple[float, float, float],
+        yaw: float = 0.0,
+        scale: float = 1.0,
+        friction: float = 0.6,
+        density_kg_m3: float = 600.0,
+        rgba: tuple[float, float, float, float] = (0.85, 0.15, 0.12, 1.0),
+    ) -> int:
         """Place one block by hand (tests and demos); ``position`` is its bounding-box centre."""
         self._check_open()
         check_block_type(block_type)
@@ -202,10 +226,15 @@ class SimWorld:
             raise ValueError(f"add_block position={position!r}: must be an (x, y, z) tuple in metres")
         for (axis, (lo, hi)), v in zip(ranges.items(), position):
             if not _finite_in(v, lo, hi):
-                raise ValueError(f"add_block position {axis}={v!r}: must be a finite number in [{lo:.3f}, {hi:.3f}] "
-                                 "(inside the bin)")
-        for name, v, lo, hi in (("yaw", yaw, -100.0, 100.0), ("scale", scale, 0.2, 5.0),
-                                ("friction", friction, 0.0, 3.0), ("density_kg_m3", density_kg_m3, 10.0, 20000.0)):
+                raise ValueError(
+                    f"add_block position {axis}={v!r}: must be a finite number in [{lo:.3f}, {hi:.3f}] (inside the bin)"
+                )
+        for name, v, lo, hi in (
+            ("yaw", yaw, -100.0, 100.0),
+            ("scale", scale, 0.2, 5.0),
+            ("friction", friction, 0.0, 3.0),
+            ("density_kg_m3", density_kg_m3, 10.0, 20000.0),
+        ):
             if not _finite_in(v, lo, hi):
                 raise ValueError(f"add_block {name}={v!r}: must be a finite number in [{lo}, {hi}]")
         geom = build_geometry(block_type, unit_m=self.config.block_unit_m, scale=scale)
@@ -213,8 +242,9 @@ class SimWorld:
         rot = np.array(self.client.getMatrixFromQuaternion(quat)).reshape(3, 3)
         com = np.asarray(position) + rot @ np.asarray(geom.com)
         mass = density_kg_m3 * geom.volume_m3
-        body = create_body(self.client, geom, position=tuple(com), orientation=quat, mass_kg=mass,
-                           friction=friction, rgba=rgba)
+        body = create_body(
+            self.client, geom, position=tuple(com), orientation=quat, mass_kg=mass, friction=friction, rgba=rgba
+        )
         self.blocks[body] = Block(body, geom, rgba, mass, friction, scale)
         self.version += 1
         return body
@@ -225,8 +255,17 @@ class SimWorld:
         for body in sorted(self.blocks):
             blk = self.blocks[body]
             pos, quat = self.client.getBasePositionAndOrientation(body)
-            out.append(BlockRecord(blk.geometry.block_type, blk.scale, tuple(float(v) for v in pos),
-                                   tuple(float(v) for v in quat), blk.mass_kg, blk.friction, blk.rgba))
+            out.append(
+                BlockRecord(
+                    blk.geometry.block_type,
+                    blk.scale,
+                    tuple(float(v) for v in pos),
+                    tuple(float(v) for v in quat),
+                    blk.mass_kg,
+                    blk.friction,
+                    blk.rgba,
+                )
+            )
         return tuple(out)
 
     def restore(self, records: tuple[BlockRecord, ...] | list[BlockRecord], *, scene_index: int = 0) -> None:
@@ -240,8 +279,15 @@ class SimWorld:
         self.blocks, self.output_box, self.scene_index = {}, [], int(scene_index)
         for rec in records:
             geom = build_geometry(check_block_type(rec.block_type), unit_m=self.config.block_unit_m, scale=rec.scale)
-            body = create_body(self.client, geom, position=rec.position, orientation=rec.quaternion,
-                               mass_kg=rec.mass_kg, friction=rec.friction, rgba=rec.rgba)
+            body = create_body(
+                self.client,
+                geom,
+                position=rec.position,
+                orientation=rec.quaternion,
+                mass_kg=rec.mass_kg,
+                friction=rec.friction,
+                rgba=rec.rgba,
+            )
             self.blocks[body] = Block(body, geom, rec.rgba, rec.mass_kg, rec.friction, rec.scale)
         self.set_sleeping(True)
 
@@ -265,8 +311,11 @@ class SimWorld:
         fastest = 0.0
         for body in self.blocks:
             lin, ang = self.client.getBaseVelocity(body)
-            fastest = max(fastest, math.sqrt(lin[0] ** 2 + lin[1] ** 2 + lin[2] ** 2),
-                          0.02 * math.sqrt(ang[0] ** 2 + ang[1] ** 2 + ang[2] ** 2))
+            fastest = max(
+                fastest,
+                math.sqrt(lin[0] ** 2 + lin[1] ** 2 + lin[2] ** 2),
+                0.02 * math.sqrt(ang[0] ** 2 + ang[1] ** 2 + ang[2] ** 2),
+            )
         return fastest
 
     def settle(self, max_s: float) -> int:

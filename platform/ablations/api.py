@@ -56,13 +56,13 @@ def sweep(
     (``exit_code``, ``records``, ``summary``, ``parent_run_id``). ``report``: print the end-of-sweep
     tables and commands on ``console`` (default: a console of this terminal or notebook)."""
     from ablations.plan import build_plan
-    from ablations.spec import check_scale, load_study
+    from ablations.spec import load_study, study_scale
     from ablations.sweep import forced_stages, report as print_report, run_sweep
 
     study = load_study(Path(path))
     if scale is not None:
         try:
-            scale = check_scale(scale)
+            scale = study_scale(study, scale)
         except ValueError as e:
             raise UsageError(f"scale: {e}") from None
     forced_stages(study, list(force))  # a bad stage to force fails before anything starts
@@ -71,8 +71,15 @@ def sweep(
     console = console or Console(highlight=False)
     where = SimpleNamespace(tracking_uri=tracking_uri, runs_dir=None if runs_dir is None else str(runs_dir))
     with tracking(where) as (uri, browse):
-        outcome = run_sweep(study, tracking_uri=uri, runs_root=runs_root, scale=scale, force=list(force),
-                            address=address, console=console)  # fmt: skip
+        outcome = run_sweep(
+            study,
+            tracking_uri=uri,
+            runs_root=runs_root,
+            scale=scale,
+            force=list(force),
+            address=address,
+            console=console,
+        )
     if report:
         hint = f" --tracking-uri {tracking_uri}" if tracking_uri else (f" --runs-dir {runs_dir}" if runs_dir else "")
         print_report(console, outcome, sweep=study.name, browse=browse, where=hint)

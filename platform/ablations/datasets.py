@@ -16,8 +16,8 @@ import time
 from pathlib import Path
 
 from mlflow import MlflowClient
-from mlflow.exceptions import MlflowException
 from mlflow.entities import Dataset, DatasetInput, InputTag
+from mlflow.exceptions import MlflowException
 
 SOURCE_TYPE = "mlflow_artifact"
 """The source type of these datasets: an artifact of an MLflow run (``runs:/RUN/PATH``)."""
@@ -68,8 +68,9 @@ def _profile(files: list[Path]) -> str:
     return json.dumps({"num_rows": rows, "files": len(files)})
 
 
-def log_parquet_input(client: MlflowClient, *, run_id: str, local_path: Path, source_run_id: str,
-                      artifact_path: str, context: str) -> bool:
+def log_parquet_input(
+    client: MlflowClient, *, run_id: str, local_path: Path, source_run_id: str, artifact_path: str, context: str
+) -> bool:
     """Log the Parquet dataset at ``local_path`` (artifact ``artifact_path`` of run ``source_run_id``) as a
     dataset input of ``run_id`` with ``context``; False (nothing logged) where it holds no Parquet file."""
     files = parquet_files(local_path)
@@ -77,8 +78,10 @@ def log_parquet_input(client: MlflowClient, *, run_id: str, local_path: Path, so
         return False
     rel = artifact_path.strip("/")
     dataset = Dataset(
-        name=rel.rsplit("/", 1)[-1] or Path(local_path).name, digest=parquet_digest(local_path),
-        source_type=SOURCE_TYPE, source=json.dumps({"uri": f"runs:/{source_run_id}/{rel}"}),
+        name=rel.rsplit("/", 1)[-1] or Path(local_path).name,
+        digest=parquet_digest(local_path),
+        source_type=SOURCE_TYPE,
+        source=json.dumps({"uri": f"runs:/{source_run_id}/{rel}"}),
         profile=_profile(files),
     )
     inputs = [DatasetInput(dataset=dataset, tags=[InputTag(key=CONTEXT_TAG, value=context)])]

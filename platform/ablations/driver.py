@@ -3,8 +3,9 @@
 Each ready trial (upstreams done, under its stage's ``max_concurrent``) gets its child run and then its
 Ray task, with the stage's resources and retry policy. The worker logs the run's params, ``result.json``
 and the digests of its artifacts (``ablations.manifest``); the driver sets the terminal status when the
-task returns, so a run's status is the truth about its trial. A failed trial skips its dependants (KILLED, tag ``ablations.skipped_because``).
-If the loop itself is interrupted, running tasks are cancelled and their runs marked KILLED.
+task returns, so a run's status is the truth about its trial. A failed trial skips its dependants
+(KILLED, tag ``ablations.skipped_because``). If the loop itself is interrupted, running tasks are
+cancelled and their runs marked KILLED.
 """
 
 from __future__ import annotations
@@ -98,7 +99,11 @@ class Driver:
         for stage, key in trial.upstream.items():  # a needed stage's name, or a gathered trial's
             rec, up = self.records[key], self.plan[key]
             out[stage] = UpstreamInfo(
-                stage=up.stage, key=key, run_id=rec.run_id or "", params=up.logged_params, result=rec.result or {},
+                stage=up.stage,
+                key=key,
+                run_id=rec.run_id or "",
+                params=up.logged_params,
+                result=rec.result or {},
                 name=up.name,
             )
         return out
@@ -109,11 +114,17 @@ class Driver:
             parent_id=self.parent,
             record=self.records[trial.key],
             params=None if worker_logs_params else trial_params(trial, study=self.plan.study),
-            tags={TAG_SWEEP: self.plan.study.name, TAG_SCALE: trial.scale, MLFLOW_GIT: self.git.commit_tag,
-                  TAG_GIT: self.git.commit_tag, TAG_GIT_DIRTY: str(self.git.dirty).lower(), TAG_DRIVER: self.driver_tag},
+            tags={
+                TAG_SWEEP: self.plan.study.name,
+                TAG_SCALE: trial.scale,
+                MLFLOW_GIT: self.git.commit_tag,
+                TAG_GIT: self.git.commit_tag,
+                TAG_GIT_DIRTY: str(self.git.dirty).lower(),
+                TAG_DRIVER: self.driver_tag,
+            },
             upstream=dict(trial.upstream),
             upstream_runs={s: self.records[k].run_id or "" for s, k in trial.upstream.items()},
-        )  # fmt: skip
+        )
 
     def _launch(self, trial: Trial) -> None:
         stage = self.plan.study.stages[trial.stage]
@@ -183,8 +194,9 @@ class Driver:
         if not self.running:
             return
         if self._poller is None:  # started with the first trial: a sweep that reuses everything polls nothing
-            self._poller = ProgressPoller(self.tracker.client, experiment_id=self.exp, parent_id=self.parent,
-                                          interval_s=PROGRESS_POLL_S)
+            self._poller = ProgressPoller(
+                self.tracker.client, experiment_id=self.exp, parent_id=self.parent, interval_s=PROGRESS_POLL_S
+            )
         found = self._poller.latest()
         keys = {self.records[k].run_id: k for k in self.running.values()}
         self.progress.trial_progress({keys[run_id]: p for run_id, p in found.items() if run_id in keys})
@@ -230,7 +242,9 @@ class Driver:
                 rec.status = FAILED
                 if rec.run_id:
                     with contextlib.suppress(Exception):
-                        self.tracker.fail_trial(rec.run_id, error="interrupted: the sweep driver stopped", status="KILLED")
+                        self.tracker.fail_trial(
+                            rec.run_id, error="interrupted: the sweep driver stopped", status="KILLED"
+                        )
             raise
         finally:
             if self._poller is not None:

@@ -127,11 +127,15 @@ def check_run(client: MlflowClient, run: Run) -> Checked:
     if files is None:
         return Checked(problem=problem)
     if files.get(RESULT_ARTIFACT, {}).get("sha256") != sha256(data):
-        return Checked(problem=f"its {RESULT_ARTIFACT} does not match the digest in its manifest (changed after it finished)")
+        return Checked(
+            problem=f"its {RESULT_ARTIFACT} does not match the digest in its manifest (changed after it finished)"
+        )
     present = dict(listed_files(client, run_id))
     for path, entry in files.items():
         if path not in present:
             return Checked(problem=f"its artifact {path} is missing")
         if present[path] != entry.get("size"):
-            return Checked(problem=f"its artifact {path} has {present[path]} bytes, its manifest says {entry.get('size')}")
+            return Checked(
+                problem=f"its artifact {path} has {present[path]} bytes, its manifest says {entry.get('size')}"
+            )
     return Checked(result=result)

@@ -132,7 +132,10 @@ class _PoolActor:
 
 
 def run_pool(
-    fn: Callable[[T], R], items: Sequence[T] | Mapping[Hashable, T], *, config: PoolConfig,
+    fn: Callable[[T], R],
+    items: Sequence[T] | Mapping[Hashable, T],
+    *,
+    config: PoolConfig,
     on_result: Callable[[Hashable, R], None] | None = None,
 ) -> PoolResult[R]:
     """Apply a picklable ``fn`` to every item on a pool of actors; see the module docstring.
@@ -220,9 +223,15 @@ def run_pool(
                 ray.kill(actor, no_restart=True)
     wall = time.perf_counter() - started
     stats = PoolStats(
-        items=len(done), workers=n, restarts=restarts, requeued=requeued,
-        duplicates_dropped=duplicates, wall_s=wall, busy_s=busy, nodes=len(nodes),
-    )  # fmt: skip
+        items=len(done),
+        workers=n,
+        restarts=restarts,
+        requeued=requeued,
+        duplicates_dropped=duplicates,
+        wall_s=wall,
+        busy_s=busy,
+        nodes=len(nodes),
+    )
     return PoolResult({k: done[k] for k in work}, stats)
 
 
@@ -243,12 +252,19 @@ class PoolMapper:
     worker, or one item, runs in process: an actor would only add its start-up time.
     """
 
-    def __init__(self, *, cpus: float, gpus: float, on_stats: Callable[[PoolStats], None],
-                 actors: int | str = 0) -> None:
+    def __init__(
+        self, *, cpus: float, gpus: float, on_stats: Callable[[PoolStats], None], actors: int | str = 0
+    ) -> None:
         self._cpus, self._gpus, self._on_stats, self._actors = cpus, gpus, on_stats, actors
 
-    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None,
-            on_done: Callable[[T, R], None] | None = None) -> list[R]:
+    def map(
+        self,
+        fn: Callable[[T], R],
+        items: Iterable[T],
+        *,
+        num_workers: int | None,
+        on_done: Callable[[T, R], None] | None = None,
+    ) -> list[R]:
         """``on_done(item, result)`` as each item finishes (``run_pool``'s ``on_result``)."""
         work = list(items)
         own = self._actors == "auto" or (isinstance(self._actors, int) and self._actors > 0)
@@ -258,11 +274,14 @@ class PoolMapper:
             return in_process(fn, work, on_done=on_done)
         threads = 1 if own else max(1, math.floor(self._cpus / n))
         config = PoolConfig(
-            num_workers=n, num_cpus=1.0 if own else self._cpus / n, num_gpus=0.0 if own else self._gpus / n,
+            num_workers=n,
+            num_cpus=1.0 if own else self._cpus / n,
+            num_gpus=0.0 if own else self._gpus / n,
             env_vars={"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)},
-        )  # fmt: skip
-        out = run_pool(fn, work, config=config,
-                       on_result=None if on_done is None else lambda i, result: on_done(work[i], result))
+        )
+        out = run_pool(
+            fn, work, config=config, on_result=None if on_done is None else lambda i, result: on_done(work[i], result)
+        )
         self._on_stats(out.stats)
         return out.ordered()
 

@@ -37,8 +37,15 @@ from ablations.track import FINISHED, REUSED
 MODELS_SCHEME = "models:/"
 TAG_MODEL = "ablations.model_uri"
 """Set on a run by ``ctx.log_model``: the logged model's URI (``models:/m-...``), what the driver registers."""
-CODES = {"label_fraction": "f", "angles_sampled": "k", "top_n": "n", "replicate": "r", "weighting": "w",
-         "label_draw": "d", "seed": "s"}
+CODES = {
+    "label_fraction": "f",
+    "angles_sampled": "k",
+    "top_n": "n",
+    "replicate": "r",
+    "weighting": "w",
+    "label_draw": "d",
+    "seed": "s",
+}
 TAG_REGISTERED = "ablations.registered"
 """Prefix of the tags a trial that read ``models:/NAME@ALIAS`` sets: ``ablations.registered.NAME:ALIAS`` =
 ``RUN_ID (version N)``, what the alias meant then."""
@@ -101,7 +108,7 @@ def parse_alias_ref(ref: str) -> AliasRef | None:
     """``models:/NAME@ALIAS`` -> its parts (the alias normalised by the rule); None for anything else."""
     if not isinstance(ref, str) or not ref.startswith(MODELS_SCHEME):
         return None
-    name, at, alias = ref[len(MODELS_SCHEME):].rpartition("@")
+    name, at, alias = ref[len(MODELS_SCHEME) :].rpartition("@")
     if not at or not name or not alias:
         return None
     return AliasRef(name=name, alias=alias_text(alias))
@@ -125,8 +132,9 @@ def resolve_alias(client: MlflowClient, ref: str, *, field: str) -> ModelVersion
     except MlflowException:
         raise UnknownModel(f"{field}: {ref!r}: {_missing(client, parsed)}", field=field) from None
     if not version.run_id:
-        raise UnknownModel(f"{field}: {ref!r}: version {version.version} of {parsed.name!r} comes from no run",
-                           field=field)
+        raise UnknownModel(
+            f"{field}: {ref!r}: version {version.version} of {parsed.name!r} comes from no run", field=field
+        )
     return version
 
 
@@ -137,7 +145,7 @@ def logged_model_id(version: ModelVersion) -> str | None:
     if found:
         return str(found)
     source = str(version.source or "")
-    return source[len(MODELS_SCHEME):] if source.startswith(f"{MODELS_SCHEME}m-") else None
+    return source[len(MODELS_SCHEME) :] if source.startswith(f"{MODELS_SCHEME}m-") else None
 
 
 def _missing(client: MlflowClient, ref: AliasRef) -> str:
@@ -159,8 +167,9 @@ class ModelTrial:
     labels: Mapping[str, Any]
 
 
-def register_models(client: MlflowClient, *, study: str, trials: Iterable[ModelTrial],
-                    experiment_ids: list[str]) -> list[str]:
+def register_models(
+    client: MlflowClient, *, study: str, trials: Iterable[ModelTrial], experiment_ids: list[str]
+) -> list[str]:
     """Register every model these trials' runs logged (``TAG_MODEL``) as ``<study>-<stage>@<alias>``; the
     references registered or moved (an alias already on its run is left alone: a resumed sweep re-registers
     nothing)."""
@@ -170,8 +179,9 @@ def register_models(client: MlflowClient, *, study: str, trials: Iterable[ModelT
     for i in range(0, len(ids), _SEARCH_CHUNK):  # one search per hundred runs, not one request per run
         chunk = ids[i : i + _SEARCH_CHUNK]
         quoted = ", ".join(f"'{r}'" for r in chunk)
-        for run in client.search_runs(experiment_ids, filter_string=f"attributes.run_id IN ({quoted})",
-                                      max_results=len(chunk)):
+        for run in client.search_runs(
+            experiment_ids, filter_string=f"attributes.run_id IN ({quoted})", max_results=len(chunk)
+        ):
             uri = run.data.tags.get(TAG_MODEL)
             if uri:
                 logged[run.info.run_id] = uri
@@ -185,14 +195,18 @@ def register_models(client: MlflowClient, *, study: str, trials: Iterable[ModelT
         except MlflowException:
             pass  # no such model or alias yet
         try:
-            client.create_registered_model(ref.name, description=f"The models of stage {trial.stage!r} of study "
-                                           f"{study!r}, one alias per trial (ablations.registry)")
+            client.create_registered_model(
+                ref.name,
+                description=f"The models of stage {trial.stage!r} of study "
+                f"{study!r}, one alias per trial (ablations.registry)",
+            )
         except MlflowException as e:
             if e.error_code not in ("RESOURCE_ALREADY_EXISTS", "ALREADY_EXISTS"):
                 raise
-        model_id = model_uri[len(MODELS_SCHEME):] if model_uri.startswith(f"{MODELS_SCHEME}m-") else None
-        version = client.create_model_version(ref.name, source=model_uri, run_id=run_id, model_id=model_id,
-                                              await_creation_for=0)
+        model_id = model_uri[len(MODELS_SCHEME) :] if model_uri.startswith(f"{MODELS_SCHEME}m-") else None
+        version = client.create_model_version(
+            ref.name, source=model_uri, run_id=run_id, model_id=model_id, await_creation_for=0
+        )
         client.set_registered_model_alias(ref.name, ref.alias, version.version)
         done.append(ref.uri)
     return done
@@ -201,8 +215,11 @@ def register_models(client: MlflowClient, *, study: str, trials: Iterable[ModelT
 def register_sweep_models(tracker: Any, *, study: str, records: Iterable[Any], console: Any) -> list[str]:
     """At the end of a sweep: register the models of its finished and reused trials (``register_models``),
     and say how many on ``console``. A registry that fails is a warning: the sweep's results stand."""
-    trials = [ModelTrial(stage=r.stage, run_id=r.run_id, labels=dict(r.labels))
-              for r in records if r.status in (FINISHED, REUSED) and r.run_id]
+    trials = [
+        ModelTrial(stage=r.stage, run_id=r.run_id, labels=dict(r.labels))
+        for r in records
+        if r.status in (FINISHED, REUSED) and r.run_id
+    ]
     try:
         done = register_models(tracker.client, study=study, trials=trials, experiment_ids=tracker.experiment_ids())
     except Exception as e:  # noqa: BLE001 - the models stay in their runs; the next sweep registers them

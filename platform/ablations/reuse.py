@@ -29,14 +29,7 @@ from mlflow.entities import Experiment, Run
 
 from ablations.manifest import check_run
 from ablations.plan import Plan, Trial
-from ablations.track import (
-    REUSED,
-    TAG_EPISODES,
-    TAG_PLATFORM,
-    TAG_ROLE,
-    Tracker,
-    TrialRecord,
-)
+from ablations.track import REUSED, TAG_EPISODES, TAG_PLATFORM, TAG_ROLE, Tracker, TrialRecord
 
 LOOKUP_THREADS = 8
 CANDIDATES = 10

@@ -97,18 +97,26 @@ class _Layout:
         if path.startswith("/view/"):
             contents = self.rows.get(f"{path}/ViewContents", {}).get("ViewContents:query") or ["$origin/**"]
             return rrb.View(
-                class_identifier=row["class_identifier"], origin=_under(prefix, row.get("space_origin", "/")),
-                contents=[_query_under(prefix, q) for q in contents], name=f"{label}: {name}" if name else label,
+                class_identifier=row["class_identifier"],
+                origin=_under(prefix, row.get("space_origin", "/")),
+                contents=[_query_under(prefix, q) for q in contents],
+                name=f"{label}: {name}" if name else label,
                 visible=row.get("visible"),
-            )  # fmt: skip
+            )
         children = row.get("contents") or []
         return rrb.Container(
-            *[self._node("/" + c.lstrip("/"), prefix=prefix, label=label) for c in
-              ([children] if isinstance(children, str) else children) if "/" + c.lstrip("/") in self.rows],
-            kind=ContainerKind(int(row["container_kind"])), column_shares=_shares(row.get("col_shares")),
-            row_shares=_shares(row.get("row_shares")), grid_columns=row.get("grid_columns"),
-            name=name if path != self.root else label, visible=row.get("visible"),
-        )  # fmt: skip
+            *[
+                self._node("/" + c.lstrip("/"), prefix=prefix, label=label)
+                for c in ([children] if isinstance(children, str) else children)
+                if "/" + c.lstrip("/") in self.rows
+            ],
+            kind=ContainerKind(int(row["container_kind"])),
+            column_shares=_shares(row.get("col_shares")),
+            row_shares=_shares(row.get("row_shares")),
+            grid_columns=row.get("grid_columns"),
+            name=name if path != self.root else label,
+            visible=row.get("visible"),
+        )
 
 
 def _shares(value: Any) -> list[float] | None:
@@ -136,8 +144,10 @@ def side_by_side(sides: Sequence[tuple[str, Path]], *, out: Path, recording_id: 
         raise ValueError(f"side_by_side: labels {[label for label, _ in sides]} must differ ({prefixes})")
     readers = [_reader(Path(p)) for _, p in sides]
     app = readers[0].recordings()[0].application_id
-    columns = [layout.rebuilt(prefix=prefix, label=label) if (layout := _layout(reader)) else None
-               for reader, prefix, (label, _) in zip(readers, prefixes, sides)]  # fmt: skip
+    columns = [
+        layout.rebuilt(prefix=prefix, label=label) if (layout := _layout(reader)) else None
+        for reader, prefix, (label, _) in zip(readers, prefixes, sides)
+    ]
     if all(c is not None for c in columns):
         blueprint = rrb.Blueprint(rrb.Horizontal(*columns), auto_views=False, collapse_panels=False)
     else:
@@ -147,7 +157,9 @@ def side_by_side(sides: Sequence[tuple[str, Path]], *, out: Path, recording_id: 
     partial = out.with_name(f".{out.name}.partial")
     # An application id of its own: the viewer keeps one active layout per application, and this one
     # must not replace the single-episode layout of the recordings it was made from.
-    rec = rr.RecordingStream(f"{app}-side-by-side", recording_id=recording_id or " | ".join(l for l, _ in sides))
+    rec = rr.RecordingStream(
+        f"{app}-side-by-side", recording_id=recording_id or " | ".join(label for label, _ in sides)
+    )
     try:
         rec.save(str(partial), default_blueprint=blueprint)
         rec.send_recording_name(" | ".join(label for label, _ in sides))

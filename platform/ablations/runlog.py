@@ -93,8 +93,11 @@ class RunLog:
             try:
                 for i in range(0, max(len(metrics), 1), _METRICS_PER_REQUEST):
                     first = i == 0  # the tags ride along with the first request
-                    self._client.log_batch(self._run_id, metrics=metrics[i : i + _METRICS_PER_REQUEST],
-                                           tags=tag_items[:_TAGS_PER_REQUEST] if first else [])
+                    self._client.log_batch(
+                        self._run_id,
+                        metrics=metrics[i : i + _METRICS_PER_REQUEST],
+                        tags=tag_items[:_TAGS_PER_REQUEST] if first else [],
+                    )
                 for j in range(_TAGS_PER_REQUEST, len(tag_items), _TAGS_PER_REQUEST):
                     self._client.log_batch(self._run_id, tags=tag_items[j : j + _TAGS_PER_REQUEST])
             except Exception as e:  # noqa: BLE001 - kept for the step's next call; MLflow already retried

@@ -48,8 +48,10 @@ _LOOPBACK = {"127.0.0.1", "localhost", "::1", ""}
 # object refs, and Ray Data gives its actors max_restarts=-1). The operator holds those refs for the pool's
 # life, so the restart it warns about works; nothing is wrong and the user can do nothing. The same line
 # for any other actor class (one of ours) is still shown.
-RAY_DATA_RESTART_FALSE_ALARM = (r"core_worker\.cc:\d+: Actor with class name: 'MapWorker\(.*"
-                                r"has constructor arguments in the object store and max_restarts > 0")
+RAY_DATA_RESTART_FALSE_ALARM = (
+    r"core_worker\.cc:\d+: Actor with class name: 'MapWorker\(.*"
+    r"has constructor arguments in the object store and max_restarts > 0"
+)
 log = logging.getLogger(__name__)
 
 
@@ -70,8 +72,11 @@ def init_local_ray(**init_kwargs: Any) -> Any:
         ray_constants.ENABLE_RAY_CLUSTER = previous
     node_ip = context.address_info.get("node_ip_address")
     if node_ip not in _LOOPBACK and node_ip != "::ffff:127.0.0.1":  # a Ray that moved the switch: say so, run on
-        log.warning("the local Ray listens on %s, not only loopback: this Ray version ignores "
-                    "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0", node_ip)
+        log.warning(
+            "the local Ray listens on %s, not only loopback: this Ray version ignores "
+            "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0",
+            node_ip,
+        )
     return context
 
 
@@ -102,8 +107,9 @@ def quiet_driver_logs() -> Iterator[None]:
     if plain and saved_env is None:
         os.environ["RAY_COLOR_PREFIX"] = "0"
     for d, skip in zip(dedups, saved_skips, strict=True):
-        d.skip_re = re.compile(RAY_DATA_RESTART_FALSE_ALARM if skip is None
-                               else f"(?:{skip.pattern})|(?:{RAY_DATA_RESTART_FALSE_ALARM})")
+        d.skip_re = re.compile(
+            RAY_DATA_RESTART_FALSE_ALARM if skip is None else f"(?:{skip.pattern})|(?:{RAY_DATA_RESTART_FALSE_ALARM})"
+        )
     if plain and saved_color is not None:
         ray_logging._color = str
     try:
@@ -234,7 +240,9 @@ def infeasible(needs: Mapping[str, Mapping[str, float]]) -> list[str]:
     problems = []
     for what, need in needs.items():
         if not any(all(node.get(k, 0) >= v for k, v in need.items()) for node in nodes):
-            have = [{k: v for k, v in node.items() if not k.startswith("node:") and "memory" not in k} for node in nodes]
+            have = [
+                {k: v for k, v in node.items() if not k.startswith("node:") and "memory" not in k} for node in nodes
+            ]
             problems.append(f"{what} needs {dict(need)}; no Ray node has that (nodes: {have})")
     return problems
 

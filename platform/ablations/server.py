@@ -153,13 +153,21 @@ def server_command(root: Path, *, host: str, port: int, backend_store_uri: str |
     ``backend_store_uri`` replaces the SQLite file under ``root`` (e.g. a PostgreSQL URI, as on a cluster).
     """
     return [
-        sys.executable, "-m", "mlflow", "server",
-        "--host", host,
-        "--port", str(port),
-        "--workers", "1",
-        "--backend-store-uri", backend_store_uri or f"sqlite:///{root / 'mlflow.db'}",
-        "--artifacts-destination", str(root / "artifacts"),
-    ]  # fmt: skip
+        sys.executable,
+        "-m",
+        "mlflow",
+        "server",
+        "--host",
+        host,
+        "--port",
+        str(port),
+        "--workers",
+        "1",
+        "--backend-store-uri",
+        backend_store_uri or f"sqlite:///{root / 'mlflow.db'}",
+        "--artifacts-destination",
+        str(root / "artifacts"),
+    ]
 
 
 def _server_env() -> dict[str, str]:
@@ -194,9 +202,7 @@ def start_server(
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             tail = log_path.read_text(errors="replace").splitlines()[-15:]
-            raise ServerError(
-                f"mlflow server exited with code {proc.returncode}; see {log_path}:\n" + "\n".join(tail)
-            )
+            raise ServerError(f"mlflow server exited with code {proc.returncode}; see {log_path}:\n" + "\n".join(tail))
         if healthy(info.uri, timeout_s=1.0):
             return proc, info
         time.sleep(0.2)
@@ -307,10 +313,14 @@ def _ensure_watchdog(root: Path, info: ServerInfo, *, started_here: bool) -> Non
     with open(root / "server.log", "ab") as log:
         proc = subprocess.Popen(
             [sys.executable, "-m", "ablations.server", "watch", str(root), str(info.pid), str(start), *map(str, owner)],
-            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
             start_new_session=True,  # a Ctrl-C or SIGTERM of the command's group must not stop it
-        )  # fmt: skip
-    watch = Watch(server_pid=info.pid, server_start=start, watchdog_pid=proc.pid, owner_pid=owner[0], owner_start=owner[1])
+        )
+    watch = Watch(
+        server_pid=info.pid, server_start=start, watchdog_pid=proc.pid, owner_pid=owner[0], owner_start=owner[1]
+    )
     (root / WATCH).write_text(json.dumps(asdict(watch)))
 
 
@@ -385,7 +395,9 @@ def watch(root: Path, *, server_pid: int, server_start: int, owner_pid: int = 0,
             continue
         with _locked(root):
             if alive(server_pid, server_start) and not in_use(root):
-                print(f"ablations.server watch: no live user of server pid {server_pid} is left; stopping it", flush=True)
+                print(
+                    f"ablations.server watch: no live user of server pid {server_pid} is left; stopping it", flush=True
+                )
                 _stop_pid(server_pid, server_start)
                 _forget(root, server_pid)
 
@@ -394,5 +406,10 @@ if __name__ == "__main__":
     if len(sys.argv) < 5 or sys.argv[1] != "watch":
         sys.exit("usage: python -m ablations.server watch ROOT SERVER_PID SERVER_START [OWNER_PID OWNER_START]")
     numbers = [int(a) for a in sys.argv[3:]]
-    watch(Path(sys.argv[2]), server_pid=numbers[0], server_start=numbers[1],
-          owner_pid=numbers[2] if len(numbers) > 2 else 0, owner_start=numbers[3] if len(numbers) > 3 else 0)  # fmt: skip
+    watch(
+        Path(sys.argv[2]),
+        server_pid=numbers[0],
+        server_start=numbers[1],
+        owner_pid=numbers[2] if len(numbers) > 2 else 0,
+        owner_start=numbers[3] if len(numbers) > 3 else 0,
+    )

@@ -3,8 +3,8 @@
 The driver (this process) owns the bookkeeping: it opens the sweep's parent run, looks up a FINISHED run
 for every trial key (reused, not rerun, if ``ablations.reuse`` verifies it), and hands the rest to
 ``ablations.driver``, which creates each child run before launching its Ray task and sets its terminal
-status when the task returns. Trials start as soon as their upstreams are done, within each stage's ``max_concurrent``; a
-failed trial skips its dependants and nothing else.
+status when the task returns. Trials start as soon as their upstreams are done, within each stage's
+``max_concurrent``; a failed trial skips its dependants and nothing else.
 
 Faults: a lost worker is retried by Ray (``max_retries``), as are the exceptions a stage lists
 (``retry_exceptions``); a retry finds the attempt's ``checkpoint_dir`` (keyed by trial key; on a
@@ -61,7 +61,6 @@ from ablations.track import (
 )
 
 
-
 class SweepError(RuntimeError):
     """A sweep that cannot start as asked (unknown ``--force`` stage, resources no node has, ...)."""
 
@@ -111,8 +110,10 @@ def infeasible_stages(study: Study, stages: Iterable[str]) -> list[str]:
     for s in stages:
         actors = study.stages[s].resources.actors
         if isinstance(actors, int) and actors > total:
-            problems.append(f"stage {s!r}: resources.actors={actors} needs {actors} CPUs, one per pool actor; "
-                            f"the cluster has {total}")
+            problems.append(
+                f"stage {s!r}: resources.actors={actors} needs {actors} CPUs, one per pool actor; "
+                f"the cluster has {total}"
+            )
     return problems
 
 
@@ -154,9 +155,18 @@ def run_sweep(
     me = this_driver(runs_root)
     try:
         with sweep_lock(runs_root=runs_root, sweep=study.name, me=me) as taken_over, _sigterm_kept() as after_ray_init:
-            return _run_locked(study, tracking_uri=tracking_uri, runs_root=runs_root, scale=scale, force=force,
-                               address=address, console=console or Console(), me=me, taken_over=taken_over,
-                               after_ray_init=after_ray_init)  # fmt: skip
+            return _run_locked(
+                study,
+                tracking_uri=tracking_uri,
+                runs_root=runs_root,
+                scale=scale,
+                force=force,
+                address=address,
+                console=console or Console(),
+                me=me,
+                taken_over=taken_over,
+                after_ray_init=after_ray_init,
+            )
     except LockHeld as e:
         raise SweepBusy(str(e)) from None
 
@@ -226,27 +236,40 @@ def _run_locked(
         console.print(
             f"[bold]{escape(study.name)}[/] ({plan.scale}): {len(plan)} trials, reused {reused} finished trials"
             + (f", {stale} left running by a stopped driver will rerun" if stale else "")
-            + f"; parent run {parent_id}" + (" (reopened)" if reopened else "")
+            + f"; parent run {parent_id}"
+            + (" (reopened)" if reopened else "")
         )
         for line in notes.refused:
             console.print(f"[yellow]warning:[/] {escape(line)}")
         if notes.legacy:
-            console.print(f"{notes.legacy} reused runs finished before content digests were logged: their artifacts "
-                          "were not verified (--force STAGE recomputes a stage)")  # fmt: skip
+            console.print(
+                f"{notes.legacy} reused runs finished before content digests were logged: their artifacts "
+                "were not verified (--force STAGE recomputes a stage)"
+            )
         if taken_over.get("pid"):
             console.print(f"took over the sweep's lock from {escape(describe(taken_over))}, which is no longer running")
         if spared:
-            console.print(f"[yellow]warning:[/] {len(spared)} runs RUNNING under another driver that may be alive "
-                          "(on another runs dir or host) were left as they are")  # fmt: skip
+            console.print(
+                f"[yellow]warning:[/] {len(spared)} runs RUNNING under another driver that may be alive "
+                "(on another runs dir or host) were left as they are"
+            )
         for p in problems:
             console.print(f"[yellow]warning:[/] {escape(p)} (waiting for the cluster to provide it)")
 
         progress = SweepProgress(list(records.values()), stages=study.topological(), console=console)
         driver = Driver(
-            plan=plan, tracker=tracker, experiment_id=experiment_id, parent_id=parent_id,
-            records=records, progress=progress, git=git, runs_root=runs_root, sync_checkpoints=sync_checkpoints,
-            forced=frozenset(forced), driver_tag=me.tag(),
-        )  # fmt: skip
+            plan=plan,
+            tracker=tracker,
+            experiment_id=experiment_id,
+            parent_id=parent_id,
+            records=records,
+            progress=progress,
+            git=git,
+            runs_root=runs_root,
+            sync_checkpoints=sync_checkpoints,
+            forced=frozenset(forced),
+            driver_tag=me.tag(),
+        )
         status = "KILLED"
         try:
             with progress:
@@ -272,7 +295,9 @@ def _run_locked(
     )
 
 
-def report(console: Console, outcome: SweepOutcome, *, sweep: str, browse: str = "ablations ui", where: str = "") -> None:
+def report(
+    console: Console, outcome: SweepOutcome, *, sweep: str, browse: str = "ablations ui", where: str = ""
+) -> None:
     """The end-of-sweep text: tables, counts, failures, and how to browse and replay; ``where`` (e.g.
     `` --runs-dir X``) is added to the commands so that they find these runs."""
     print_summary(console, outcome.summary)
@@ -292,4 +317,3 @@ def report(console: Console, outcome: SweepOutcome, *, sweep: str, browse: str =
     console.print(f"compare: ablations runs {sweep}{where}")
     if outcome.summary.replay_run_id:
         console.print(f"replay:  ablations replay {outcome.summary.replay_run_id}{where}")
-

@@ -51,8 +51,9 @@ class DriverId:
 
 
 def this_driver(runs_root: Path) -> DriverId:
-    return DriverId(host=socket.gethostname(), pid=os.getpid(), start=process_start(os.getpid()) or 0,
-                    runs_root=str(runs_root))  # fmt: skip
+    return DriverId(
+        host=socket.gethostname(), pid=os.getpid(), start=process_start(os.getpid()) or 0, runs_root=str(runs_root)
+    )
 
 
 def proven_dead(tag: str | None, *, me: DriverId) -> bool:

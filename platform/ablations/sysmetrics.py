@@ -27,8 +27,9 @@ class SystemMetrics:
         # MLflow says at INFO that it started, stopped and found no GPU: noise in a sweep's console.
         logging.getLogger("mlflow.system_metrics").setLevel(logging.WARNING)
         # resume_logging: a retry of the trial in the same run continues its steps instead of restarting at 0.
-        self._monitor: Any = SystemMetricsMonitor(run_id, sampling_interval=sampling_interval_s,
-                                                  resume_logging=True, tracking_uri=tracking_uri)
+        self._monitor: Any = SystemMetricsMonitor(
+            run_id, sampling_interval=sampling_interval_s, resume_logging=True, tracking_uri=tracking_uri
+        )
         self._monitor.start()
 
     def stop(self) -> None:
@@ -52,6 +53,7 @@ def start_system_metrics(*, run_id: str, tracking_uri: str) -> SystemMetrics | N
     try:
         return SystemMetrics(run_id=run_id, tracking_uri=tracking_uri)
     except Exception as e:  # noqa: BLE001 - e.g. psutil missing: training goes on without them
-        warnings.warn(f"system metrics are off for run {run_id}: {e} (they need psutil: pip install psutil)",
-                      stacklevel=2)
+        warnings.warn(
+            f"system metrics are off for run {run_id}: {e} (they need psutil: pip install psutil)", stacklevel=2
+        )
         return None

@@ -102,10 +102,13 @@ def fitted_tables(table: SummaryTable, *, width: int) -> list[Table]:
     the params, results and status as fit, block after block."""
     names = [row.name for row in table.rows]
     trial = _trial_column(names, limit=max(16, width // 3))
-    columns = [_value_column(c, [format_value(c, row.params.get(c)) for row in table.rows])
-               for c in table.param_columns]  # fmt: skip
-    columns += [_value_column(c, [format_value(c, row.values[c]) if c in row.values else "" for row in table.rows])
-                for c in table.value_columns]  # fmt: skip
+    columns = [
+        _value_column(c, [format_value(c, row.params.get(c)) for row in table.rows]) for c in table.param_columns
+    ]
+    columns += [
+        _value_column(c, [format_value(c, row.values[c]) if c in row.values else "" for row in table.rows])
+        for c in table.value_columns
+    ]
     status = _value_column("status", [row.status for row in table.rows], justify="left")
     columns.append(status)
     blocks = _blocks(columns, room=width - 1 - (trial.width + _CELL_OVERHEAD))
@@ -115,8 +118,13 @@ def fitted_tables(table: SummaryTable, *, width: int) -> list[Table]:
         rendered = Table(title=f"[bold]{escape(title)}[/]", title_justify="left")
         for column in [trial, *block]:
             style = "cyan" if column is trial else ("green" if column.justify == "right" else None)
-            rendered.add_column(escape("\n".join(column.header)), justify=column.justify,  # type: ignore[arg-type]
-                                width=column.width, overflow="fold", style=style)  # fmt: skip
+            rendered.add_column(
+                escape("\n".join(column.header)),
+                justify=column.justify,  # type: ignore[arg-type]
+                width=column.width,
+                overflow="fold",
+                style=style,
+            )
         for r, row in enumerate(table.rows):
             cells = [escape(column.cells[r]) for column in [trial, *block]]
             if block[-1] is status and row.status in (FAILED, SKIPPED):

@@ -4,7 +4,8 @@ The worker keeps the count in one tag of the trial's run (``ablations.trial_prog
 as it advances and sent with the run's queued points (``ablations.runlog``): any reader of the run sees
 it, on any node, with no channel of its own. The driver reads the tags of every running trial of its
 sweep in one search every few seconds, on a thread of its own (``ProgressPoller``: a slow or flaky server,
-whose requests MLflow retries for minutes, never holds up the launch/wait loop), and the display shows ``epoch 3/8 · ETA 2m10s`` beside the trial.
+whose requests MLflow retries for minutes, never holds up the launch/wait loop), and the display shows
+``epoch 3/8 · ETA 2m10s`` beside the trial.
 
 The ETA extrapolates the rate since the count started in this attempt (a resumed training starts past
 zero, so its rate counts only the epochs it ran), from the time of the last report.
@@ -38,14 +39,22 @@ class TrialProgress:
     since_done: float
 
     @classmethod
-    def report(cls, previous: TrialProgress | None, *, done: float, total: float, unit: str,
-               now_ms: int) -> TrialProgress:
+    def report(
+        cls, previous: TrialProgress | None, *, done: float, total: float, unit: str, now_ms: int
+    ) -> TrialProgress:
         """The next count: a new unit or total (the step moved on to another phase) restarts the clock."""
         if previous is None or previous.unit != unit or previous.total != total or done < previous.done:
-            return cls(unit=unit, done=float(done), total=float(total), at_ms=now_ms, since_ms=now_ms,
-                       since_done=float(done))
-        return cls(unit=unit, done=float(done), total=float(total), at_ms=now_ms, since_ms=previous.since_ms,
-                   since_done=previous.since_done)
+            return cls(
+                unit=unit, done=float(done), total=float(total), at_ms=now_ms, since_ms=now_ms, since_done=float(done)
+            )
+        return cls(
+            unit=unit,
+            done=float(done),
+            total=float(total),
+            at_ms=now_ms,
+            since_ms=previous.since_ms,
+            since_done=previous.since_done,
+        )
 
     def to_tag(self) -> str:
         return json.dumps(asdict(self), separators=(",", ":"))
@@ -55,8 +64,14 @@ class TrialProgress:
         """The tag's progress, or None for a missing or unreadable tag (a display never fails on it)."""
         try:
             raw: dict[str, Any] = json.loads(text or "")
-            return cls(unit=str(raw["unit"]), done=float(raw["done"]), total=float(raw["total"]),
-                       at_ms=int(raw["at_ms"]), since_ms=int(raw["since_ms"]), since_done=float(raw["since_done"]))
+            return cls(
+                unit=str(raw["unit"]),
+                done=float(raw["done"]),
+                total=float(raw["total"]),
+                at_ms=int(raw["at_ms"]),
+                since_ms=int(raw["since_ms"]),
+                since_done=float(raw["since_done"]),
+            )
         except (ValueError, TypeError, KeyError):
             return None
 
@@ -98,7 +113,6 @@ def running_progress(client: MlflowClient, *, experiment_id: str, parent_id: str
     )
     found = {r.info.run_id: TrialProgress.from_tag(r.data.tags.get(PROGRESS_TAG)) for r in runs}
     return {run_id: p for run_id, p in found.items() if p is not None}
-
 
 
 class ProgressPoller:

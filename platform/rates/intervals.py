@@ -109,7 +109,12 @@ def paired_mdd(n: int, discordant: float, *, z_alpha: float = Z95, z_power: floa
 
 
 def paired_bootstrap_interval(
-    first: Sequence[bool], second: Sequence[bool], clusters: Sequence[int], *, n_boot: int = 4000, seed: int = 0,
+    first: Sequence[bool],
+    second: Sequence[bool],
+    clusters: Sequence[int],
+    *,
+    n_boot: int = 4000,
+    seed: int = 0,
     level: float = 0.95,
 ) -> tuple[float, float]:
     """Percentile interval of the paired difference mean(first) - mean(second), resampling whole
@@ -126,8 +131,9 @@ def paired_bootstrap_interval(
     return cluster_sums_interval(sums, counts, n_boot=n_boot, seed=seed, level=level)
 
 
-def cluster_sums_interval(sums: np.ndarray, counts: np.ndarray, *, n_boot: int, seed: int,
-                          level: float) -> tuple[float, float]:
+def cluster_sums_interval(
+    sums: np.ndarray, counts: np.ndarray, *, n_boot: int, seed: int, level: float
+) -> tuple[float, float]:
     """Percentile interval of sum(sums) / sum(counts) over clusters resampled with replacement."""
     rng = np.random.default_rng(seed)
     draws = rng.integers(0, len(counts), size=(n_boot, len(counts)))
