@@ -11,7 +11,7 @@ from concurrent.futures import ThreadPoolExecutor
 import pytest
 import ray
 
-from ablations.cell import (
+from cellbook.cell import (
     CellBusy,
     CellFaulted,
     CellForbidden,

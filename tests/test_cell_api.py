@@ -11,10 +11,10 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 import pytest
-from ablations.cellclient import CellClient, CellServiceError
-from ablations.cellconfig import CellServiceConfig
-from ablations.cellservice import CellService
-from ablations.slots import MAX_ID, MAX_TEXT
+from cellbook.cellclient import CellClient, CellServiceError
+from cellbook.cellconfig import CellServiceConfig
+from cellbook.cellservice import CellService
+from cellbook.slots import MAX_ID, MAX_TEXT
 
 from tests.cdp import Browser
 

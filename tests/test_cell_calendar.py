@@ -12,7 +12,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import pytest
-from ablations.cellclient import CellClient, CellServiceError
+from cellbook.cellclient import CellClient, CellServiceError
 
 from tests.cdp import Browser, Page
 from tests.test_cli_cell import cell  # noqa: F401 - the same real service (operator olga) for this module

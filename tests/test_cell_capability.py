@@ -20,9 +20,9 @@ from pathlib import Path
 import pytest
 import ray
 
-from ablations.cellclient import CellClient
-from ablations.cellconfig import CellServiceConfig
-from ablations.cellservice import CellService
+from cellbook.cellclient import CellClient
+from cellbook.cellconfig import CellServiceConfig
+from cellbook.cellservice import CellService
 from grasping.real.faults import CellFault
 from grasping.types import Grasp, Observation
 from tests.conftest import REPO_ROOT, worker_env

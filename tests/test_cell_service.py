@@ -15,11 +15,11 @@ import pytest
 from mlflow import MlflowClient
 from pydantic import ValidationError
 
-from ablations.cellclient import CellClient, CellServiceError
-from ablations.cellconfig import CellServiceConfig
-from ablations.celljob import TAG_JOB
-from ablations.cellservice import CellService
-from ablations.slotbook import SlotBook
+from cellbook.cellclient import CellClient, CellServiceError
+from cellbook.cellconfig import CellServiceConfig
+from cellbook.celljob import TAG_JOB
+from cellbook.cellservice import CellService
+from cellbook.slotbook import SlotBook
 from grasping.real_evaluation import LEDGER, Ledger
 from tests.cell_rigs import JumpClock, log_model_runs, train_tiny_models, wait_until
 

@@ -14,9 +14,9 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 import pytest
-from ablations.cellclient import CellClient
-from ablations.cellconfig import CellServiceConfig
-from ablations.cellservice import CellService
+from cellbook.cellclient import CellClient
+from cellbook.cellconfig import CellServiceConfig
+from cellbook.cellservice import CellService
 
 from tests.cell_rigs import log_model_runs, train_tiny_models
 

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import pytest
 
-from ablations.cellclient import CellClient
-from ablations.cellconfig import CellServiceConfig
-from ablations.cellservice import CellService
+from cellbook.cellclient import CellClient
+from cellbook.cellconfig import CellServiceConfig
+from cellbook.cellservice import CellService
 from ablations.cli import main
-from ablations.cli_cell import parse_length, parse_time
+from cellbook.cli_cell import parse_length, parse_time
 from tests.cell_rigs import log_model_runs, train_tiny_models
 
 REPO = Path(__file__).resolve().parents[1]

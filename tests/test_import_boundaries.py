@@ -6,8 +6,11 @@ Lazy imports count: a cycle held together by imports inside functions is still a
 - ``dashboards`` reads runs and artifacts: it never imports ``grasping``.
 - ``grasping`` is the science, a library: it never imports ``ray``, ``mlflow`` or the platform ``ablations``.
 - ``rates`` (the statistics both share) imports none of the project's packages, nor ray, mlflow or torch.
-- The platform core imports neither ``grasping`` nor ``dashboards``; the cell-service modules that still
-  do are listed in ``KNOWN_EXCEPTIONS`` until issue 16 moves them out (the list may only shrink).
+- The platform core ``ablations`` imports neither ``grasping``, ``dashboards`` nor the cell package
+  ``cellbook``, which depends on the core one way.
+- ``cellbook`` (the robot cell service) imports neither ``grasping`` nor ``dashboards``: its cell object
+  comes from the factory its configuration names (``cell_factory``, a string), and a booked job's step by
+  its study file's import path, so the science is named only in configuration.
 """
 
 from __future__ import annotations
@@ -20,18 +23,15 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 ROOTS = {"grasping": REPO / "grasping", "dashboards": REPO / "dashboards", "rates": REPO / "platform" / "rates",
-         "ablations": REPO / "platform" / "ablations"}  # fmt: skip
+         "ablations": REPO / "platform" / "ablations", "cellbook": REPO / "platform" / "cellbook"}  # fmt: skip
 
 FORBIDDEN = {
-    "dashboards": {"grasping"},
-    "grasping": {"ray", "mlflow", "ablations"},
-    "rates": {"grasping", "dashboards", "ablations", "ray", "mlflow", "torch"},
-    "ablations": {"grasping", "dashboards"},
+    "dashboards": {"grasping", "cellbook"},
+    "grasping": {"ray", "mlflow", "ablations", "cellbook"},
+    "rates": {"grasping", "dashboards", "ablations", "cellbook", "ray", "mlflow", "torch"},
+    "ablations": {"grasping", "dashboards", "cellbook"},
+    "cellbook": {"grasping", "dashboards"},
 }
-# Platform modules that still import the science or the report, each with what it imports. Issue 16:
-# the robot cell service becomes its own package beside the core; remove an entry when its module no
-# longer needs it (the test fails on an entry that has become stale, so the list only shrinks).
-KNOWN_EXCEPTIONS: dict[str, set[str]] = {}
 
 
 def modules(package: str) -> Iterator[tuple[str, Path]]:
@@ -82,17 +82,9 @@ def test_the_checker_sees_imports_inside_functions_and_by_name(tmp_path):
     assert imported_names(source, "pkg.probe") == {"os", "grasping.policy", "importlib", "mlflow.tracking", "pkg"}
 
 
-@pytest.mark.parametrize("package", ["dashboards", "grasping", "rates"])
+@pytest.mark.parametrize("package", sorted(FORBIDDEN))
 def test_package_keeps_its_boundary(package):
     assert crossings(package) == {}, f"{package} imports what it must not: {crossings(package)}"
-
-
-def test_platform_core_knows_neither_the_science_nor_the_report():
-    found = crossings("ablations")
-    unexpected = {m: names - KNOWN_EXCEPTIONS.get(m, set()) for m, names in found.items()}
-    assert {m: n for m, n in unexpected.items() if n} == {}, "platform modules importing grasping or dashboards"
-    stale = {m: names - found.get(m, set()) for m, names in KNOWN_EXCEPTIONS.items()}
-    assert {m: n for m, n in stale.items() if n} == {}, "KNOWN_EXCEPTIONS lists imports that are gone: shrink it"
 
 
 def test_the_report_and_the_step_name_the_same_maps_file():
@@ -113,6 +105,6 @@ def test_command_groups_plug_in_through_entry_points():
     from ablations.cli import COMMAND_GROUP, build_parser
 
     points = {p.name: p.value for p in entry_points(group=COMMAND_GROUP)}
-    assert points == {"report": "dashboards.cli:register", "cell": "ablations.cli_cell:register"}
+    assert points == {"report": "dashboards.cli:register", "cell": "cellbook.cli_cell:register"}
     commands = next(a for a in build_parser()._actions if a.dest == "command").choices
     assert {"sweep", "runs", "ui", "replay", "report", "cell"} <= set(commands)

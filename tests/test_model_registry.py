@@ -16,9 +16,9 @@ import torch
 from mlflow import MlflowClient
 from rich.console import Console
 
-from ablations.cellclient import CellClient, CellServiceError
-from ablations.cellconfig import CellServiceConfig
-from ablations.cellservice import CellService
+from cellbook.cellclient import CellClient, CellServiceError
+from cellbook.cellconfig import CellServiceConfig
+from cellbook.cellservice import CellService
 from ablations.cli import main
 from ablations.datasets import CONTEXT_TAG, INPUT, PRODUCED, parquet_digest
 from ablations.registry import TAG_MODEL, alias_for, parse_alias_ref, registered_name

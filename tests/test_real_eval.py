@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 from mlflow import MlflowClient
 
-from ablations.cellclient import CellClient
-from ablations.cellconfig import CellServiceConfig
-from ablations.celljob import TAG_JOB, TAG_STATE
-from ablations.cellservice import CellService
+from cellbook.cellclient import CellClient
+from cellbook.cellconfig import CellServiceConfig
+from cellbook.celljob import TAG_JOB, TAG_STATE
+from cellbook.cellservice import CellService
 from grasping.real.drill import FaultDrill
 from grasping.real_evaluation import LEDGER, CellStepContext, Ledger, evaluate_on_cell, summarise_ledger
 from grasping.stats import wilson_interval

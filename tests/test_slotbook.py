@@ -12,7 +12,7 @@ from datetime import datetime, timedelta, timezone
 
 import pytest
 
-from ablations.slotbook import BookingRefused, NotFound, PermissionDenied, SlotBook, SlotBookError
+from cellbook.slotbook import BookingRefused, NotFound, PermissionDenied, SlotBook, SlotBookError
 
 T0 = datetime(2030, 5, 6, 8, 0, tzinfo=timezone.utc)
 H = timedelta(hours=1)
@@ -231,7 +231,7 @@ def test_two_threads_booking_at_once_get_non_overlapping_slots(book):
 _CHILD = textwrap.dedent("""
     import random, sys, time
     from datetime import datetime, timedelta, timezone
-    from ablations.slotbook import BookingRefused, SlotBook
+    from cellbook.slotbook import BookingRefused, SlotBook
     path, who, go_at = sys.argv[1], sys.argv[2], float(sys.argv[3])
     t0 = datetime(2030, 5, 6, 8, 0, tzinfo=timezone.utc)
     book = SlotBook(path, clock=lambda: t0 - timedelta(days=1))

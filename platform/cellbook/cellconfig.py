@@ -129,7 +129,7 @@ def load_cell_config(path: str | os.PathLike[str], **overrides: Any) -> CellServ
 def check_before_start(config: CellServiceConfig) -> None:
     """Read what the service reads when it starts (tokens file, study files, slot book, the port), so a
     mistake in any of them is one message before Ray or MLflow start; raises ``CellConfigError``."""
-    from ablations.slotbook import SlotBook, SlotBookError
+    from cellbook.slotbook import SlotBook, SlotBookError
     from ablations.spec import SpecError, load_study
 
     config.load_tokens()

@@ -3,11 +3,11 @@ here, field by field, before anything runs: types, ranges, lengths, finite numbe
 hold, JSON nesting, the Host header. A refusal names the field and what it allows (HTTP 400, or 421 for a
 Host of another name), never an internal error.
 
-The pydantic models below are the FastAPI app's request schemas (``ablations.cellapi``, so they are the
+The pydantic models below are the FastAPI app's request schemas (``cellbook.cellapi``, so they are the
 OpenAPI page's too); a body is parsed by ``parse_body`` rather than by FastAPI, because FastAPI would parse
 it with ``json.loads`` (NaN, lone surrogates and any nesting accepted, a deep one a RecursionError) and
 validate in Python mode, where a strict model takes no ISO time. The limits themselves are the slot
-book's (``ablations.slots``), so the book refuses the same values when it is called directly.
+book's (``cellbook.slots``), so the book refuses the same values when it is called directly.
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ from pydantic import (
     ValidationError,
 )
 
-from ablations.cellclient import CellServiceError
-from ablations.slots import (
+from cellbook.cellclient import CellServiceError
+from cellbook.slots import (
     MAX_ID,
     MAX_MODELS,
     MAX_NAME,
@@ -135,7 +135,7 @@ class BookingsQuery(_Request):
 
 PATH_PARAMS = {"booking_id": ("booking id", f"a whole number from 1 to {MAX_ID}"), "job_id": ("job id", _NAME)}
 """A path parameter's name in a refusal and what it allows; FastAPI checks them by the constraints the
-routes declare (``ablations.cellapi``) and ``param_refusal`` words its error."""
+routes declare (``cellbook.cellapi``) and ``param_refusal`` words its error."""
 
 
 # the reason codes the slot book uses for the same fields, so a client sees one vocabulary

@@ -5,7 +5,7 @@ epochs, start, length). Slots never overlap. A job runs only inside its slot: th
 booking is active now and how long it has left, records per-booking progress (picks and epochs done)
 and state (booked -> running -> interrupted | done, or cancelled), and gives every booking a job id
 that spans the bookings of one owner and study, so a job stopped at the end of one slot resumes in its
-owner's next slot. The storage and its concurrency: ``ablations.slotstore``.
+owner's next slot. The storage and its concurrency: ``cellbook.slotstore``.
 
 Identity: ``who`` / ``by`` are user names as the caller authenticated them (the cell service passes the
 requesting user); the book enforces roles: only an operator opens or closes windows and grants the
@@ -21,7 +21,7 @@ from collections.abc import Iterable, Sequence
 from datetime import datetime, timedelta
 from typing import Any
 
-from ablations.slots import (
+from cellbook.slots import (
     HOLDING,
     STATES,
     Booking,
@@ -39,7 +39,7 @@ from ablations.slots import (
     from_us,
     to_us,
 )
-from ablations.slotstore import SCHEMA_VERSION, SlotStore
+from cellbook.slotstore import SCHEMA_VERSION, SlotStore
 
 __all__ = ["SCHEMA_VERSION", "STATES", "HOLDING", "Booking", "BookingRefused", "JobProgress", "NotFound",
            "PermissionDenied", "SlotBook", "SlotBookError", "Window"]

@@ -16,7 +16,7 @@ from contextlib import contextmanager
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
-from ablations.slots import MAX_ID, Booking, NotFound, PermissionDenied, SlotBookError, from_us, to_us
+from cellbook.slots import MAX_ID, Booking, NotFound, PermissionDenied, SlotBookError, from_us, to_us
 
 SCHEMA_VERSION = 1
 

@@ -49,7 +49,7 @@ def parse_time(text: str, *, now: datetime | None = None) -> datetime:
 
 
 def _client(args: argparse.Namespace) -> Any:
-    from ablations.cellclient import CellClient
+    from cellbook.cellclient import CellClient
 
     return CellClient(args.url, user=args.user, token=args.token)
 
@@ -136,7 +136,7 @@ def _grant_operator(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from ablations.cellconfig import CellConfigError, check_before_start, load_cell_config
+    from cellbook.cellconfig import CellConfigError, check_before_start, load_cell_config
     from ablations.cli import UsageError
 
     try:  # every file the service reads, read before Ray or MLflow start: one message, exit 2
@@ -146,7 +146,7 @@ def _serve(args: argparse.Namespace) -> int:
         raise UsageError(str(e)) from None
     import ray
 
-    from ablations.cellservice import CellService
+    from cellbook.cellservice import CellService
     from ablations.cli import tracking
     from ablations.runtime import init_local_ray
     from ablations.server import resolve_runs_root
@@ -190,7 +190,7 @@ def _client_options(p: argparse.ArgumentParser) -> None:
 
 def _run(handler: Any) -> Any:
     def run(args: argparse.Namespace) -> int:
-        from ablations.cellclient import CellServiceError
+        from cellbook.cellclient import CellServiceError
         from ablations.cli import UsageError
 
         try:
@@ -250,7 +250,7 @@ def register(sub: Any) -> None:
     for q in clients:
         _client_options(q)
     p = csub.add_parser("serve", help="run the cell service on the robot's host (slot book + hardware actor)")
-    p.add_argument("--config", type=Path, required=True, help="cell service YAML (see ablations.cellconfig)")
+    p.add_argument("--config", type=Path, required=True, help="cell service YAML (see cellbook.cellconfig)")
     p.add_argument("--host", help="bind address (default: the config's, else 127.0.0.1)")
     p.add_argument("--port", type=int, help="port (default: the config's, else 8765)")
     p.add_argument("--address", help="Ray cluster address (default: a local Ray whose node is the robot's)")

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from starlette.responses import Response
 
-from ablations.slots import Booking
+from cellbook.slots import Booking
 
 STATIC = Path(__file__).with_name("static")
 _PAGES = {"/": ("calendar.html", "text/html; charset=utf-8"),

@@ -1,12 +1,12 @@
 """The cell service's HTTP API as a FastAPI app: routes, who is asking, and refusals as JSON naming the field.
 
-``cell_app(service)`` routes each request to the service (``ablations.cellservice``). Every request's
-fields are checked by the pydantic models of ``ablations.cellrequests``, which are also the request schemas
+``cell_app(service)`` routes each request to the service (``cellbook.cellservice``). Every request's
+fields are checked by the pydantic models of ``cellbook.cellrequests``, which are also the request schemas
 of ``GET /openapi.json`` and of the API page at ``GET /docs``. Every refusal, whoever makes it, answers
 ``{"error": reason, "message": ..., "field": ...}``: 400 a value that is not allowed (the field and what it
 allows), 401 no valid identity, 403 not allowed, 404 unknown, 409 refused by the book (its field), 421 a
 Host of another name on loopback; the transport refuses slow and oversized requests before this app sees
-them (``ablations.cellhttp``).
+them (``cellbook.cellhttp``).
 
 The pages (calendar, API page, the OpenAPI document) need no identity: a browser cannot send one when it
 opens a page, and they hold no data, only what the README already says; the Host check still applies.
@@ -31,9 +31,9 @@ from starlette.exceptions import HTTPException
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from ablations.cellclient import USER_HEADER, CellServiceError
-from ablations.cellpage import FEED_STATES, PAGES, ical_feed, static_page
-from ablations.cellrequests import (
+from cellbook.cellclient import USER_HEADER, CellServiceError
+from cellbook.cellpage import FEED_STATES, PAGES, ical_feed, static_page
+from cellbook.cellrequests import (
     PATH_PARAMS,
     BookingsQuery,
     BookRequest,
@@ -47,11 +47,11 @@ from ablations.cellrequests import (
     parse_body,
     parse_query,
 )
-from ablations.slotbook import BookingRefused, NotFound, PermissionDenied, SlotBookError
-from ablations.slots import MAX_ID, MAX_NAME
+from cellbook.slotbook import BookingRefused, NotFound, PermissionDenied, SlotBookError
+from cellbook.slots import MAX_ID, MAX_NAME
 
 if TYPE_CHECKING:
-    from ablations.cellservice import CellService
+    from cellbook.cellservice import CellService
 
 BODIES = (WindowRequest, BookRequest, ChangeRequest, CancelRequest, OperatorRequest, EmptyRequest)
 # the request field a refusal of the book is about, so a form (the calendar page) can point at it
@@ -86,7 +86,7 @@ def _refused(status: int, reason: str | None, message: str, field: str | None = 
 
 
 def body(model: type[Any]) -> Any:
-    """A route's JSON body as ``model``, parsed by ``parse_body`` (see ``ablations.cellrequests`` for why
+    """A route's JSON body as ``model``, parsed by ``parse_body`` (see ``cellbook.cellrequests`` for why
     not by FastAPI); ``takes(model)`` puts its schema on the route's OpenAPI entry."""
 
     async def read(request: Request) -> Any:

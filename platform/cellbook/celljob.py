@@ -26,10 +26,10 @@ from typing import Any
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
-from ablations.cell import RemoteCell, describe_error
+from cellbook.cell import RemoteCell, describe_error
 from ablations.context import TrialContext, TrialTask, UpstreamInfo, UpstreamRun
 from ablations.registry import MODELS_SCHEME, UnknownModel, resolve_alias
-from ablations.slotbook import Booking, BookingRefused, SlotBook
+from cellbook.slotbook import Booking, BookingRefused, SlotBook
 from ablations.spec import Study, import_step
 from ablations.track import RESULT_ARTIFACT, TAG_EPISODES, TAG_ERROR, TAG_ROLE, TAG_STAGE, Tracker, log_params
 
@@ -37,7 +37,7 @@ TAG_JOB = "ablations.cell_job"
 TAG_OWNER = "ablations.cell_owner"
 TAG_STATE = "ablations.cell_state"
 DEFAULT_MODEL_ARTIFACT = "model/model.pt"
-log = logging.getLogger("ablations.cell")
+log = logging.getLogger("cellbook.cell")
 
 
 def parse_model_ref(ref: str) -> tuple[str | None, str]:

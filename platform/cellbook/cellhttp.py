@@ -1,6 +1,6 @@
 """The cell service's HTTP transport: uvicorn in a thread of the service, safe against slow and oversized clients.
 
-uvicorn (h11) parses the requests and runs the ASGI app (``ablations.cellapi``), but on its own it waits
+uvicorn (h11) parses the requests and runs the ASGI app (``cellbook.cellapi``), but on its own it waits
 for ever on a request that never ends (a head a byte at a time, a body that never comes: measured, still
 open after 8 s with ``timeout_keep_alive=2``), answers a bad Content-Length in plain text without saying
 which header, and accepts chunked bodies. So its h11 protocol is subclassed here to frame each request

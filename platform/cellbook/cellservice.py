@@ -2,7 +2,7 @@
 
 ``CellService(config).start()`` starts the hardware actor (refusing a bad cell config, e.g. a corrupt
 calibration file, before anything moves), the scheduler that runs each booking in its slot, and the API
-(``ablations.cellapi``, a FastAPI app) on uvicorn (``ablations.cellhttp``) on 127.0.0.1 unless ``host``
+(``cellbook.cellapi``, a FastAPI app) on uvicorn (``cellbook.cellhttp``) on 127.0.0.1 unless ``host``
 says otherwise. Requests name their user in ``X-Cell-User``; with a ``tokens_file`` (``{"user": "token"}``,
 needed to listen beyond loopback) a matching ``Authorization: Bearer`` token proves it. The book enforces
 who may do what (operators open windows; only a booking's owner or an operator changes or cancels it).
@@ -11,9 +11,9 @@ on the tracking server that holds a model file.
 
 API: ``GET /status``, ``GET /me``, ``GET|POST /windows``, ``GET|POST /bookings``, ``POST /bookings/ID/cancel``,
 ``POST /bookings/ID/change``, ``GET /jobs/JOB_ID``, ``POST /operators``, ``POST /fault/clear``,
-``GET /calendar.ics?owner=NAME``; the calendar page at ``GET /`` (``ablations.cellpage``), the API's page
+``GET /calendar.ics?owner=NAME``; the calendar page at ``GET /`` (``cellbook.cellpage``), the API's page
 at ``GET /docs`` and its OpenAPI document at ``GET /openapi.json``.
-``ablations.cellclient.CellClient`` speaks it (the CLI and the tests use it).
+``cellbook.cellclient.CellClient`` speaks it (the CLI and the tests use it).
 """
 
 from __future__ import annotations
@@ -26,19 +26,19 @@ from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
-from ablations.cell import RemoteCell, start_cell_actor, stop_cell_actor
-from ablations.cellapi import cell_app
-from ablations.cellclient import CellServiceError
-from ablations.cellconfig import CellServiceConfig, is_loopback
-from ablations.cellhttp import CellServer, HTTPLimits
-from ablations.celljob import JobRunner, resolve_models
-from ablations.cellrequests import (
+from cellbook.cell import RemoteCell, start_cell_actor, stop_cell_actor
+from cellbook.cellapi import cell_app
+from cellbook.cellclient import CellServiceError
+from cellbook.cellconfig import CellServiceConfig, is_loopback
+from cellbook.cellhttp import CellServer, HTTPLimits
+from cellbook.celljob import JobRunner, resolve_models
+from cellbook.cellrequests import (
     BookRequest,
     ChangeRequest,
     check_user,
     loopback_hosts,
 )
-from ablations.slotbook import Booking, BookingRefused, PermissionDenied, SlotBook
+from cellbook.slotbook import Booking, BookingRefused, PermissionDenied, SlotBook
 from ablations.spec import load_study
 
 log = logging.getLogger(__name__)
@@ -125,7 +125,7 @@ class CellService:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    # ------------------------------------------------------------------ what the API asks (ablations.cellapi)
+    # ------------------------------------------------------------------ what the API asks (cellbook.cellapi)
 
     def identify(self, *, user: str | None, token: str | None) -> str:
         """The caller named by ``X-Cell-User``, proven by its bearer ``token`` where the service has tokens."""
