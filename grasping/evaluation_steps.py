@@ -22,7 +22,7 @@ from grasping.evaluation import EvalSetup
 from grasping.inference import BatchScorer
 from grasping.learning.persist import read_model_file
 from grasping.policy import deploy_chunk
-from grasping.presets import Scale
+from grasping.presets import SCALES as SCALES, Scale  # SCALES: the scales its steps run at
 from grasping.sim.bank import (
     BANK_FILE,
     BANK_LABELLERS,

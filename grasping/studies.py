@@ -45,7 +45,7 @@ from grasping.learning.training import (
     train_student_online as fit_student_online,
     train_teacher as fit_teacher,
 )
-from grasping.presets import Scale, scale as scale_named
+from grasping.presets import SCALES, Scale, scale as scale_named
 from grasping.evaluation_steps import bank_states, check_stage, evaluate_in_sim
 from grasping.affordance_maps import affordance_maps
 from grasping.step_base import MODEL_FILE, begin as _begin, derived_seed as _seed
@@ -487,4 +487,5 @@ def _at_teacher_angles(ctx: StepContext, scale: Scale, val: GraspTable, *, teach
                            angles=cols["angle_index"][rows].astype(np.int64), success=True, source="teacher")
 
 
-__all__ = ["affordance_maps", "bank_states", "check_stage", "evaluate_in_sim"]  # steps of other modules, named here in study files
+# Steps of other modules, named here in study files, and the scales the steps run at (the platform reads SCALES).
+__all__ = ["SCALES", "affordance_maps", "bank_states", "check_stage", "evaluate_in_sim"]

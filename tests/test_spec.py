@@ -325,3 +325,30 @@ def test_cli_exits_2_and_starts_nothing(
     assert not runs.exists()
     after = [(e.experiment_id, len(client.search_runs([e.experiment_id]))) for e in client.search_experiments()]
     assert sorted(after) == sorted(before)
+
+
+def test_the_scales_are_the_step_modules(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from ablations.plan import build_plan
+
+    lab, free = f"lab_{tmp_path.name}", f"free_{tmp_path.name}"
+    (tmp_path / f"{lab}.py").write_text('SCALES = ("tiny", "huge")\n\ndef fit(ctx, salt=""):\n    return {}\n')
+    (tmp_path / f"{free}.py").write_text('def fit(ctx, salt=""):\n    return {}\n')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    head = f"name: s\nstep_modules: [{lab}, {free}]\n"
+    study = load_study(write(tmp_path, head + f"stages:\n  a: {{step: '{lab}:fit'}}\n  b: {{step: '{free}:fit'}}\n"))
+    assert study.scales == ("tiny", "huge") and study.scale == "tiny"  # the first is the default
+    assert build_plan(study, scale="huge").scale == "huge"
+    with pytest.raises(ValueError, match="scale 'smoke' is unknown; allowed: tiny, huge"):
+        build_plan(study, scale="smoke")
+    wrong = write(tmp_path, head + f"scale: cpu\nstages:\n  a: {{step: '{lab}:fit'}}\n")
+    with pytest.raises(SpecError, match=rf"^{wrong}:3: scale: 'cpu' is not a scale; allowed: tiny, huge$"):
+        load_study(wrong)
+    # a module that declares none runs at any scale; with no declarer the study names its own
+    alone = head + f"stages:\n  b: {{step: '{free}:fit'}}\n"
+    with pytest.raises(SpecError, match="scale: required field 'scale' is missing: no step module"):
+        load_study(write(tmp_path, alone))
+    assert load_study(write(tmp_path, "scale: anything\n" + alone)).scale == "anything"
+    # modules that share no scale
+    mixed = head + f"stages:\n  a: {{step: '{lab}:fit'}}\n  c: {{step: 'tests.toy_steps:summarize'}}\n"
+    with pytest.raises(SpecError, match=rf"stages: its step modules \({lab}, tests.toy_steps\) declare no scale in common"):
+        load_study(write(tmp_path, mixed))

@@ -13,7 +13,7 @@ import functools
 from pathlib import Path
 from typing import Any
 
-from tests.toy_steps import Salt
+from tests.toy_steps import SCALES as SCALES, Salt  # the scales its steps run at (ablations.scales)
 
 SETTINGS = {
     "smoke": {"net.backbone": "tiny", "net.width": 8, "train.lr": 0.01, "train.epochs": 2, "train.batch": 4},

@@ -14,6 +14,9 @@ import time
 from pathlib import Path
 from typing import Any, Literal
 
+SCALES = ("smoke", "cpu", "paper")
+"""The scales the toy steps run at (``ablations.scales``): the names the tests pass as --scale."""
+
 # A test's salt is a random hex string written unquoted into YAML: all digits, it reads back as an int.
 Salt = str | int
 

@@ -98,11 +98,11 @@ def tracking(args: argparse.Namespace, *, must_exist: bool = False) -> Iterator[
 
 def _sweep(args: argparse.Namespace) -> int:
     from ablations.api import sweep
-    from ablations.spec import check_scale
+    from ablations.spec import load_study, study_scale
 
     if args.scale:
-        try:
-            check_scale(args.scale)
+        try:  # the scales are the study's step modules': the file is read (and checked) first
+            study_scale(load_study(args.file), args.scale)
         except ValueError as e:
             raise UsageError(f"--scale: {e}") from None
     # As ablations.sweep(path) runs it from Python: the study, --force and the plan are checked first.
@@ -114,7 +114,7 @@ def _sweep(args: argparse.Namespace) -> int:
 def _register_sweep(sub: Any) -> None:
     p = sub.add_parser("sweep", help="run (or resume) a study file on Ray, tracked in MLflow")
     p.add_argument("file", type=Path, help="study YAML")
-    p.add_argument("--scale", help="scale preset for every trial: smoke, cpu or paper (default: the file's)")
+    p.add_argument("--scale", help="scale for every trial, one its step modules declare (default: the file's)")
     p.add_argument("--force", action="append", default=[], metavar="STAGE",
                    help="rerun this stage's trials and everything downstream (repeatable)")  # fmt: skip
     p.add_argument("--address", help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")

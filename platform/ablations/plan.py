@@ -34,7 +34,7 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from ablations.spec import SpecError, Stage, Study, check_scale
+from ablations.spec import SpecError, Stage, Study, study_scale
 
 KEY_HEX = 16
 
@@ -207,7 +207,7 @@ def _excluded(stage: Stage, points: Mapping[str, Mapping[str, Any]], seed: int) 
 
 def build_plan(study: Study, *, scale: str | None = None) -> Plan:
     """Expand ``study`` into its trials at ``scale`` (default: the study's own)."""
-    scale = check_scale(scale or study.scale)
+    scale = study_scale(study, scale)
     by_stage: dict[str, list[Trial]] = {}
     # Grid values of each trial by stage, so that descendants can show what they descend from.
     points_of: dict[str, dict[str, Any]] = {}

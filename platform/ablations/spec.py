@@ -24,10 +24,10 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
 
+from ablations.scales import check_scale, common_scales
 from ablations.stepcheck import step_module_problem
 from ablations.studyfile import StudyFileError, parse_yaml, read_text
 
-SCALES: tuple[str, ...] = ("smoke", "cpu", "paper")
 # Names a step never receives as a keyword: the platform passes them through ctx.
 RESERVED_PARAMS: frozenset[str] = frozenset({"ctx", "seed", "scale"})
 _STAGE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
@@ -99,7 +99,7 @@ class _StageModel(_Strict):
 class _StudyModel(_Strict):
     name: str = Field(min_length=1, description="Sweep name; also the MLflow experiment name.")
     description: str = ""
-    scale: Literal["smoke", "cpu", "paper"] = "smoke"
+    scale: str | None = Field(None, min_length=1, description="Default scale; its step modules' first if unset.")
     seeds: list[int] = Field(default_factory=lambda: [0], min_length=1)
     stages: dict[str, _StageModel] = Field(min_length=1)
     summary: list[str] | None = None
@@ -202,6 +202,8 @@ class Study:
     """Modules (or packages) outside the project that its steps may come from."""
     max_trials: int = DEFAULT_MAX_TRIALS
     """The most trials its plan may have (``ablations.plan`` refuses more)."""
+    scales: tuple[str, ...] = ()
+    """The scales its step modules declare in common (``ablations.scales``); ``()``: any name."""
 
     def downstream(self, stage: str) -> set[str]:
         """``stage`` and every stage that (transitively) needs it."""
@@ -296,8 +298,6 @@ def _pydantic_message(err: Mapping[str, Any], loc: Loc) -> str:
         return f"unknown key {loc[-1]!r}; allowed keys: {allowed}"
     if kind == "missing":
         return "required field is missing"
-    if kind == "literal_error" and loc == ("scale",):
-        return f"{err.get('input')!r} is not a scale; allowed: {', '.join(SCALES)}"
     return f"{err.get('input')!r}: {err['msg']}"
 
 
@@ -463,6 +463,7 @@ def load_study(path: Path | str) -> Study:
         _check_exclude(stages, name, stage.exclude, fail)
     for name, stage in stages.items():
         _check_with_step_module(stages, name, fail)
+    scales, scale = _study_scales(raw, stages, fail)
     if len(set(raw.seeds)) != len(raw.seeds):
         raise fail(("seeds",), "seeds must be distinct")
     if raw.summary is not None:
@@ -476,7 +477,8 @@ def load_study(path: Path | str) -> Study:
     return Study(
         name=raw.name,
         description=raw.description,
-        scale=raw.scale,
+        scale=scale,
+        scales=scales,
         seeds=tuple(raw.seeds),
         stages=stages,
         summary=summary,
@@ -623,8 +625,30 @@ def _find_cycle(stages: Mapping[str, Stage]) -> list[str] | None:
     return None
 
 
-def check_scale(scale: str) -> str:
-    """Return ``scale`` if it is a known preset name, else raise ``ValueError`` listing them."""
-    if scale not in SCALES:
-        raise ValueError(f"scale {scale!r} is unknown; allowed: {', '.join(SCALES)}")
-    return scale
+def _study_scales(raw: _StudyModel, stages: Mapping[str, Stage], fail: Callable[..., SpecError]) -> tuple[tuple[str, ...], str]:
+    """(the scales the study's step modules declare in common, its default scale), checked."""
+    for name, stage in stages.items():
+        try:
+            common_scales([stage.step])
+        except TypeError as e:
+            raise fail(("stages", name, "step"), str(e)) from None
+    common = common_scales(s.step for s in stages.values())
+    if common == ():
+        modules = sorted({s.step.partition(":")[0] for s in stages.values()})
+        raise fail(("stages",), f"its step modules ({', '.join(modules)}) declare no scale in common (their SCALES)",
+                   key=True)  # fmt: skip
+    allowed = common or ()
+    if raw.scale is None:
+        if not allowed:
+            raise fail(("scale",), "required field 'scale' is missing: no step module of the study declares its "
+                                   "SCALES, so there is no default", key=True)  # fmt: skip
+        return allowed, allowed[0]
+    if allowed and raw.scale not in allowed:
+        raise fail(("scale",), f"{raw.scale!r} is not a scale; allowed: {', '.join(allowed)}")
+    return allowed, raw.scale
+
+
+def study_scale(study: Study, scale: str | None) -> str:
+    """``scale`` (default: the study's own) if the study's step modules declare it, else ``ValueError``
+    listing the ones they do."""
+    return check_scale(study.scale if scale is None else scale, allowed=study.scales)
