@@ -461,12 +461,15 @@ def cpus_for(reserved: float) -> int:
     return max(1, math.floor(reserved))
 
 
-def run_trial(task: TrialTask) -> dict[str, Any]:
-    """Worker side of a trial: log its params, call the step, log and return its (JSON-checked) result."""
+def run_trial(task: TrialTask, *, context: Callable[[TrialTask], TrialContext] | None = None) -> dict[str, Any]:
+    """Worker side of a trial: log its params, call the step, log and return its (JSON-checked) result.
+
+    ``context`` makes the step's ctx (default: a ``TrialContext`` whose ``map`` uses an actor pool, as in a
+    Ray worker); a runner that lends the step more (the cell service's booked jobs) passes its own."""
     fn = import_step(task.step)
     # A reused worker may have served another sweep: MLflow's fluent API, if a step uses it, goes here.
     os.environ["MLFLOW_TRACKING_URI"] = task.tracking_uri
-    ctx = TrialContext(task, pooled=True)
+    ctx = TrialContext(task, pooled=True) if context is None else context(task)
     started = time.time()
     ctx._client.set_tag(task.run_id, TAG_STEP_STARTED, str(int(started * 1000)))
     if task.logged_params:
