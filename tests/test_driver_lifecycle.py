@@ -24,7 +24,8 @@ from pathlib import Path
 import pytest
 from mlflow import MlflowClient
 
-from ablations.server import alive, embedded_server, healthy, process_start
+from ablations.processes import alive, process_start
+from ablations.server import embedded_server, healthy
 from ablations.sweeplock import proven_dead, this_driver
 from ablations.track import TAG_DRIVER, Tracker
 from tests.test_faults import GATED

@@ -13,18 +13,15 @@ import cv2
 import numpy as np
 import pytest
 
-from grasping.real.calibration import (
-    Calibration,
-    CalibrationError,
+from grasping.real.calibration import Calibration, CalibrationError, load_calibration, save_calibration
+from grasping.real.hand_eye import (
     MarkerObservation,
     calibrate,
     calibration_grid,
     checkerboard_detector,
     collect_calibration,
-    load_calibration,
     pose_to_matrix,
     run_calibration,
-    save_calibration,
 )
 from grasping.real.heightmap import Intrinsics
 from tests.real_rig import rot
@@ -37,7 +34,12 @@ SQUARE_M = 0.02
 
 def true_camera_pose():
     t = np.eye(4)
-    t[:3, :3] = rot("z", math.radians(-88)) @ rot("x", math.radians(12)) @ rot("y", math.radians(4)) @ np.diag([1.0, -1.0, -1.0])
+    t[:3, :3] = (
+        rot("z", math.radians(-88))
+        @ rot("x", math.radians(12))
+        @ rot("y", math.radians(4))
+        @ np.diag([1.0, -1.0, -1.0])
+    )
     t[:3, 3] = [0.52, -0.04, 0.78]
     return t
 
@@ -115,16 +117,23 @@ def test_procedure_recovers_the_camera_pose_within_1mm_and_half_a_degree():
     rig = SyntheticRig()
     grid = calibration_grid(x_m=(0.50, 0.71), y_m=(-0.16, 0.08), z_m=(0.12, 0.32), counts=(4, 4, 3))
     # vary the wrist a little so the board is not always square to the image
-    grid = [p[:3] + (cv2.Rodrigues(rot("z", 0.4 * (i % 3 - 1)) @ rot("x", math.pi))[0].ravel().tolist()) for i, p in enumerate(grid)]
-    obs = collect_calibration(rig, rig, grid, checkerboard_detector((3, 3)), marker_offset_tool=MARKER_OFFSET, settle_s=0.0)
+    grid = [
+        p[:3] + (cv2.Rodrigues(rot("z", 0.4 * (i % 3 - 1)) @ rot("x", math.pi))[0].ravel().tolist())
+        for i, p in enumerate(grid)
+    ]
+    obs = collect_calibration(
+        rig, rig, grid, checkerboard_detector((3, 3)), marker_offset_tool=MARKER_OFFSET, settle_s=0.0
+    )
     assert len(obs) >= 40  # nearly every pose sees the marker
     fit = calibrate(obs, intrinsics=K, camera_serial="synthetic")
     est, true = fit.calibration.pose, true_camera_pose()
     t_err = float(np.linalg.norm(est[:3, 3] - true[:3, 3]))
     r_err = rotation_error_deg(est, true)
-    print(f"\ncalibration from {len(obs)} rendered views: camera position error {t_err * 1000:.3f} mm, "
-          f"rotation error {r_err:.4f} deg, depth scale {fit.calibration.depth_scale:.5f} (true {TRUE_SCALE}), "
-          f"RMS residual {fit.calibration.rms_residual_m * 1000:.3f} mm")
+    print(
+        f"\ncalibration from {len(obs)} rendered views: camera position error {t_err * 1000:.3f} mm, "
+        f"rotation error {r_err:.4f} deg, depth scale {fit.calibration.depth_scale:.5f} (true {TRUE_SCALE}), "
+        f"RMS residual {fit.calibration.rms_residual_m * 1000:.3f} mm"
+    )
     assert t_err < 0.001 and r_err < 0.5
     assert fit.calibration.depth_scale == pytest.approx(TRUE_SCALE, abs=0.002)
 
@@ -134,8 +143,9 @@ def test_run_calibration_writes_the_file_the_cell_loads(tmp_path):
     rig.intrinsics, rig.serial = K, "D415-0001"
     grid = calibration_grid(x_m=(0.50, 0.71), y_m=(-0.16, 0.08), z_m=(0.15, 0.30), counts=(3, 3, 2))
     path = tmp_path / "cell" / "calibration.json"
-    fit = run_calibration(rig, rig, grid, checkerboard_detector((3, 3)), path=path, marker_offset_tool=MARKER_OFFSET,
-                          settle_s=0.0)
+    fit = run_calibration(
+        rig, rig, grid, checkerboard_detector((3, 3)), path=path, marker_offset_tool=MARKER_OFFSET, settle_s=0.0
+    )
     loaded = load_calibration(path)
     assert loaded == fit.calibration and loaded.camera_serial == "D415-0001" and loaded.intrinsics == K
     assert loaded.n_observations == 18 and np.linalg.norm(loaded.pose[:3, 3] - true_camera_pose()[:3, 3]) < 0.002
@@ -159,20 +169,31 @@ def test_fit_rejects_an_outlier_and_recovers_the_pose():
     assert fit.used[7] is False and sum(fit.used) == 39
     est = fit.calibration.pose
     t_err, r_err = float(np.linalg.norm(est[:3, 3] - true[:3, 3])), rotation_error_deg(est, true)
-    print(f"\ncalibration from 39 noisy point pairs (one outlier rejected): position error {t_err * 1000:.3f} mm, "
-          f"rotation error {r_err:.4f} deg, depth scale {fit.calibration.depth_scale:.5f}")
+    print(
+        f"\ncalibration from 39 noisy point pairs (one outlier rejected): position error {t_err * 1000:.3f} mm, "
+        f"rotation error {r_err:.4f} deg, depth scale {fit.calibration.depth_scale:.5f}"
+    )
     assert t_err < 0.001 and r_err < 0.5
     assert fit.calibration.depth_scale == pytest.approx(TRUE_SCALE, abs=0.002)
     with pytest.raises(ValueError, match="at least 6"):
         calibrate(obs[:5])
-    line = [MarkerObservation(point_cam=(0.0, 0.0, 0.5 + 0.01 * i), point_base=(0.5, 0.0, 0.3 - 0.01 * i)) for i in range(8)]
+    line = [
+        MarkerObservation(point_cam=(0.0, 0.0, 0.5 + 0.01 * i), point_base=(0.5, 0.0, 0.3 - 0.01 * i)) for i in range(8)
+    ]
     with pytest.raises(ValueError, match="on a line"):
         calibrate(line)
 
 
 def test_calibration_file_round_trip(tmp_path):
-    cal = Calibration(cam_to_base=tuple(map(tuple, true_camera_pose())), depth_scale=0.99, rms_residual_m=0.0004,
-                      n_observations=48, camera_serial="123", intrinsics=K, created_utc="2025-01-01T00:00:00+00:00")
+    cal = Calibration(
+        cam_to_base=tuple(map(tuple, true_camera_pose())),
+        depth_scale=0.99,
+        rms_residual_m=0.0004,
+        n_observations=48,
+        camera_serial="123",
+        intrinsics=K,
+        created_utc="2025-01-01T00:00:00+00:00",
+    )
     path = save_calibration(cal, tmp_path / "calibration.json")
     assert load_calibration(path) == cal
 

@@ -18,7 +18,8 @@ from grasping.geometry import AngleGrid, gripper_yaw
 from grasping.real.arm import MotionRefused, UR5eArm, tool_tilt
 from grasping.real.calibration import Calibration, CalibrationError, save_calibration
 from grasping.real.camera import CameraConfig, D415Camera, Frame
-from grasping.real.cell import RealCell, RealCellConfig
+from grasping.real.cell import RealCell
+from grasping.real.cell_config import RealCellConfig
 from grasping.real.drivers import MissingDriverError
 from grasping.real.faults import CellFault, FaultKind
 from grasping.real.gripper import Robotiq2F85
@@ -98,11 +99,16 @@ def test_calibration_at_another_resolution_is_refused(tmp_path, hardware, camera
 
 
 def test_reset_step_outside_the_limits_is_refused_at_construction(calibration_file, hardware, camera):
-    reset = ResetSequence.from_dict({"name": "bad", "steps": [
-        {"op": "gripper", "position": "open"},
-        {"op": "move", "at": {"x": 0.55, "y": 0.0, "z": 0.30}},
-        {"op": "move", "at": {"x": 0.55, "y": 0.0, "z": 0.01}, "note": "into the floor"},
-    ]})
+    reset = ResetSequence.from_dict(
+        {
+            "name": "bad",
+            "steps": [
+                {"op": "gripper", "position": "open"},
+                {"op": "move", "at": {"x": 0.55, "y": 0.0, "z": 0.30}},
+                {"op": "move", "at": {"x": 0.55, "y": 0.0, "z": 0.01}, "note": "into the floor"},
+            ],
+        }
+    )
     with pytest.raises(MotionRefused, match=r"reset 'bad' step 2 \(into the floor\): target z=0.0100"):
         make_cell(calibration_file, hardware, camera, reset=reset)
     assert hardware[1].calls == []
@@ -127,7 +133,13 @@ def test_observe_and_pick(calibration_file, hardware, camera):
         assert z == pytest.approx(TABLE + 0.04 - CFG.grasp_depth_m, abs=0.002)
         assert math.remainder(yaw - gripper_yaw(AngleGrid(16).angle(4)), math.pi) == pytest.approx(0.0, abs=1e-9)
         moves = fake.sent_motions()[n_before:]
-        assert [m[0] for m in moves] == ["moveL", "moveL", "moveL", "moveJ_IK", "moveJ_IK"]  # above, down, up, drop, home
+        assert [m[0] for m in moves] == [
+            "moveL",
+            "moveL",
+            "moveL",
+            "moveJ_IK",
+            "moveJ_IK",
+        ]  # above, down, up, drop, home
         down = moves[1][1][0]
         assert down[:3] == pytest.approx([x, y, z]) and tool_tilt(down) == pytest.approx(0.0, abs=1e-9)
         assert moves[0][1][0][2] == pytest.approx(z + CFG.approach_m)
@@ -139,7 +151,12 @@ def test_observe_and_pick(calibration_file, hardware, camera):
         server.object_at = None
         n_before = len(fake.sent_motions())
         miss = cell.pick(grasp)
-        assert not miss.success and [m[0] for m in fake.sent_motions()[n_before:]] == ["moveL", "moveL", "moveL", "moveJ_IK"]
+        assert not miss.success and [m[0] for m in fake.sent_motions()[n_before:]] == [
+            "moveL",
+            "moveL",
+            "moveL",
+            "moveJ_IK",
+        ]
         st = cell.status()
         assert st["picks"] == 2 and st["successes"] == 1 and st["gripper"]["active"]
         with pytest.raises(ValueError, match="outside the graspable area"):
@@ -178,8 +195,10 @@ def test_protective_stop_during_a_pick(calibration_file, hardware, camera):
 
 def test_config_file_and_presets(tmp_path, calibration_file):
     path = tmp_path / "cell.yaml"
-    path.write_text(f"robot_host: 192.0.2.10\ncalibration_path: {calibration_file.name}\ncamera: {{fps: 30}}\n"
-                    "limits: {x_m: [0.2, 0.9], y_m: [-0.4, 0.5], z_m: [0.02, 0.5]}\n")
+    path.write_text(
+        f"robot_host: 192.0.2.10\ncalibration_path: {calibration_file.name}\ncamera: {{fps: 30}}\n"
+        "limits: {x_m: [0.2, 0.9], y_m: [-0.4, 0.5], z_m: [0.02, 0.5]}\n"
+    )
     cfg = RealCellConfig.from_file(path, scale="smoke")
     assert cfg.image_px == 64 and cfg.camera.fps == 30 and cfg.limits.x_m == (0.2, 0.9)
     assert cfg.calibration_path == str(calibration_file.resolve())
@@ -197,8 +216,10 @@ def test_reset_sequence_files_and_their_errors(tmp_path):
     as_json.write_text(json.dumps(seq.to_dict()))
     assert ResetSequence.from_file(as_json) == seq
     as_yaml = tmp_path / "reset.yaml"
-    as_yaml.write_text("name: tiny\nsteps:\n  - {op: gripper, position: open}\n  - {op: move, at: {x: 0.5, y: 0.0, z: 0.3, yaw: 0.5}, speed: 0.1}\n"
-                       "  - {op: wait, seconds: 0.5}\n  - {op: gripper, position: close, expect: holding}\n")
+    as_yaml.write_text(
+        "name: tiny\nsteps:\n  - {op: gripper, position: open}\n  - {op: move, at: {x: 0.5, y: 0.0, z: 0.3, yaw: 0.5}, speed: 0.1}\n"
+        "  - {op: wait, seconds: 0.5}\n  - {op: gripper, position: close, expect: holding}\n"
+    )
     tiny = ResetSequence.from_file(as_yaml)
     assert [s.op for s in tiny.steps] == ["gripper", "move", "wait", "gripper"] and tiny.steps[3].position == 255
     assert tiny.steps[1].pose[:3] == (0.5, 0.0, 0.3) and tool_tilt(tiny.steps[1].pose) == pytest.approx(0.0, abs=1e-9)
@@ -216,9 +237,11 @@ def test_reset_sequence_files_and_their_errors(tmp_path):
 
 
 def test_importing_the_real_cell_loads_no_driver():
-    code = ("import sys, grasping.real, grasping.real.cell, grasping.types\n"
-            "loaded = [m for m in ('rtde_control', 'rtde_receive', 'pyrealsense2', 'ray', 'mlflow') if m in sys.modules]\n"
-            "assert not loaded, loaded\n")
+    code = (
+        "import sys, grasping.real, grasping.real.cell, grasping.types\n"
+        "loaded = [m for m in ('rtde_control', 'rtde_receive', 'pyrealsense2', 'ray', 'mlflow') if m in sys.modules]\n"
+        "assert not loaded, loaded\n"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from grasping.sim.blocks import BLOCK_TYPES
 from grasping.sim.config import SimConfig
-from grasping.sim.world import BlockRecord
+from grasping.sim.scene_state import BlockRecord
 
 BANK_FILE = "bank.parquet"
 FORMAT = "grasping-bank/1"

@@ -25,7 +25,8 @@ from grasping.geometry import AngleGrid, Workspace, gripper_yaw
 from grasping.sim.assets import JOINT_FINGER_LEFT, JOINT_FINGER_RIGHT
 from grasping.sim.camera import Render
 from grasping.sim.config import SimConfig
-from grasping.sim.world import BlockRecord, SimWorld
+from grasping.sim.scene_state import BlockRecord
+from grasping.sim.world import SimWorld
 from grasping.types import Grasp, Observation, PickOutcome
 
 _APPROACH_CLEARANCE_M = 0.01

@@ -31,6 +31,8 @@ from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from ablations.processes import alive, owner_of, process_start, stop_group
+
 RUNS_DIR_ENV = "ABLATIONS_RUNS_DIR"
 HOST = "127.0.0.1"
 START_TIMEOUT_S = 120.0
@@ -94,43 +96,6 @@ def healthy(uri: str, timeout_s: float = 2.0) -> bool:
         return False
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def process_start(pid: int) -> int | None:
-    """When ``pid`` started (clock ticks since boot, from ``/proc``), so that a recycled pid is not taken
-    for the process it once named; None if no such process or a zombie; 0 where ``/proc`` is missing."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        if Path("/proc/self/stat").exists():
-            return None
-        return 0 if _pid_alive(pid) else None
-    fields = stat[stat.rindex(")") + 2 :].split()  # the name in parentheses may hold spaces
-    return None if fields[0] in ("Z", "X") else int(fields[19])
-
-
-def alive(pid: int, start: int = 0) -> bool:
-    """True if ``pid`` runs and (when ``start`` is known) is the process that started at ``start``."""
-    now = process_start(pid)
-    return now is not None and (not start or not now or now == start)
-
-
-def _parent(pid: int) -> int | None:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    return int(stat[stat.rindex(")") + 2 :].split()[1])
-
-
 def _record(root: Path) -> Path:
     return root / "server.json"
 
@@ -142,7 +107,7 @@ def running_server(root: Path) -> ServerInfo | None:
         info = ServerInfo(**data)
     except (OSError, ValueError, TypeError):
         return None
-    if info.runs_root != str(root) or not _pid_alive(info.pid) or not healthy(info.uri):
+    if info.runs_root != str(root) or not alive(info.pid) or not healthy(info.uri):
         return None
     return info
 
@@ -288,14 +253,6 @@ def _read_watch(root: Path) -> Watch | None:
         return None
 
 
-def _owner_of(pid: int) -> tuple[int, int]:
-    """(pid, start) of the live parent of a server found running, or (0, 0) if it was orphaned."""
-    ppid = _parent(pid) or 0
-    if ppid <= 1 or ppid == pid:  # re-parented to init: whoever started it is gone
-        return 0, 0
-    return ppid, process_start(ppid) or 0
-
-
 def _owned(watch: Watch | None) -> bool:
     return bool(watch and watch.owner_pid and alive(watch.owner_pid, watch.owner_start))
 
@@ -309,7 +266,7 @@ def _ensure_watchdog(root: Path, info: ServerInfo, *, started_here: bool) -> Non
             return
         owner = watch.owner_pid, watch.owner_start
     else:
-        owner = (0, 0) if started_here else _owner_of(info.pid)
+        owner = (0, 0) if started_here else owner_of(info.pid)
     with open(root / "server.log", "ab") as log:
         proc = subprocess.Popen(
             [sys.executable, "-m", "ablations.server", "watch", str(root), str(info.pid), str(start), *map(str, owner)],
@@ -322,20 +279,6 @@ def _ensure_watchdog(root: Path, info: ServerInfo, *, started_here: bool) -> Non
         server_pid=info.pid, server_start=start, watchdog_pid=proc.pid, owner_pid=owner[0], owner_start=owner[1]
     )
     (root / WATCH).write_text(json.dumps(asdict(watch)))
-
-
-def _stop_pid(pid: int, start: int, *, timeout_s: float = 15.0) -> None:
-    """Stop a server's process group that is not this process's child (its starter has gone)."""
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        if not alive(pid, start):
-            break
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(pid, sig)
-        deadline = time.monotonic() + timeout_s
-        while alive(pid, start) and time.monotonic() < deadline:
-            time.sleep(0.1)
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(pid, signal.SIGKILL)  # the uvicorn child may outlive its parent a moment
 
 
 def _forget(root: Path, pid: int) -> None:
@@ -371,12 +314,12 @@ def embedded_server(root: Path, *, host: str = HOST, port: int | None = None) ->
             with _locked(root):
                 watch = _read_watch(root)
                 if watch is None or watch.server_pid != info.pid:
-                    watch = Watch(info.pid, start, 0, *_owner_of(info.pid)) if proc is None else None
+                    watch = Watch(info.pid, start, 0, *owner_of(info.pid)) if proc is None else None
                 if alive(info.pid, start) and not in_use(root) and not _owned(watch):
                     if proc is not None:
                         stop_server(proc)
                     else:
-                        _stop_pid(info.pid, start)
+                        stop_group(info.pid, start)
                     _forget(root, info.pid)
             if proc is not None and proc.poll() is None and not alive(info.pid, start):
                 proc.wait(timeout=5)  # reap it: stopped by another user or the watchdog
@@ -389,7 +332,7 @@ def watch(root: Path, *, server_pid: int, server_start: int, owner_pid: int = 0,
     while alive(server_pid, server_start):
         time.sleep(WATCH_POLL_S)
         if not root.is_dir():  # the runs dir was deleted under it: nothing left to serve
-            _stop_pid(server_pid, server_start)
+            stop_group(server_pid, server_start)
             return
         if _owned(mine) or in_use(root):
             continue
@@ -398,7 +341,7 @@ def watch(root: Path, *, server_pid: int, server_start: int, owner_pid: int = 0,
                 print(
                     f"ablations.server watch: no live user of server pid {server_pid} is left; stopping it", flush=True
                 )
-                _stop_pid(server_pid, server_start)
+                stop_group(server_pid, server_start)
                 _forget(root, server_pid)
 
 

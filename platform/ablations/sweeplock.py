@@ -25,7 +25,7 @@ from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from ablations.server import alive, process_start
+from ablations.processes import alive, process_start
 
 LOCKS_DIR = "locks"
 
