@@ -283,6 +283,39 @@ def test_type_hints_literal_path_optional_and_kwargs(tmp_path: Path) -> None:
         load_study(write(tmp_path, bad_int))
 
 
+def test_constraints_in_the_signature_are_checked_at_load(tmp_path: Path) -> None:
+    text = "name: bounded\nstages:\n  a:\n    step: tests.toy_steps:bounded\n    grid: {fraction: [0.5, 1]}\n"
+    assert load_study(write(tmp_path, text)).stages["a"].grid["fraction"] == (0.5, 1)
+    for old, new, where, allowed in (("[0.5, 1]", "[0.5, 0]", "stages.a.grid.fraction[1]", "float > 0 and <= 1"),
+                                     ("[0.5, 1]", "[1.01]", "stages.a.grid.fraction[0]", "float > 0 and <= 1"),
+                                     ("grid: {fraction: [0.5, 1]}", "params: {fraction: 1, n: 0}",
+                                      "stages.a.params.n", "int >= 1")):
+        path = write(tmp_path, text.replace(old, new))
+        with pytest.raises(SpecError) as info:
+            load_study(path)
+        assert str(info.value).startswith(f"{path}:5: {where}: "), info.value
+        name = where.split(".")[3].split("[")[0]
+        assert f"does not fit {name}: {allowed} of tests.toy_steps:bounded" in str(info.value)
+
+
+def test_needs_map_stages_to_the_inputs_a_step_declares(tmp_path: Path) -> None:
+    text = ("name: inputs\nstages:\n  samples:\n    step: tests.toy_steps:make_data\n    params: {n: 3}\n"
+            "  fit:\n    step: tests.toy_steps:learn\n    params: {lr: 0.1}\n    needs: {data: samples}\n")
+    study = load_study(write(tmp_path, text))
+    assert study.stages["fit"].needs == ("samples",) and study.stages["fit"].input_map == {"data": "samples"}
+    assert study.stages["fit"].input_name("samples") == "data"
+    for needs, where, words in (("{dat: samples}", "stages.fit.needs.dat", "has no input 'dat'; its inputs: data "
+                                 "(optional: prior)"),
+                                ("[samples]", "stages.fit.needs[0]", "has no input 'samples'"),
+                                ("{data: sample}", "stages.fit.needs.data", "unknown stage 'sample'"),
+                                ("{prior: samples}", "stages.fit.needs", "reads input 'data': give the stage")):
+        path = write(tmp_path, text.replace("{data: samples}", needs))
+        with pytest.raises(SpecError) as info:
+            load_study(path)
+        assert str(info.value).startswith(f"{path}:9: {where}: "), info.value
+        assert words in str(info.value), info.value
+
+
 def test_unreadable_and_invalid_yaml(tmp_path: Path) -> None:
     with pytest.raises(SpecError, match="cannot read study file"):
         load_study(tmp_path / "missing.yaml")
@@ -350,5 +383,6 @@ def test_the_scales_are_the_step_modules(tmp_path: Path, monkeypatch: pytest.Mon
     assert load_study(write(tmp_path, "scale: anything\n" + alone)).scale == "anything"
     # modules that share no scale
     mixed = head + f"stages:\n  a: {{step: '{lab}:fit'}}\n  c: {{step: 'tests.toy_steps:summarize'}}\n"
-    with pytest.raises(SpecError, match=rf"stages: its step modules \({lab}, tests.toy_steps\) declare no scale in common"):
+    no_common = rf"stages: its step modules \({lab}, tests.toy_steps\) declare no scale in common"
+    with pytest.raises(SpecError, match=no_common):
         load_study(write(tmp_path, mixed))

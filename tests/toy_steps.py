@@ -12,7 +12,9 @@ import os
 import random
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
+
+from annotated_types import Ge, Interval
 
 SCALES = ("smoke", "cpu", "paper")
 """The scales the toy steps run at (``ablations.scales``): the names the tests pass as --scale."""
@@ -50,6 +52,19 @@ def train(ctx: Any, lr: float, epochs: int = 2, fail_at: float | None = None, sa
     time.sleep(0.2)  # long enough that overlapping trials would show in _started/_ended
     return {"loss": loss, "lr_used": lr, "epochs": epochs, "seed": ctx.seed, "scale": ctx.scale,
             "_started": started, "_ended": time.time()}  # fmt: skip
+
+
+def learn(ctx: Any, lr: float, salt: Salt = "") -> dict[str, Any]:
+    """Reads its inputs by the names it declares (``step_inputs``), whatever the study calls the stages."""
+    values = json.loads((ctx.upstream("data").artifact("data") / "values.json").read_text())
+    try:
+        prior = ctx.upstream("prior").result["loss"]
+    except KeyError:  # the optional input is not given
+        prior = 0.0
+    return {"loss": sum(values) * (1.0 - lr) + prior, "data_stage": ctx.upstream("data").stage}
+
+
+learn.step_inputs = {"data": True, "prior": False}  # type: ignore[attr-defined]
 
 
 def distill(ctx: Any, k: int = 1, salt: Salt = "") -> dict[str, Any]:
@@ -133,6 +148,11 @@ def not_a_dict(ctx: Any, salt: Salt = "") -> list[int]:
 
 def typed(ctx: Any, rate: float, count: int, mode: Literal["a", "b"] = "a", path: Path | None = None) -> dict:
     return {}
+
+
+def bounded(ctx: Any, fraction: Annotated[float, Interval(gt=0, le=1)], n: Annotated[int, Ge(1)] = 1) -> dict:
+    """Parameters whose ranges are in the signature: the study file is refused at load outside them."""
+    return {"fraction": fraction, "n": n}
 
 
 def open_kwargs(ctx: Any, **kwargs: Any) -> dict:

@@ -56,7 +56,8 @@ class Trial:
     scale: str
     """``ctx.scale``."""
     upstream: Mapping[str, str]
-    """Needed stage -> key of the trial that feeds this one."""
+    """Input name (the needed stage's, unless the stage's ``needs`` maps it) -> key of the trial that feeds
+    it; a gathered trial by its trial name."""
     lineage: Mapping[str, str]
     """Every ancestor stage, and this stage, -> trial key (for lineage consistency)."""
     labels: Mapping[str, Any]
@@ -235,7 +236,7 @@ def build_plan(study: Study, *, scale: str | None = None) -> Plan:
             gathered = {t.name: t.key for g in stage.gather for t in by_stage[g] if t.seed == seed}
             for point in _grid_points(stage):
                 params = {**stage.params, **point}
-                upstream = {**{t.stage: t.key for t in chosen}, **gathered}
+                upstream = {**{stage.input_name(t.stage): t.key for t in chosen}, **gathered}
                 key = trial_key(
                     step=stage.step, params=params, seed=seed, scale=scale, upstream_keys=list(upstream.values()),
                     scale_config=step_scale_fingerprint(stage.step, scale),

@@ -1,37 +1,33 @@
 """Study YAML -> a validated, frozen ``Study``; every mistake is one line naming file, line and field.
 
 Validation happens entirely at load time, before anything is started: the YAML is read within bounds
-(``ablations.studyfile``: size, nesting, alias expansion, UTF-8), each step's module is checked to be the
-project's or listed (``ablations.stepcheck``) before it is imported, and its signature is checked against
-the stage's ``params`` and ``grid`` (``ctx`` first, names, required parameters, and values against the
-type hints, in pydantic's strict JSON mode so that ``float`` takes ints but ``int`` does not take
-``"3"``). Line numbers come from the composed YAML node tree, so errors point into the file.
+(``ablations.studyfile``: size, nesting, alias expansion, UTF-8), the structure by pydantic models, and
+each stage's step against its signature (``ablations.stepsig``: the module a study may name, ``ctx``
+first, parameter names, required ones, and every value against its type hint and the constraints the
+hint carries); the scales are the step modules' (``ablations.scales``). Line numbers come from the
+composed YAML node tree, so errors point into the file.
 """
-
 from __future__ import annotations
 
 import builtins
 import importlib
-import inspect
 import json
 import re
-import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from ablations.inputs import check_inputs, input_entries
 from ablations.scales import check_scale, common_scales
-from ablations.stepcheck import step_module_problem
+from ablations.stepsig import RESERVED_PARAMS, check_step
+from ablations.stepsig import import_step as import_step  # re-exported: what the workers import steps by
 from ablations.studyfile import StudyFileError, parse_yaml, read_text
 
-# Names a step never receives as a keyword: the platform passes them through ctx.
-RESERVED_PARAMS: frozenset[str] = frozenset({"ctx", "seed", "scale"})
 _STAGE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
-_STEP_PATH = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
 _MODULE_NAME = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*$")
 # A lost worker or node is the cluster's fault, not the step's: rerun the trial (it resumes from its
 # checkpoint dir). An exception the step raises is retried only when the stage lists it.
@@ -81,7 +77,8 @@ class _ResourcesModel(_Strict):
 
 class _StageModel(_Strict):
     step: str = Field(description="Import path 'module:function' of the step.")
-    needs: list[str] = Field(default_factory=list, description="Upstream stages.")
+    needs: list[str] | dict[str, str] = Field(
+        default_factory=list, description="Upstream stages, each read by its own name, or {input: stage}.")
     gather: list[str] = Field(default_factory=list,
                               description="Upstream stages every trial of which (same seed) feeds each trial.")
     params: dict[str, Any] = Field(default_factory=dict, description="Fixed keyword parameters.")
@@ -154,6 +151,7 @@ class Stage:
     """Import path ``module:function``."""
     needs: tuple[str, ...]
     """Upstream stage names."""
+
     params: Mapping[str, Any]
     """Fixed keyword parameters."""
     grid: Mapping[str, tuple[Any, ...]]
@@ -173,6 +171,13 @@ class Stage:
     gather: tuple[str, ...] = ()
     """Upstream stages whose every trial of the same seed feeds each trial of this one (e.g. an evaluation
     of the teachers and students of every grid point at once); the step finds them by ``ctx.gathered``."""
+    input_map: Mapping[str, str] = field(default_factory=dict)
+    """Input name -> needed stage: the step reads the stage's trial as ``ctx.upstream(input)``
+    (``ablations.inputs``); a list of needs in the file maps each stage to its own name."""
+
+    def input_name(self, stage: str) -> str:
+        """The name the step reads needed ``stage`` by (its own where the map does not rename it)."""
+        return next((name for name, s in self.input_map.items() if s == stage), stage)
 
     @property
     def inputs(self) -> tuple[str, ...]:
@@ -301,19 +306,6 @@ def _pydantic_message(err: Mapping[str, Any], loc: Loc) -> str:
     return f"{err.get('input')!r}: {err['msg']}"
 
 
-def import_step(path: str) -> Callable[..., Any]:
-    """Import ``module:function``; raises ``ImportError``/``TypeError`` with a readable message."""
-    module_name, _, attr = path.partition(":")
-    module = importlib.import_module(module_name)
-    try:
-        fn = getattr(module, attr)
-    except AttributeError:
-        raise ImportError(f"module {module_name!r} has no attribute {attr!r}") from None
-    if not callable(fn):
-        raise TypeError(f"{path} is not a function (it is {type(fn).__name__!r})")
-    return fn
-
-
 def resolve_exception(name: str) -> type[BaseException]:
     """A builtin exception name (``ValueError``) or ``module.Class`` / ``module:Class``."""
     if ":" in name or "." in name:
@@ -324,47 +316,6 @@ def resolve_exception(name: str) -> type[BaseException]:
     if not (isinstance(obj, type) and issubclass(obj, BaseException)):
         raise ValueError(f"{name!r} is not an exception class")
     return obj
-
-
-def _type_hints(fn: Callable[..., Any]) -> dict[str, Any]:
-    try:
-        return typing.get_type_hints(fn)
-    except Exception:  # noqa: BLE001 - an unresolvable hint only disables checking of that parameter
-        hints: dict[str, Any] = {}
-        for name, p in inspect.signature(fn).parameters.items():
-            ann = p.annotation
-            if ann is inspect.Parameter.empty:
-                continue
-            if isinstance(ann, str):
-                try:
-                    ann = eval(ann, getattr(fn, "__globals__", {}))  # noqa: S307 - the module's own hint
-                except Exception:  # noqa: BLE001
-                    continue
-            hints[name] = ann
-        return hints
-
-
-def _adapter(annotation: Any) -> TypeAdapter | None:
-    """pydantic's validator of ``annotation``, or None for a hint it cannot build a schema for."""
-    try:
-        return TypeAdapter(annotation)
-    except Exception:  # noqa: BLE001 - a hint pydantic cannot build a schema for is not checked
-        return None
-
-
-def _check_value(adapter: TypeAdapter | None, value: Any) -> str | None:
-    """None if ``value`` fits the adapter's type (strict JSON mode), else pydantic's short message."""
-    if adapter is None:
-        return None
-    try:
-        adapter.validate_json(json.dumps(value), strict=True)
-    except ValidationError as e:
-        return e.errors()[0]["msg"]
-    return None
-
-
-def _hint_name(annotation: Any) -> str:
-    return getattr(annotation, "__name__", None) or str(annotation).replace("typing.", "")
 
 
 # ----------------------------------------------------------------------------- loading
@@ -412,16 +363,17 @@ def load_study(path: Path | str) -> Study:
         sloc: Loc = ("stages", name)
         if not _STAGE_NAME.match(name):
             raise fail(sloc, f"stage name {name!r} must be letters, digits, '_' or '-'", key=True)
-        for section in ("needs", "gather"):
-            for i, need in enumerate(getattr(st, section)):
+        needs = input_entries(st.needs, (*sloc, "needs"))
+        for section, entries in (("needs", needs), ("gather", input_entries(st.gather, (*sloc, "gather")))):
+            for at, _, need in entries:
                 if need not in raw.stages:
-                    raise fail((*sloc, section, i), f"unknown stage {need!r}; stages are: {', '.join(raw.stages)}")
+                    raise fail(at, f"unknown stage {need!r}; stages are: {', '.join(raw.stages)}")
                 if need == name:
-                    raise fail((*sloc, section, i), "a stage cannot need itself")
-                if section == "gather" and need in st.needs:
-                    raise fail((*sloc, section, i), f"{need!r} is in needs too; a stage is either needed (one "
-                                                    "trial) or gathered (every trial)")
-            if len(set(getattr(st, section))) != len(getattr(st, section)):
+                    raise fail(at, "a stage cannot need itself")
+                if section == "gather" and need in {stage for _, _, stage in needs}:
+                    raise fail(at, f"{need!r} is in needs too; a stage is either needed (one trial) or gathered "
+                                      "(every trial)")  # fmt: skip
+            if len({stage for _, _, stage in entries}) != len(entries):
                 raise fail((*sloc, section), "a stage is listed twice")
         for key, values in st.grid.items():
             if not values:
@@ -440,11 +392,14 @@ def load_study(path: Path | str) -> Study:
                 resolve_exception(exc)
             except (ImportError, ValueError) as e:
                 raise fail((*sloc, "retry_exceptions", i), f"{e}; use a builtin name or module.Class") from None
-        _check_step(st, sloc, fail, listed=tuple(raw.step_modules))
+        fn = check_step(step=st.step, params=st.params, grid=st.grid, loc=sloc, fail=fail,
+                        listed=tuple(raw.step_modules))  # fmt: skip
+        check_inputs(fn, step=st.step, entries=needs, loc=sloc, fail=fail)
         stages[name] = Stage(
             name=name,
             step=st.step,
-            needs=tuple(st.needs),
+            needs=tuple(stage for _, _, stage in needs),
+            input_map={name: stage for _, name, stage in needs},
             gather=tuple(st.gather),
             params=dict(st.params),
             grid={k: tuple(v) for k, v in st.grid.items()},
@@ -488,57 +443,6 @@ def load_study(path: Path | str) -> Study:
     )
 
 
-def _check_step(st: _StageModel, sloc: Loc, fail: Callable[..., SpecError], *, listed: tuple[str, ...]) -> None:
-    if not _STEP_PATH.match(st.step):
-        raise fail((*sloc, "step"), f"{st.step!r} is not an import path; write 'package.module:function'")
-    # Before the import: a module that is not the project's (or listed) must not even be imported.
-    problem = step_module_problem(st.step.partition(":")[0], listed=listed)
-    if problem:
-        raise fail((*sloc, "step"), f"{st.step}: {problem}")
-    try:
-        fn = import_step(st.step)
-    except Exception as e:  # noqa: BLE001 - any import-time failure of user code is a spec error
-        raise fail((*sloc, "step"), f"cannot import {st.step}: {type(e).__name__}: {e}") from None
-    try:
-        sig = inspect.signature(fn)
-    except (TypeError, ValueError):
-        raise fail((*sloc, "step"), f"{st.step}: its signature cannot be read, so it cannot be checked to be a "
-                                    "step(ctx, ...)") from None  # fmt: skip
-    ps = list(sig.parameters.values())
-    if not ps or ps[0].name != "ctx" or ps[0].kind not in (ps[0].POSITIONAL_ONLY, ps[0].POSITIONAL_OR_KEYWORD):
-        first = f"its first parameter is {ps[0].name!r}" if ps else "it takes no parameters"
-        raise fail((*sloc, "step"), f"{st.step} is not a step: {first}; a step is step(ctx, ...), the trial's "
-                                    "context first, then keyword parameters")  # fmt: skip
-    by_name = {p.name: p for p in ps[1:] if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
-    takes_kwargs = any(p.kind is p.VAR_KEYWORD for p in ps)
-    hints = _type_hints(fn)
-    given: dict[str, list[tuple[Loc, Any]]] = {}
-    for key, value in st.params.items():
-        given[key] = [((*sloc, "params", key), value)]
-    for key, values in st.grid.items():
-        given[key] = [((*sloc, "grid", key, i), v) for i, v in enumerate(values)]
-    for key, entries in given.items():
-        if key not in by_name:
-            if takes_kwargs:
-                continue
-            allowed = ", ".join(by_name) or "none"
-            raise fail(entries[0][0][:4], f"{st.step} has no parameter {key!r}; its parameters: {allowed}", key=True)
-        if key in hints:
-            adapter = _adapter(hints[key])  # one per parameter: a long grid checks every value with it
-            for loc, value in entries:
-                problem = _check_value(adapter, value)
-                if problem:
-                    hint = _hint_name(hints[key])
-                    raise fail(loc, f"{value!r} does not fit {key}: {hint} of {st.step} ({problem})")
-    for p in ps[1:]:
-        if p.kind is p.POSITIONAL_ONLY and p.default is p.empty:
-            raise fail((*sloc, "step"), f"{st.step}: positional-only parameter {p.name!r} cannot be passed")
-        if p.name in RESERVED_PARAMS and p.default is p.empty and p.kind is not p.VAR_POSITIONAL:
-            raise fail((*sloc, "step"), f"{st.step}: drop parameter {p.name!r}; the platform gives it as ctx.{p.name}")
-        if p.name in by_name and p.default is p.empty and p.name not in given:
-            raise fail(sloc, f"{st.step} requires parameter {p.name!r}; give it in params or grid", key=True)
-
-
 def _lineage_grid(stages: Mapping[str, Stage], name: str) -> dict[str, list[Any]]:
     """The grid values a trial of ``name`` carries: its own grid's and its needed ancestors'."""
     out: dict[str, list[Any]] = {}
@@ -562,7 +466,8 @@ def _lineage_grid(stages: Mapping[str, Stage], name: str) -> dict[str, list[Any]
 
 def _check_with_step_module(stages: Mapping[str, Stage], name: str, fail: Callable[..., SpecError]) -> None:
     """A step module may define ``check_stage(*, step, params, grid, needs, cpus, gather, grids) -> (field,
-    message) | None`` (``step``: the function's name; ``needs``: each needed or gathered stage's step path;
+    message) | None`` (``step``: the function's name; ``needs``: each needed (by input name) or gathered
+    stage's step path;
     ``gather``: the gathered ones; ``grids``: the grid values each of them carries along its lineage;
     ``field`` a dotted path in the stage, e.g. ``params.models``): what the step would refuse is refused
     when the file loads."""
@@ -571,9 +476,11 @@ def _check_with_step_module(stages: Mapping[str, Stage], name: str, fail: Callab
     hook = getattr(importlib.import_module(module_name), "check_stage", None)
     if hook is None:
         return
+    # keyed as the step reads them: a needed stage by its input name, a gathered one by its stage name
+    read_as = {n: (stage.input_name(n) if n in stage.needs else n) for n in stage.inputs}
     problem = hook(step=function, params=dict(stage.params), grid={k: list(v) for k, v in stage.grid.items()},
-                   needs={n: stages[n].step for n in stage.inputs}, cpus=stage.resources.cpus,
-                   gather=tuple(stage.gather), grids={n: _lineage_grid(stages, n) for n in stage.inputs})
+                   needs={read_as[n]: stages[n].step for n in stage.inputs}, cpus=stage.resources.cpus,
+                   gather=tuple(stage.gather), grids={read_as[n]: _lineage_grid(stages, n) for n in stage.inputs})
     if problem:
         field_path, message = problem
         loc: Loc = ("stages", name, *(int(p) if p.isdigit() else p for p in field_path.split(".")))
