@@ -12,7 +12,7 @@ from torch.utils.data import Dataset
 
 from grasping.learning.config import TrainConfig
 from grasping.learning.sampling import OnePerGroup
-from grasping.learning.training import fit
+from grasping.learning.loop import fit
 
 GROUPS = ["s0", "s0", "s1", "s2", "s2", "s2", "s3"]
 

@@ -10,6 +10,7 @@ from grasping.data.augment import (
     rotate,
     translate,
 )
+from grasping.data.columns import SOURCES
 from grasping.data.format import (
     DatasetError,
     DatasetInfo,
@@ -22,7 +23,7 @@ from grasping.data.format import (
 from grasping.data.importers import ImportFormatError, import_pickles, import_triples
 from grasping.data.safe_pickle import UnreadablePickleError, UnsafePickleError, safe_load_pickle
 from grasping.data.splits import label_subset, split_by_scene
-from grasping.data.table import SOURCES, GraspTable, concat_tables
+from grasping.data.table import GraspTable, concat_tables
 
 __all__ = [
     "SOURCES",

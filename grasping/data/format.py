@@ -34,7 +34,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from grasping.data.table import GraspTable, first_problem
+from grasping.data.columns import first_problem
+from grasping.data.table import GraspTable
 from grasping.geometry import AngleGrid, Workspace
 from grasping.types import Attempt
 

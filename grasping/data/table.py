@@ -12,97 +12,9 @@ from typing import Any
 
 import numpy as np
 
+from grasping.data.columns import SOURCES, first_problem, int_column, readonly, str_column
 from grasping.geometry import AngleGrid, Workspace
 from grasping.types import Attempt
-
-SOURCES = ("human", "robot", "teacher")
-"""Allowed values of ``source``: who chose the grasp (see ``grasping.types.Attempt``)."""
-
-_LABEL_FIELDS = ("row", "col", "angle_index", "success", "source")
-
-
-def first_problem(
-    *,
-    depth: np.ndarray | None,
-    rgb: np.ndarray | None,
-    row: np.ndarray,
-    col: np.ndarray,
-    angle_index: np.ndarray,
-    success: np.ndarray,
-    scene_id: np.ndarray | None,
-    source: np.ndarray,
-    height: int,
-    width: int,
-    n_angles: int,
-) -> tuple[int, str, str] | None:
-    """The earliest row that breaks a rule, as (row, field, problem), or None when all rows are valid.
-
-    Vectorised: shared by the in-memory table and the Parquet reader (which adds the file name).
-    ``depth``/``scene_id`` may be None to skip those (already checked) columns.
-    """
-    found: list[tuple[int, str, str]] = []
-
-    def first(bad: np.ndarray, field: str, problem: Any) -> None:
-        idx = np.flatnonzero(bad)
-        if idx.size:
-            i = int(idx[0])
-            found.append((i, field, problem(i) if callable(problem) else problem))
-
-    if depth is not None:
-        first(
-            ~np.isfinite(depth).all(axis=(1, 2)),
-            "depth",
-            "contains NaN or infinite values (holes must be filled before storing)",
-        )
-    if rgb is not None and rgb.dtype != np.uint8:
-        found.append((0, "rgb", f"dtype {rgb.dtype}: must be uint8"))
-    first((row < 0) | (row >= height), "row", lambda i: f"{int(row[i])} outside the image rows [0, {height - 1}]")
-    first((col < 0) | (col >= width), "col", lambda i: f"{int(col[i])} outside the image columns [0, {width - 1}]")
-    first(
-        (angle_index < 0) | (angle_index >= n_angles),
-        "angle_index",
-        lambda i: f"{int(angle_index[i])} outside the angle grid [0, {n_angles - 1}]",
-    )
-    if success.dtype != np.bool_:
-        found.append((0, "success", f"dtype {success.dtype}: must be bool"))
-    if scene_id is not None:
-        first(
-            np.array([not (isinstance(s, str) and s) for s in scene_id], dtype=bool),
-            "scene_id",
-            lambda i: f"{scene_id[i]!r}: must be a non-empty string",
-        )
-    first(
-        ~np.isin(np.asarray(source, dtype=object), np.array(SOURCES, dtype=object)),
-        "source",
-        lambda i: f"{source[i]!r}: must be one of {', '.join(SOURCES)}",
-    )
-    return min(found) if found else None
-
-
-def _readonly(a: np.ndarray) -> np.ndarray:
-    if a.flags.writeable:
-        a = a.view()
-        a.flags.writeable = False
-    return a
-
-
-def _str_column(values: Any, n: int, field: str) -> np.ndarray:
-    if isinstance(values, str):
-        return np.full(n, values, dtype=object)
-    out = np.asarray(list(values), dtype=object)
-    if out.shape != (n,):
-        raise ValueError(f"GraspTable field '{field}': {out.shape[0] if out.ndim else 1} values for {n} rows")
-    return out
-
-
-def _int_column(values: Any, n: int, field: str) -> np.ndarray:
-    arr = np.asarray(values)
-    if arr.shape != (n,):
-        raise ValueError(f"GraspTable field '{field}': shape {arr.shape}, expected ({n},)")
-    if arr.size and not np.issubdtype(arr.dtype, np.integer):
-        if not np.issubdtype(arr.dtype, np.floating) or not np.all(arr == np.round(arr)):
-            raise ValueError(f"GraspTable field '{field}': values must be integers, got dtype {arr.dtype}")
-    return arr.astype(np.int64)
 
 
 @dataclass(frozen=True, eq=False, kw_only=True, repr=False)
@@ -150,19 +62,19 @@ class GraspTable:
         cols = dict(
             depth=depth,
             rgb=rgb,
-            row=_int_column(self.row, n, "row"),
-            col=_int_column(self.col, n, "col"),
-            angle_index=_int_column(self.angle_index, n, "angle_index"),
+            row=int_column(self.row, n, "row"),
+            col=int_column(self.col, n, "col"),
+            angle_index=int_column(self.angle_index, n, "angle_index"),
             success=success,
-            scene_id=_str_column(self.scene_id, n, "scene_id"),
-            source=_str_column(self.source, n, "source"),
+            scene_id=str_column(self.scene_id, n, "scene_id"),
+            source=str_column(self.source, n, "source"),
         )
         problem = first_problem(**cols, height=h, width=w, n_angles=self.n_angles)
         if problem is not None:
             r, field, msg = problem
             raise ValueError(f"GraspTable row {r}, field '{field}': {msg}")
         for name, value in cols.items():
-            object.__setattr__(self, name, None if value is None else _readonly(value))
+            object.__setattr__(self, name, None if value is None else readonly(value))
 
     # -- construction ---------------------------------------------------------------------------------
 
@@ -172,7 +84,7 @@ class GraspTable:
         for f in fields(self):
             value = changes.get(f.name, getattr(self, f.name))
             if isinstance(value, np.ndarray):
-                value = _readonly(value)
+                value = readonly(value)
             object.__setattr__(new, f.name, value)
         return new
 
@@ -182,7 +94,7 @@ class GraspTable:
         new = object.__new__(cls)
         for f in fields(cls):
             value = values[f.name]
-            object.__setattr__(new, f.name, _readonly(value) if isinstance(value, np.ndarray) else value)
+            object.__setattr__(new, f.name, readonly(value) if isinstance(value, np.ndarray) else value)
         return new
 
     @classmethod
@@ -227,8 +139,8 @@ class GraspTable:
         cols = dict(
             depth=depth,
             rgb=rgb,
-            row=_int_column([a.row for a in items], len(items), "row"),
-            col=_int_column([a.col for a in items], len(items), "col"),
+            row=int_column([a.row for a in items], len(items), "row"),
+            col=int_column([a.col for a in items], len(items), "col"),
             angle_index=angles,
             success=np.array([bool(a.success) for a in items], dtype=bool),
             scene_id=np.array([a.scene_id for a in items], dtype=object),
@@ -388,11 +300,11 @@ class GraspTable:
                 raise ValueError("GraspTable.with_labels field 'success': values must be bool or 0/1")
             succ = succ.astype(bool)
         labels = dict(
-            row=_int_column(rows, n, "row"),
-            col=_int_column(cols, n, "col"),
-            angle_index=_int_column(angles, n, "angle_index"),
+            row=int_column(rows, n, "row"),
+            col=int_column(cols, n, "col"),
+            angle_index=int_column(angles, n, "angle_index"),
             success=succ,
-            source=_str_column(source, n, "source"),
+            source=str_column(source, n, "source"),
         )
         problem = first_problem(
             depth=None, rgb=None, scene_id=None, **labels, height=self.height, width=self.width, n_angles=grid
