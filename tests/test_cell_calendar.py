@@ -100,8 +100,8 @@ def test_the_page_books_and_cancels_and_agrees_with_the_cli(cell, browser, subpr
                          start="2031-03-03T09:00", hours="2", picks="40")
     assert shown["kind"] == "ok" and "booked" in shown["text"], shown
     mine = CellClient(url, user="ben").bookings(owner="ben")
-    assert [(b["start"], b["end"], b["picks"], b["state"]) for b in mine] == [
-        ("2031-03-03T09:00:00+00:00", "2031-03-03T11:00:00+00:00", 40, "booked")]
+    assert [(b["start"], b["end"], b["budget"], b["state"]) for b in mine] == [
+        ("2031-03-03T09:00:00+00:00", "2031-03-03T11:00:00+00:00", {"picks": 40}, "booked")]
     listed = cli(url, "ben", "list", "--mine", env=subprocess_env)
     line = next(ln for ln in listed.stdout.splitlines() if f"│ {mine[0]['id']} " in ln)
     assert listed.returncode == 0 and "ben" in line and "2031-03-03T09:00:00" in line and "booked" in line

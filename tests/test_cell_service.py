@@ -159,7 +159,7 @@ def test_a_protective_stop_interrupts_the_job_keeps_its_picks_and_a_later_slot_r
         later = alice.book(study="real_eval", models=_models(runs), start=datetime.fromisoformat(first["end"]),
                            length_s=600, picks=8)
         stopped = wait_until(lambda: alice.bookings(states=["interrupted"]), timeout_s=300, what="the fault")
-        assert stopped[0]["id"] == first["id"] and stopped[0]["picks_done"] == 3
+        assert stopped[0]["id"] == first["id"] and stopped[0]["progress"]["picks_done"] == 3
         status = alice.status()
         assert status["cell"]["fault"]["kind"] == "protective_stop"
         assert {b["id"]: b["state"] for b in alice.bookings()}[later["id"]] == "booked"
@@ -168,8 +168,8 @@ def test_a_protective_stop_interrupts_the_job_keeps_its_picks_and_a_later_slot_r
                          what="the job to finish in the later slot")
         states = {b["id"]: b for b in alice.bookings()}
         cell = alice.status()["cell"]
-    assert states[first["id"]]["state"] == "interrupted" and states[first["id"]]["picks_done"] == 3
-    assert states[later["id"]]["state"] == "done" and states[later["id"]]["picks_done"] == 5 and job["picks_done"] == 8
+    assert states[first["id"]]["state"] == "interrupted" and states[first["id"]]["progress"]["picks_done"] == 3
+    assert states[later["id"]]["state"] == "done" and states[later["id"]]["progress"]["picks_done"] == 5 and job["progress"]["picks_done"] == 8
     assert cell["fault"] is None and cell["cell"]["drill"]["pick_calls"] == 9  # 8 measured + 1 faulted, no retry
     ledger = Ledger(tmp_path / "runs" / "checkpoints" / first["job_id"] / LEDGER)
     assert [p["i"] for p in ledger.picks] == list(range(8))
@@ -189,7 +189,7 @@ def test_cancelling_a_running_slot_stops_its_job_between_picks_and_keeps_them(ru
         c["olga"].open_window(start=now, end=now + timedelta(hours=1))
         b = c["alice"].book(study="real_eval", models=_models(runs), start=now + timedelta(seconds=1), length_s=600,
                             picks=500)
-        wait_until(lambda: c["alice"].job(b["job_id"])["picks_done"] >= 2, timeout_s=300, what="two picks")
+        wait_until(lambda: c["alice"].job(b["job_id"])["progress"]["picks_done"] >= 2, timeout_s=300, what="two picks")
         _refused(lambda: c["bob"].cancel(b["id"]), 403, "forbidden")
         assert c["olga"].cancel(b["id"], reason="gripper pads worn")["state"] == "cancelled"
         wait_until(lambda: service.runner.current is None and service.runner.outcomes, timeout_s=300,
@@ -201,5 +201,5 @@ def test_cancelling_a_running_slot_stops_its_job_between_picks_and_keeps_them(ru
         assert again["job_id"] == b["job_id"]
     assert outcome.state == "cancelled" and outcome.result["status"] == "paused"
     ledger = Ledger(tmp_path / "runs" / "checkpoints" / b["job_id"] / LEDGER)
-    assert not job["finished"] and job["picks_done"] == len(ledger.picks) >= 2
+    assert not job["finished"] and job["progress"]["picks_done"] == len(ledger.picks) >= 2
     assert [p["i"] for p in ledger.picks] == list(range(len(ledger.picks)))

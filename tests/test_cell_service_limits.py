@@ -210,6 +210,9 @@ def _deep(depth: int) -> str:
     ("picks", "true", "whole number"),
     ("picks", "2.5", "whole number"),
     ("epochs", str(-(10**30)), "at least 1"),
+    ("budget", '{"picks": 0}', "budget.picks=0"),
+    ("budget", '{"picks": 2.5}', "whole number"),
+    ("budget", "{}", "an object of 1 to 16"),
     ("start", '"9999-12-31T22:00:00+00:00"', "2200-01-01"),
     ("start", '"0001-01-01T00:00:00+00:00"', "2000-01-01"),
     ("start", '"2030-05-06T08:00:00"', "zone"),
@@ -227,6 +230,20 @@ def test_invalid_booking_values_answer_400_naming_the_field(service, field, valu
     status, payload = send(_port(svc), "POST", "/bookings", text.encode())
     assert status == 400, payload
     assert payload["field"] == field and field in payload["message"] and allowed in payload["message"], payload
+
+
+def test_a_budget_the_study_step_does_not_declare_is_refused_naming_it(service):
+    """The budget is the step's own: its entries must be parameters the study's step takes and the study
+    leaves unset (real_eval's evaluate_on_cell: picks, epochs), or the booking is refused (409) naming it."""
+    svc, models = service
+    body = {"study": "real_eval", "models": models, "start": (datetime.now(timezone.utc) + timedelta(hours=30)).isoformat(),
+            "length_s": 60, "budget": {"spins": 3}}
+    status, payload = send(_port(svc), "POST", "/bookings", json.dumps(body).encode())
+    assert (status, payload["error"]) == (409, "bad_quantity"), payload
+    assert "budget.spins=3" in payload["message"] and "it takes picks, epochs" in payload["message"], payload
+    body["budget"] = {"record": 1}  # a parameter the study sets is no budget
+    status, payload = send(_port(svc), "POST", "/bookings", json.dumps(body).encode())
+    assert status == 409 and "budget.record=1" in payload["message"], payload
 
 
 def test_values_out_of_range_elsewhere_answer_4xx_naming_them(service):

@@ -1,5 +1,6 @@
 """``ablations cell ...`` as users run it: real subprocesses against a real cell service on loopback."""
 
+import argparse
 import json
 import shutil
 import subprocess
@@ -12,11 +13,11 @@ from pathlib import Path
 
 import pytest
 
+from ablations.cli import main
 from cellbook.cellclient import CellClient
 from cellbook.cellconfig import CellServiceConfig
 from cellbook.cellservice import CellService
-from ablations.cli import main
-from cellbook.cli_cell import parse_length, parse_time
+from cellbook.cli_cell import parse_budget_entry, parse_length, parse_time
 from tests.cell_rigs import log_model_runs, train_tiny_models
 
 REPO = Path(__file__).resolve().parents[1]
@@ -108,6 +109,12 @@ def test_usage_errors_exit_2_with_the_reason(cell, subprocess_env, capsys):
     zero = cli(url, "ann", "book", "real_eval", "--models", runs["teacher"], "--start", "now+2h", "--length", "1h",
                "--picks", "0", env=subprocess_env)
     assert zero.returncode == 2 and "bad_quantity" in zero.stderr and "picks=0" in zero.stderr
+    spins = cli(url, "ann", "book", "real_eval", "--models", runs["teacher"], "--start", "now+2h", "--length", "1h",
+                "--budget", "spins=3", env=subprocess_env)
+    assert spins.returncode == 2 and "budget.spins=3" in spins.stderr and "it takes picks, epochs" in spins.stderr
+    assert parse_budget_entry(" picks = 400") == ("picks", 400)
+    with pytest.raises(argparse.ArgumentTypeError, match="--budget 'picks': write NAME=N"):
+        parse_budget_entry("picks")
     assert main(["cell", "list", "--url", "http://127.0.0.1:9", "--user", "ann"]) == 2
     assert "unreachable: no cell service at http://127.0.0.1:9" in capsys.readouterr().err
     now = datetime(2030, 1, 1, tzinfo=timezone.utc)

@@ -16,14 +16,14 @@ import torch
 from mlflow import MlflowClient
 from rich.console import Console
 
-from cellbook.cellclient import CellClient, CellServiceError
-from cellbook.cellconfig import CellServiceConfig
-from cellbook.cellservice import CellService
 from ablations.cli import main
 from ablations.datasets import CONTEXT_TAG, INPUT, PRODUCED, parquet_digest
 from ablations.registry import TAG_MODEL, alias_for, parse_alias_ref, registered_name
 from ablations.spec import SpecError, load_study
 from ablations.sweep import run_sweep
+from cellbook.cellclient import CellClient, CellServiceError
+from cellbook.cellconfig import CellServiceConfig
+from cellbook.cellservice import CellService
 from grasping.learning.persist import load_model
 from tests.cell_rigs import wait_until
 
@@ -193,7 +193,7 @@ def test_a_booking_by_alias_starts_and_an_unknown_alias_is_refused_with_its_fiel
         # a booking by alias starts: its job picks with the models the aliases name
         b = alice.book(study="real_eval", models=[f"models:/{study}-teacher@f0.5", f"models:/{study}-student@f0.5"],
                        start=now + timedelta(seconds=1), length_s=600, picks=2)
-        wait_until(lambda: alice.job(b["job_id"])["picks_done"] >= 1, timeout_s=300, what="a pick of the job")
+        wait_until(lambda: alice.job(b["job_id"])["progress"]["picks_done"] >= 1, timeout_s=300, what="a pick of the job")
         wait_until(lambda: service.runner.current is None and service.runner.outcomes, timeout_s=300,
                    what="the job to end")
     (outcome,) = service.runner.outcomes

@@ -134,15 +134,15 @@ def test_the_study_runs_end_to_end_from_booked_slots(models, mlflow_server, ray_
                             start=datetime.fromisoformat(first["end"]) + timedelta(seconds=1))
         assert second["job_id"] == first["job_id"]
         # 3 picks into the first epoch (20 blocks; five failures in a row cannot have happened yet), end the slot
-        wait_until(lambda: alice.job(first["job_id"])["picks_done"] >= 3, timeout_s=300, what="three picks")
+        wait_until(lambda: alice.job(first["job_id"])["progress"]["picks_done"] >= 3, timeout_s=300, what="three picks")
         clock.jump_to(datetime.fromisoformat(first["end"]))
         wait_until(lambda: alice.bookings(states=["interrupted"]), timeout_s=300, what="the first slot to end")
         job = wait_until(lambda: (j := alice.job(first["job_id"]))["finished"] and j, timeout_s=300,
                          poll_s=0.5, what="the job to finish in the second slot")
         slots = {b["id"]: b for b in alice.bookings(owner="alice")}
     b1, b2 = slots[first["id"]], slots[second["id"]]
-    assert b1["state"] == "interrupted" and 3 <= b1["picks_done"] < picks
-    assert b2["state"] == "done" and b1["picks_done"] + b2["picks_done"] == picks == job["picks_done"]
+    assert b1["state"] == "interrupted" and 3 <= b1["progress"]["picks_done"] < picks
+    assert b2["state"] == "done" and b1["progress"]["picks_done"] + b2["progress"]["picks_done"] == picks == job["progress"]["picks_done"]
 
     ledger = Ledger(tmp_path / "runs" / "checkpoints" / first["job_id"] / LEDGER)
     assert [p["i"] for p in ledger.picks] == list(range(picks))

@@ -40,32 +40,34 @@ def book(tmp_path, clock):
 
 
 def _book(b, who="ann", study="real_eval", start=T0, length=H, **kw):
-    kw.setdefault("picks", 100)
+    kw.setdefault("budget", {"picks": 100})
     return b.book(who=who, study=study, models=["teacher", "student"], start=start, length=length, **kw)
 
 
 def test_book_and_refusals_name_their_reason(book):
     a = _book(book, start=T0 + H, length=2 * H)
-    assert a.state == "booked" and a.length == 2 * H and a.models == ("teacher", "student") and a.picks == 100
+    assert a.state == "booked" and a.length == 2 * H and a.models == ("teacher", "student") and a.budget == {"picks": 100}
     with pytest.raises(BookingRefused, match=rf"overlap: .*overlaps booking {a.id} of 'ann'") as info:
         _book(book, who="bob", start=T0 + 2 * H, length=2 * H)
     assert info.value.reason == "overlap"
     with pytest.raises(BookingRefused, match="outside_window: .*not inside an availability window") as info:
         _book(book, who="bob", start=T0 + 7 * H, length=2 * H)  # runs past the window's end
     assert info.value.reason == "outside_window"
-    with pytest.raises(BookingRefused, match=r"bad_quantity: picks=0: must be a whole number from 1 to 10000000"):
-        _book(book, who="bob", start=T0 + 4 * H, picks=0)
-    with pytest.raises(BookingRefused, match="bad_quantity: give picks or epochs"):
-        _book(book, who="bob", start=T0 + 4 * H, picks=None)
+    with pytest.raises(BookingRefused, match=r"bad_quantity: budget.picks=0: must be a whole number from 1 to 10000000"):
+        _book(book, who="bob", start=T0 + 4 * H, budget={"picks": 0})
+    with pytest.raises(BookingRefused, match="bad_quantity: budget={}: give how much cell work the job is for"):
+        _book(book, who="bob", start=T0 + 4 * H, budget={})
+    with pytest.raises(BookingRefused, match=r"bad_quantity: budget=\['picks'\]: must be a mapping"):
+        _book(book, who="bob", start=T0 + 4 * H, budget=["picks"])
     with pytest.raises(BookingRefused, match="bad_time: start=.*must be timezone-aware"):
         _book(book, who="bob", start=datetime(2030, 5, 6, 12, 0))
     with pytest.raises(BookingRefused, match=r"bad_time: the slot's length 0:00:00 must be positive"):
         _book(book, who="bob", start=T0 + 4 * H, length=timedelta(0))
     with pytest.raises(BookingRefused, match="bad_request: models"):
-        book.book(who="bob", study="s", models=[], start=T0 + 4 * H, length=H, picks=5)
+        book.book(who="bob", study="s", models=[], start=T0 + 4 * H, length=H, budget={"picks": 5})
     # adjoining slots are fine: [1h, 3h) and [3h, 4h) do not overlap
-    b = _book(book, who="bob", start=T0 + 3 * H, length=H, epochs=2, picks=None)
-    assert b.epochs == 2 and b.picks is None
+    b = _book(book, who="bob", start=T0 + 3 * H, length=H, budget={"epochs": 2})
+    assert b.budget == {"epochs": 2} and b.progress == {}
     assert [x.id for x in book.bookings()] == [a.id, b.id]
 
 
@@ -73,8 +75,8 @@ def test_values_past_the_books_limits_are_refused_naming_the_field(book, tmp_pat
     """Called directly (not over HTTP), the book refuses what it cannot hold, never an OverflowError or an
     unbounded write: 10^30 picks, year 9999, a 10^30 booking id, a 10 MB note or reason."""
     size = sum(p.stat().st_size for p in tmp_path.glob("slots.sqlite*"))
-    with pytest.raises(BookingRefused, match=r"bad_quantity: picks=1000000000000000000000000000000: .* to 10000000"):
-        _book(book, start=T0 + H, picks=10**30)
+    with pytest.raises(BookingRefused, match=r"bad_quantity: budget.picks=1000000000000000000000000000000: .* to 10000000"):
+        _book(book, start=T0 + H, budget={"picks": 10**30})
     with pytest.raises(BookingRefused, match=r"bad_time: start=9999-12-31T22:00:00\+00:00: must lie from 2000-01-01"):
         _book(book, start=datetime(9999, 12, 31, 22, tzinfo=timezone.utc))
     with pytest.raises(BookingRefused, match=r"bad_time: end=9999-12-31T23:00:00\+00:00"):
@@ -89,7 +91,7 @@ def test_values_past_the_books_limits_are_refused_naming_the_field(book, tmp_pat
     with pytest.raises(BookingRefused, match=r"bad_request: note=.*at most 1000 characters"):
         book.open_window(by="olga", start=T0 + 9 * H, end=T0 + 10 * H, note="w" * 1001)
     with pytest.raises(BookingRefused, match=r"bad_request: models=.*a list of 1 to 16 model names"):
-        book.book(who="ann", study="s", models=[f"m{i}" for i in range(17)], start=T0 + 3 * H, length=H, picks=5)
+        book.book(who="ann", study="s", models=[f"m{i}" for i in range(17)], start=T0 + 3 * H, length=H, budget={"picks": 5})
     assert sum(p.stat().st_size for p in tmp_path.glob("slots.sqlite*")) - size < 100_000
 
 
@@ -119,7 +121,7 @@ def test_only_the_owner_or_an_operator_changes_or_cancels(book):
         book.change(a.id, by="bob", start=T0 + 5 * H)
     moved = book.change(a.id, by="ann", start=T0 + 30 * timedelta(minutes=1))  # overlaps only itself: fine
     assert moved.start == T0 + timedelta(minutes=30) and moved.end == T0 + timedelta(minutes=90)
-    assert book.get(a.id).picks == 100
+    assert book.get(a.id).budget == {"picks": 100}
     other = _book(book, who="bob", start=T0 + 3 * H)
     with pytest.raises(BookingRefused, match=f"overlap: .*booking {other.id}"):
         book.change(a.id, by="ann", start=T0 + 3 * H)
@@ -134,8 +136,8 @@ def test_only_the_owner_or_an_operator_changes_or_cancels(book):
 
 
 def test_a_job_stops_at_its_slot_end_and_resumes_in_the_next_slot(book, clock):
-    first = _book(book, start=T0, length=H, picks=300)
-    second = _book(book, start=T0 + 4 * H, length=H, picks=300)
+    first = _book(book, start=T0, length=H, budget={"picks": 300})
+    second = _book(book, start=T0 + 4 * H, length=H, budget={"picks": 300})
     bob = _book(book, who="bob", start=T0 + 2 * H, length=H)
     assert first.job_id == second.job_id != bob.job_id
     # before the slot: nothing active, and the job may not start
@@ -150,41 +152,78 @@ def test_a_job_stops_at_its_slot_end_and_resumes_in_the_next_slot(book, clock):
     with pytest.raises(PermissionDenied):
         book.start_run(first.id, by="bob")
     book.start_run(first.id, by="ann")
-    book.record_progress(first.id, picks_done=120)
-    with pytest.raises(BookingRefused, match="must be a whole number >= the recorded 120"):
-        book.record_progress(first.id, picks_done=100)
+    book.record_progress(first.id, progress={"picks_done": 120})
+    with pytest.raises(BookingRefused, match="progress.picks_done=100: must be a whole number >= the recorded 120"):
+        book.record_progress(first.id, progress={"picks_done": 100})
     assert not book.should_stop(first.id)
     clock.t = T0 + timedelta(minutes=58)
     assert book.should_stop(first.id, margin=timedelta(minutes=5))  # wind down before the end
-    ended = book.end_run(first.id, finished=False, picks_done=140)
-    assert ended.state == "interrupted" and ended.picks_done == 140
+    ended = book.end_run(first.id, finished=False, progress={"picks_done": 140})
+    assert ended.state == "interrupted" and ended.progress == {"picks_done": 140}
     job = book.job(first.job_id)
-    assert (job.picks_done, job.picks_left, job.finished) == (140, 160, False)
+    assert (job.budget, job.progress, job.finished) == ({"picks": 300}, {"picks_done": 140}, False)
     # the next slot of the same owner+study continues the job
     clock.t = T0 + 4 * H
     assert book.active().id == second.id
     book.start_run(second.id, by="olga")  # the cell service, as an operator
-    book.end_run(second.id, finished=True, picks_done=160)
+    book.end_run(second.id, finished=True, progress={"picks_done": 160, "epochs_done": 9})
     job = book.job(first.job_id)
-    assert job.finished and job.picks_done == 300 and job.picks_left == 0 and job.booking_ids == (first.id, second.id)
+    assert job.finished and job.progress == {"picks_done": 300, "epochs_done": 9}
+    assert job.booking_ids == (first.id, second.id)
     # a new booking after the job is done starts a new job
     third = _book(book, start=T0 + 6 * H, length=H)
     assert third.job_id != first.job_id
 
 
 def test_finishing_a_job_releases_its_later_slots_and_a_dead_runner_expires(book, clock):
-    a = _book(book, start=T0, length=H, epochs=10, picks=None)
-    b = _book(book, start=T0 + 2 * H, length=H, epochs=10, picks=None)
-    c = _book(book, start=T0 + 4 * H, length=H, epochs=10, picks=None)
+    a = _book(book, start=T0, length=H, budget={"epochs": 10})
+    b = _book(book, start=T0 + 2 * H, length=H, budget={"epochs": 10})
+    c = _book(book, start=T0 + 4 * H, length=H, budget={"epochs": 10})
     clock.t = T0 + timedelta(minutes=5)
     book.start_run(a.id, by="ann")
     clock.t = T0 + timedelta(minutes=70)  # the runner died and never ended its slot
     assert book.expire() == [a.id] and book.get(a.id).state == "interrupted"
     clock.t = T0 + 2 * H + timedelta(minutes=1)
     book.start_run(b.id, by="ann")
-    book.end_run(b.id, finished=True, epochs_done=10)
+    book.end_run(b.id, finished=True, progress={"epochs_done": 10})
     assert book.get(c.id).state == "cancelled"  # no longer needed: the cell is free for others
     assert _book(book, who="bob", start=T0 + 4 * H).state == "booked"
+
+
+def test_a_schema_1_book_opens_with_its_picks_and_epochs_as_budget_and_progress(tmp_path):
+    """A book written before budgets were the step's own (picks/epochs columns) is migrated on open: each
+    booking keeps its id, slot, state and job, its picks/epochs become its budget and its counts its progress."""
+    import sqlite3
+
+    path = tmp_path / "old.sqlite"
+    conn = sqlite3.connect(path)
+    conn.executescript("""
+        CREATE TABLE bookings (
+            id INTEGER PRIMARY KEY, owner TEXT NOT NULL, study TEXT NOT NULL, models TEXT NOT NULL,
+            picks INTEGER, epochs INTEGER, start_us INTEGER NOT NULL, end_us INTEGER NOT NULL,
+            state TEXT NOT NULL, job_id TEXT NOT NULL, picks_done INTEGER NOT NULL DEFAULT 0,
+            epochs_done INTEGER NOT NULL DEFAULT 0, note TEXT NOT NULL DEFAULT '', created_us INTEGER NOT NULL,
+            updated_us INTEGER NOT NULL, CHECK (end_us > start_us));
+        CREATE INDEX bookings_time ON bookings (start_us, end_us);
+        CREATE INDEX bookings_job ON bookings (job_id);
+        PRAGMA user_version=1;""")
+    us = int((T0 - datetime(1970, 1, 1, tzinfo=timezone.utc)) / timedelta(microseconds=1))
+    hour = 3600 * 10**6
+    conn.executemany("INSERT INTO bookings VALUES (?, 'ann', 'real_eval', '[\"t\", \"s\"]', ?, ?, ?, ?, ?, 'job-1', ?, ?, "
+                     "'old', ?, ?)", [(3, 300, None, us, us + hour, "interrupted", 140, 2, us, us),
+                                      (5, 300, 20, us + 2 * hour, us + 3 * hour, "booked", 0, 0, us, us)])
+    conn.commit()
+    conn.close()
+    book = SlotBook(path, clock=Clock(T0 - H))
+    first, second = book.bookings()
+    assert (first.id, first.state, first.job_id, first.note) == (3, "interrupted", "job-1", "old")
+    assert first.budget == {"picks": 300} and first.progress == {"picks_done": 140, "epochs_done": 2}
+    assert second.budget == {"picks": 300, "epochs": 20} and second.progress == {"picks_done": 0, "epochs_done": 0}
+    assert book.job("job-1").progress == {"picks_done": 140, "epochs_done": 2}
+    assert SlotBook(path).get(3).budget == {"picks": 300}  # migrated once: a second open finds schema 2
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("PRAGMA user_version").fetchone()[0] == 2
+        assert "picks" not in {r[1] for r in conn.execute("PRAGMA table_info(bookings)")}
 
 
 def test_corrupt_file_is_refused(tmp_path):
@@ -242,7 +281,7 @@ _CHILD = textwrap.dedent("""
     for i in range(25):
         start = t0 + timedelta(minutes=15 * rng.randrange(0, 28)) if i else t0  # everyone first tries the same slot
         try:
-            book.book(who=who, study="s", models=["m"], start=start, length=timedelta(minutes=15 * rng.randint(1, 4)), picks=10)
+            book.book(who=who, study="s", models=["m"], start=start, length=timedelta(minutes=15 * rng.randint(1, 4)), budget={"picks": 10})
             won += 1
         except BookingRefused as exc:
             assert exc.reason == "overlap", exc

@@ -22,12 +22,15 @@ Rules the actor enforces, because a robot is not a function to call again:
   No method returns it, and Ray's ``__ray_call__`` (run any closure on the actor) is refused, since a
   closure would reach the cell directly. ``status`` and ``workspace`` only read, and stay open.
 
-``RemoteCell`` is the cell protocol over the actor, for the job that runs in a booked slot: an exception
-raised by the cell inside the actor is re-raised as itself (a ``CellFault`` stays a ``CellFault``).
+``RemoteCell`` is the cell protocol over the actor, for the job that runs in a booked slot: it declares
+none of the protocol's methods (that is ``grasping.cell.Cell``'s), it forwards each motion and each
+answered call by name, and an exception raised by the cell inside the actor is re-raised as itself (a
+``CellFault`` stays a ``CellFault``).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import hmac
 import pickle
@@ -46,6 +49,8 @@ DEFAULT_NAME = "robot-cell"
 RESOURCE = "robot_cell"
 MOTIONS = ("observe", "pick", "reset_scene", "home")
 CAPABILITY_BYTES = 32
+ANSWERED = frozenset({"stop", "status"})
+"""The cell protocol's calls that the actor answers while a motion runs (its own methods of those names)."""
 GUARDED = frozenset({"start", "motion", "stop", "clear_fault", "close"})
 """The actor's methods that move or change the robot: each needs the service's capability."""
 
@@ -321,7 +326,6 @@ class RemoteCell:
         self.actor = actor
         self._capability = capability
         self._timeout = timeout_s
-        self._workspace: Any = None
 
     def __repr__(self) -> str:
         return f"RemoteCell(actor={self.actor!r})"
@@ -340,35 +344,26 @@ class RemoteCell:
                 ray.exceptions.UnserializableException) as exc:
             raise _unwrap(exc) from None
 
-    @property
-    def workspace(self) -> Any:
-        if self._workspace is None:
-            self._workspace = self._call("workspace")
-        return self._workspace
+    def __getattr__(self, name: str) -> Any:
+        # The cell protocol is the science's (grasping.cell.Cell); here each of its calls is one call on the
+        # actor, whatever it is named: a motion (MOTIONS, one at a time, guarded) or what the actor answers
+        # at any time. Only names not set on the instance get here.
+        if name in MOTIONS:
+            return functools.partial(self._call, "motion", name)
+        if name in ANSWERED:
+            return functools.partial(self._call, name)
+        if name == "workspace":  # fixed for the cell's lifetime: asked once, then an attribute
+            self.workspace = self._call("workspace")
+            return self.workspace
+        raise AttributeError(f"{type(self).__name__} has no {name!r}: the cell's motions are {list(MOTIONS)}, "
+                             f"and it answers {sorted(ANSWERED)} and workspace")
 
+    # dunders are looked up on the class, never through __getattr__
     def __enter__(self) -> "RemoteCell":
         return self
 
     def __exit__(self, *exc: object) -> None:
         return None
-
-    def observe(self) -> Any:
-        return self._call("motion", "observe")
-
-    def pick(self, grasp: Any) -> Any:
-        return self._call("motion", "pick", grasp)
-
-    def reset_scene(self) -> None:
-        self._call("motion", "reset_scene")
-
-    def home(self) -> None:
-        self._call("motion", "home")
-
-    def stop(self) -> None:
-        self._call("stop")
-
-    def status(self) -> dict[str, Any]:
-        return self._call("status")
 
     def clear_fault(self, *, only_recoverable: bool = True) -> dict[str, Any] | None:
         return self._call("clear_fault", only_recoverable=only_recoverable)

@@ -218,7 +218,7 @@ def cell_app(service: "CellService") -> FastAPI:
     def change(user: User, booking_id: BookingId, c: Annotated[ChangeRequest, body(ChangeRequest)]) -> Any:
         return _jsonable(service.change_slot(booking_id, c, user=user))
 
-    @app.get("/jobs/{job_id}", summary="a job: its bookings, picks done, whether finished")
+    @app.get("/jobs/{job_id}", summary="a job: its bookings, budget, progress so far, whether finished")
     def job(user: User, job_id: JobId) -> Any:
         return _jsonable(b.job(job_id))
 

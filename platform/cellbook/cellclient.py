@@ -62,10 +62,12 @@ class CellClient:
         query = {k: v for k, v in (("owner", owner), ("states", ",".join(states) if states else None)) if v}
         return self.request("GET", "/bookings", query=query)
 
-    def book(self, *, study: str, models: list[str], start: datetime, length_s: float, picks: int | None = None,
-             epochs: int | None = None, note: str = "", new_job: bool = False, job_id: str | None = None) -> Any:
-        body = {"study": study, "models": models, "start": start.isoformat(), "length_s": length_s, "picks": picks,
-                "epochs": epochs, "note": note, "new_job": new_job, "job_id": job_id}
+    def book(self, *, study: str, models: list[str], start: datetime, length_s: float,
+             budget: dict[str, int] | None = None, picks: int | None = None, epochs: int | None = None,
+             note: str = "", new_job: bool = False, job_id: str | None = None) -> Any:
+        """``budget``: the job's, in its study step's names; ``picks``/``epochs`` are shorthand for its entries."""
+        body = {"study": study, "models": models, "start": start.isoformat(), "length_s": length_s, "budget": budget,
+                "picks": picks, "epochs": epochs, "note": note, "new_job": new_job, "job_id": job_id}
         return self.request("POST", "/bookings", body)
 
     def cancel(self, booking_id: int, *, reason: str = "") -> Any:

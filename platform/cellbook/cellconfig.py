@@ -26,6 +26,10 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 
+MODEL_ARTIFACT = "model/model.pt"
+"""Where a model run holds its model file (the training steps log it there): the cell side's one spelling."""
+
+
 class CellConfigError(ValueError):
     """The cell service config is invalid; names the file and the field."""
 
@@ -54,7 +58,7 @@ class CellServiceConfig(BaseModel):
     tokens_file: Path | None = Field(None, description="JSON {user: token} proving identities; mode 0600.")
     actor_name: str = Field("robot-cell", min_length=1, description="Name of the hardware actor in Ray.")
     resource: str | None = Field("robot_cell", description="Custom Ray resource of the robot's node (None: any node).")
-    model_artifact: str = Field("model/model.pt", min_length=1, description="Artifact path of a model run's model file.")
+    model_artifact: str = Field(MODEL_ARTIFACT, min_length=1, description="Artifact path of a model run's model file.")
     stop_margin_s: float = Field(30.0, ge=0, description="A job stops when its slot ends within this many seconds "
                                  "(about one pick, so the next slot starts on time).")
     min_slot_s: float = Field(300.0, gt=0, description="Shortest slot that may be booked, seconds.")
@@ -129,8 +133,8 @@ def load_cell_config(path: str | os.PathLike[str], **overrides: Any) -> CellServ
 def check_before_start(config: CellServiceConfig) -> None:
     """Read what the service reads when it starts (tokens file, study files, slot book, the port), so a
     mistake in any of them is one message before Ray or MLflow start; raises ``CellConfigError``."""
-    from cellbook.slotbook import SlotBook, SlotBookError
     from ablations.spec import SpecError, load_study
+    from cellbook.slotbook import SlotBook, SlotBookError
 
     config.load_tokens()
     for path in config.studies:

@@ -2,18 +2,27 @@
 
 A booking names a study the cell service knows (a study file with one stage whose step drives the
 cell), the models to judge (MLflow run ids or registered models ``models:/NAME@ALIAS``, as ``name=REF``
-or bare) and how much work the job wants in all. When its slot begins the scheduler marks it running,
-resolves each alias to its run (so a job judges what the alias names when its slot starts), fetches the
-model files from MLflow, reopens the job's one MLflow run (tag ``ablations.cell_job``; a job spans its owner's slots) and calls the step
-with a ``CellJobContext``: a trial context plus ``cell`` (the hardware actor) and ``keep_going``, which
-records progress in the slot book and answers False once the slot is about to end or was cancelled.
-The step stops between picks, returns, and the booking ends ``done`` or ``interrupted`` (resumable).
-A step that raises (a cell fault it did not handle, a lost actor) also leaves the booking interrupted;
-what it measured stays in its ledger under the job's checkpoint directory.
+or bare) and the job's budget in all. When its slot begins the scheduler marks it running, resolves
+each alias to its run (so a job judges what the alias names when its slot starts), fetches the model
+files from MLflow, reopens the job's one MLflow run (tag ``ablations.cell_job``; a job spans its owner's
+slots) and runs the step through the core's trial runner (``ablations.context.run_trial``, as a sweep
+trial runs) with a ``CellJobContext``: a trial context plus ``cell`` (the hardware actor) and
+``keep_going``, which records progress in the slot book and answers False once the slot is about to end
+or was cancelled. The booking ends ``done`` or ``interrupted`` (resumable). A step that raises (a cell
+fault it did not handle, a lost actor) also leaves the booking interrupted; what it measured stays in
+its ledger under the job's checkpoint directory.
+
+What a cell step agrees to, and all this module knows of it: it takes the models' files as
+``model_paths`` (``CELL_MODELS``); its keyword parameters that the stage leaves unset are its budget
+(``budget_names``), and a booking's budget entries are passed to them; it reports its job's totals so
+far as ``ctx.keep_going(**totals)``, in names of its own; it returns its result, with ``status: "done"``
+once the job is finished and ``fault`` where a cell fault stopped it, and its entries under the names it
+reported progress by are its final totals.
 """
 
 from __future__ import annotations
 
+import inspect
 import json
 import logging
 import threading
@@ -26,17 +35,17 @@ from typing import Any
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
-from cellbook.cell import RemoteCell, describe_error
-from ablations.context import TrialContext, TrialTask, UpstreamInfo, UpstreamRun
+from ablations.context import TrialContext, TrialTask, UpstreamInfo, UpstreamRun, run_trial
 from ablations.registry import MODELS_SCHEME, UnknownModel, resolve_alias
-from cellbook.slotbook import Booking, BookingRefused, SlotBook
 from ablations.spec import Study, import_step
-from ablations.track import RESULT_ARTIFACT, TAG_EPISODES, TAG_ERROR, TAG_ROLE, TAG_STAGE, Tracker, log_params
+from ablations.track import TAG_EPISODES, TAG_ERROR, TAG_ROLE, TAG_STAGE, Tracker, log_params
+from cellbook.cell import RemoteCell, describe_error
+from cellbook.cellconfig import MODEL_ARTIFACT
+from cellbook.slotbook import Booking, BookingRefused, SlotBook
 
 TAG_JOB = "ablations.cell_job"
 TAG_OWNER = "ablations.cell_owner"
 TAG_STATE = "ablations.cell_state"
-DEFAULT_MODEL_ARTIFACT = "model/model.pt"
 log = logging.getLogger("cellbook.cell")
 
 
@@ -74,10 +83,32 @@ def resolve_models(client: MlflowClient, models: Sequence[str], *, artifact: str
     return out
 
 
+CELL_MODELS = "model_paths"
+"""The keyword by which a cell step takes the booked models' files (name -> local path, in booking order)."""
+
+
+def budget_names(study: Study) -> tuple[str, ...]:
+    """The budget a study's cell step declares: its keyword parameters that the stage's params leave unset
+    (beside ``CELL_MODELS``), in signature order; a booking's budget entries are passed to them."""
+    stage = next(iter(study.stages.values()))
+    params = list(inspect.signature(import_step(stage.step)).parameters.values())[1:]  # the first is ctx
+    kinds = (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    return tuple(p.name for p in params if p.kind in kinds and p.name not in stage.params and p.name != CELL_MODELS)
+
+
+def check_budget_names(study: Study, budget: Mapping[str, int]) -> None:
+    """Refuse a budget entry the study's step does not declare, naming the entry and what is allowed."""
+    allowed = budget_names(study)
+    for name, amount in budget.items():
+        if name not in allowed:
+            raise BookingRefused("bad_quantity", f"budget.{name}={amount!r}: study {study.name!r}'s step takes no such "
+                                 f"budget; it takes {', '.join(allowed) or 'none'}")
+
+
 class CellJobContext(TrialContext):
     """A trial context that also lends the cell and knows when its slot ends."""
 
-    def __init__(self, task: TrialTask, *, cell: RemoteCell, keep_going: Callable[[int, int], bool]) -> None:
+    def __init__(self, task: TrialTask, *, cell: RemoteCell, keep_going: Callable[[Mapping[str, int]], bool]) -> None:
         super().__init__(task)
         self._cell = cell
         self._keep_going = keep_going
@@ -88,8 +119,10 @@ class CellJobContext(TrialContext):
     def cell(self) -> RemoteCell:
         return self._cell
 
-    def keep_going(self, *, picks_done: int, epochs_done: int) -> bool:
-        return self._keep_going(picks_done, epochs_done)
+    def keep_going(self, **progress: int) -> bool:
+        """Called by the step between units of work with its job's totals so far, in its own names (e.g.
+        ``picks_done=12``): the slot book records them; False once the slot is about to end or was cancelled."""
+        return self._keep_going(progress)
 
 
 @dataclass
@@ -105,6 +138,24 @@ class JobOutcome:
     run_id: str | None
 
 
+class _SlotProgress:
+    """This slot's share of the job's totals the step reports: its totals less what the other slots recorded."""
+
+    def __init__(self, booking: Booking, job_progress: Mapping[str, int]) -> None:
+        self.others = {k: v - booking.progress.get(k, 0) for k, v in job_progress.items()}
+        self.mine = dict(booking.progress)
+
+    def update(self, totals: Mapping[str, Any]) -> dict[str, int]:
+        for key, total in totals.items():
+            if isinstance(total, int) and not isinstance(total, bool):
+                self.mine[key] = max(total - self.others.get(key, 0), self.mine.get(key, 0), 0)
+        return dict(self.mine)
+
+    def final(self, result: Mapping[str, Any]) -> dict[str, int]:
+        """The result's entries under the names the step reported progress by are its final totals."""
+        return self.update({k: result[k] for k in self.mine if k in result})
+
+
 class JobRunner:
     """Runs bookings on the cell: ``run(booking)`` for one, ``serve(stop_event)`` for every slot as it comes."""
 
@@ -116,7 +167,7 @@ class JobRunner:
         studies: Mapping[str, Study],
         tracking_uri: str,
         runs_root: Path,
-        model_artifact: str = DEFAULT_MODEL_ARTIFACT,
+        model_artifact: str = MODEL_ARTIFACT,
         stop_margin: timedelta = timedelta(seconds=30),
         cpus: int = 1,
     ) -> None:
@@ -149,18 +200,14 @@ class JobRunner:
         stop = stop or self._stopping
         booking = self.book.start_run(booking.id, by=booking.owner)
         self.current = booking
-        job = self.book.job(booking.job_id)
-        # progress of this slot = the job's totals (the step's ledger) less what the other slots recorded
-        base_picks, base_epochs = job.picks_done - booking.picks_done, job.epochs_done - booking.epochs_done
-        mine = {"picks": 0, "epochs": 0}
+        progress = _SlotProgress(booking, self.book.job(booking.job_id).progress)
         run_id: str | None = None
         result: Mapping[str, Any] | None = None
         error: str | None = None
 
-        def keep_going(picks_done: int, epochs_done: int) -> bool:
-            mine.update(picks=max(picks_done - base_picks, 0), epochs=max(epochs_done - base_epochs, 0))
+        def keep_going(totals: Mapping[str, int]) -> bool:
             try:
-                self.book.record_progress(booking.id, picks_done=mine["picks"], epochs_done=mine["epochs"])
+                self.book.record_progress(booking.id, progress=progress.update(totals))
             except BookingRefused:  # cancelled while running: stop here; end_run keeps what was done
                 return False
             return not stop.is_set() and not self.book.should_stop(booking.id, margin=self.stop_margin)
@@ -170,6 +217,7 @@ class JobRunner:
             if study is None:  # booked while the service ran another config: the slot ends, the job waits
                 raise BookingRefused("unknown_study", f"booking {booking.id} names study {booking.study!r}; "
                                      f"this cell runs: {sorted(self.studies)}")
+            check_budget_names(study, booking.budget)
             stage = next(iter(study.stages.values()))
             models = resolve_models(self.tracker.client, booking.models, artifact=self.model_artifact)
             run_id = self._job_run(study.name, stage.name, booking, models)
@@ -177,26 +225,21 @@ class JobRunner:
                                            tracking_uri=self.tracking_uri, cache_root=self.runs_root / "cache")
                                .artifact(self.model_artifact)) for name, rid in models.items()}
             self.cell.clear_fault(only_recoverable=True)  # a protective stop of an earlier slot is over by now
-            params = {**stage.params, "model_paths": paths, "picks": booking.picks, "epochs": booking.epochs}
-            task = TrialTask(key=booking.job_id, stage=stage.name, step=stage.step, params=params, seed=study.seeds[0],
+            task = TrialTask(key=booking.job_id, stage=stage.name, step=stage.step,
+                             params={**stage.params, CELL_MODELS: paths, **booking.budget}, seed=study.seeds[0],
                              scale=study.scale, cpus=self.cpus, run_id=run_id, tracking_uri=self.tracking_uri,
                              runs_root=str(self.runs_root))
-            ctx = CellJobContext(task, cell=self.cell, keep_going=keep_going)
-            try:
-                result = import_step(stage.step)(ctx, **params)
-            finally:
-                ctx.close()
+            # the trial runner of sweep trials: the same JSON rules, result.json and step timing
+            result = run_trial(task, context=lambda t: CellJobContext(t, cell=self.cell, keep_going=keep_going))["result"]
         except Exception as exc:  # noqa: BLE001 - any failure ends the slot interrupted; the job stays resumable
             error = describe_error(exc)
             log.warning("booking %s (job %s) stopped: %s", booking.id, booking.job_id, error)
         finished = error is None and result is not None and result.get("status") == "done"
-        if result is not None:
-            mine.update(picks=max(int(result.get("picks_done", 0)) - base_picks, mine["picks"]),
-                        epochs=max(int(result.get("epochs_done", 0)) - base_epochs, mine["epochs"]))
-        ended = self.book.end_run(booking.id, finished=finished, picks_done=mine["picks"], epochs_done=mine["epochs"])
+        done = progress.final(result) if result is not None else dict(progress.mine)
+        ended = self.book.end_run(booking.id, finished=finished, progress=done)
         self.current = None
         if run_id is not None:
-            self._close_run(run_id, state=ended.state, result=result, error=error)
+            self._close_run(run_id, state=ended.state, error=error)
         if error is None and result is not None and result.get("fault"):
             error = json.dumps(result["fault"])
         outcome = JobOutcome(booking_id=booking.id, job_id=booking.job_id, state=ended.state, result=result,
@@ -218,12 +261,10 @@ class JobRunner:
         client.set_tag(run_id, TAG_STATE, "running")
         return run_id
 
-    def _close_run(self, run_id: str, *, state: str, result: Mapping[str, Any] | None, error: str | None) -> None:
+    def _close_run(self, run_id: str, *, state: str, error: str | None) -> None:
         client = self.tracker.client
         client.set_tag(run_id, TAG_STATE, state)
         if error:
             client.set_tag(run_id, TAG_ERROR, error[:4000])
-        if result is not None:
-            client.log_text(run_id, json.dumps(result, indent=1, default=str), RESULT_ARTIFACT)
         # an interrupted job is reopened (RUNNING) by its next slot
         client.set_terminated(run_id, status="FINISHED" if state == "done" else "KILLED")

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from starlette.responses import Response
 
-from cellbook.slots import Booking
+from cellbook.slots import Booking, shown_counts
 
 STATIC = Path(__file__).with_name("static")
 _PAGES = {"/": ("calendar.html", "text/html; charset=utf-8"),
@@ -78,8 +78,8 @@ def ical_feed(bookings: Iterable[Booking], *, owner: str, service: str) -> Respo
     lines = ["BEGIN:VCALENDAR", "VERSION:2.0", "PRODID:-//grasping-student//ablations cell//EN",
              "CALSCALE:GREGORIAN", f"X-WR-CALNAME:{_escape(f'robot cell: {owner}')}"]
     for b in bookings:
-        picks = f"{b.picks_done} of {b.picks}" if b.picks is not None else f"{b.picks_done}"
-        description = (f"booking {b.id}, {b.state}; picks done {picks}; job {b.job_id}; "
+        description = (f"booking {b.id}, {b.state}; budget {shown_counts(b.budget)}; done {shown_counts(b.progress)}; "
+                       f"job {b.job_id}; "
                        f"models {' '.join(b.models)}" + (f"; {b.note}" if b.note else ""))
         lines += ["BEGIN:VEVENT", f"UID:booking-{b.id}@{_escape(service)}", f"DTSTAMP:{_utc(b.updated)}",
                   f"DTSTART:{_utc(b.start)}", f"DTEND:{_utc(b.end)}",

@@ -30,6 +30,7 @@ from pydantic import (
 
 from cellbook.cellclient import CellServiceError
 from cellbook.slots import (
+    MAX_BUDGET_KEYS,
     MAX_ID,
     MAX_MODELS,
     MAX_NAME,
@@ -59,12 +60,15 @@ Time = Annotated[AwareDatetime, AfterValidator(_in_book_range)]
 Seconds = Annotated[float, Field(gt=0, le=MAX_SECONDS)]
 Quantity = Annotated[int, Field(ge=1, le=MAX_QUANTITY)]
 Models = Annotated[list[Name], Field(min_length=1, max_length=MAX_MODELS)]
+Budget = Annotated[dict[Name, Quantity], Field(min_length=1, max_length=MAX_BUDGET_KEYS)]
 
 _NAME = f"a name of at most {MAX_NAME} characters, not empty"
 _TEXT = f"a text of at most {MAX_TEXT} characters"
 _TIME = f"an ISO 8601 time with a zone, from {TIME_MIN.date()} to {TIME_MAX.date()}, e.g. 2030-05-06T08:00:00+00:00"
 _SECONDS = f"seconds, a finite number above 0 and at most {MAX_SECONDS}"
 _QUANTITY = f"a whole number, at least 1 and at most {MAX_QUANTITY}, or null"
+_BUDGET = (f"an object of 1 to {MAX_BUDGET_KEYS} of the study step's budget names, each a whole number from 1 to "
+           f'{MAX_QUANTITY}, e.g. {{"picks": 400}}, or null')
 _MODELS = f"a list of 1 to at most {MAX_MODELS} MLflow run ids (NAME=RUN_ID), each {_NAME}"
 
 
@@ -88,8 +92,9 @@ class BookRequest(_Request):
     models: Models = Field(description=_MODELS)
     start: Time = Field(description=_TIME)
     length_s: Seconds = Field(description=_SECONDS)
-    picks: Quantity | None = Field(None, description=_QUANTITY)
-    epochs: Quantity | None = Field(None, description=_QUANTITY)
+    budget: Budget | None = Field(None, description=_BUDGET)
+    picks: Quantity | None = Field(None, description=f"budget entry picks, shorthand: {_QUANTITY}")
+    epochs: Quantity | None = Field(None, description=f"budget entry epochs, shorthand: {_QUANTITY}")
     note: Text = Field("", description=_TEXT)
     new_job: bool = Field(False, description="true or false")
     job_id: Name | None = Field(None, description=f"a job id, {_NAME}, or null")
@@ -100,9 +105,23 @@ class ChangeRequest(_Request):
 
     start: Time | None = Field(None, description=_TIME)
     length_s: Seconds | None = Field(None, description=_SECONDS)
-    picks: Quantity | None = Field(None, description=_QUANTITY)
-    epochs: Quantity | None = Field(None, description=_QUANTITY)
+    budget: Budget | None = Field(None, description=_BUDGET)
+    picks: Quantity | None = Field(None, description=f"budget entry picks, shorthand: {_QUANTITY}")
+    epochs: Quantity | None = Field(None, description=f"budget entry epochs, shorthand: {_QUANTITY}")
     models: Models | None = Field(None, description=_MODELS)
+
+
+BUDGET_SHORTHANDS = ("picks", "epochs")
+"""Request fields that stand for a budget entry of that name (what users typed before budgets were the
+step's own); the study's step must still declare the name."""
+
+
+def requested_budget(req: BookRequest | ChangeRequest) -> dict[str, int] | None:
+    """The request's budget with its shorthand fields merged in (None: it gives none)."""
+    shorthand = {name: getattr(req, name) for name in BUDGET_SHORTHANDS if getattr(req, name) is not None}
+    if req.budget is None and not shorthand:
+        return None
+    return {**(req.budget or {}), **shorthand}
 
 
 class CancelRequest(_Request):
@@ -139,7 +158,7 @@ routes declare (``cellbook.cellapi``) and ``param_refusal`` words its error."""
 
 
 # the reason codes the slot book uses for the same fields, so a client sees one vocabulary
-_REASONS = {"picks": "bad_quantity", "epochs": "bad_quantity", "start": "bad_time", "end": "bad_time",
+_REASONS = {"budget": "bad_quantity", "picks": "bad_quantity", "epochs": "bad_quantity", "start": "bad_time", "end": "bad_time",
             "length_s": "bad_time"}
 _STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"|[\[\]{}]')  # a JSON string (skipped whole) or a bracket
 _COLON = re.compile(r"\s*:")
@@ -218,7 +237,7 @@ def _refusal(model: type[_Request], error: ValidationError, *, text: str, keys: 
     if not loc:
         return refuse(None, f"the body must be a JSON object with the fields {sorted(model.model_fields)}")
     field = loc[0]
-    where = field + "".join(f"[{p}]" for p in loc[1:] if p.isdigit())
+    where = field + "".join(f"[{p}]" if p.isdigit() else f".{p}" for p in loc[1:] if "[" not in p)
     if err["type"] == "extra_forbidden":
         return refuse(field, f"{field}: not a field of this request; allowed fields: {sorted(model.model_fields)}")
     allowed = model.model_fields[field].description

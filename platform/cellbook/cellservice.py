@@ -26,20 +26,21 @@ from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
+from ablations.spec import load_study
 from cellbook.cell import RemoteCell, start_cell_actor, stop_cell_actor
 from cellbook.cellapi import cell_app
 from cellbook.cellclient import CellServiceError
 from cellbook.cellconfig import CellServiceConfig, is_loopback
 from cellbook.cellhttp import CellServer, HTTPLimits
-from cellbook.celljob import JobRunner, resolve_models
+from cellbook.celljob import JobRunner, check_budget_names, resolve_models
 from cellbook.cellrequests import (
     BookRequest,
     ChangeRequest,
     check_user,
     loopback_hosts,
+    requested_budget,
 )
 from cellbook.slotbook import Booking, BookingRefused, PermissionDenied, SlotBook
-from ablations.spec import load_study
 
 log = logging.getLogger(__name__)
 
@@ -143,17 +144,25 @@ class CellService:
                 "studies": sorted(self.studies)}
 
     def book_slot(self, req: BookRequest, *, user: str) -> Booking:
-        if req.study not in self.studies:
+        study = self.studies.get(req.study)
+        if study is None:
             raise BookingRefused("unknown_study", f"study {req.study!r}: this cell runs {sorted(self.studies)}")
+        budget = requested_budget(req) or {}
+        check_budget_names(study, budget)
         self._check_models(req.models)
         return self.book.book(who=user, study=req.study, models=req.models, start=req.start,
-                              length=timedelta(seconds=req.length_s), picks=req.picks, epochs=req.epochs,
+                              length=timedelta(seconds=req.length_s), budget=budget,
                               job_id=req.job_id, new_job=req.new_job, note=req.note)
 
     def change_slot(self, booking_id: int, c: ChangeRequest, *, user: str) -> Booking:
+        budget = requested_budget(c)
+        if budget is not None:
+            study = self.studies.get(self.book.get(booking_id).study)
+            if study is not None:  # a study this cell no longer runs: its slot will end unrun anyway
+                check_budget_names(study, budget)
         if c.models is not None:
             self._check_models(c.models)
-        return self.book.change(booking_id, by=user, start=c.start, picks=c.picks, epochs=c.epochs, models=c.models,
+        return self.book.change(booking_id, by=user, start=c.start, budget=budget, models=c.models,
                                 length=None if c.length_s is None else timedelta(seconds=c.length_s))
 
     def clear_fault(self, *, user: str) -> dict[str, Any]:

@@ -22,6 +22,8 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from cellbook.slots import shown_counts
+
 DEFAULT_URL = "http://127.0.0.1:8765"
 _SPAN = re.compile(r"^(\d+(?:\.\d+)?)([smhd])$")
 _UNITS = {"s": 1, "m": 60, "h": 3600, "d": 86400}
@@ -48,6 +50,14 @@ def parse_time(text: str, *, now: datetime | None = None) -> datetime:
     return value if value.tzinfo is not None else value.replace(tzinfo=timezone.utc)
 
 
+def parse_budget_entry(text: str) -> tuple[str, int]:
+    """``NAME=N`` (a ``--budget`` entry) -> (name, N); the service checks the name and the range."""
+    name, sep, amount = text.partition("=")
+    if not sep or not name.strip() or not re.fullmatch(r"[+-]?\d+", amount.strip()):
+        raise argparse.ArgumentTypeError(f"--budget {text!r}: write NAME=N, a name and a whole number (picks=400)")
+    return name.strip(), int(amount)
+
+
 def _client(args: argparse.Namespace) -> Any:
     from cellbook.cellclient import CellClient
 
@@ -56,12 +66,11 @@ def _client(args: argparse.Namespace) -> Any:
 
 def _bookings_table(rows: list[dict[str, Any]], title: str) -> Table:
     table = Table(title=title)
-    for col in ("id", "owner", "study", "start", "end", "state", "picks", "done", "job"):
+    for col in ("id", "owner", "study", "start", "end", "state", "budget", "done", "job"):
         table.add_column(col)
     for b in rows:
         table.add_row(str(b["id"]), b["owner"], b["study"], b["start"][:19], b["end"][:19], b["state"],
-                      str(b["picks"] if b["picks"] is not None else f"{b['epochs']} ep"),
-                      str(b["picks_done"]), b["job_id"])
+                      shown_counts(b["budget"]), shown_counts(b["progress"]), b["job_id"])
     return table
 
 
@@ -83,7 +92,8 @@ def _windows(args: argparse.Namespace) -> int:
 def _book(args: argparse.Namespace) -> int:
     client, console = _client(args), Console(highlight=False)
     b = client.book(study=args.study, models=args.models, start=parse_time(args.start),
-                    length_s=args.length.total_seconds(), picks=args.picks, epochs=args.epochs, note=args.note,
+                    length_s=args.length.total_seconds(), budget=dict(args.budget) or None, picks=args.picks,
+                    epochs=args.epochs, note=args.note,
                     new_job=args.new_job, job_id=args.job)
     console.print(_bookings_table([b], f"booked slot {b['id']} (job {b['job_id']})"))
     return 0
@@ -136,8 +146,8 @@ def _grant_operator(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from cellbook.cellconfig import CellConfigError, check_before_start, load_cell_config
     from ablations.cli import UsageError
+    from cellbook.cellconfig import CellConfigError, check_before_start, load_cell_config
 
     try:  # every file the service reads, read before Ray or MLflow start: one message, exit 2
         config = load_cell_config(args.config, host=args.host, port=args.port)
@@ -146,10 +156,10 @@ def _serve(args: argparse.Namespace) -> int:
         raise UsageError(str(e)) from None
     import ray
 
-    from cellbook.cellservice import CellService
     from ablations.cli import tracking
     from ablations.runtime import init_local_ray
     from ablations.server import resolve_runs_root
+    from cellbook.cellservice import CellService
 
     console = Console(highlight=False)
     started_ray = False
@@ -190,8 +200,8 @@ def _client_options(p: argparse.ArgumentParser) -> None:
 
 def _run(handler: Any) -> Any:
     def run(args: argparse.Namespace) -> int:
-        from cellbook.cellclient import CellServiceError
         from ablations.cli import UsageError
+        from cellbook.cellclient import CellServiceError
 
         try:
             return handler(args)
@@ -219,8 +229,10 @@ def register(sub: Any) -> None:
                         "(e.g. models:/label_fraction-student@f0.2), each bare or as name=REF")
     p.add_argument("--start", required=True, help="ISO time, now or now+10m")
     p.add_argument("--length", required=True, type=parse_length, help="e.g. 90s, 30m, 4h")
-    p.add_argument("--picks", type=int, help="picks the job wants in all (over all its slots)")
-    p.add_argument("--epochs", type=int, help="epochs the job wants in all")
+    p.add_argument("--budget", action="append", type=parse_budget_entry, default=[], metavar="NAME=N",
+                   help="what the job wants in all (over all its slots), in its study step's names (repeatable)")
+    p.add_argument("--picks", type=int, help="shorthand for --budget picks=N")
+    p.add_argument("--epochs", type=int, help="shorthand for --budget epochs=N")
     p.add_argument("--new-job", action="store_true", help="start a new job instead of continuing your unfinished one")
     p.add_argument("--job", help="continue this job (e.g. one whose slot was cancelled) instead of your latest")
     p.add_argument("--note", default="")

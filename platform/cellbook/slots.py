@@ -1,8 +1,13 @@
 """What the slot book holds and how it refuses: availability windows, bookings, jobs across bookings,
-the errors it raises, and the checks of times, names and quantities that every entry point shares."""
+the errors it raises, and the checks of times, names, budgets and progress that every entry point shares.
+
+A job's budget (how much cell work it wants in all) and a slot's progress are the step's own: mappings
+of names the step chooses to whole numbers (e.g. ``{"picks": 400}`` and ``{"picks_done": 12}``). The book
+stores, sums and shows them and gives no name a meaning."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from typing import Any
@@ -20,7 +25,9 @@ MAX_TEXT = 1000
 MAX_MODELS = 16
 """Models one booking may name."""
 MAX_QUANTITY = 10_000_000
-"""Picks or epochs one job may ask for (the paper's evaluation is 25 000 picks per model)."""
+"""The largest amount of a budget's entry (the paper's evaluation is 25 000 picks per model)."""
+MAX_BUDGET_KEYS = 16
+"""Entries of one budget or one slot's progress."""
 TIME_MIN = datetime(2000, 1, 1, tzinfo=timezone.utc)
 TIME_MAX = datetime(2200, 1, 1, tzinfo=timezone.utc)
 """Times the book accepts: far from datetime's limits, so a slot's end (start + length) always exists."""
@@ -67,18 +74,14 @@ class Booking:
     owner: str
     study: str
     models: tuple[str, ...]
-    picks: int | None
-    """Picks the job wants in all (None: the job is measured in epochs)."""
-    epochs: int | None
-    """Epochs the job wants in all (None: the job is measured in picks)."""
+    budget: Mapping[str, int]
+    """What the job wants in all, in its step's units (e.g. ``{"picks": 400}``)."""
     start: datetime
     end: datetime
     state: str
     job_id: str
-    picks_done: int
-    """Picks done in this booking's slot."""
-    epochs_done: int
-    """Epochs done in this booking's slot."""
+    progress: Mapping[str, int]
+    """What this booking's slot has done, as the step reported it (e.g. ``{"picks_done": 12}``)."""
     note: str
     created: datetime
     updated: datetime
@@ -95,21 +98,18 @@ class JobProgress:
     job_id: str
     owner: str
     study: str
-    picks_target: int | None
-    epochs_target: int | None
-    picks_done: int
-    epochs_done: int
+    budget: Mapping[str, int]
+    """The budget of the job's latest booking."""
+    progress: Mapping[str, int]
+    """Each entry of its slots' progress, summed over the job's bookings."""
     booking_ids: tuple[int, ...]
     finished: bool
     """True once a booking of the job ended with the job done."""
 
-    @property
-    def picks_left(self) -> int | None:
-        return None if self.picks_target is None else max(self.picks_target - self.picks_done, 0)
 
-    @property
-    def epochs_left(self) -> int | None:
-        return None if self.epochs_target is None else max(self.epochs_target - self.epochs_done, 0)
+def shown_counts(counts: Mapping[str, int]) -> str:
+    """A budget or progress for people: ``picks 400, epochs 2`` (``-`` for none)."""
+    return ", ".join(f"{name} {count}" for name, count in counts.items()) or "-"
 
 
 def to_us(value: datetime, field: str) -> int:
@@ -156,10 +156,38 @@ def check_models(value: Any, field: str = "models") -> list[str]:
     return [check_name(m, f"{field}[{i}]") for i, m in enumerate(value)]
 
 
-def check_quantity(value: Any, field: str) -> int | None:
-    if value is None:
-        return None
+def check_quantity(value: Any, field: str) -> int:
     if not isinstance(value, int) or isinstance(value, bool) or not 1 <= value <= MAX_QUANTITY:
-        raise BookingRefused("bad_quantity", f"{field}={_shown(value)}: must be a whole number from 1 to {MAX_QUANTITY} "
-                             "(or omitted)")
+        raise BookingRefused("bad_quantity", f"{field}={_shown(value)}: must be a whole number from 1 to {MAX_QUANTITY}")
     return value
+
+
+def _check_counts(value: Any, field: str) -> Mapping[str, Any]:
+    if not isinstance(value, Mapping) or len(value) > MAX_BUDGET_KEYS:
+        raise BookingRefused("bad_quantity", f"{field}={_shown(value)}: must be a mapping of at most {MAX_BUDGET_KEYS} "
+                             "names to whole numbers")
+    for key in value:
+        check_name(key, f"{field} key")
+    return value
+
+
+def check_budget(value: Any, field: str = "budget") -> dict[str, int]:
+    """A job's budget: 1 to ``MAX_BUDGET_KEYS`` names, each with a whole number from 1 to ``MAX_QUANTITY``."""
+    if not _check_counts(value, field):
+        raise BookingRefused("bad_quantity", f"{field}={{}}: give how much cell work the job is for, in its step's "
+                             'units (e.g. {"picks": 400})')
+    return {key.strip(): check_quantity(amount, f"{field}.{key}") for key, amount in value.items()}
+
+
+def check_progress(value: Any, recorded: Mapping[str, int], field: str = "progress") -> dict[str, int]:
+    """``recorded`` updated by ``value``: whole numbers, none below what was recorded before."""
+    out = dict(recorded)
+    for key, count in _check_counts(value, field).items():
+        before = recorded.get(key, 0)
+        if not isinstance(count, int) or isinstance(count, bool) or not before <= count <= MAX_ID:
+            raise BookingRefused("bad_quantity", f"{field}.{key}={_shown(count)}: must be a whole number >= the "
+                                 f"recorded {before}")
+        out[key] = count
+    if len(out) > MAX_BUDGET_KEYS:
+        raise BookingRefused("bad_quantity", f"{field}: at most {MAX_BUDGET_KEYS} names in all (has {sorted(out)})")
+    return out

@@ -4,7 +4,12 @@ Concurrency: every call opens its own connection and does its reads and writes i
 ``BEGIN IMMEDIATE`` transaction (the database's single write lock, taken up front), in WAL mode so that
 readers never block. Two users booking at once, from threads or processes, are serialised by SQLite:
 the second sees the first's slot and is refused. Times are timezone-aware datetimes, stored as integer
-microseconds since the epoch (UTC), so ordering and overlap are integer comparisons.
+microseconds since the epoch (UTC), so ordering and overlap are integer comparisons. A booking's budget
+and progress are JSON objects (the step's own names, ``cellbook.slots``).
+
+Schema 1 (before the budget was the step's own) had ``picks``/``epochs`` and ``picks_done``/``epochs_done``
+columns; opening such a book rewrites its bookings once, to budget ``{"picks": N, "epochs": M}`` (the
+given ones) and progress ``{"picks_done": N, "epochs_done": M}``, the names the evaluation step uses.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from pathlib import Path
 
 from cellbook.slots import MAX_ID, Booking, NotFound, PermissionDenied, SlotBookError, from_us, to_us
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS operators (
@@ -28,16 +33,36 @@ CREATE TABLE IF NOT EXISTS windows (
     note TEXT NOT NULL DEFAULT '', created_us INTEGER NOT NULL, CHECK (end_us > start_us));
 CREATE TABLE IF NOT EXISTS bookings (
     id INTEGER PRIMARY KEY, owner TEXT NOT NULL, study TEXT NOT NULL, models TEXT NOT NULL,
-    picks INTEGER, epochs INTEGER, start_us INTEGER NOT NULL, end_us INTEGER NOT NULL,
-    state TEXT NOT NULL, job_id TEXT NOT NULL, picks_done INTEGER NOT NULL DEFAULT 0,
-    epochs_done INTEGER NOT NULL DEFAULT 0, note TEXT NOT NULL DEFAULT '', created_us INTEGER NOT NULL,
-    updated_us INTEGER NOT NULL, CHECK (end_us > start_us));
+    budget TEXT NOT NULL, start_us INTEGER NOT NULL, end_us INTEGER NOT NULL, state TEXT NOT NULL,
+    job_id TEXT NOT NULL, progress TEXT NOT NULL DEFAULT '{}', note TEXT NOT NULL DEFAULT '',
+    created_us INTEGER NOT NULL, updated_us INTEGER NOT NULL, CHECK (end_us > start_us));
 CREATE INDEX IF NOT EXISTS bookings_time ON bookings (start_us, end_us);
 CREATE INDEX IF NOT EXISTS bookings_job ON bookings (job_id);
 CREATE TABLE IF NOT EXISTS events (
     id INTEGER PRIMARY KEY, at_us INTEGER NOT NULL, who TEXT NOT NULL, what TEXT NOT NULL,
     booking_id INTEGER, window_id INTEGER, detail TEXT NOT NULL DEFAULT '');
 """
+_V1_COLUMNS = ("picks", "epochs", "picks_done", "epochs_done")
+_V2_COLUMNS = ("id, owner, study, models, budget, start_us, end_us, state, job_id, progress, note, created_us, "
+               "updated_us")
+
+
+def _migrate_v1(conn: sqlite3.Connection) -> None:
+    """Schema 1's bookings to schema 2's: the picks/epochs columns become the budget and progress objects."""
+    rows = conn.execute("SELECT * FROM bookings").fetchall()
+    conn.execute("ALTER TABLE bookings RENAME TO bookings_v1")
+    conn.execute("DROP INDEX IF EXISTS bookings_time")
+    conn.execute("DROP INDEX IF EXISTS bookings_job")
+    for stmt in _SCHEMA.strip().split(";"):
+        if stmt.strip():
+            conn.execute(stmt)
+    for r in rows:
+        budget = {k: r[k] for k in ("picks", "epochs") if r[k] is not None}
+        progress = {f"{k}_done": r[f"{k}_done"] for k in ("picks", "epochs") if r[f"{k}_done"] or r[k] is not None}
+        conn.execute(f"INSERT INTO bookings ({_V2_COLUMNS}) VALUES ({', '.join('?' * 13)})",
+                     (r["id"], r["owner"], r["study"], r["models"], json.dumps(budget), r["start_us"], r["end_us"],
+                      r["state"], r["job_id"], json.dumps(progress), r["note"], r["created_us"], r["updated_us"]))
+    conn.execute("DROP TABLE bookings_v1")
 
 
 class SlotStore:
@@ -68,6 +93,9 @@ class SlotStore:
                 if version > SCHEMA_VERSION:
                     conn.execute("ROLLBACK")
                     raise SlotBookError(f"{self.path}: slot book schema {version} is newer than this code's {SCHEMA_VERSION}")
+                columns = {r["name"] for r in conn.execute("PRAGMA table_info(bookings)")}
+                if version == 1 and set(_V1_COLUMNS) <= columns:
+                    _migrate_v1(conn)
                 for stmt in _SCHEMA.strip().split(";"):
                     if stmt.strip():
                         conn.execute(stmt)
@@ -121,10 +149,9 @@ class SlotStore:
     @staticmethod
     def _booking(row: sqlite3.Row) -> Booking:
         return Booking(id=row["id"], owner=row["owner"], study=row["study"], models=tuple(json.loads(row["models"])),
-                       picks=row["picks"], epochs=row["epochs"], start=from_us(row["start_us"]), end=from_us(row["end_us"]),
-                       state=row["state"], job_id=row["job_id"], picks_done=row["picks_done"],
-                       epochs_done=row["epochs_done"], note=row["note"], created=from_us(row["created_us"]),
-                       updated=from_us(row["updated_us"]))
+                       budget=json.loads(row["budget"]), start=from_us(row["start_us"]), end=from_us(row["end_us"]),
+                       state=row["state"], job_id=row["job_id"], progress=json.loads(row["progress"]),
+                       note=row["note"], created=from_us(row["created_us"]), updated=from_us(row["updated_us"]))
 
     def _get(self, conn: sqlite3.Connection, booking_id: int) -> sqlite3.Row:
         if isinstance(booking_id, bool) or not isinstance(booking_id, int) or not 0 < booking_id <= MAX_ID:

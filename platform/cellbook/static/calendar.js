@@ -85,17 +85,23 @@ function cancelButton(b) {
   return btn;
 }
 
+// a budget or progress is the study step's own counts: shown as they are named ("picks 400, epochs 2")
+function counts(named) {
+  const entries = Object.entries(named || {});
+  return entries.length ? entries.map(([k, v]) => `${k} ${v}`).join(", ") : "-";
+}
+
 function bookingTable(rows) {
   const table = el("table");
   const head = table.createTHead().insertRow();
-  for (const h of ["#", "from", "to", "whose", "study", "models", "state", "picks done", "note", ""]) head.append(el("th", h));
+  for (const h of ["#", "from", "to", "whose", "study", "models", "state", "done", "budget", "note", ""]) head.append(el("th", h));
   const body = table.createTBody();
   for (const b of rows) {
     const tr = body.insertRow();
     tr.className = `state-${b.state}` + (me && b.owner === me.user ? " mine" : "");
     tr.dataset.bookingId = b.id; tr.dataset.owner = b.owner; tr.dataset.state = b.state;
-    const picks = b.picks === null ? `${b.picks_done}` : `${b.picks_done} / ${b.picks}`;
-    for (const v of [b.id, shown(b.start), shown(b.end), b.owner, b.study, b.models.join(" "), b.state, picks, b.note]) {
+    for (const v of [b.id, shown(b.start), shown(b.end), b.owner, b.study, b.models.join(" "), b.state,
+                     counts(b.progress), counts(b.budget), b.note]) {
       tr.append(el("td", v));
     }
     const actions = tr.insertCell();
