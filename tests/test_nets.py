@@ -12,13 +12,22 @@ from torch import nn
 from grasping.geometry import AngleGrid, closing_axis_px
 from grasping.learning.config import NetConfig
 from grasping.nets import RotationNet, build_backbone, padded_side, rotate_images
+from tests.learning_rigs import BarDetector
 
 torch.set_num_threads(1)
 SIZE = 64
 
 
-def render_bar(size: int, centre: tuple[float, float], phi: float, *, length: int = 21, width: int = 3,
-               height_m: float = 0.03, supersample: int = 4) -> np.ndarray:
+def render_bar(
+    size: int,
+    centre: tuple[float, float],
+    phi: float,
+    *,
+    length: int = 21,
+    width: int = 3,
+    height_m: float = 0.03,
+    supersample: int = 4,
+) -> np.ndarray:
     """A heightmap with one bar across which a grasp at angle ``phi`` closes (anti-aliased)."""
     r = (np.arange(size * supersample) + 0.5) / supersample - 0.5
     rr, cc = np.meshgrid(r, r, indexing="ij")
@@ -35,26 +44,6 @@ def turn_point(p: tuple[float, float], alpha: float, size: int) -> tuple[float, 
     c = (size - 1) / 2
     dr, dc = p[0] - c, p[1] - c
     return (c + math.cos(alpha) * dr - math.sin(alpha) * dc, c + math.cos(alpha) * dc + math.sin(alpha) * dr)
-
-
-class BarDetector(nn.Module):
-    """A fixed oriented filter (one real Conv2d): responds to bars lying along the row axis, the pose that
-    a grasp at angle 0 (fingers closing along columns) takes. Not rotation invariant by construction."""
-
-    def __init__(self, length: int = 21, width: int = 3) -> None:
-        super().__init__()
-        side = length + 4
-        self.conv = nn.Conv2d(1, 1, side, padding=side // 2, bias=False)
-        k = torch.zeros(side, side)
-        c, hw, hl = side // 2, width // 2, length // 2
-        k[c - hl : c + hl + 1, c - hw : c + hw + 1] = 1.0
-        k[c - hl : c + hl + 1, c - hw - 3 : c - hw] = -0.5
-        k[c - hl : c + hl + 1, c + hw + 1 : c + hw + 4] = -0.5
-        with torch.no_grad():
-            self.conv.weight.copy_((k - k.mean())[None, None])
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.conv(x)
 
 
 class Recorder(nn.Module):
@@ -92,7 +81,7 @@ def test_rotate_images_turns_counter_clockwise_as_displayed() -> None:
 
 @pytest.mark.parametrize("n_angles", [16, 64])
 def test_turning_the_scene_by_grid_angle_k_shifts_the_best_angle_by_k(n_angles: int) -> None:
-    net = RotationNet(BarDetector()).eval()
+    net = RotationNet(BarDetector(length=21)).eval()
     j0, p0 = 3, (24.0, 38.0)
     # Every shift on the 16 grid; on the 64 grid a spread of them (odd, prime, past 90 degrees, last).
     shifts = range(16) if n_angles == 16 else [1, 2, 5, 7, 11, 16, 23, 31, 32, 40, 47, 53, 63]
@@ -111,14 +100,16 @@ def test_equivariance_holds_for_any_angle_subset_per_sample() -> None:
     """Each sample asks for its own subset (one angle, a pair, the deployed 16 of 64, a random 16...):
     the best in the subset is the turned label whenever it is asked for, and every map is the full
     grid's map of that angle."""
-    net = RotationNet(BarDetector()).eval()
+    net = RotationNet(BarDetector(length=21)).eval()
     rng = np.random.default_rng(0)
     n, j0, p0 = 64, 8, (40.0, 26.0)
     shifts = [0, 4, 12, 20, 36, 52]  # multiples of 4: the turned label stays on the 16-subgrid
     expected = [(j0 + k) % n for k in shifts]
-    depth = torch.from_numpy(np.stack([
-        render_bar(SIZE, turn_point(p0, AngleGrid(n).angle(k), SIZE), AngleGrid(n).angle(j0 + k)) for k in shifts
-    ]))[:, None]
+    depth = torch.from_numpy(
+        np.stack(
+            [render_bar(SIZE, turn_point(p0, AngleGrid(n).angle(k), SIZE), AngleGrid(n).angle(j0 + k)) for k in shifts]
+        )
+    )[:, None]
     with torch.no_grad():
         full = net(depth, torch.arange(n).expand(len(shifts), n), n)
     for size in (1, 2, 16):
@@ -218,7 +209,7 @@ def test_normalisation_and_round_trip_with_an_identity_backbone() -> None:
     ],
 )
 def test_bad_inputs_name_what_is_allowed(depth_shape: tuple[int, ...], index: list[list[int]], message: str) -> None:
-    net = RotationNet(BarDetector()).eval()
+    net = RotationNet(BarDetector(length=21)).eval()
     with pytest.raises(ValueError, match=message):
         net(torch.zeros(depth_shape), torch.tensor(index), 64)
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from torch import nn
 
 from grasping.geometry import AngleGrid, Workspace, closing_axis_px
 from grasping.learning.config import NetConfig
@@ -13,14 +12,22 @@ from grasping.learning.persist import load_model, save_model
 from grasping.nets import RotationNet
 from grasping.policy import GraspPolicy, affordance_maps
 from grasping.types import Grasp, Observation
+from tests.learning_rigs import BarDetector
 
 torch.set_num_threads(1)
 SIZE = 80
 WORKSPACE = Workspace(size_px=SIZE, side_m=0.45, margin_m=0.06)  # 11 px margins at 80 px
 
 
-def add_bar(depth: np.ndarray, centre: tuple[float, float], phi: float, height_m: float, length: int = 17,
-            width: int = 3, supersample: int = 4) -> np.ndarray:
+def add_bar(
+    depth: np.ndarray,
+    centre: tuple[float, float],
+    phi: float,
+    height_m: float,
+    length: int = 17,
+    width: int = 3,
+    supersample: int = 4,
+) -> np.ndarray:
     size = depth.shape[0]
     r = (np.arange(size * supersample) + 0.5) / supersample - 0.5
     rr, cc = np.meshgrid(r, r, indexing="ij")
@@ -29,25 +36,6 @@ def add_bar(depth: np.ndarray, centre: tuple[float, float], phi: float, height_m
     inside = (np.abs(dr * d_col - dc * d_row) <= length / 2) & (np.abs(dr * d_row + dc * d_col) <= width / 2)
     bar = inside.reshape(size, supersample, size, supersample).mean((1, 3)) * height_m
     return np.maximum(depth, bar.astype(np.float32))
-
-
-class BarDetector(nn.Module):
-    """One fixed oriented Conv2d: high on bars lying along the row axis (grasp angle 0)."""
-
-    def __init__(self, length: int = 17, width: int = 3) -> None:
-        super().__init__()
-        side = length + 4
-        self.conv = nn.Conv2d(1, 1, side, padding=side // 2, bias=False)
-        k = torch.zeros(side, side)
-        c, hw, hl = side // 2, width // 2, length // 2
-        k[c - hl : c + hl + 1, c - hw : c + hw + 1] = 1.0
-        k[c - hl : c + hl + 1, c - hw - 3 : c - hw] = -0.5
-        k[c - hl : c + hl + 1, c + hw + 1 : c + hw + 4] = -0.5
-        with torch.no_grad():
-            self.conv.weight.copy_((k - k.mean())[None, None])
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.conv(x)
 
 
 def perfect_model() -> RotationNet:
