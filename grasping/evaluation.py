@@ -10,7 +10,9 @@ Two designs, both sharded so that the result never depends on how many actors ra
 
 An ``EvalWorker`` is what a pool actor runs: it holds the models as bytes (so an actor on any node can
 load them), builds one cell and one policy per model the first time it needs them, and turns each job
-(one episode, or one shard of bank states) into ``PickRecord`` rows. Nothing here knows about the pool.
+(one episode, or one shard of bank states) into ``PickRecord`` rows; both pick through
+``grasping.episode.pick_epoch``, the loop the real evaluation runs too (a bank state is an epoch stopped
+after its first pick). Nothing here knows about the pool.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from grasping.episode import is_empty, run_epoch
+from grasping.episode import pick_epoch, run_epoch
 from grasping.geometry import AngleGrid
 from grasping.sim.bank import BankState
 from grasping.sim.config import SimConfig
@@ -145,6 +147,20 @@ def proxy_probability(proxy: Any, depth_m: np.ndarray, grasp: Any, *, n_angles: 
     return float(torch.sigmoid(logits[0, 0, grasp.row, grasp.col]))
 
 
+class _TimedPolicy:
+    """A policy that keeps how long its last call took (what a pick's ``policy_s`` is)."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+        self.last_s = 0.0
+
+    def __call__(self, obs: Any) -> Any:
+        t0 = time.perf_counter()
+        grasp = self.policy(obs)
+        self.last_s = time.perf_counter() - t0
+        return grasp
+
+
 class EvalWorker:
     """A pool actor's work function: ``worker(job) -> JobResult`` for episode and bank jobs."""
 
@@ -171,15 +187,19 @@ class EvalWorker:
                 self._proxy = _load_bytes(self.setup.proxy).eval()
         if model not in self._policies:
             if model not in self.setup.models:
-                raise ValueError(f"evaluation job names model {model!r}; this evaluation has {sorted(self.setup.models)}")
+                raise ValueError(
+                    f"evaluation job names model {model!r}; this evaluation has {sorted(self.setup.models)}"
+                )
             if self.setup.served is not None:
                 from grasping.inference import RemotePolicy
 
                 self._policies[model] = RemotePolicy(self.setup.served, model=model, workspace=self._cell.workspace)
                 return self._cell, self._policies[model]
             self._policies[model] = GraspPolicy(
-                _load_bytes(self.setup.models[model]), workspace=self._cell.workspace,
-                n_angles_deploy=self.setup.n_angles_deploy, n_angles_model=self.setup.n_angles,
+                _load_bytes(self.setup.models[model]),
+                workspace=self._cell.workspace,
+                n_angles_deploy=self.setup.n_angles_deploy,
+                n_angles_model=self.setup.n_angles,
                 chunk_size=self.setup.chunk_size,
             )
         return self._cell, self._policies[model]
@@ -198,15 +218,39 @@ class EvalWorker:
         out.pss_mb = _pss_mb()
         return out
 
-    def _record(self, *, model: str, mode: str, unit: int, cluster: int, pick: int, obs: Any, grasp: Any,
-                success: bool, policy_s: float, sim_s: float) -> PickRecord:
+    def _record(
+        self,
+        *,
+        model: str,
+        mode: str,
+        unit: int,
+        cluster: int,
+        pick: int,
+        obs: Any,
+        grasp: Any,
+        success: bool,
+        policy_s: float,
+        sim_s: float,
+    ) -> PickRecord:
         prob = float("nan")
         if self._proxy is not None:
             prob = proxy_probability(self._proxy, obs.depth_m, grasp, n_angles=self.setup.n_angles)
-        return PickRecord(model=model, mode=mode, unit=unit, cluster=cluster, pick=pick, row=int(grasp.row),
-                          col=int(grasp.col), angle_index=int(grasp.angle_index), n_angles=int(grasp.n_angles),
-                          score=float(grasp.score if grasp.score is not None else float("nan")),
-                          success=bool(success), proxy_prob=prob, policy_s=policy_s, sim_s=sim_s)
+        return PickRecord(
+            model=model,
+            mode=mode,
+            unit=unit,
+            cluster=cluster,
+            pick=pick,
+            row=int(grasp.row),
+            col=int(grasp.col),
+            angle_index=int(grasp.angle_index),
+            n_angles=int(grasp.n_angles),
+            score=float(grasp.score if grasp.score is not None else float("nan")),
+            success=bool(success),
+            proxy_prob=prob,
+            policy_s=policy_s,
+            sim_s=sim_s,
+        )
 
     def _episode(self, job: EpisodeJob) -> JobResult:
         from grasping.viz import EpisodeRecorder
@@ -216,36 +260,47 @@ class EvalWorker:
         cell.reset_scene(job.episode)
         reset_s = [time.perf_counter() - t]  # the reset is charged to the episode's first pick
         records: list[PickRecord] = []
-        clock = {"policy": 0.0}
-
-        def timed_policy(obs):  # noqa: ANN001, ANN202 - the Policy contract
-            t0 = time.perf_counter()
-            grasp = policy(obs)
-            clock["policy"] = time.perf_counter() - t0
-            return grasp
+        timed = _TimedPolicy(policy)
 
         recorder, tmp = None, None
         if job.record:
             tmp = tempfile.TemporaryDirectory(prefix="eval-rrd-")
-            recorder = EpisodeRecorder(Path(tmp.name) / "episode.rrd", workspace=cell.workspace,
-                                       name=f"{job.model} episode {job.episode}")
+            recorder = EpisodeRecorder(
+                Path(tmp.name) / "episode.rrd", workspace=cell.workspace, name=f"{job.model} episode {job.episode}"
+            )
         last = [time.perf_counter()]
 
         def on_pick(obs, grasp, outcome) -> None:  # noqa: ANN001
             now = time.perf_counter()
-            sim_s = now - last[0] - clock["policy"] + (reset_s.pop() if reset_s else 0.0)
-            records.append(self._record(model=job.model, mode="episodes", unit=job.episode, cluster=job.episode,
-                                        pick=len(records), obs=obs, grasp=grasp, success=outcome.success,
-                                        policy_s=clock["policy"], sim_s=max(0.0, sim_s)))
+            sim_s = now - last[0] - timed.last_s + (reset_s.pop() if reset_s else 0.0)
+            records.append(
+                self._record(
+                    model=job.model,
+                    mode="episodes",
+                    unit=job.episode,
+                    cluster=job.episode,
+                    pick=len(records),
+                    obs=obs,
+                    grasp=grasp,
+                    success=outcome.success,
+                    policy_s=timed.last_s,
+                    sim_s=max(0.0, sim_s),
+                )
+            )
             if recorder is not None:
                 maps = getattr(policy, "scores", None)  # a remote policy has no local maps to show
-                recorder.log_pick(index=len(records) - 1, obs=obs, grasp=grasp, outcome=outcome,
-                                  affordance=None if maps is None else maps(obs.depth_m)[grasp.angle_index],
-                                  scene=obs.info.get("scene"))
+                recorder.log_pick(
+                    index=len(records) - 1,
+                    obs=obs,
+                    grasp=grasp,
+                    outcome=outcome,
+                    affordance=None if maps is None else maps(obs.depth_m)[grasp.angle_index],
+                    scene=obs.info.get("scene"),
+                )
             last[0] = time.perf_counter()
 
         try:
-            run_epoch(cell, timed_policy, max_picks=EPISODE_PICK_CAP * self.setup.sim.n_blocks, on_pick=on_pick)
+            run_epoch(cell, timed, max_picks=EPISODE_PICK_CAP * self.setup.sim.n_blocks, on_pick=on_pick)
             recording = None
             if recorder is not None:
                 recorder.close()
@@ -257,19 +312,31 @@ class EvalWorker:
 
     def _bank(self, job: BankJob) -> JobResult:
         cell, policy = self._ready(job.model)
+        timed = _TimedPolicy(policy)
         records = []
         for state in job.states:
             t0 = time.perf_counter()
             cell.restore(state.blocks, scene_index=state.index)
-            obs = cell.observe()
-            if is_empty(obs):
+
+            def on_pick(obs, grasp, outcome, state: BankState = state, t0: float = t0) -> None:  # noqa: ANN001
+                sim_s = time.perf_counter() - t0 - timed.last_s
+                records.append(
+                    self._record(
+                        model=job.model,
+                        mode="bank",
+                        unit=state.index,
+                        cluster=state.episode,
+                        pick=0,
+                        obs=obs,
+                        grasp=grasp,
+                        success=outcome.success,
+                        policy_s=timed.last_s,
+                        sim_s=sim_s,
+                    )
+                )
+
+            # one pick per state: the epoch's loop, stopped after its first pick
+            run = pick_epoch(cell, timed, stop=lambda made: "picked" if made else None, on_pick=on_pick)
+            if run.end == "empty":
                 raise ValueError(f"bank state {state.index} is an empty bin; a bank holds only bins to pick from")
-            t1 = time.perf_counter()
-            grasp = policy(obs)
-            t2 = time.perf_counter()
-            outcome = cell.pick(grasp)
-            t3 = time.perf_counter()
-            records.append(self._record(model=job.model, mode="bank", unit=state.index, cluster=state.episode,
-                                        pick=0, obs=obs, grasp=grasp, success=outcome.success,
-                                        policy_s=t2 - t1, sim_s=(t1 - t0) + (t3 - t2)))
         return JobResult(records=records)

@@ -2,8 +2,9 @@
 
 Each epoch starts from a scene reset and picks with one model (16 deployment angles, argmax) until the
 graspable area is empty (98% background) or five failures in a row; the next epoch goes to the next
-model in ``model_paths`` order, so teacher and student alternate on scenes drawn the same way. Success
-rates carry 95% Wilson intervals.
+model in ``model_paths`` order, so teacher and student alternate on scenes drawn the same way. The picking
+is ``grasping.episode.pick_epoch``, the loop the simulated evaluation runs too. Success rates carry 95%
+Wilson intervals.
 
 Robot time comes in slots, so the evaluation is a job that stops and resumes: every event (session,
 epoch start, pick, epoch end, fault) is appended to a ledger, ``picks.jsonl`` in ``ctx.checkpoint_dir``,
@@ -17,6 +18,7 @@ new epoch from a reset. Every pick is logged as metrics (step = pick index) and 
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import time
@@ -29,7 +31,7 @@ import torch
 
 from grasping.cell import Cell
 from grasping.context import StepContext
-from grasping.episode import is_empty
+from grasping.episode import EPOCH_ENDS, EVALUATION_ROLE, check_scenes_come_full, pick_epoch
 from grasping.learning.persist import load_model
 from grasping.policy import GraspPolicy
 from grasping.presets import scale as scale_named
@@ -37,7 +39,6 @@ from grasping.real.faults import CellFault
 from grasping.stats import wilson_interval
 
 LEDGER = "picks.jsonl"
-_MAX_EMPTY_EPOCHS = 3
 
 
 @runtime_checkable
@@ -113,8 +114,12 @@ class _Score:
     def metrics(self, name: str) -> dict[str, float]:
         lo, hi = wilson_interval(self.successes, self.attempts)
         rate = self.successes / self.attempts if self.attempts else float("nan")
-        return {f"{name}_success_rate": rate, f"{name}_ci_low": lo, f"{name}_ci_high": hi,
-                f"{name}_attempts": float(self.attempts)}
+        return {
+            f"{name}_success_rate": rate,
+            f"{name}_ci_low": lo,
+            f"{name}_ci_high": hi,
+            f"{name}_attempts": float(self.attempts),
+        }
 
 
 def _scores(ledger: Ledger, names: list[str]) -> dict[str, _Score]:
@@ -154,37 +159,71 @@ def evaluate_on_cell(
     if not model_paths:
         raise ValueError("evaluate_on_cell model_paths: give at least one model (name -> model file)")
     _check_target(picks, epochs)
-    if isinstance(max_consecutive_failures, bool) or not isinstance(max_consecutive_failures, int) \
-            or max_consecutive_failures < 1:
-        raise ValueError(f"evaluate_on_cell max_consecutive_failures={max_consecutive_failures!r}: must be an integer >= 1")
+    if (
+        isinstance(max_consecutive_failures, bool)
+        or not isinstance(max_consecutive_failures, int)
+        or max_consecutive_failures < 1
+    ):
+        raise ValueError(
+            f"evaluate_on_cell max_consecutive_failures={max_consecutive_failures!r}: must be an integer >= 1"
+        )
     if not isinstance(ctx, CellStepContext):
-        raise TypeError("evaluate_on_cell needs a ctx with a cell and keep_going(): run it from a booked slot "
-                        "(`ablations cell book`), not as a sweep trial")
+        raise TypeError(
+            "evaluate_on_cell needs a ctx with a cell and keep_going(): run it from a booked slot "
+            "(`ablations cell book`), not as a sweep trial"
+        )
     torch.set_num_threads(max(1, int(ctx.cpus)))
     sc = scale_named(ctx.scale)
     names = list(model_paths)
     ledger = Ledger(ctx.checkpoint_dir / LEDGER)
     started = ledger.of("job")
     if started and started[0]["models"] != names:
-        raise ValueError(f"evaluate_on_cell: this job was started with models {started[0]['models']}, not {names}; "
-                         "book a new job to evaluate other models")
+        raise ValueError(
+            f"evaluate_on_cell: this job was started with models {started[0]['models']}, not {names}; "
+            "book a new job to evaluate other models"
+        )
     if not started:
         ledger.append({"type": "job", "models": names, "picks": picks, "epochs": epochs})
     session = len(ledger.of("session"))
     ledger.append({"type": "session", "n": session, "picks_before": len(ledger.picks)})
     cell = ctx.cell
-    policies = {n: GraspPolicy(load_model(p), workspace=cell.workspace, n_angles_deploy=n_angles_deploy,
-                               n_angles_model=sc.n_angles) for n, p in model_paths.items()}
-    ctx.log_params({"models": names, "picks_target": picks, "epochs_target": epochs,
-                    "max_consecutive_failures": max_consecutive_failures, "n_angles_deploy": n_angles_deploy})
-    run = _Session(ctx=ctx, cell=cell, ledger=ledger, policies=policies, session=session, record=record,
-                   max_failures=max_consecutive_failures)
+    policies = {
+        n: GraspPolicy(
+            load_model(p), workspace=cell.workspace, n_angles_deploy=n_angles_deploy, n_angles_model=sc.n_angles
+        )
+        for n, p in model_paths.items()
+    }
+    ctx.log_params(
+        {
+            "models": names,
+            "picks_target": picks,
+            "epochs_target": epochs,
+            "max_consecutive_failures": max_consecutive_failures,
+            "n_angles_deploy": n_angles_deploy,
+        }
+    )
+    run = _Session(
+        ctx=ctx,
+        cell=cell,
+        ledger=ledger,
+        policies=policies,
+        session=session,
+        record=record,
+        max_failures=max_consecutive_failures,
+    )
     status, fault = run.loop(picks=picks, epochs=epochs)
     ctx.log_artifact(ledger.path, "ledger")
     scores = _scores(ledger, names)
-    result: dict[str, Any] = {"status": status, "fault": fault, "picks_done": len(ledger.picks),
-                              "epochs_done": ledger.epochs_done, "picks_this_session": run.picks_made,
-                              "sessions": session + 1, "table": {}}
+    result: dict[str, Any] = {
+        "role": EVALUATION_ROLE,
+        "status": status,
+        "fault": fault,
+        "picks_done": len(ledger.picks),
+        "epochs_done": ledger.epochs_done,
+        "picks_this_session": run.picks_made,
+        "sessions": session + 1,
+        "table": {},
+    }
     for n, s in scores.items():
         m = s.metrics(n)
         ctx.log_metrics(m)
@@ -212,27 +251,41 @@ class _Session:
     _rrd: Path | None = None
 
     def _done(self, picks: int | None, epochs: int | None) -> bool:
-        return (picks is not None and len(self.ledger.picks) >= picks) or \
-            (epochs is not None and self.ledger.epochs_done >= epochs)
+        return (picks is not None and len(self.ledger.picks) >= picks) or (
+            epochs is not None and self.ledger.epochs_done >= epochs
+        )
 
     def loop(self, *, picks: int | None, epochs: int | None) -> tuple[str, dict[str, Any] | None]:
-        names = list(self.policies)
         led = self.ledger
+
+        def stop(_made: int) -> str | None:  # asked before every observation, the slot's clock included
+            if self._done(picks, epochs):
+                return "done"
+            if not self.ctx.keep_going(picks_done=len(led.picks), epochs_done=led.epochs_done):
+                return "paused"
+            return None
+
         try:
             while True:
-                if self._done(picks, epochs):
-                    return "done", None
-                if not self.ctx.keep_going(picks_done=len(led.picks), epochs_done=led.epochs_done):
-                    return "paused", None
                 epoch = led.open_epoch()
                 try:
                     if epoch is None:
-                        self._check_not_stuck()
-                        self.cell.reset_scene()
-                        n = len(led.of("epoch"))
-                        led.append({"type": "epoch", "epoch": n, "model": names[n % len(names)], "session": self.session})
+                        if (reason := stop(0)) is not None:
+                            return reason, None
+                        self._start_epoch()
                         continue
-                    self._step(epoch)
+                    policy = self.policies[epoch["model"]]
+                    run = pick_epoch(
+                        self.cell,
+                        policy,
+                        max_consecutive_failures=self.max_failures,
+                        stop=stop,
+                        failures=led.failures_in_a_row(epoch["epoch"]),  # a resumed epoch goes on counting
+                        on_pick=functools.partial(self._picked, epoch, policy),
+                    )
+                    if run.end not in EPOCH_ENDS:
+                        return run.end, None
+                    self._end_epoch(epoch, run.end)
                 except CellFault as exc:
                     fault = {"kind": exc.kind.value, "message": exc.message, "recoverable": exc.recoverable}
                     led.append({"type": "fault", "session": self.session, **fault})
@@ -242,45 +295,65 @@ class _Session:
         finally:
             self._close_recorder()
 
-    def _check_not_stuck(self) -> None:
-        ends = self.ledger.of("epoch_end")[-_MAX_EMPTY_EPOCHS:]
-        if len(ends) == _MAX_EMPTY_EPOCHS and all(e["end"] == "empty" and e["picks"] == 0 for e in ends):
-            raise RuntimeError(f"evaluate_on_cell: {_MAX_EMPTY_EPOCHS} scenes in a row were empty after a reset; "
-                               "check the cell's reset sequence")
+    def _start_epoch(self) -> None:
+        """Reset the scene and open the next epoch, for the next model in turn."""
+        led, names = self.ledger, list(self.policies)
+        check_scenes_come_full(
+            [(e["end"], e["picks"]) for e in led.of("epoch_end")],
+            who="evaluate_on_cell",
+            hint="check the cell's reset sequence",
+        )
+        self.cell.reset_scene()
+        n = len(led.of("epoch"))
+        led.append({"type": "epoch", "epoch": n, "model": names[n % len(names)], "session": self.session})
 
-    def _step(self, epoch: dict[str, Any]) -> None:
+    def _picked(self, epoch: dict[str, Any], policy: GraspPolicy, obs: Any, grasp: Any, outcome: Any) -> None:
+        """Append a measured pick to the ledger, then log and record it."""
         led, e, name = self.ledger, epoch["epoch"], epoch["model"]
-        obs = self.cell.observe()
-        if not obs.depth_m.flags.writeable:  # arrays shipped from the hardware actor arrive read-only
-            obs.depth_m = obs.depth_m.copy()
-        if is_empty(obs):
-            self._end_epoch(epoch, "empty")
-            return
-        policy = self.policies[name]
-        grasp = policy(obs)
-        outcome = self.cell.pick(grasp)
         index = len(led.picks)
         k = sum(1 for p in led.picks if p["epoch"] == e)
-        led.append({"type": "pick", "i": index, "epoch": e, "k": k, "model": name, "session": self.session,
-                    "success": bool(outcome.success), "row": grasp.row, "col": grasp.col,
-                    "angle_index": grasp.angle_index, "n_angles": grasp.n_angles, "score": grasp.score,
-                    "pose": [float(v) for v in outcome.pose]})
+        led.append(
+            {
+                "type": "pick",
+                "i": index,
+                "epoch": e,
+                "k": k,
+                "model": name,
+                "session": self.session,
+                "success": bool(outcome.success),
+                "row": grasp.row,
+                "col": grasp.col,
+                "angle_index": grasp.angle_index,
+                "n_angles": grasp.n_angles,
+                "score": grasp.score,
+                "pose": [float(v) for v in outcome.pose],
+            }
+        )
         self.picks_made += 1
-        self.ctx.log_metrics({"pick_success": float(outcome.success), f"{name}_pick_success": float(outcome.success),
-                              "pick_epoch": float(e)}, step=index)
+        self.ctx.log_metrics(
+            {
+                "pick_success": float(outcome.success),
+                f"{name}_pick_success": float(outcome.success),
+                "pick_epoch": float(e),
+            },
+            step=index,
+        )
         if self.record:
             self._recorder_for(epoch).log_pick(
-                index=k, obs=obs, grasp=grasp, outcome=outcome,
+                index=k,
+                obs=obs,
+                grasp=grasp,
+                outcome=outcome,
                 affordance=policy.scores(obs.depth_m)[grasp.angle_index],
-                scene=obs.info.get("scene") if hasattr(obs.info.get("scene"), "to_mesh") else None)
-        if led.failures_in_a_row(e) >= self.max_failures:
-            self._end_epoch(epoch, "failures")
+                scene=obs.info.get("scene") if hasattr(obs.info.get("scene"), "to_mesh") else None,
+            )
 
     def _end_epoch(self, epoch: dict[str, Any], end: str) -> None:
         led, e, name = self.ledger, epoch["epoch"], epoch["model"]
         made = [p for p in led.picks if p["epoch"] == e]
-        led.append({"type": "epoch_end", "epoch": e, "model": name, "end": end, "picks": len(made),
-                    "session": self.session})
+        led.append(
+            {"type": "epoch_end", "epoch": e, "model": name, "end": end, "picks": len(made), "session": self.session}
+        )
         self._close_recorder()
         score = _scores(led, list(self.policies))[name]
         self.ctx.log_metrics(score.metrics(name), step=e)
@@ -307,8 +380,11 @@ def summarise_ledger(path: Path | str) -> dict[str, Any]:
     ledger = Ledger(Path(path))
     job = ledger.of("job")
     names = job[0]["models"] if job else sorted({p["model"] for p in ledger.picks})
-    out: dict[str, Any] = {"picks": len(ledger.picks), "epochs": ledger.epochs_done,
-                           "indices": [p["i"] for p in ledger.picks]}
+    out: dict[str, Any] = {
+        "picks": len(ledger.picks),
+        "epochs": ledger.epochs_done,
+        "indices": [p["i"] for p in ledger.picks],
+    }
     for n, s in _scores(ledger, names).items():
         out[n] = s.metrics(n) | {"successes": s.successes, "epochs": s.epochs}
     out["mean_success"] = float(np.mean([p["success"] for p in ledger.picks])) if ledger.picks else float("nan")

@@ -4,8 +4,9 @@
 each has its N picks, and keeps the first N in episode order: the same picks whether one actor ran them
 or sixty-four. ``run_bank`` has every model pick once from every state of a bank, in shards. Both take a
 ``map_fn`` (a ctx's ``map``, a pool of actors on the platform) and return ``PickRecord`` rows;
-``model_summary`` and ``paired_summary`` turn those into the statistics the design supports, and
-``write_outcomes`` into the Parquet table that reports and notebooks read.
+``model_summary`` and ``paired_summary`` turn those into the statistics the design supports,
+``write_outcomes`` into the Parquet table that reports and notebooks read, and ``report_evaluation`` into
+the step's result: ``role: evaluation``, a ``table`` of each model's success, and the statistics.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from grasping.context import StepContext
+from grasping.episode import EVALUATION_ROLE
 from grasping.evaluation import MODES, BankJob, EpisodeJob, EvalSetup, EvalWorker, JobResult, PickRecord
 from grasping.sim.bank import BankState
 from grasping.stats import (
@@ -43,8 +45,13 @@ def _serial_map(fn: Callable, items: Iterable, **_: Any) -> list:
 
 
 def run_episodes(
-    *, setup: EvalSetup, picks: int, map_fn: MapFn | None = None, num_workers: int | None = None,
-    record_episodes: int = 0, on_wave: Callable[[dict[str, int]], None] | None = None,
+    *,
+    setup: EvalSetup,
+    picks: int,
+    map_fn: MapFn | None = None,
+    num_workers: int | None = None,
+    record_episodes: int = 0,
+    on_wave: Callable[[dict[str, int]], None] | None = None,
     worker: EvalWorker | None = None,
 ) -> tuple[dict[str, list[PickRecord]], dict[tuple[str, int], bytes], list[JobResult]]:
     """Each model's first ``picks`` picks over episodes 0, 1, 2, ... (every model the same episodes).
@@ -77,8 +84,10 @@ def run_episodes(
             n = max(1, math.ceil((picks - got) / max(rate, 1.0) * share))
             if not seen and num_workers:
                 n = max(n, math.ceil(num_workers / len(models)))
-            wave += [EpisodeJob(model=m, episode=e, record=e < record_episodes)
-                     for e in range(next_episode[m], next_episode[m] + n)]
+            wave += [
+                EpisodeJob(model=m, episode=e, record=e < record_episodes)
+                for e in range(next_episode[m], next_episode[m] + n)
+            ]
             next_episode[m] += n
         if not wave:
             break
@@ -101,7 +110,11 @@ def run_episodes(
 
 
 def run_bank(
-    *, setup: EvalSetup, states: Sequence[BankState], map_fn: MapFn | None = None, num_workers: int | None = None,
+    *,
+    setup: EvalSetup,
+    states: Sequence[BankState],
+    map_fn: MapFn | None = None,
+    num_workers: int | None = None,
     shard: int = BANK_SHARD,
 ) -> tuple[dict[str, list[PickRecord]], list[JobResult]]:
     """Every model's pick on every state, by model in state order, and every job's result."""
@@ -133,8 +146,16 @@ def model_summary(rows: Sequence[PickRecord], *, seed: int = 0) -> dict[str, flo
         clusters[r.cluster][1] += 1
     counts = list(clusters.values())
     blo, bhi = cluster_bootstrap_interval([c[0] for c in counts], [c[1] for c in counts], seed=seed)
-    return {"picks": float(n), "successes": float(k), "success_rate": k / n if n else float("nan"),
-            "ci_low": lo, "ci_high": hi, "boot_ci_low": blo, "boot_ci_high": bhi, "clusters": float(len(counts))}
+    return {
+        "picks": float(n),
+        "successes": float(k),
+        "success_rate": k / n if n else float("nan"),
+        "ci_low": lo,
+        "ci_high": hi,
+        "boot_ci_low": blo,
+        "boot_ci_high": bhi,
+        "clusters": float(len(counts)),
+    }
 
 
 def paired_summary(first: Sequence[PickRecord], second: Sequence[PickRecord], *, seed: int = 0) -> dict[str, float]:
@@ -155,10 +176,20 @@ def paired_summary(first: Sequence[PickRecord], second: Sequence[PickRecord], *,
     n = len(units)
     lo, hi = paired_interval(both, only_a, only_b, neither)
     blo, bhi = paired_bootstrap_interval(x, y, [a_by[u].cluster for u in units], seed=seed)
-    return {"n": float(n), "diff": (only_a - only_b) / n if n else float("nan"), "ci_low": lo, "ci_high": hi,
-            "boot_ci_low": blo, "boot_ci_high": bhi, "mcnemar_p": mcnemar_exact_p(only_a, only_b),
-            "only_first": float(only_a), "only_second": float(only_b), "both": float(both),
-            "neither": float(neither), "mdd80": paired_mdd(n, (only_a + only_b) / n if n else 0.0)}
+    return {
+        "n": float(n),
+        "diff": (only_a - only_b) / n if n else float("nan"),
+        "ci_low": lo,
+        "ci_high": hi,
+        "boot_ci_low": blo,
+        "boot_ci_high": bhi,
+        "mcnemar_p": mcnemar_exact_p(only_a, only_b),
+        "only_first": float(only_a),
+        "only_second": float(only_b),
+        "both": float(both),
+        "neither": float(neither),
+        "mdd80": paired_mdd(n, (only_a + only_b) / n if n else 0.0),
+    }
 
 
 def pairs(models: Sequence[str]) -> list[tuple[str, str]]:
@@ -174,8 +205,11 @@ def write_outcomes(path: Path, rows: Iterable[PickRecord]) -> Path:
 
     names = [f.name for f in fields(PickRecord)]
     data = [asdict(r) for r in rows]
-    table = pa.table({name: [d[name] for d in data] for name in names}) if data else pa.table(
-        {name: pa.array([], type=pa.float64()) for name in names})
+    table = (
+        pa.table({name: [d[name] for d in data] for name in names})
+        if data
+        else pa.table({name: pa.array([], type=pa.float64()) for name in names})
+    )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, path)
@@ -188,11 +222,13 @@ def costs(results: Sequence[JobResult]) -> dict[str, float]:
     policy = float(np.sum([r.policy_s for r in rows])) if rows else 0.0
     sim = float(np.sum([r.sim_s for r in rows])) if rows else 0.0
     cpu = float(np.sum([res.cpu_s for res in results]))
-    return {"policy_share": policy / (policy + sim) if policy + sim > 0 else float("nan"),
-            "picks_per_cpu_s": len(rows) / cpu if cpu > 0 else float("nan"),
-            "ms_per_pick_policy": 1e3 * policy / len(rows) if rows else float("nan"),
-            "ms_per_pick_sim": 1e3 * sim / len(rows) if rows else float("nan"),
-            "actor_processes": float(len({res.pid for res in results}))}
+    return {
+        "policy_share": policy / (policy + sim) if policy + sim > 0 else float("nan"),
+        "picks_per_cpu_s": len(rows) / cpu if cpu > 0 else float("nan"),
+        "ms_per_pick_policy": 1e3 * policy / len(rows) if rows else float("nan"),
+        "ms_per_pick_sim": 1e3 * sim / len(rows) if rows else float("nan"),
+        "actor_processes": float(len({res.pid for res in results})),
+    }
 
 
 PROXY_PROTOCOLS = {"human": "", "teacher": "teacher_angle_"}
@@ -204,8 +240,9 @@ PROXY_STATISTICS = {"last": "proxy_success_rate", "ema": "proxy_success_rate_ema
 ``ema`` the paper's exponential moving average (alpha 0.8) over its epochs."""
 
 
-def proxy_verdicts(*, first: Mapping[str, Any], second: Mapping[str, Any], protocols: Sequence[str],
-                   statistics: Sequence[str]) -> dict[str, float]:
+def proxy_verdicts(
+    *, first: Mapping[str, Any], second: Mapping[str, Any], protocols: Sequence[str], statistics: Sequence[str]
+) -> dict[str, float]:
     """The proxy's difference first - second (from the two models' training results) under each judging
     protocol and statistic, as ``proxy_<protocol>_<statistic>``; absent where a result lacks the rate."""
     out = {}
@@ -222,12 +259,19 @@ def proxy_verdicts(*, first: Mapping[str, Any], second: Mapping[str, Any], proto
     return out
 
 
-def report_evaluation(ctx: StepContext, *, mode: str, by_model: dict[str, list[PickRecord]], jobs: list,
-                       wall_s: float, score_with_proxy: bool,
-                       compare: Sequence[tuple[str, str]] | None = None,
-                       trained: Mapping[str, Mapping[str, Any]] | None = None,
-                       proxy_protocols: Sequence[str] = tuple(PROXY_PROTOCOLS),
-                       proxy_statistics: Sequence[str] = tuple(PROXY_STATISTICS)) -> dict[str, Any]:
+def report_evaluation(
+    ctx: StepContext,
+    *,
+    mode: str,
+    by_model: dict[str, list[PickRecord]],
+    jobs: list,
+    wall_s: float,
+    score_with_proxy: bool,
+    compare: Sequence[tuple[str, str]] | None = None,
+    trained: Mapping[str, Mapping[str, Any]] | None = None,
+    proxy_protocols: Sequence[str] = tuple(PROXY_PROTOCOLS),
+    proxy_statistics: Sequence[str] = tuple(PROXY_STATISTICS),
+) -> dict[str, Any]:
     """Per-model and per-pair statistics as metrics and result, every pick as ``outcomes.parquet``;
     ``compare``: the pairs (first, second) to difference, default every pair (``pairs``). ``trained``:
     each model's training result, from which every pair also gets the proxy's difference under each of
@@ -235,27 +279,40 @@ def report_evaluation(ctx: StepContext, *, mode: str, by_model: dict[str, list[P
     rows = [r for name in by_model for r in by_model[name]]
     ctx.log_artifact(write_outcomes(ctx.workdir / OUTCOMES_FILE, rows))
     table: dict[str, Any] = {}
-    result: dict[str, Any] = {"mode": mode, "wall_s": wall_s, "models": list(by_model)}
+    result: dict[str, Any] = {"role": EVALUATION_ROLE, "mode": mode, "wall_s": wall_s, "models": list(by_model)}
     for name, picked in by_model.items():
         summary = model_summary(picked)
         ctx.log_metrics({f"{name}_{k}": v for k, v in summary.items()})
         table[f"{name}_success"] = summary["success_rate"]
         table[f"{name}_95ci"] = f"{summary['ci_low']:.3f}-{summary['ci_high']:.3f}"
         table[f"{name}_picks"] = int(summary["picks"])
-        result.update({f"{name}_success_rate": summary["success_rate"], f"{name}_attempts": int(summary["picks"]),
-                       f"{name}_ci": [summary["ci_low"], summary["ci_high"]],
-                       f"{name}_boot_ci": [summary["boot_ci_low"], summary["boot_ci_high"]],
-                       f"{name}_{'episodes' if mode == 'episodes' else 'clusters'}": int(summary["clusters"])})
+        result.update(
+            {
+                f"{name}_success_rate": summary["success_rate"],
+                f"{name}_attempts": int(summary["picks"]),
+                f"{name}_ci": [summary["ci_low"], summary["ci_high"]],
+                f"{name}_boot_ci": [summary["boot_ci_low"], summary["boot_ci_high"]],
+                f"{name}_{'episodes' if mode == 'episodes' else 'clusters'}": int(summary["clusters"]),
+            }
+        )
     if mode == "bank":
         paired: dict[str, dict[str, float]] = {}
-        for first, second in (pairs(list(by_model)) if compare is None else compare):
+        for first, second in pairs(list(by_model)) if compare is None else compare:
             if first not in by_model or second not in by_model:
-                raise ValueError(f"evaluate_in_sim pairs: [{first!r}, {second!r}] names a model this evaluation "
-                                 f"did not judge; it judged {', '.join(by_model)}")
+                raise ValueError(
+                    f"evaluate_in_sim pairs: [{first!r}, {second!r}] names a model this evaluation "
+                    f"did not judge; it judged {', '.join(by_model)}"
+                )
             summary = paired_summary(by_model[first], by_model[second])
             if trained and first in trained and second in trained:
-                summary.update(proxy_verdicts(first=trained[first], second=trained[second],
-                                              protocols=proxy_protocols, statistics=proxy_statistics))
+                summary.update(
+                    proxy_verdicts(
+                        first=trained[first],
+                        second=trained[second],
+                        protocols=proxy_protocols,
+                        statistics=proxy_statistics,
+                    )
+                )
             paired[f"{first} vs {second}"] = summary
             ctx.log_metrics({f"paired/{first} vs {second}/{k}": v for k, v in summary.items() if np.isfinite(v)})
         result["paired"] = paired
@@ -286,21 +343,33 @@ def proxy_agreement(rows: list[PickRecord]) -> dict[str, float]:
         return {"proxy_picks": 0}
     probs = np.array([r.proxy_prob for r in scored])
     actual = np.array([float(r.success) for r in scored])
-    return {"proxy_balanced_accuracy": balanced_accuracy_from(probs, actual),
-            "proxy_accuracy": float(((probs > 0.5) == (actual > 0.5)).mean()),
-            "proxy_mean_prob": float(probs.mean()), "proxy_picks": len(scored)}
+    return {
+        "proxy_balanced_accuracy": balanced_accuracy_from(probs, actual),
+        "proxy_accuracy": float(((probs > 0.5) == (actual > 0.5)).mean()),
+        "proxy_mean_prob": float(probs.mean()),
+        "proxy_picks": len(scored),
+    }
 
 
 INFERENCE = ("local", "served")
 """Where an evaluation's models run: in every actor, or in one batching service (``ctx.serve``)."""
 
 
-def evaluation_problem(*, mode: Any, picks: Any, models: Any, record_episodes: Any, inference: Any = "local",
-                       proxy_protocols: Any = tuple(PROXY_PROTOCOLS),
-                       proxy_statistics: Any = tuple(PROXY_STATISTICS)) -> tuple[str, str] | None:
+def evaluation_problem(
+    *,
+    mode: Any,
+    picks: Any,
+    models: Any,
+    record_episodes: Any,
+    inference: Any = "local",
+    proxy_protocols: Any = tuple(PROXY_PROTOCOLS),
+    proxy_statistics: Any = tuple(PROXY_STATISTICS),
+) -> tuple[str, str] | None:
     """The first bad parameter of an evaluation as (field, what is allowed), or None."""
-    for field, given, allowed in (("proxy_protocols", proxy_protocols, PROXY_PROTOCOLS),
-                                  ("proxy_statistics", proxy_statistics, PROXY_STATISTICS)):
+    for field, given, allowed in (
+        ("proxy_protocols", proxy_protocols, PROXY_PROTOCOLS),
+        ("proxy_statistics", proxy_statistics, PROXY_STATISTICS),
+    ):
         if not isinstance(given, (list, tuple)) or not given:
             return field, f"{given!r}: must be a non-empty list; allowed names: {', '.join(allowed)}"
         for name in given:
@@ -315,8 +384,10 @@ def evaluation_problem(*, mode: Any, picks: Any, models: Any, record_episodes: A
     if mode == "episodes" and picks is None:
         return "picks", "episodes mode needs picks (picks per model, e.g. 25000 as in the paper)"
     if not isinstance(models, (list, tuple)) or not models or len(set(models)) != len(models):
-        return "models", (f"{models!r}: must be a non-empty list of distinct upstream stage names "
-                          "(or registered models, models:/NAME@ALIAS)")
+        return "models", (
+            f"{models!r}: must be a non-empty list of distinct upstream stage names "
+            "(or registered models, models:/NAME@ALIAS)"
+        )
     if isinstance(record_episodes, bool) or not isinstance(record_episodes, int) or record_episodes < 0:
         return "record_episodes", f"{record_episodes!r}: must be an integer >= 0"
     return None
