@@ -18,8 +18,16 @@ from typing import Any
 
 from dashboards.browser import chromium
 
-_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
-          "--disable-component-update", "--disable-sync", "--remote-debugging-pipe")
+_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--remote-debugging-pipe",
+)
 
 
 class ChromiumError(RuntimeError):
@@ -38,14 +46,26 @@ class Browser:
         # a small Python moves the pipe ends to the descriptors chromium reads (3) and writes (4) and
         # becomes chromium (a shell cannot: dash redirects only descriptors 0-9; preexec_fn is unsafe in
         # a process with threads, as a test's is)
-        trampoline = (f"import os, sys; os.dup2({to_chrome_r}, 3); os.dup2({from_chrome_w}, 4); "
-                      "os.execv(sys.argv[1], sys.argv[1:])")
+        trampoline = (
+            f"import os, sys; os.dup2({to_chrome_r}, 3); os.dup2({from_chrome_w}, 4); "
+            "os.execv(sys.argv[1], sys.argv[1:])"
+        )
         self._log = tempfile.TemporaryFile()
         self._proc = subprocess.Popen(
-            [sys.executable, "-c", trampoline, chromium(), *_FLAGS, f"--user-data-dir={self._profile.name}",
-             "about:blank"],
-            pass_fds=(to_chrome_r, from_chrome_w), env={**os.environ, "TZ": "UTC"},
-            stdout=subprocess.DEVNULL, stderr=self._log)  # fmt: skip
+            [
+                sys.executable,
+                "-c",
+                trampoline,
+                chromium(),
+                *_FLAGS,
+                f"--user-data-dir={self._profile.name}",
+                "about:blank",
+            ],
+            pass_fds=(to_chrome_r, from_chrome_w),
+            env={**os.environ, "TZ": "UTC"},
+            stdout=subprocess.DEVNULL,
+            stderr=self._log,
+        )
         os.close(to_chrome_r)
         os.close(from_chrome_w)
         self._next_id, self._buffer = 0, b""
@@ -81,7 +101,7 @@ class Browser:
         self._log.seek(0)
         return self._log.read().decode(errors="replace")[-2000:]
 
-    def open(self, url: str) -> "Page":
+    def open(self, url: str) -> Page:
         target = self.call("Target.createTarget", {"url": "about:blank"})["targetId"]
         session = self.call("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
         page = Page(self, session)
@@ -103,7 +123,7 @@ class Browser:
         self._log.close()
         self._profile.cleanup()
 
-    def __enter__(self) -> "Browser":
+    def __enter__(self) -> Browser:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -117,8 +137,11 @@ class Page:
         self.browser, self.session = browser, session
 
     def evaluate(self, expression: str) -> Any:
-        result = self.browser.call("Runtime.evaluate", {"expression": expression, "awaitPromise": True,
-                                                        "returnByValue": True}, session=self.session)
+        result = self.browser.call(
+            "Runtime.evaluate",
+            {"expression": expression, "awaitPromise": True, "returnByValue": True},
+            session=self.session,
+        )
         if "exceptionDetails" in result:
             details = result["exceptionDetails"]
             raise ChromiumError(f"{expression[:80]}: {details.get('exception', {}).get('description', details)}")
@@ -139,9 +162,11 @@ class Page:
 
     def fill(self, element_id: str, value: str) -> None:
         """Set a field as typing would: its value, then the input and change events."""
-        self.evaluate(f"(() => {{ const e = document.getElementById({json.dumps(element_id)}); "
-                      f"e.value = {json.dumps(value)}; e.dispatchEvent(new Event('input', {{bubbles: true}})); "
-                      f"e.dispatchEvent(new Event('change', {{bubbles: true}})); }})()")
+        self.evaluate(
+            f"(() => {{ const e = document.getElementById({json.dumps(element_id)}); "
+            f"e.value = {json.dumps(value)}; e.dispatchEvent(new Event('input', {{bubbles: true}})); "
+            f"e.dispatchEvent(new Event('change', {{bubbles: true}})); }})()"
+        )
 
     def click(self, selector: str) -> None:
         self.evaluate(f"document.querySelector({json.dumps(selector)}).click()")

@@ -28,9 +28,16 @@ def model_bytes(tmp: Path, *, seed: int, name: str) -> bytes:
 
 def smoke_setup(tmp: Path, *, seed: int = 0) -> EvalSetup:
     """Two untrained models in the smoke cell."""
-    return EvalSetup(sim=SimConfig.preset("smoke"), seed=seed, n_angles=64, n_angles_deploy=16,
-                     models={"teacher": model_bytes(tmp, seed=1, name="teacher"),
-                             "student": model_bytes(tmp, seed=2, name="student")})
+    return EvalSetup(
+        sim=SimConfig.preset("smoke"),
+        seed=seed,
+        n_angles=64,
+        n_angles_deploy=16,
+        models={
+            "teacher": model_bytes(tmp, seed=1, name="teacher"),
+            "student": model_bytes(tmp, seed=2, name="student"),
+        },
+    )
 
 
 class DiesOnceWorker(EvalWorker):

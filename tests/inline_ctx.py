@@ -102,20 +102,35 @@ class InlineContext:
             raise ValueError(f"{field}: {uri!r}: no such registered model alias")
         return self.registered[uri]
 
-    def map(self, fn: Callable[[Any], Any], items: Iterable[Any], *, num_workers: int | None = None,
-            on_done: Callable[[Any, Any], None] | None = None) -> list[Any]:
+    def map(
+        self,
+        fn: Callable[[Any], Any],
+        items: Iterable[Any],
+        *,
+        num_workers: int | None = None,
+        on_done: Callable[[Any, Any], None] | None = None,
+    ) -> list[Any]:
         items = list(items)
         out = [fn(item) for item in items]
         for item, result in zip(items, out) if on_done is not None else ():
             on_done(item, result)
         return out
 
-    def serve(self, factory: Callable[[], Callable[[list], list]], *, max_batch: int = 64,
-              max_wait_ms: float = 2.0) -> Any:
+    def serve(
+        self, factory: Callable[[], Callable[[list], list]], *, max_batch: int = 64, max_wait_ms: float = 2.0
+    ) -> Any:
         return contextlib.nullcontext(factory())
 
-    def map_batches(self, fn_class: type, *, dataset: Path, fn_kwargs: Mapping[str, Any], columns: list[str],
-                    rows_per_batch: int = 64, num_workers: int | None = None) -> list[dict[str, Any]]:
+    def map_batches(
+        self,
+        fn_class: type,
+        *,
+        dataset: Path,
+        fn_kwargs: Mapping[str, Any],
+        columns: list[str],
+        rows_per_batch: int = 64,
+        num_workers: int | None = None,
+    ) -> list[dict[str, Any]]:
         from grasping.data import iter_row_batches
 
         fn = fn_class(**fn_kwargs)

@@ -18,6 +18,7 @@ import numpy as np
 from grasping.real.arm import top_down_pose
 from grasping.real.heightmap import Intrinsics
 
+
 class URCapServer:
     """A gripper on a socket: the test's stand-in for the URCap on the robot controller."""
 
@@ -25,7 +26,18 @@ class URCapServer:
         self.newline = newline
         self.object_at = object_at  # finger position where an object blocks the fingers (None: nothing)
         self.full_stroke_s = full_stroke_s
-        self.regs = {"ACT": 0, "ATR": 0, "GTO": 0, "PRE": 0, "POS": 0, "SPE": 255, "FOR": 150, "STA": 0, "OBJ": 0, "FLT": 0}
+        self.regs = {
+            "ACT": 0,
+            "ATR": 0,
+            "GTO": 0,
+            "PRE": 0,
+            "POS": 0,
+            "SPE": 255,
+            "FOR": 150,
+            "STA": 0,
+            "OBJ": 0,
+            "FLT": 0,
+        }
         self.activated_at = None
         self.target = 0
         self.pos = 0.0
@@ -112,8 +124,22 @@ class URCapServer:
         self.srv.close()
 
 
-MOTION_COMMANDS = {"moveL", "moveJ", "moveJ_IK", "moveL_FK", "speedL", "speedJ", "servoL", "servoJ", "movePath",
-                   "moveUntilContact", "forceMode", "jogStart"}
+MOTION_COMMANDS = {
+    "moveL",
+    "moveJ",
+    "moveJ_IK",
+    "moveL_FK",
+    "speedL",
+    "speedJ",
+    "servoL",
+    "servoJ",
+    "movePath",
+    "moveUntilContact",
+    "forceMode",
+    "jogStart",
+}
+
+
 class _Status:
     def __init__(self, op_id, running):
         self._id, self._running = op_id, running
@@ -184,7 +210,11 @@ class RecordingRTDE:
         if self.polls_left > 0:
             self.polls_left -= 1
             if self.polls_left == 0 and self.target is not None:
-                self.pose = list(self.target) if self.arrive else [self.target[0], self.target[1], self.target[2] + 0.03, *self.target[3:]]
+                self.pose = (
+                    list(self.target)
+                    if self.arrive
+                    else [self.target[0], self.target[1], self.target[2] + 0.03, *self.target[3:]]
+                )
                 self.target = None
             return _Status(self.op_id, True)
         return _Status(self.op_id, False)
@@ -217,6 +247,7 @@ class RecordingRTDE:
     def __getattr__(self, name):  # any other call is recorded too, so "nothing was sent" covers everything
         def record(*args):
             self._rec(name, *args)
+
         return record
 
     def sent_motions(self):
@@ -236,7 +267,9 @@ def looking_down(position, *, yaw_deg=95.0, tilt_x_deg=8.0, tilt_y_deg=-5.0) -> 
     """A camera pose over the table: optical axis down, then turned and tilted by the given angles."""
     down = np.diag([1.0, -1.0, -1.0])
     t = np.eye(4)
-    t[:3, :3] = rot("z", math.radians(yaw_deg)) @ rot("x", math.radians(tilt_x_deg)) @ rot("y", math.radians(tilt_y_deg)) @ down
+    t[:3, :3] = (
+        rot("z", math.radians(yaw_deg)) @ rot("x", math.radians(tilt_x_deg)) @ rot("y", math.radians(tilt_y_deg)) @ down
+    )
     t[:3, 3] = position
     return t
 

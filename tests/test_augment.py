@@ -125,9 +125,21 @@ def test_config_validation_and_presets():
 def bar_table(n: int = 6, n_angles: int = N_ANGLES) -> GraspTable:
     ks = [(3 * i) % N_ANGLES for i in range(n)]
     return GraspTable.from_attempts(
-        [Attempt(scene_id=f"s{i}", depth_m=bar_scene(k), row=30, col=41, angle_index=k * (n_angles // N_ANGLES),
-                 n_angles=n_angles, success=bool(i % 2), source="human") for i, k in enumerate(ks)],
-        workspace=Workspace(size_px=SIZE), n_angles=n_angles,
+        [
+            Attempt(
+                scene_id=f"s{i}",
+                depth_m=bar_scene(k),
+                row=30,
+                col=41,
+                angle_index=k * (n_angles // N_ANGLES),
+                n_angles=n_angles,
+                success=bool(i % 2),
+                source="human",
+            )
+            for i, k in enumerate(ks)
+        ],
+        workspace=Workspace(size_px=SIZE),
+        n_angles=n_angles,
     )
 
 

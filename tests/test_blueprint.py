@@ -34,9 +34,16 @@ def episode(tmp_path_factory) -> Path:
     with SimCell(SimConfig.preset("smoke"), seed=0) as cell:
         oracle = HumanLikeOracle(cell, rng=np.random.default_rng(0), n_angles=16)
         with EpisodeRecorder(path, workspace=cell.workspace, name="teacher epoch 0") as rec:
+
             def log(obs, grasp, outcome) -> None:
-                rec.log_pick(index=outcome.info["pick_index"], obs=obs, grasp=grasp, outcome=outcome,
-                             affordance=obs.depth_m / max(float(obs.depth_m.max()), 1e-6), scene=obs.info["scene"])
+                rec.log_pick(
+                    index=outcome.info["pick_index"],
+                    obs=obs,
+                    grasp=grasp,
+                    outcome=outcome,
+                    affordance=obs.depth_m / max(float(obs.depth_m.max()), 1e-6),
+                    scene=obs.info["scene"],
+                )
 
             run_epoch(cell, oracle, max_picks=3, on_pick=log)
     return path

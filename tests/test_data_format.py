@@ -27,7 +27,9 @@ from grasping.types import Attempt
 WS = Workspace(size_px=16)
 
 
-def make_attempts(n: int, *, seed: int = 0, rgb: bool = True, per_scene: int = 2, source: str = "human") -> list[Attempt]:
+def make_attempts(
+    n: int, *, seed: int = 0, rgb: bool = True, per_scene: int = 2, source: str = "human"
+) -> list[Attempt]:
     rng = np.random.default_rng(seed)
     return [
         Attempt(
@@ -188,13 +190,16 @@ def test_table_subset_select_relabel_concat():
     assert sub.scene_id.tolist() == [both.scene_id[9], both.scene_id[0]]
     assert len(both[2:5]) == 3 and len(both[both.success]) == int(both.success.sum())
     n = len(table)
-    pseudo = table.with_labels(rows=np.arange(n), cols=np.arange(n), angles=np.arange(n) % 16, success=True,
-                               source="teacher", n_angles=16)
+    pseudo = table.with_labels(
+        rows=np.arange(n), cols=np.arange(n), angles=np.arange(n) % 16, success=True, source="teacher", n_angles=16
+    )
     assert pseudo.n_angles == 16 and (pseudo.source == "teacher").all() and pseudo.success.all()
     assert pseudo.depth is table.depth or np.shares_memory(pseudo.depth, table.depth)
     assert table.source[0] == "human" and table.n_angles == 64  # the original is untouched
     with pytest.raises(ValueError, match="angle_index.*16.*\\[0, 15\\]"):
-        table.with_labels(rows=np.zeros(n), cols=np.zeros(n), angles=np.full(n, 16), success=True, source="teacher", n_angles=16)
+        table.with_labels(
+            rows=np.zeros(n), cols=np.zeros(n), angles=np.full(n, 16), success=True, source="teacher", n_angles=16
+        )
     with pytest.raises(ValueError, match="n_angles=16"):
         GraspTable.concat([table, pseudo])
     with pytest.raises(ValueError):
@@ -206,7 +211,11 @@ def test_split_by_scene_is_seeded_disjoint_and_order_independent():
     parts = split_by_scene(table, fractions={"train": 0.7, "val": 0.2, "test": 0.1}, seed=4)
     scenes = {k: set(v.scene_id) for k, v in parts.items()}
     assert [len(s) for s in scenes.values()] == [14, 4, 2]
-    assert not (scenes["train"] & scenes["val"]) and not (scenes["train"] & scenes["test"]) and not (scenes["val"] & scenes["test"])
+    assert (
+        not (scenes["train"] & scenes["val"])
+        and not (scenes["train"] & scenes["test"])
+        and not (scenes["val"] & scenes["test"])
+    )
     assert sum(len(p) for p in parts.values()) == 60
     shuffled = table.subset(np.random.default_rng(1).permutation(60))
     again = split_by_scene(shuffled, fractions={"train": 0.7, "val": 0.2, "test": 0.1}, seed=4)

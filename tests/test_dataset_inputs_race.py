@@ -29,8 +29,9 @@ def test_concurrent_first_logs_of_one_dataset_all_land(tmp_path: Path) -> None:
     def log(run_id: str) -> None:
         start.wait()
         try:
-            log_parquet_input(client, run_id=run_id, local_path=data, source_run_id=runs[0],
-                              artifact_path="dataset", context=INPUT)
+            log_parquet_input(
+                client, run_id=run_id, local_path=data, source_run_id=runs[0], artifact_path="dataset", context=INPUT
+            )
         except Exception as e:  # noqa: BLE001 - the test reports every writer's failure
             errors.append(repr(e)[:200])
 

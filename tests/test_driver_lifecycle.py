@@ -22,12 +22,12 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from mlflow import MlflowClient
-
 from ablations.processes import alive, process_start
 from ablations.server import embedded_server, healthy
 from ablations.sweeplock import proven_dead, this_driver
 from ablations.track import TAG_DRIVER, Tracker
+from mlflow import MlflowClient
+
 from tests.test_faults import GATED
 
 TRIALS, HOLD = 4, 2
@@ -58,9 +58,16 @@ class Driver:
         with open(log or self.log, "ab") as out:
             # A driver started from a terminal gets Ctrl-C; one started by a background job inherits SIGINT
             # ignored (POSIX), which Python keeps: reset it so the SIGINT case tests the driver, not the shell.
-            self.procs.append(subprocess.Popen(self.command, env=self.env, stdout=out, stderr=subprocess.STDOUT,
-                                               start_new_session=True,
-                                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)))  # fmt: skip
+            self.procs.append(
+                subprocess.Popen(
+                    self.command,
+                    env=self.env,
+                    stdout=out,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                    preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+                )
+            )
         return self.procs[-1]
 
     def parked(self, timeout_s: float = 240.0) -> None:
@@ -126,8 +133,10 @@ def trial_runs(runs: Path, name: str) -> tuple[list, list]:
     client = MlflowClient(tracking_uri=f"sqlite:///{runs / 'mlflow.db'}")
     exp = client.get_experiment_by_name(name).experiment_id
     found = client.search_runs([exp], max_results=1000)
-    return ([r for r in found if r.data.tags.get("ablations.role") == "trial"],
-            [r for r in found if r.data.tags.get("ablations.role") == "sweep"])  # fmt: skip
+    return (
+        [r for r in found if r.data.tags.get("ablations.role") == "trial"],
+        [r for r in found if r.data.tags.get("ablations.role") == "sweep"],
+    )
 
 
 def test_second_driver_of_one_sweep_is_refused_naming_the_holder(tmp_path: Path, subprocess_env: dict) -> None:
@@ -145,8 +154,9 @@ def test_second_driver_of_one_sweep_is_refused_naming_the_holder(tmp_path: Path,
         assert wait_nothing_left(session=first.proc.pid, marker=str(runs)) == []
     trials, parents = trial_runs(runs, name)
     # Every trial once: the refused driver created no run and killed none of the first one's.
-    assert sorted((r.info.run_name, r.info.status) for r in trials) == [(f"work[i={i},seed=0]", "FINISHED")
-                                                                      for i in range(TRIALS)]  # fmt: skip
+    assert sorted((r.info.run_name, r.info.status) for r in trials) == [
+        (f"work[i={i},seed=0]", "FINISHED") for i in range(TRIALS)
+    ]
     assert [p.info.status for p in parents] == ["FINISHED"]
     assert sorted((first.sig / "completions.txt").read_text().split()) == [str(i) for i in range(TRIALS)]
 
@@ -187,7 +197,11 @@ def test_signal_ends_the_sweep_interrupted_with_its_runs_killed(
         assert not alive(worker)
     trials, parents = trial_runs(runs, name)
     status = sorted((r.info.run_name, r.info.status) for r in trials)
-    assert status == [("work[i=0,seed=0]", "FINISHED"), ("work[i=1,seed=0]", "FINISHED"), ("work[i=2,seed=0]", "KILLED")]
+    assert status == [
+        ("work[i=0,seed=0]", "FINISHED"),
+        ("work[i=1,seed=0]", "FINISHED"),
+        ("work[i=2,seed=0]", "KILLED"),
+    ]
     (killed,) = [r for r in trials if r.info.status == "KILLED"]
     assert "interrupted" in killed.data.tags["ablations.error"]
     assert [p.info.status for p in parents] == ["KILLED"]
@@ -219,9 +233,12 @@ def test_sigkill_of_the_driver_leaves_nothing_and_the_rerun_takes_over(tmp_path:
         assert wait_nothing_left(session=d.proc.pid, marker=str(runs)) == []
     trials, _ = trial_runs(runs, name)
     assert sorted((r.info.run_name, r.info.status) for r in trials) == [
-        ("work[i=0,seed=0]", "FINISHED"), ("work[i=1,seed=0]", "FINISHED"), ("work[i=2,seed=0]", "FINISHED"),
-        ("work[i=2,seed=0]", "KILLED"), ("work[i=3,seed=0]", "FINISHED"),
-    ]  # fmt: skip
+        ("work[i=0,seed=0]", "FINISHED"),
+        ("work[i=1,seed=0]", "FINISHED"),
+        ("work[i=2,seed=0]", "FINISHED"),
+        ("work[i=2,seed=0]", "KILLED"),
+        ("work[i=3,seed=0]", "FINISHED"),
+    ]
 
 
 def test_only_runs_of_drivers_proven_dead_are_marked_killed(tmp_path: Path, mlflow_server: str) -> None:
@@ -252,8 +269,14 @@ def test_only_runs_of_drivers_proven_dead_are_marked_killed(tmp_path: Path, mlfl
         live.wait()
     assert killed == 4 and sorted(r.info.run_name for r in spared) == ["another host", "here, alive"]
     status = {what: tracker.client.get_run(run_id).info.status for what, run_id in ids.items()}
-    assert status == {"untagged": "KILLED", "same runs dir": "KILLED", "here, exited": "KILLED",
-                      "here, pid reused": "KILLED", "here, alive": "RUNNING", "another host": "RUNNING"}  # fmt: skip
+    assert status == {
+        "untagged": "KILLED",
+        "same runs dir": "KILLED",
+        "here, exited": "KILLED",
+        "here, pid reused": "KILLED",
+        "here, alive": "RUNNING",
+        "another host": "RUNNING",
+    }
 
 
 ORPHAN = """\
@@ -273,8 +296,11 @@ def test_an_orphaned_server_is_adopted_then_stopped_by_its_last_user(tmp_path: P
     # (A server whose starter still owns it, as `ablations ui` does, is left running by the sweeps that use
     # it: tests/test_cli_ui_replay.py.)
     root = tmp_path / "runs"
-    orphan = int(subprocess.run([sys.executable, "-c", ORPHAN, str(root)], capture_output=True, text=True,
-                                check=True, timeout=180).stdout.split()[-1])  # fmt: skip
+    orphan = int(
+        subprocess.run(
+            [sys.executable, "-c", ORPHAN, str(root)], capture_output=True, text=True, check=True, timeout=180
+        ).stdout.split()[-1]
+    )
     try:
         with embedded_server(root) as info:
             assert info.pid == orphan  # reused, not a second server on the same database

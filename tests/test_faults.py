@@ -17,13 +17,13 @@ import uuid
 from pathlib import Path
 
 import pytest
-from mlflow import MlflowClient
-from rich.console import Console
-
 from ablations.cli import main
 from ablations.server import free_port
 from ablations.spec import load_study
 from ablations.sweep import run_sweep
+from mlflow import MlflowClient
+from rich.console import Console
+
 from tests.toy_steps import wait_for
 
 pytestmark = pytest.mark.usefixtures("ray_session", "mlflow_server")
@@ -61,8 +61,9 @@ def test_sigkill_of_a_worker_retries_and_resumes_from_the_checkpoint(tmp_path: P
 
     killer = threading.Thread(target=kill_workers, daemon=True)
     killer.start()
-    out = run_sweep(load_study(study_file), tracking_uri=mlflow_server, runs_root=tmp_path / "runs",
-                    console=Console(width=160))  # fmt: skip
+    out = run_sweep(
+        load_study(study_file), tracking_uri=mlflow_server, runs_root=tmp_path / "runs", console=Console(width=160)
+    )
     killer.join(timeout=10)
     assert len(killed) == 2 and out.exit_code == 0 and out.ran == 2
     client = MlflowClient(mlflow_server)
@@ -107,10 +108,19 @@ def test_sigkill_of_the_driver_then_the_same_command_finishes_only_what_is_missi
     study_file = tmp_path / "gated.yaml"
     study_file.write_text(GATED.format(name=name, sig=sig, salt=salt))
     ablations = str(Path(sys.executable).parent / "ablations")
-    command = [ablations, "sweep", str(study_file), "--tracking-uri", mlflow_server, "--runs-dir", str(tmp_path / "runs")]
+    command = [
+        ablations,
+        "sweep",
+        str(study_file),
+        "--tracking-uri",
+        mlflow_server,
+        "--runs-dir",
+        str(tmp_path / "runs"),
+    ]
     with open(tmp_path / "first.log", "wb") as log:
-        driver = subprocess.Popen(command, env=subprocess_env, stdout=log, stderr=subprocess.STDOUT,
-                                  start_new_session=True)  # fmt: skip
+        driver = subprocess.Popen(
+            command, env=subprocess_env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+        )
     try:
         deadline = time.monotonic() + 240
         while not (sig / "started-2").exists():

@@ -6,11 +6,10 @@ import uuid
 from pathlib import Path
 
 import pytest
-from rich.console import Console
-
 from ablations.plan import build_plan
 from ablations.spec import SpecError, load_study
 from ablations.sweep import run_sweep
+from rich.console import Console
 
 STUDY = """\
 name: {name}
@@ -50,8 +49,12 @@ def test_a_gathering_stage_gets_one_trial_per_seed_fed_by_every_trial_of_that_se
 
 
 def test_gather_runs_and_the_step_reads_every_trial(tmp_path, mlflow_server, ray_session):
-    out = run_sweep(load_study(_study(tmp_path)), tracking_uri=mlflow_server, runs_root=tmp_path / "runs",
-                    console=Console(width=160))
+    out = run_sweep(
+        load_study(_study(tmp_path)),
+        tracking_uri=mlflow_server,
+        runs_root=tmp_path / "runs",
+        console=Console(width=160),
+    )
     assert out.exit_code == 0, [r.error for r in out.failed]
     trains = {r.name: r.result["loss"] for r in out.records if r.stage == "train"}
     for rec in (r for r in out.records if r.stage == "all_of_them"):
@@ -61,11 +64,14 @@ def test_gather_runs_and_the_step_reads_every_trial(tmp_path, mlflow_server, ray
         assert {name: loss for name, (_, loss) in got.items()} == {n: trains[n] for n in got}
 
 
-@pytest.mark.parametrize(("old", "new", "words"), [
-    ("gather: [train]", "gather: [trian]", "stages.all_of_them.gather[0]: unknown stage 'trian'"),
-    ("gather: [train]", "needs: [train]\n    gather: [train]", "'train' is in needs too"),
-    ("gather: [train]", "gather: [train, train]", "a stage is listed twice"),
-])
+@pytest.mark.parametrize(
+    ("old", "new", "words"),
+    [
+        ("gather: [train]", "gather: [trian]", "stages.all_of_them.gather[0]: unknown stage 'trian'"),
+        ("gather: [train]", "needs: [train]\n    gather: [train]", "'train' is in needs too"),
+        ("gather: [train]", "gather: [train, train]", "a stage is listed twice"),
+    ],
+)
 def test_bad_gather_is_refused(tmp_path, old, new, words):
     with pytest.raises(SpecError, match=words.replace("[", r"\[").replace("]", r"\]")):
         load_study(_study(tmp_path, STUDY.replace(old, new)))

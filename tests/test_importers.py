@@ -39,18 +39,44 @@ def scene(seed: int) -> tuple[np.ndarray, np.ndarray]:
 def write_triple(folder, t, *, depth, rgb, row, col, angle_index, num_rotations, successful):
     cv2.imwrite(str(folder / f"img_{t}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     np.save(folder / f"depth_{t}.npy", depth)
-    desc = {"grasping_index": {"row": row, "col": col, "angle_index": angle_index},
-            "successful": successful, "num_rotations": num_rotations}
+    desc = {
+        "grasping_index": {"row": row, "col": col, "angle_index": angle_index},
+        "successful": successful,
+        "num_rotations": num_rotations,
+    }
     (folder / f"desc_{t}.json").write_text(json.dumps(desc))
 
 
 def test_triples_import_rescales_and_wraps_angles_and_keeps_colour(tmp_path):
     d0, c0 = scene(0)
     d1, c1 = scene(1)
-    write_triple(tmp_path, "01-03-2023_16-50-42", depth=d0, rgb=c0, row=7, col=10, angle_index=5, num_rotations=16, successful=True)
-    write_triple(tmp_path, "01-03-2023_16-50-43", depth=d1, rgb=c1, row=3, col=4, angle_index=16, num_rotations=16, successful=False)
+    write_triple(
+        tmp_path,
+        "01-03-2023_16-50-42",
+        depth=d0,
+        rgb=c0,
+        row=7,
+        col=10,
+        angle_index=5,
+        num_rotations=16,
+        successful=True,
+    )
+    write_triple(
+        tmp_path,
+        "01-03-2023_16-50-43",
+        depth=d1,
+        rgb=c1,
+        row=3,
+        col=4,
+        angle_index=16,
+        num_rotations=16,
+        successful=False,
+    )
     attempts = import_triples(tmp_path, source="human")
-    assert [a.scene_id for a in attempts] == [f"{tmp_path.name}/01-03-2023_16-50-42", f"{tmp_path.name}/01-03-2023_16-50-43"]
+    assert [a.scene_id for a in attempts] == [
+        f"{tmp_path.name}/01-03-2023_16-50-42",
+        f"{tmp_path.name}/01-03-2023_16-50-43",
+    ]
     a, b = attempts
     assert (a.row, a.col, a.angle_index, a.n_angles, a.success) == (7, 10, 20, 64, True)  # 5 * 64 // 16
     assert b.angle_index == 0 and b.success is False  # the trackbar's k = num_rotations wraps to 0
@@ -119,8 +145,12 @@ def test_old_pickles_import_through_the_safe_unpickler(tmp_path, protocol):
         pickle.dump([record(d0, c0, row=6, col=9, angle_index=3, successful=True)], f, protocol=protocol)
     reset_marker = record(d1, c1, row=0, col=0, angle_index=0, successful=None)
     reset_marker["grasping_index"] = None
-    with open(tmp_path / "1.pkl", "wb") as f:  # a trajectory file: an attempt (angle 0.0 as the oracle gave it) and a bin reset
-        pickle.dump([record(d1, c1, row=2, col=3, angle_index=0.0, successful=False), reset_marker], f, protocol=protocol)
+    with open(
+        tmp_path / "1.pkl", "wb"
+    ) as f:  # a trajectory file: an attempt (angle 0.0 as the oracle gave it) and a bin reset
+        pickle.dump(
+            [record(d1, c1, row=2, col=3, angle_index=0.0, successful=False), reset_marker], f, protocol=protocol
+        )
     torch.save([record(d0, c0, row=1, col=2, angle_index=15, successful=True, num_rotations=32)], tmp_path / "2.pt")
     attempts = import_pickles(tmp_path, source="robot", scene_prefix="old/")
     assert [a.scene_id for a in attempts] == ["old/0", "old/1/0", "old/2"]
@@ -160,7 +190,9 @@ def test_a_malicious_pickle_is_refused_and_nothing_runs(tmp_path):
     assert info.value.forbidden == "the global posix.system" and info.value.file.endswith("evil.pkl")
     (tmp_path / "evil.pkl").unlink()
 
-    (tmp_path / "eval.pkl").write_bytes(b"cbuiltins\neval\n(V__import__('os').system('touch " + str(marker).encode() + b"')\ntR.")
+    (tmp_path / "eval.pkl").write_bytes(
+        b"cbuiltins\neval\n(V__import__('os').system('touch " + str(marker).encode() + b"')\ntR."
+    )
     with pytest.raises(UnsafePickleError, match="builtins.eval"):
         safe_load_pickle(tmp_path / "eval.pkl")
 

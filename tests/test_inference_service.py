@@ -8,9 +8,9 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
-
 from ablations.pool import PoolConfig, run_pool
 from ablations.serve import serve
+
 from grasping.evaluation import _load_bytes
 from grasping.inference import BatchScorer
 from grasping.policy import GraspPolicy
@@ -41,7 +41,8 @@ def test_batched_scoring_equals_the_local_policy(setup):
     batched = scorer(requests)
     for (name, depth), grasp in zip(requests, batched):
         local = GraspPolicy(_load_bytes(setup.models[name]), workspace=setup.sim.workspace)(
-            Observation(depth_m=depth, workspace=setup.sim.workspace))
+            Observation(depth_m=depth, workspace=setup.sim.workspace)
+        )
         assert (grasp.row, grasp.col, grasp.angle_index) == (local.row, local.col, local.angle_index)
         assert grasp.score == pytest.approx(local.score, rel=1e-4)
     with pytest.raises(ValueError, match="no model 'nope'"):
@@ -71,6 +72,7 @@ def test_episodes_on_actors_with_served_inference_pick_as_local_inference(setup,
         remote = dataclasses.replace(setup, served=served, models={name: b"" for name in setup.models})
         sharded, _, _ = run_episodes(setup=remote, picks=16, map_fn=pool_map)
     for name in local:
-        assert [(r.unit, r.row, r.col, r.angle_index, r.success) for r in sharded[name]] == \
-               [(r.unit, r.row, r.col, r.angle_index, r.success) for r in local[name]]
+        assert [(r.unit, r.row, r.col, r.angle_index, r.success) for r in sharded[name]] == [
+            (r.unit, r.row, r.col, r.angle_index, r.success) for r in local[name]
+        ]
         assert np.allclose([r.score for r in sharded[name]], [r.score for r in local[name]], rtol=1e-4)

@@ -19,16 +19,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from mlflow import MlflowClient
-from mlflow.exceptions import MlflowException
-from rich.console import Console
-
 from ablations.progress import SweepProgress
 from ablations.runlog import RunLog
 from ablations.spec import load_study
 from ablations.sweep import run_sweep
 from ablations.track import TrialRecord
 from ablations.trialprogress import PROGRESS_TAG, TrialProgress, format_duration, running_progress
+from mlflow import MlflowClient
+from mlflow.exceptions import MlflowException
+from rich.console import Console
+
 from tests.toy_steps import wait_for
 
 pytestmark = pytest.mark.usefixtures("ray_session", "mlflow_server")
@@ -63,8 +63,9 @@ def until(check: Any, *, timeout_s: float = 60.0, what: Any) -> Any:
     return found
 
 
-def test_a_running_trials_metrics_and_progress_are_readable_before_it_finishes(tmp_path: Path,
-                                                                              mlflow_server: str) -> None:
+def test_a_running_trials_metrics_and_progress_are_readable_before_it_finishes(
+    tmp_path: Path, mlflow_server: str
+) -> None:
     salt = uuid.uuid4().hex[:8]
     sig = tmp_path / "signals"
     sig.mkdir()
@@ -74,8 +75,11 @@ def test_a_running_trials_metrics_and_progress_are_readable_before_it_finishes(t
     # A terminal console: the live display redraws while the trial runs, as a user sees it.
     console = Console(file=screen, force_terminal=True, width=200)
     outcome: list[Any] = []
-    sweep = threading.Thread(target=lambda: outcome.append(run_sweep(
-        load_study(study_file), tracking_uri=mlflow_server, runs_root=tmp_path / "runs", console=console)))
+    sweep = threading.Thread(
+        target=lambda: outcome.append(
+            run_sweep(load_study(study_file), tracking_uri=mlflow_server, runs_root=tmp_path / "runs", console=console)
+        )
+    )
     sweep.start()
     try:
         wait_for(sig / "logged", timeout_s=180)
@@ -106,8 +110,10 @@ def test_a_running_trials_metrics_and_progress_are_readable_before_it_finishes(t
         # What the driver reads: every running trial of the sweep in one search.
         assert running_progress(client, experiment_id=experiment_id, parent_id=parent) == {run_id: progress}
         # ... and shows beside the running trial: its count and an ETA.
-        until(lambda: re.search(r"▶ work\S*  epoch 3/8 · ETA \d+s", _plain(screen.getvalue())),
-              what=lambda: f"the running trial's epoch and ETA in the display: {_plain(screen.getvalue())[-600:]!r}")
+        until(
+            lambda: re.search(r"▶ work\S*  epoch 3/8 · ETA \d+s", _plain(screen.getvalue())),
+            what=lambda: f"the running trial's epoch and ETA in the display: {_plain(screen.getvalue())[-600:]!r}",
+        )
         assert client.get_run(run_id).info.status == "RUNNING"
     finally:
         (sig / "go").write_text("")
@@ -137,8 +143,10 @@ def test_progress_formatting_and_eta() -> None:
 
 
 def test_the_display_shows_the_count_beside_a_running_trial() -> None:
-    records = [TrialRecord(key="k1", stage="teacher", name="teacher[label_fraction=0.1,seed=0]", labels={}),
-               TrialRecord(key="k2", stage="teacher", name="teacher[label_fraction=1,seed=0]", labels={})]
+    records = [
+        TrialRecord(key="k1", stage="teacher", name="teacher[label_fraction=0.1,seed=0]", labels={}),
+        TrialRecord(key="k2", stage="teacher", name="teacher[label_fraction=1,seed=0]", labels={}),
+    ]
     shown = SweepProgress(records, stages=["teacher"], console=Console(file=io.StringIO(), width=120))
     shown.started("k1")
     shown.started("k2")

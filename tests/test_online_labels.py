@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
@@ -20,14 +19,24 @@ def _teacher() -> RotationNet:
 
 def _batch(size: int = 4, side: int = 32) -> dict[str, torch.Tensor]:
     gen = torch.Generator().manual_seed(1)
-    return {"depth": torch.rand(size, 1, side, side, generator=gen) * 0.05,
-            "row": torch.zeros(size, dtype=torch.long), "col": torch.zeros(size, dtype=torch.long),
-            "angle_index": torch.zeros(size, dtype=torch.long), "success": torch.zeros(size)}
+    return {
+        "depth": torch.rand(size, 1, side, side, generator=gen) * 0.05,
+        "row": torch.zeros(size, dtype=torch.long),
+        "col": torch.zeros(size, dtype=torch.long),
+        "angle_index": torch.zeros(size, dtype=torch.long),
+        "success": torch.zeros(size),
+    }
 
 
 def _labeller(teacher: RotationNet, *, k: int, n: int) -> OnlineLabelLoss:
-    return OnlineLabelLoss(base=lambda model, batch: torch.tensor(0.0), teacher=teacher, angles_sampled=k, top_n=n,
-                           n_angles=64, ban_radius_px=2)
+    return OnlineLabelLoss(
+        base=lambda model, batch: torch.tensor(0.0),
+        teacher=teacher,
+        angles_sampled=k,
+        top_n=n,
+        n_angles=64,
+        ban_radius_px=2,
+    )
 
 
 def test_with_every_angle_and_top_1_the_label_is_the_teachers_argmax():
@@ -71,8 +80,9 @@ def test_the_teacher_is_frozen_and_the_loss_trains_the_student():
     before = [p.detach().clone() for p in teacher.parameters()]
     from grasping.learning.teacher import ImitationLoss
 
-    loss_fn = OnlineLabelLoss(base=ImitationLoss(), teacher=teacher, angles_sampled=16, top_n=1, n_angles=64,
-                              ban_radius_px=2)
+    loss_fn = OnlineLabelLoss(
+        base=ImitationLoss(), teacher=teacher, angles_sampled=16, top_n=1, n_angles=64, ban_radius_px=2
+    )
     torch.manual_seed(3)
     student = RotationNet.from_config(NetConfig.preset("smoke", role="grasp"))
     loss = loss_fn(student, batch)
@@ -82,9 +92,9 @@ def test_the_teacher_is_frozen_and_the_loss_trains_the_student():
     assert all(not p.requires_grad for p in teacher.parameters())
 
 
-@pytest.mark.parametrize(("k", "n", "words"), [(0, 1, "angles_sampled=0"), (65, 1, "angles_sampled=65"),
-                                               (16, 0, "top_n=0")])
+@pytest.mark.parametrize(
+    ("k", "n", "words"), [(0, 1, "angles_sampled=0"), (65, 1, "angles_sampled=65"), (16, 0, "top_n=0")]
+)
 def test_bad_settings_are_refused(k, n, words):
     with pytest.raises(ValueError, match=words):
         _labeller(_teacher(), k=k, n=n)
-

@@ -75,9 +75,25 @@ def test_cluster_bootstrap_widens_with_correlated_picks():
 
 
 def _records(model: str, outcomes: list[bool], clusters: list[int]) -> list[PickRecord]:
-    return [PickRecord(model=model, mode="bank", unit=i, cluster=c, pick=0, row=0, col=0, angle_index=0,
-                       n_angles=16, score=0.0, success=s, proxy_prob=float("nan"), policy_s=0.0, sim_s=0.0)
-            for i, (s, c) in enumerate(zip(outcomes, clusters))]
+    return [
+        PickRecord(
+            model=model,
+            mode="bank",
+            unit=i,
+            cluster=c,
+            pick=0,
+            row=0,
+            col=0,
+            angle_index=0,
+            n_angles=16,
+            score=0.0,
+            success=s,
+            proxy_prob=float("nan"),
+            policy_s=0.0,
+            sim_s=0.0,
+        )
+        for i, (s, c) in enumerate(zip(outcomes, clusters))
+    ]
 
 
 def test_paired_summary_counts_the_table():

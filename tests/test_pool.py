@@ -9,12 +9,12 @@ import uuid
 from pathlib import Path
 
 import pytest
-from mlflow import MlflowClient
-from rich.console import Console
-
 from ablations.pool import PoolConfig, PoolError, run_pool
 from ablations.spec import load_study
 from ablations.sweep import run_sweep
+from mlflow import MlflowClient
+from rich.console import Console
+
 from tests.toy_steps import KillableItem, fails_on, pool_item, wait_for
 
 pytestmark = pytest.mark.usefixtures("ray_session")
@@ -50,8 +50,12 @@ def test_killed_actor_items_are_redone_elsewhere_and_counted_once(tmp_path: Path
     killer = threading.Thread(target=kill_victim, daemon=True)
     killer.start()
     told: list[tuple[int, int]] = []
-    out = run_pool(KillableItem(str(tmp_path), victim=victim), list(range(6)), config=PoolConfig(num_workers=2),
-                   on_result=lambda item, result: told.append((item, result["square"])))
+    out = run_pool(
+        KillableItem(str(tmp_path), victim=victim),
+        list(range(6)),
+        config=PoolConfig(num_workers=2),
+        on_result=lambda item, result: told.append((item, result["square"])),
+    )
     killer.join(timeout=5)
     killed = int((tmp_path / "victim.pid").read_text())
 
@@ -97,8 +101,9 @@ def test_ctx_map_in_a_trial_uses_the_pool_and_logs_its_stats(tmp_path: Path, mlf
     salt = uuid.uuid4().hex[:8]
     study_file = tmp_path / "pooled.yaml"
     study_file.write_text(POOLED.format(name=f"toy-pool-{salt}", salt=salt))
-    out = run_sweep(load_study(study_file), tracking_uri=mlflow_server, runs_root=tmp_path / "runs",
-                    console=Console(width=160))  # fmt: skip
+    out = run_sweep(
+        load_study(study_file), tracking_uri=mlflow_server, runs_root=tmp_path / "runs", console=Console(width=160)
+    )
     assert out.exit_code == 0
     (rec,) = out.records
     assert rec.result["values"] == [x * x for x in range(6)]

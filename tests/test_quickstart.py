@@ -9,12 +9,11 @@ from pathlib import Path
 
 import mlflow
 import pytest
-from mlflow.tracking import MlflowClient
-
 from ablations.cli import main
 from ablations.progress import Summary
 from ablations.spec import load_study
 from ablations.sweep import run_sweep
+from mlflow.tracking import MlflowClient
 
 REPO = Path(__file__).resolve().parents[1]
 STUDY = REPO / "experiments" / "quickstart.yaml"
@@ -44,8 +43,25 @@ def test_quickstart_runs_every_stage_and_tracks_it(first_run, mlflow_server):
         output_format="list",
     )
     stages = sorted(run.data.tags["ablations.stage"] for run in children)
-    assert stages == sorted(["data", "proxy", "teacher", "teacher", "pseudo_labels", "pseudo_labels",
-                             "student", "student", "maps", "maps", "evaluate", "evaluate", "bank", "paired", "paired"])
+    assert stages == sorted(
+        [
+            "data",
+            "proxy",
+            "teacher",
+            "teacher",
+            "pseudo_labels",
+            "pseudo_labels",
+            "student",
+            "student",
+            "maps",
+            "maps",
+            "evaluate",
+            "evaluate",
+            "bank",
+            "paired",
+            "paired",
+        ]
+    )
     assert {run.info.status for run in children} == {"FINISHED"}
     for run in children:
         assert run.data.tags.get("ablations.git_commit"), "every trial is tagged with the commit"
@@ -86,7 +102,9 @@ def test_two_evaluation_modes_episodes_and_paired_bank_states(first_run, mlflow_
         for _, picks in table.groupby("model"):  # each model's picks: episodes 0, 1, 2, ... in order
             assert sorted(set(picks.unit)) == list(range(picks.unit.max() + 1))
             assert list(picks.unit) == sorted(picks.unit)
-        assert rec.result["teacher_boot_ci"][0] <= rec.result["teacher_success_rate"] <= rec.result["teacher_boot_ci"][1]
+        assert (
+            rec.result["teacher_boot_ci"][0] <= rec.result["teacher_success_rate"] <= rec.result["teacher_boot_ci"][1]
+        )
 
 
 def test_episodes_are_valid_rrd_files_and_replay_fetches_them(first_run, capsys):
@@ -177,8 +195,11 @@ def test_ray_data_pseudo_labels_equal_inline_labelling(first_run, mlflow_server,
     assert list(mine.scene_id) == list(theirs.scene_id)
     assert (mine.row == theirs.row).all() and (mine.col == theirs.col).all()
     assert (mine.angle_index == theirs.angle_index).all()
-    np.testing.assert_allclose(np.load(ctx.artifact_root / studies.LABEL_SCORES),
-                               np.load(_download(client, rec.run_id, studies.LABEL_SCORES, tmp_path / "scores")), rtol=1e-5)
+    np.testing.assert_allclose(
+        np.load(ctx.artifact_root / studies.LABEL_SCORES),
+        np.load(_download(client, rec.run_id, studies.LABEL_SCORES, tmp_path / "scores")),
+        rtol=1e-5,
+    )
 
 
 def test_report_of_the_quickstart_renders_in_chromium(first_run, mlflow_server, tmp_path):

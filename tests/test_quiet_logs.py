@@ -53,9 +53,13 @@ def scene_blocks(ctx: Any, n_scenes: int = 4) -> dict[str, Any]:
     shards = ctx.workdir / "scenes"
     shards.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.table({"scene": np.arange(n_scenes, dtype=np.int64)}), shards / "part-00000.parquet")
-    batches = ctx.map_batches(SceneBlocks, dataset=shards, fn_kwargs={"scale": "smoke"}, columns=["scene"],
-                              rows_per_batch=2)  # fmt: skip
-    return {"scenes": int(sum(len(b["scene"]) for b in batches)), "blocks": int(sum(b["blocks"].sum() for b in batches))}
+    batches = ctx.map_batches(
+        SceneBlocks, dataset=shards, fn_kwargs={"scale": "smoke"}, columns=["scene"], rows_per_batch=2
+    )
+    return {
+        "scenes": int(sum(len(b["scene"]) for b in batches)),
+        "blocks": int(sum(b["blocks"].sum() for b in batches)),
+    }
 
 
 STUDY = """\
@@ -79,8 +83,14 @@ def test_a_sweep_logged_to_a_file_holds_no_noise(tmp_path: Path, subprocess_env:
     log = tmp_path / "sweep.log"
     env = {k: v for k, v in subprocess_env.items() if k not in ("RAY_COLOR_PREFIX", "RAY_ADDRESS")}
     with log.open("wb") as out:  # a file, not a terminal: what a CI job or `> log` keeps
-        done = subprocess.run([str(ABLATIONS), "sweep", str(study), "--runs-dir", str(tmp_path / "runs")],
-                              stdout=out, stderr=subprocess.STDOUT, env=env, timeout=900, check=False)  # fmt: skip
+        done = subprocess.run(
+            [str(ABLATIONS), "sweep", str(study), "--runs-dir", str(tmp_path / "runs")],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=env,
+            timeout=900,
+            check=False,
+        )
     text = log.read_text(errors="replace")
     assert done.returncode == 0, text
     assert "scenes[seed=0]" in text and "bank[seed=0]" in text  # both trials ran and said so
@@ -100,8 +110,9 @@ def test_a_world_prints_nothing_on_stdout_or_stderr(capfd: pytest.CaptureFixture
 def test_importing_the_cell_prints_no_banner(subprocess_env: dict[str, str]) -> None:
     # A fresh interpreter: in this one pybullet is imported already and its banner long gone.
     code = "import grasping.sim; from grasping.sim.world import SimWorld; SimWorld(grasping.sim.SimConfig(), seed=0)"
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, env=subprocess_env, timeout=120,
-                          check=True)  # fmt: skip
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, env=subprocess_env, timeout=120, check=True
+    )
     assert (done.stdout, done.stderr) == (b"", b"")
 
 

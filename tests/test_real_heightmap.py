@@ -49,8 +49,10 @@ def test_heightmap_matches_ground_truth_within_1px_and_2mm(scene):
     assert hmap.shape == (338, 338) and hmap.dtype == np.float32 and not np.isnan(hmap).any()
     err = np.abs(hmap - gt)
     far = ~near_edge
-    print(f"\nheightmap error away from edges (1 mm quantised depth, 2% dropouts): max {err[far].max() * 1000:.2f} mm, "
-          f"mean {err[far].mean() * 1000:.3f} mm; pixels within 1 px of an edge: {near_edge.sum()} of {err.size}")
+    print(
+        f"\nheightmap error away from edges (1 mm quantised depth, 2% dropouts): max {err[far].max() * 1000:.2f} mm, "
+        f"mean {err[far].mean() * 1000:.3f} mm; pixels within 1 px of an edge: {near_edge.sum()} of {err.size}"
+    )
     assert err[far].max() <= 0.002
     # the stacked box reads as its own top, not as the box below it
     r, c = WS.metre_to_pixel(BOXES[2][0], BOXES[2][1])
@@ -69,16 +71,19 @@ def test_heightmap_under_gaussian_depth_noise(scene):
     err = np.abs(hmap - gt)[~near_edge]
     # keeping the highest of the few points per pixel lifts the noise's upper tail: most pixels stay within 2 mm
     share = float((err <= 0.002).mean())
-    print(f"\nwith 1 mm depth noise: {share:.4f} of pixels within 2 mm, mean error {err.mean() * 1000:.3f} mm, "
-          f"max {err.max() * 1000:.2f} mm")
+    print(
+        f"\nwith 1 mm depth noise: {share:.4f} of pixels within 2 mm, mean error {err.mean() * 1000:.3f} mm, "
+        f"max {err.max() * 1000:.2f} mm"
+    )
     assert share >= 0.9 and err.mean() <= 0.0005
 
 
 def test_depth_scale_corrects_a_sensor_that_reads_long(scene):
     pose, depth, rgb, gt, near_edge = scene
     scale = 0.985  # the sensor reports 1/0.985 of the true distance
-    hmap, _ = rgbd_to_heightmap(depth / scale, rgb, intrinsics=K, cam_to_base=pose, workspace=WS,
-                                depth_scale=scale, table_z_m=TABLE_Z)
+    hmap, _ = rgbd_to_heightmap(
+        depth / scale, rgb, intrinsics=K, cam_to_base=pose, workspace=WS, depth_scale=scale, table_z_m=TABLE_Z
+    )
     assert np.abs(hmap - gt)[~near_edge].max() <= 0.002
     # uncorrected, the table reads about 1 cm too low and the boxes too short: the check above is not vacuous
     wrong, _ = rgbd_to_heightmap(depth / scale, rgb, intrinsics=K, cam_to_base=pose, workspace=WS, table_z_m=TABLE_Z)
@@ -117,6 +122,7 @@ def test_pinhole_round_trip_and_bad_input():
     with pytest.raises(ValueError, match=r"Intrinsics\.fx"):
         Intrinsics(width=640, height=480, fx=-1.0, fy=500.0, cx=320.0, cy=240.0)
     # an empty capture (no return at all) is an empty table, not NaN
-    hmap, _ = rgbd_to_heightmap(np.zeros((K.height, K.width)), None, intrinsics=K, cam_to_base=np.eye(4),
-                                workspace=WS, table_z_m=0.0)
+    hmap, _ = rgbd_to_heightmap(
+        np.zeros((K.height, K.width)), None, intrinsics=K, cam_to_base=np.eye(4), workspace=WS, table_z_m=0.0
+    )
     assert (hmap == 0).all()

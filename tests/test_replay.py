@@ -51,7 +51,7 @@ def test_list_shows_each_episode_in_the_order_the_run_names_its_models(evaluated
     assert header.split() == ["#", "model", "episode", "picks", "successes", "file"]
     rows = [line.split() for line in lines]
     assert [r[1] for r in rows] == ["teacher", "student"]
-    for index, model, episode, picks, successes, file in rows:
+    for _index, model, episode, picks, successes, file in rows:
         records = evaluated["recorded"][(model, int(episode))]
         assert (int(picks), int(successes)) == (len(records), sum(r.success for r in records))
         assert file == f"{model}-episode{int(episode):03d}.rrd"
@@ -74,8 +74,9 @@ def test_compare_sets_teacher_and_student_side_by_side_on_one_timeline(evaluated
     assert main(_replay(evaluated, tmp_path, "--compare", "--print-path")) == 0
     merged = Path(capsys.readouterr().out.strip())
     assert merged.parent == tmp_path / "cache" / evaluated["run_id"] / "compare"
-    done = subprocess.run([str(RERUN), "rrd", "verify", str(merged)], capture_output=True, text=True, timeout=60,
-                          check=False)
+    done = subprocess.run(
+        [str(RERUN), "rrd", "verify", str(merged)], capture_output=True, text=True, timeout=60, check=False
+    )
     assert done.returncode == 0, done.stderr
     entities = _entities(merged)
     cache = tmp_path / "cache" / evaluated["run_id"] / "episodes"
@@ -127,14 +128,21 @@ def test_recordings_without_a_layout_merge_under_the_viewers_own_layout(tmp_path
 
     a, b = _plain_recording(tmp_path / "a.rrd", x=0.0), _plain_recording(tmp_path / "b.rrd", x=1.0)
     merged = side_by_side([("left run", a), ("right:run", b)], out=tmp_path / "out" / "ab.rrd")
-    done = subprocess.run([str(RERUN), "rrd", "verify", str(merged)], capture_output=True, text=True, timeout=60,
-                          check=False)
+    done = subprocess.run(
+        [str(RERUN), "rrd", "verify", str(merged)], capture_output=True, text=True, timeout=60, check=False
+    )
     assert done.returncode == 0, done.stderr
-    assert {e: n for e, n in _entities(merged).items() if "points" in e} == {"/left_run/points": 3,
-                                                                            "/right_run/points": 3}
+    assert {e: n for e, n in _entities(merged).items() if "points" in e} == {
+        "/left_run/points": 3,
+        "/right_run/points": 3,
+    }
     (blueprint,) = RrdReader(merged).blueprints()
-    viewport = [row for c in RrdReader(merged).stream(store=blueprint) if c.entity_path == "/viewport"
-                for row in c.to_record_batch().to_pylist()]
+    viewport = [
+        row
+        for c in RrdReader(merged).stream(store=blueprint)
+        if c.entity_path == "/viewport"
+        for row in c.to_record_batch().to_pylist()
+    ]
     assert viewport[-1]["ViewportBlueprint:auto_views"] == [True]
     with pytest.raises(ValueError, match="comparing needs two or more"):
         side_by_side([("a", a)], out=tmp_path / "one.rrd")

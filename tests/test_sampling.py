@@ -11,8 +11,8 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from grasping.learning.config import TrainConfig
-from grasping.learning.sampling import OnePerGroup
 from grasping.learning.loop import fit
+from grasping.learning.sampling import OnePerGroup
 
 GROUPS = ["s0", "s0", "s1", "s2", "s2", "s2", "s3"]
 
@@ -68,12 +68,28 @@ def test_fit_with_groups_takes_one_item_per_group_per_epoch(tmp_path):
         return model(batch["depth"]).pow(2).mean()
 
     config = TrainConfig(epochs=2, batch_size=4, device="cpu")
-    history = fit(nn.Linear(1, 1), _Items(24), loss_fn=loss_fn, config=config, seed=0, checkpoint_dir=None,
-                  progress=False, groups=groups)
+    history = fit(
+        nn.Linear(1, 1),
+        _Items(24),
+        loss_fn=loss_fn,
+        config=config,
+        seed=0,
+        checkpoint_dir=None,
+        progress=False,
+        groups=groups,
+    )
     assert len(history) == 2 and len(seen) == 4  # 2 epochs x 8 items / batch of 4
     for epoch in (seen[:2], seen[2:]):
         items = [i for batch in epoch for i in batch]
         assert sorted(groups[i] for i in items) == sorted(set(groups))
     with pytest.raises(ValueError, match="fit: 5 groups for 24 training items"):
-        fit(nn.Linear(1, 1), _Items(24), loss_fn=loss_fn, config=config, seed=0, checkpoint_dir=None,
-            progress=False, groups=groups[:5])
+        fit(
+            nn.Linear(1, 1),
+            _Items(24),
+            loss_fn=loss_fn,
+            config=config,
+            seed=0,
+            checkpoint_dir=None,
+            progress=False,
+            groups=groups[:5],
+        )

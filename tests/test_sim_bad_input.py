@@ -29,8 +29,14 @@ def _still_picks(cell) -> None:
 @pytest.mark.parametrize(
     "grasp, message",
     [
-        (Grasp(row=float("nan"), col=30, angle_index=0, n_angles=16), r"Grasp.row=nan: must be an integer in \[9, 54\]"),
-        (Grasp(row=30, col=float("inf"), angle_index=0, n_angles=16), r"Grasp.col=inf: must be an integer in \[9, 54\]"),
+        (
+            Grasp(row=float("nan"), col=30, angle_index=0, n_angles=16),
+            r"Grasp.row=nan: must be an integer in \[9, 54\]",
+        ),
+        (
+            Grasp(row=30, col=float("inf"), angle_index=0, n_angles=16),
+            r"Grasp.col=inf: must be an integer in \[9, 54\]",
+        ),
         (Grasp(row=30, col=30, angle_index=1.0, n_angles=16), r"angle_index=1.0: must be an integer in \[0, 15\]"),
         (Grasp(row=30, col=70, angle_index=0, n_angles=16), r"col=70: outside the 64x64 image \[0, 63\]"),
         (Grasp(row=30, col=30, angle_index=0, n_angles=-2), r"n_angles=-2: must be an integer >= 1"),

@@ -71,8 +71,14 @@ def test_bank_holds_full_and_half_cleared_bins_and_round_trips(bank_file):
 def test_a_state_rebuilt_in_another_process_looks_and_picks_the_same(bank_file, tmp_path):
     for index in (0, 5):
         depth, here = _pick_here(bank_file, index, tmp_path)
-        out = subprocess.run([sys.executable, "-c", REBUILD, str(bank_file), str(index), str(tmp_path / "d.npy")],
-                             capture_output=True, text=True, cwd=REPO_ROOT, env=worker_env(), check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", REBUILD, str(bank_file), str(index), str(tmp_path / "d.npy")],
+            capture_output=True,
+            text=True,
+            cwd=REPO_ROOT,
+            env=worker_env(),
+            check=True,
+        )
         there = json.loads(out.stdout.strip().splitlines()[-1])
         np.testing.assert_array_equal(np.load(tmp_path / "d.npy"), depth)  # the same heightmap, bit for bit
         assert there == here, (index, there, here)  # the same pick outcome, pose and blocks left
@@ -107,7 +113,7 @@ def test_a_corrupt_bank_is_refused_naming_file_and_state(bank_file, tmp_path):
     with pytest.raises(BankError, match=r"nan\.parquet: state 6: .*non-finite"):
         read_bank(broken)
     cut = tmp_path / "cut.parquet"
-    cut.write_bytes(bank_file.read_bytes()[: 300])
+    cut.write_bytes(bank_file.read_bytes()[:300])
     with pytest.raises(BankError, match=r"cut\.parquet: not a readable Parquet file"):
         read_bank(cut)
     with pytest.raises(BankError, match="no such|not a readable"):

@@ -70,8 +70,9 @@ def test_centred_grasp_succeeds_and_one_beside_fails(cell, block_type, yaw):
     assert body in w.blocks
 
 
-@pytest.mark.parametrize("density, friction, held", [(600.0, 0.05, True), (5000.0, 0.05, False),
-                                                     (5000.0, 0.8, True), (20000.0, 0.8, False)])
+@pytest.mark.parametrize(
+    "density, friction, held", [(600.0, 0.05, True), (5000.0, 0.05, False), (5000.0, 0.8, True), (20000.0, 0.8, False)]
+)
 def test_heavy_slippery_blocks_slide_out_of_the_fingers(cell, density, friction, held):
     """Grasps fail for physical reasons: friction against weight, under the fingers' force limit."""
     w = cell.world

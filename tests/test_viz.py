@@ -51,16 +51,29 @@ def test_sim_episode_recording(tmp_path):
     with SimCell(SimConfig.preset("smoke"), seed=0) as cell:
         oracle = HumanLikeOracle(cell, rng=np.random.default_rng(0), n_angles=16)
         with EpisodeRecorder(path, workspace=cell.workspace, name="sim-ep0") as rec:
+
             def log(obs, grasp, outcome):
-                rec.log_pick(index=outcome.info["pick_index"], obs=obs, grasp=grasp, outcome=outcome,
-                             affordance=obs.depth_m / max(float(obs.depth_m.max()), 1e-6),
-                             scene=obs.info["scene"])
+                rec.log_pick(
+                    index=outcome.info["pick_index"],
+                    obs=obs,
+                    grasp=grasp,
+                    outcome=outcome,
+                    affordance=obs.depth_m / max(float(obs.depth_m.max()), 1e-6),
+                    scene=obs.info["scene"],
+                )
 
             outcomes = run_epoch(cell, oracle, max_picks=4, on_pick=log)
         assert rec.picks == len(outcomes) == 4
     text = _verify(path)
-    for entity in ("image/depth", "image/rgb", "image/rgb/grasp", "image/affordance", "world/blocks",
-                   "world/gripper", "pick/success"):
+    for entity in (
+        "image/depth",
+        "image/rgb",
+        "image/rgb/grasp",
+        "image/affordance",
+        "world/blocks",
+        "world/gripper",
+        "pick/success",
+    ):
         assert f"/{entity}" in text, entity
     assert _success_on_pick_timeline(path) == {o.info["pick_index"]: float(o.success) for o in outcomes}
     assert 0 < sum(o.success for o in outcomes) < 4  # both colours of grasp drawing are exercised
@@ -107,8 +120,12 @@ def test_given_identity_wins_over_the_name(tmp_path):
     g = Grasp(row=23, col=25, angle_index=3, n_angles=16)
     with EpisodeRecorder(tmp_path / "x.rrd", workspace=ws, name="teacher episode 3", model="proxy", episode=9) as rec:
         rec.log_pick(index=0, obs=obs, grasp=g, outcome=PickOutcome(grasp=g, success=True, pose=(0, 0, 0, 0)))
-    assert recording_property(tmp_path / "x.rrd", name=EPISODE_PROPERTY) == {"model": "proxy", "episode": 9, "picks": 1,
-                                                                              "successes": 1}
+    assert recording_property(tmp_path / "x.rrd", name=EPISODE_PROPERTY) == {
+        "model": "proxy",
+        "episode": 9,
+        "picks": 1,
+        "successes": 1,
+    }
     with pytest.raises(ValueError, match="not a readable rerun recording"):
         (tmp_path / "notes.rrd").write_text("not a recording")
         recording_property(tmp_path / "notes.rrd", name=EPISODE_PROPERTY)
