@@ -12,7 +12,7 @@ STAMP := $(VENV)/.installed-$(shell (cat pyproject.toml; echo $(CURDIR)) | cksum
 export RAY_USAGE_STATS_ENABLED := 0
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install sysdeps quickstart test bench clean
+.PHONY: install sysdeps quickstart test lint bench clean
 
 install: $(STAMP)
 
@@ -42,6 +42,12 @@ sysdeps:
 
 test: install sysdeps
 	$(BIN)/python -m pytest -q
+
+# ruff's lint and its formatter's check, as configured in pyproject.toml (.ci/run runs it before the tests);
+# `$(BIN)/ruff format . && $(BIN)/ruff check --fix .` rewrites the tree to pass.
+lint: install
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 # proxy_judge.py reads a finished sweep (python benchmarks/proxy_judge.py SWEEP): run it by hand.
 bench: install
