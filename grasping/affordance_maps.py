@@ -33,7 +33,7 @@ from grasping.context import StepContext
 from grasping.data import GraspTable, read_dataset
 from grasping.learning.persist import load_model
 from grasping.policy import GraspPolicy
-from grasping.step_base import MODEL_FILE, begin
+from grasping.step_base import MODEL_FILE, begin, reads
 from grasping.types import Observation
 from grasping.viz import grasp_strips_px
 
@@ -77,6 +77,7 @@ def model_maps(policy: GraspPolicy, depths: np.ndarray) -> dict[str, np.ndarray]
     return {"best": np.stack(best), "p_max": np.array(p_max), "entropy": np.array(entropy), "strips": np.stack(strips)}
 
 
+@reads("n_angles_deploy")
 def affordance_maps(ctx: StepContext, *, models: list[str] | None = None, scenes: int = 3) -> dict[str, Any]:
     """Maps of the model stages ``models`` (default teacher and student, which the stage ``needs``, with
     ``data``) on ``scenes`` validation scenes of the data stage, logged as ``MAPS_FILE``."""

@@ -1,8 +1,9 @@
 """The evaluation steps: a bank of bin states, and models judged by simulated picks (``grasping.sim_eval``).
 
 ``grasping.studies`` re-exports them, so a study file names them ``grasping.studies:bank_states`` and
-``grasping.studies:evaluate_in_sim`` like every other step; ``check_stage`` finds what they would refuse
-when the study file loads.
+``grasping.studies:evaluate_in_sim`` like every other step. Their parameters carry their ranges in their
+signatures; ``check_stage`` finds what else ``evaluate_in_sim`` would refuse (combinations of parameters,
+the models of its upstream stages) when the study file loads.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import math
 import re
 import time
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -41,16 +42,21 @@ from grasping.sim_eval import (
     run_bank,
     run_episodes,
 )
-from grasping.step_base import MODEL_FILE, begin as _begin, derived_seed as _seed
+from grasping.step_base import MODEL_FILE, Count, begin as _begin, derived_seed as _seed, inputs, reads
+
+BankLabeller = Literal[BANK_LABELLERS]  # type: ignore[valid-type] - the bank's labellers, as a signature's type
+"""The scripted labellers a bank may be collected with."""
 
 
-def bank_states(ctx: StepContext, *, n_states: int = 1000, stride: int = 3, labeller: str = "human") -> dict[str, Any]:
+@inputs()
+@reads("sim", "n_angles")
+def bank_states(
+    ctx: StepContext, *, n_states: Count = 1000, stride: Count = 3, labeller: BankLabeller = "human"
+) -> dict[str, Any]:
     """A bank of ``n_states`` bin states (``grasping.sim.bank``) for paired evaluation: the states before
     every ``stride``-th pick of the scripted ``labeller``'s bin-clearing episodes, collected on the
     trial's pool (``ctx.map``); the same bank for any number of actors."""
     scale = _begin(ctx)
-    if isinstance(n_states, bool) or not isinstance(n_states, int) or n_states < 1:
-        raise ValueError(f"bank_states n_states={n_states!r}: must be an integer >= 1")
     seed = _seed(ctx, 60)
     episodes: list[list[BankState]] = []
     per_episode = max(1.0, 0.5 * scale.sim.n_blocks / stride)
@@ -77,6 +83,7 @@ def _bank_episode(job: tuple[Any, int, int, int, str]) -> list[BankState]:
     return collect_episode(config=config, seed=seed, episode=episode, stride=stride, labeller=labeller)
 
 
+@reads("sim", "n_angles", "n_angles_deploy")
 def evaluate_in_sim(
     ctx: StepContext,
     *,
@@ -286,20 +293,10 @@ def _pair_problem(name: Any, *, models: list[str], gather: tuple[str, ...], grid
 def check_stage(*, step: str, params: Mapping[str, Any], grid: Mapping[str, list], needs: Mapping[str, str],
                 cpus: float, gather: tuple[str, ...] = (), grids: Mapping[str, Mapping[str, list]] | None = None,
                 ) -> tuple[str, str] | None:
-    """What ``evaluate_in_sim`` and ``bank_states`` would refuse, found when the study file loads (the
-    platform calls this for every stage of this module): the field and what is allowed, or None."""
-    if step not in ("evaluate_in_sim", "bank_states"):
-        return None
-    if step == "bank_states":
-        for where, n in _values(params, grid, "n_states", 1000):
-            if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-                return where, f"n_states={n!r}: a bank needs at least one state (an integer >= 1)"
-        for where, stride in _values(params, grid, "stride", 3):
-            if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-                return where, f"stride={stride!r}: must be an integer >= 1"
-        for where, labeller in _values(params, grid, "labeller", "human"):
-            if labeller not in BANK_LABELLERS:
-                return where, f"labeller={labeller!r}: allowed: {', '.join(BANK_LABELLERS)}"
+    """What ``evaluate_in_sim`` would refuse beyond its signature (combinations of its parameters, the
+    models its upstream stages hold), found when the study file loads (the platform calls this for every
+    stage of this module): the field and what is allowed, or None."""
+    if step != "evaluate_in_sim":  # bank_states' parameters carry their constraints in its signature
         return None
     for mode_at, mode in _values(params, grid, "mode", "episodes"):
         for picks_at, picks in _values(params, grid, "picks", None):

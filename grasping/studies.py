@@ -10,6 +10,12 @@ labels from the teacher) -> ``train_student`` -> ``evaluate_in_sim`` (picks in t
 Studies that compare label sets of one teacher label once with ``label_sets`` and take each set out
 of it with ``select_pseudo_labels``. ``affordance_maps`` (after a student) logs what a teacher and its
 student see on the same scenes, as arrays the report draws.
+
+Each step says in its definition what the platform checks and hashes (``grasping.step_base``): its
+parameters' ranges in their type hints (a study file out of range is refused when it loads), the
+upstream inputs it reads (``@inputs``; a study maps its stages to them) and the parts of the scale it
+reads (``@reads``): those parts, and its version, are its ``scale_fingerprint``, so re-sizing a part
+keeps the finished runs of every step that does not read it.
 """
 
 from __future__ import annotations
@@ -19,19 +25,18 @@ import functools
 import hashlib
 import json
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
+from annotated_types import MinLen
 
+from grasping.affordance_maps import affordance_maps
 from grasping.context import StepContext
 from grasping.data import GraspTable, label_subset, read_dataset, split_by_scene, write_dataset
 from grasping.data.torch_dataset import GraspDataset
 from grasping.episode import collect_attempts, episode_id
-from grasping.learning.config import TrainConfig
-from grasping.learning.persist import load_model, save_model
-from grasping.live_training import LiveTraining
-from grasping.model_card import log_network
+from grasping.evaluation_steps import bank_states, check_stage, evaluate_in_sim
 from grasping.learning.batch_labeller import (
     INPUT_COLUMNS,
     TeacherBatchLabeller,
@@ -39,16 +44,18 @@ from grasping.learning.batch_labeller import (
     label_dataset_inline,
     select_labels,
 )
+from grasping.learning.config import TrainConfig
+from grasping.learning.persist import load_model, save_model
 from grasping.learning.training import (
     train_proxy,
     train_student as fit_student,
     train_student_online as fit_student_online,
     train_teacher as fit_teacher,
 )
+from grasping.live_training import LiveTraining
+from grasping.model_card import log_network
 from grasping.presets import SCALES, Scale, scale as scale_named
-from grasping.evaluation_steps import bank_states, check_stage, evaluate_in_sim
-from grasping.affordance_maps import affordance_maps
-from grasping.step_base import MODEL_FILE, begin as _begin, derived_seed as _seed
+from grasping.step_base import MODEL_FILE, Count, Fraction, Replicate, begin as _begin, derived_seed as _seed, inputs, reads
 
 SPLITS = {"train": 0.8, "val": 0.1, "test": 0.1}
 LABEL_SCORES = "label_scores.npy"
@@ -56,34 +63,13 @@ LABEL_SETS = "label_sets.npz"
 """``label_sets``' artifact: the label columns of every angle count (``batch_labeller.LABEL_COLUMNS``)."""
 LABEL_CHUNK_IMAGES = 64
 """Images per backbone call when labelling: measured fastest on CPU (benchmarks/labelling.py)."""
-WEIGHTINGS = ("uniform", "teacher_score")
-LABEL_DRAWS = ("all", "one_per_scene")
+Weighting = Literal["uniform", "teacher_score"]
+LabelDraw = Literal["all", "one_per_scene"]
+Engine = Literal["auto", "inline", "ray_data"]
 STUDENT_REPLICATE_TAG = 1000
 """Offset of a student's own replicate in its seed salt (a teacher replicate r salts with r itself)."""
-ENGINES = ("auto", "inline", "ray_data")
 RAY_DATA_MIN_SCENES = 2000
 """``pseudo_label(engine="auto")`` streams sets at least this large through Ray Data (the paper's 5 000)."""
-
-
-# Parts of a Scale a step does not read: they stay out of its fingerprint, so that re-sizing the
-# students, say, keeps the finished datasets, proxies and teachers. A step not listed hashes every part.
-_LABELLING_UNREAD = frozenset({"grasp_net", "proxy_net", "proxy_train", "student_train", "augment", "n_angles_deploy"})
-_UNREAD_PARTS: dict[str, frozenset[str]] = {
-    "collect_sim_dataset": frozenset({"grasp_net", "proxy_net", "grasp_train", "student_train", "proxy_train",
-                                      "augment", "n_angles_deploy"}),
-    "train_affordance": frozenset({"grasp_net", "grasp_train", "student_train", "n_angles_deploy"}),
-    "train_teacher": frozenset({"proxy_net", "proxy_train", "student_train", "n_angles_deploy"}),
-    "pseudo_label": _LABELLING_UNREAD,
-    "label_sets": _LABELLING_UNREAD,
-    "select_pseudo_labels": _LABELLING_UNREAD,
-    "train_student": frozenset({"proxy_net", "proxy_train", "grasp_train", "n_angles_deploy"}),
-    "train_student_online": frozenset({"proxy_net", "proxy_train", "grasp_train", "n_angles_deploy"}),
-    "evaluate_in_sim": frozenset({"grasp_net", "proxy_net", "grasp_train", "student_train", "proxy_train", "augment"}),
-    "bank_states": frozenset({"grasp_net", "proxy_net", "grasp_train", "student_train", "proxy_train", "augment",
-                              "n_angles_deploy"}),
-    "affordance_maps": frozenset({"sim", "grasp_net", "proxy_net", "grasp_train", "student_train", "proxy_train",
-                                  "augment", "n_angles"}),
-}  # fmt: skip
 
 
 _STEP_VERSIONS = {"evaluate_in_sim": 2, "train_affordance": 3, "train_teacher": 3, "train_student": 3}
@@ -95,11 +81,12 @@ its epochs is validated ``epochs`` times, not every short epoch (its EMA has as 
 
 
 def _read_settings(scale: str, step: str) -> dict[str, Any]:
-    """What of the named scale ``step`` reads (every part but its ``_UNREAD_PARTS``) and its version:
-    the one source of both the fingerprint and the description, so the two never disagree."""
+    """What of the named scale ``step`` reads (the parts its ``@reads`` declares, and the name; every part
+    for a step that declares none) and its version: the one source of both the fingerprint and the
+    description, so the two never disagree."""
     parts = dataclasses.asdict(scale_named(scale))
-    unread = _UNREAD_PARTS.get(step, frozenset())
-    content = {k: v for k, v in parts.items() if k not in unread}
+    read = getattr(globals().get(step), "scale_parts", None)
+    content = parts if read is None else {k: v for k, v in parts.items() if k == "name" or k in read}
     if step in _STEP_VERSIONS:
         content["step_version"] = _STEP_VERSIONS[step]
     return content
@@ -132,10 +119,8 @@ def describe_scale(scale: str, step: str) -> dict[str, str | int | float | bool 
 
 
 def _replicate_salt(replicate: int) -> tuple[int, ...]:
-    """Seed salt of a training replicate. Replicate 0 adds nothing, so its trials keep the seeds (and the
-    results) they had before replicates existed."""
-    if isinstance(replicate, bool) or not isinstance(replicate, int) or replicate < 0:
-        raise ValueError(f"replicate={replicate!r}: must be an integer >= 0")
+    """Seed salt of a training replicate (an integer >= 0, as the steps' signatures hold it). Replicate 0
+    adds nothing, so its trials keep the seeds (and the results) they had before replicates existed."""
     return (replicate,) if replicate else ()
 
 
@@ -167,6 +152,8 @@ def _save(ctx: StepContext, model: torch.nn.Module, *, role: str, meta: dict[str
     log_network(ctx, model, role=role, meta=meta)
 
 
+@inputs()
+@reads("sim", "n_angles")
 def collect_sim_dataset(ctx: StepContext, *, n_human: int = 2000, n_robot: int = 3000) -> dict[str, Any]:
     """Picks in the pybullet cell by the human-like oracle (labelled set) and the exploring policy
     (robot experience), written as one dataset with episode-level train/val/test splits."""
@@ -202,7 +189,9 @@ def _collect(job: tuple[Any, str, int, int]) -> list:
     return collect_attempts(config=config, seed=seed, n_attempts=n, labeller=labeller, scene_prefix=labeller[0])
 
 
-def train_affordance(ctx: StepContext, *, epochs: int | None = None) -> dict[str, Any]:
+@inputs("data")
+@reads("sim", "proxy_net", "proxy_train", "augment", "n_angles")
+def train_affordance(ctx: StepContext, *, epochs: Count | None = None) -> dict[str, Any]:
     """Algorithm 3: the affordance proxy on all robot experience (human-chosen and exploring picks)."""
     scale = _begin(ctx)
     table, splits = _dataset(ctx)
@@ -237,8 +226,10 @@ def _grasp_result(history: list[dict[str, float]], n_train: int, *, role: str) -
     return out
 
 
+@inputs("data", "proxy")
+@reads("sim", "grasp_net", "grasp_train", "augment", "n_angles")
 def train_teacher(
-    ctx: StepContext, *, label_fraction: float, epochs: int | None = None, replicate: int = 0
+    ctx: StepContext, *, label_fraction: Fraction, epochs: Count | None = None, replicate: Replicate = 0
 ) -> dict[str, Any]:
     """Algorithm 1: imitation on ``label_fraction`` of the human-labelled training picks; judged every
     epoch by the proxy on the human-labelled validation scenes.
@@ -246,8 +237,6 @@ def train_teacher(
     ``replicate`` > 0 draws another labelled subset and another initialisation on the same dataset (and
     its student inherits the replicate): cheaper than a new ``seed``, which recollects the data."""
     scale = _begin(ctx)
-    if not 0 < label_fraction <= 1:
-        raise ValueError(f"train_teacher label_fraction={label_fraction}: must be in (0, 1]")
     salt = _replicate_salt(replicate)
     table, splits = _dataset(ctx)
     labelled = label_subset(_part(table, splits, "train", source="human"), label_fraction, _seed(ctx, 20, *salt))
@@ -266,7 +255,10 @@ def train_teacher(
     return {**_grasp_result(history, len(train), role="teacher"), "n_labels": len(labelled)}
 
 
-def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1, engine: str = "auto") -> dict[str, Any]:
+@inputs("data", "teacher")
+@reads("sim", "grasp_train", "n_angles")
+def pseudo_label(ctx: StepContext, *, angles_sampled: Count = 16, top_n: Count = 1,
+                 engine: Engine = "auto") -> dict[str, Any]:
     """Algorithm 2, first half: the teacher labels every training scene (labelled and unlabelled alike)
     with its argmax over ``angles_sampled`` angles of the 64 grid, ``top_n`` grasps per scene.
 
@@ -275,29 +267,31 @@ def pseudo_label(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1, 
     ``auto`` takes Ray Data for sets of at least ``RAY_DATA_MIN_SCENES`` scenes. Both give the same labels:
     each scene's angles are drawn from (seed, scene id)."""
     scale = _begin(ctx)
-    cols, scenes, used = _label_pass(ctx, scale, angle_counts=[angles_sampled], top_n=top_n, engine=engine,
-                                     step="pseudo_label")
+    cols, scenes, used = _label_pass(ctx, scale, angle_counts=[angles_sampled], top_n=top_n, engine=engine)
     return {**_write_pseudo_labels(ctx, scale, scenes, cols), "engine": used}
 
 
-def label_sets(ctx: StepContext, *, angle_counts: list[int], top_n: int = 1, engine: str = "auto") -> dict[str, Any]:
+@inputs("data", "teacher")
+@reads("sim", "grasp_train", "n_angles")
+def label_sets(ctx: StepContext, *, angle_counts: Annotated[list[Count], MinLen(1)], top_n: Count = 1,
+               engine: Engine = "auto") -> dict[str, Any]:
     """``pseudo_label`` for several angle counts K at once, up to ``top_n`` grasps each, from one teacher
     pass at the largest K: a scene's K angles are the first K of one draw, so each K's labels are the
     ones its own ``pseudo_label`` trial would give. ``select_pseudo_labels`` takes one K and n <= top_n
     out of it; the angles and top-n studies label once instead of once per value."""
     scale = _begin(ctx)
-    if not isinstance(angle_counts, list) or not angle_counts or not all(
-            isinstance(k, int) and not isinstance(k, bool) and 1 <= k <= scale.n_angles for k in angle_counts):
-        raise ValueError(f"label_sets angle_counts={angle_counts!r}: must be a non-empty list of integers "
-                         f"in [1, {scale.n_angles}]")
-    cols, scenes, used = _label_pass(ctx, scale, angle_counts=angle_counts, top_n=top_n, engine=engine,
-                                     step="label_sets")
+    if max(angle_counts) > scale.n_angles:  # the scale's grid: the signature cannot know it
+        raise ValueError(f"label_sets angle_counts={angle_counts!r}: at most the {scale.n_angles} angles of "
+                         f"scale {scale.name!r}")
+    cols, scenes, used = _label_pass(ctx, scale, angle_counts=angle_counts, top_n=top_n, engine=engine)
     np.savez_compressed(ctx.workdir / LABEL_SETS, **{k: (v.astype(str) if k == "scene_id" else v) for k, v in cols.items()})
     ctx.log_artifact(ctx.workdir / LABEL_SETS)
     return {"n_scenes": len(scenes), "n_labels": len(cols["rank"]), "engine": used}
 
 
-def select_pseudo_labels(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1) -> dict[str, Any]:
+@inputs("data", "label_sets")
+@reads("sim", "grasp_train", "n_angles")
+def select_pseudo_labels(ctx: StepContext, *, angles_sampled: Count = 16, top_n: Count = 1) -> dict[str, Any]:
     """The pseudo-labels of one angle count and top-n, taken from the upstream ``label_sets`` stage:
     the same labels, artifacts and result as a ``pseudo_label`` trial with these parameters."""
     scale = _begin(ctx)
@@ -315,10 +309,8 @@ def select_pseudo_labels(ctx: StepContext, *, angles_sampled: int = 16, top_n: i
 
 
 def _label_pass(ctx: StepContext, scale: Scale, *, angle_counts: list[int], top_n: int,
-                engine: str, step: str) -> tuple[dict[str, np.ndarray], GraspTable, str]:
+                engine: str) -> tuple[dict[str, np.ndarray], GraspTable, str]:
     """One teacher pass over every training scene: the label columns of every K, the scenes, the engine."""
-    if engine not in ENGINES:
-        raise ValueError(f"{step} engine={engine!r}: must be one of {', '.join(ENGINES)}")
     table, splits = _dataset(ctx)
     scenes = _part(table, splits, "train")
     use_ray = engine == "ray_data" or (engine == "auto" and len(scenes) >= RAY_DATA_MIN_SCENES)
@@ -362,8 +354,10 @@ def _write_pseudo_labels(ctx: StepContext, scale: Scale, scenes: GraspTable, col
     }
 
 
-def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str = "uniform",
-                  label_draw: str = "all", replicate: int = 0) -> dict[str, Any]:
+@inputs("data", "pseudo_labels", "proxy", optional=("teacher",))
+@reads("sim", "grasp_net", "student_train", "augment", "n_angles", via_inputs=("grasp_train",))
+def train_student(ctx: StepContext, *, epochs: Count | None = None, weighting: Weighting = "uniform",
+                  label_draw: LabelDraw = "all", replicate: Replicate = 0) -> dict[str, Any]:
     """Algorithm 2, second half: a fresh network trained exactly as the teacher on the pseudo-labels,
     judged by the proxy on the same validation scenes as the teacher.
 
@@ -376,10 +370,6 @@ def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str
     Its own ``replicate`` > 0 retrains it from the same pseudo-labels with another initialisation and
     draw of batches and augmentations: how much of a difference between students is training noise."""
     scale = _begin(ctx)
-    if weighting not in WEIGHTINGS:
-        raise ValueError(f"train_student weighting={weighting!r}: must be one of {', '.join(WEIGHTINGS)}")
-    if label_draw not in LABEL_DRAWS:
-        raise ValueError(f"train_student label_draw={label_draw!r}: must be one of {', '.join(LABEL_DRAWS)}")
     try:  # a replicate is one whole teacher -> student chain: the student takes its teacher's
         salt = _replicate_salt(ctx.upstream("teacher").params.get("replicate", 0))
     except KeyError:  # a study whose student does not need the teacher stage
@@ -423,17 +413,18 @@ def train_student(ctx: StepContext, *, epochs: int | None = None, weighting: str
     return _grasp_result(history, len(train), role="student")
 
 
-def train_student_online(ctx: StepContext, *, angles_sampled: int = 16, top_n: int = 1, epochs: int | None = None,
-                         replicate: int = 0) -> dict[str, Any]:
+@inputs("data", "teacher", "proxy")
+@reads("sim", "grasp_net", "student_train", "augment", "n_angles", via_inputs=("grasp_train",))
+def train_student_online(ctx: StepContext, *, angles_sampled: Count = 16, top_n: Count = 1,
+                         epochs: Count | None = None, replicate: Replicate = 0) -> dict[str, Any]:
     """The released code's student: every training scene (labelled and unlabelled, its own label unused)
     labelled by the teacher on each augmented batch as it trains, ``angles_sampled`` of the 64 angles and
     the n-th of ``top_n`` grasps drawn per batch (``grasping.learning.online_labels``); no pseudo-label
     stage. Trained and judged as ``train_student`` (both judging protocols); ``replicate`` as there."""
     scale = _begin(ctx)
-    if isinstance(angles_sampled, bool) or not isinstance(angles_sampled, int) or not 1 <= angles_sampled <= scale.n_angles:
-        raise ValueError(f"train_student_online angles_sampled={angles_sampled!r}: must be an integer in [1, {scale.n_angles}]")
-    if isinstance(top_n, bool) or not isinstance(top_n, int) or top_n < 1:
-        raise ValueError(f"train_student_online top_n={top_n!r}: must be an integer >= 1")
+    if angles_sampled > scale.n_angles:  # the scale's grid: the signature cannot know it
+        raise ValueError(f"train_student_online angles_sampled={angles_sampled}: at most the {scale.n_angles} "
+                         f"angles of scale {scale.name!r}")
     teacher = ctx.upstream("teacher")
     salt = _replicate_salt(teacher.params.get("replicate", 0))
     if _replicate_salt(replicate):

@@ -73,7 +73,7 @@ BAD = [
         "stages.evaluate.params.picks",
         ["episodes mode needs picks"],
     ),
-    ("an empty bank", "n_states: 20", "n_states: 0", "stages.bank.params.n_states", ["at least one state"]),
+    ("an empty bank", "n_states: 20", "n_states: 0", "stages.bank.params.n_states", ["n_states: int >= 1"]),
     (
         "bank mode without a bank",
         "needs: [teacher, proxy, bank]",

@@ -4,7 +4,6 @@ the real server's REST API; the experiment opens in MLflow's classic ML view; ke
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import urllib.parse
 import urllib.request
@@ -97,11 +96,12 @@ def test_grasping_describes_exactly_what_its_fingerprint_hashes() -> None:
     from grasping import studies
     from grasping.presets import scale
 
-    for step, unread in studies._UNREAD_PARTS.items():
+    for step, fn in vars(studies).items():
+        if not hasattr(fn, "scale_parts"):  # the steps: each declares what of the scale it reads
+            continue
         for name in ("smoke", "cpu", "paper"):
             described = studies.describe_scale(name, step)
-            parts = dataclasses.asdict(scale(name))
-            read = {k for k in parts if k not in unread} | ({"step_version"} if step in studies._STEP_VERSIONS else set())
+            read = {"name", *fn.scale_parts} | ({"step_version"} if step in studies._STEP_VERSIONS else set())
             assert {k.split(".")[0] for k in described} == read, (step, name)
             assert all(isinstance(v, (str, int, float, bool)) or v is None for v in described.values())
     student = dict(step_scale_description("grasping.studies:train_student", "paper"))

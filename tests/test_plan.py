@@ -8,6 +8,8 @@ from pathlib import Path
 from ablations.plan import build_plan, trial_key
 from ablations.spec import load_study
 
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+
 STUDY = """\
 name: plan-test
 seeds: [0, 1]
@@ -168,33 +170,72 @@ def test_a_step_modules_scale_fingerprint_is_part_of_the_key(tmp_path: Path, mon
     assert k != trial_key(step="m:f", params={}, seed=0, scale="cpu", upstream_keys=[], scale_config="x")
 
 
-def test_the_grasping_fingerprint_follows_the_parts_of_the_preset_a_step_reads(monkeypatch) -> None:  # noqa: ANN001
+def test_a_steps_key_follows_exactly_the_scale_parts_it_declares_reading(monkeypatch) -> None:  # noqa: ANN001
+    """Each grasping step's fingerprint changes when a part its ``@reads`` declares changes, and not when
+    any other part does; and a step reading a part it did not declare fails instead of running."""
     import dataclasses
 
     import grasping.presets
     import grasping.studies
+    from grasping.step_base import SCALE_PARTS
     from grasping.studies import scale_fingerprint
 
-    steps = ("collect_sim_dataset", "train_affordance", "train_teacher", "pseudo_label", "train_student",
-             "evaluate_in_sim", "some_new_step")  # fmt: skip
-    before = {step: scale_fingerprint("cpu", step) for step in steps}
-    assert before == {step: scale_fingerprint("cpu", step) for step in steps}
+    steps = {name: fn.scale_parts for name, fn in vars(grasping.studies).items() if hasattr(fn, "scale_parts")}
+    assert {"collect_sim_dataset", "train_teacher", "train_student", "evaluate_in_sim", "affordance_maps"} <= set(steps)
+    steps["some_new_step"] = frozenset(SCALE_PARTS)  # a step that declares nothing hashes every part
     assert len({scale_fingerprint(s, "train_student") for s in ("smoke", "cpu", "paper")}) == 3
-    # Re-size the students only: their fingerprint (and that of a step nobody listed) changes, no other.
     real = grasping.presets.scale
 
-    def resized(name: str):  # noqa: ANN202
-        sc = real(name)
-        return dataclasses.replace(sc, student_train=dataclasses.replace(sc.student_train, epochs=7))
+    def other(part: str):  # noqa: ANN202 - a different value of one part of the cpu scale
+        mine = getattr(real("cpu"), part)
+        if isinstance(mine, int):
+            return mine * 2
+        return next(v for v in (getattr(real(n), part) for n in ("paper", "smoke")) if v != mine)
 
-    monkeypatch.setattr(grasping.studies, "scale_named", resized)
-    scale_fingerprint.cache_clear()
-    try:
-        changed = {step for step in steps if scale_fingerprint("cpu", step) != before[step]}
-    finally:
-        monkeypatch.undo()
+    for part in (p for p in SCALE_PARTS if p != "name"):
+        before = {name: scale_fingerprint("cpu", name) for name in steps}
+        monkeypatch.setattr(grasping.studies, "scale_named", lambda n, part=part: dataclasses.replace(
+            real(n), **{part: other(part)}))  # fmt: skip
         scale_fingerprint.cache_clear()
-    assert changed == {"train_student", "some_new_step"}
+        try:
+            changed = {name for name in steps if scale_fingerprint("cpu", name) != before[name]}
+        finally:
+            monkeypatch.undo()
+            scale_fingerprint.cache_clear()
+        assert changed == {name for name, read in steps.items() if part in read}, part
+
+
+def test_a_step_cannot_read_a_scale_part_it_does_not_declare(tmp_path: Path) -> None:
+    import pytest
+
+    from grasping.step_base import begin, reads
+    from tests.inline_ctx import InlineContext
+
+    @reads("sim")
+    def probe(ctx, part: str):  # noqa: ANN001, ANN202
+        return getattr(begin(ctx), part)
+
+    ctx = InlineContext(tmp_path / "probe")
+    assert probe(ctx, "sim") is not None and probe(ctx, "name") == ctx.scale
+    with pytest.raises(AttributeError, match="probe reads scale part 'augment', which its @reads does not declare"):
+        probe(ctx, "augment")
+    with pytest.raises(TypeError, match="not parts of a Scale"):
+        reads("simulator")
+
+
+def test_what_a_step_reads_through_its_inputs_their_keys_cover() -> None:
+    """A part a step declares reading ``via_inputs`` is hashed by a step upstream of it in every study."""
+    from ablations.plan import step_scale_description
+    from ablations.spec import import_step
+
+    for path in sorted(EXPERIMENTS.glob("*.yaml")):
+        plan = build_plan(load_study(path))
+        for trial in plan:
+            for part in getattr(import_step(trial.step), "scale_parts_via_inputs", ()):
+                ancestors = {plan[k].step for k in trial.lineage.values() if k != trial.key}
+                hashed = {s for s in ancestors if any(k.split(".")[0] == part for k, _ in
+                                                      step_scale_description(s, plan.scale))}  # fmt: skip
+                assert hashed, (path.name, trial.name, part)
 
 
 def test_exclude_leaves_out_matching_trials_and_what_would_read_them(tmp_path: Path) -> None:
@@ -230,3 +271,33 @@ def test_a_step_whose_results_changed_meaning_gets_new_keys() -> None:
             grasping.studies._STEP_VERSIONS.clear()
             grasping.studies._STEP_VERSIONS.update(saved)
             scale_fingerprint.cache_clear()
+
+
+RENAMED = """\
+name: renamed
+stages:
+  samples:
+    step: tests.toy_steps:make_data
+    params: {n: 3}
+  fit:
+    step: tests.toy_steps:learn
+    needs: {data: samples}
+    grid: {lr: [0.1, 0.5]}
+  refit:
+    step: tests.toy_steps:learn
+    needs: {data: samples, prior: fit}
+    params: {lr: 0.2}
+"""
+
+
+def test_a_study_names_its_stages_and_maps_them_to_a_steps_inputs(tmp_path: Path) -> None:
+    """Stage names are the study's own: the step reads ``data`` from a stage called ``samples``, and the
+    trial keys are those of the study that names the stage ``data`` (a key hashes what is computed)."""
+    plan = plan_of(tmp_path, RENAMED)
+    (samples,) = plan.of_stage("samples")
+    assert [t.upstream for t in plan.of_stage("fit")] == [{"data": samples.key}] * 2
+    fits = {t.key for t in plan.of_stage("fit")}
+    assert all(t.upstream["data"] == samples.key and t.upstream["prior"] in fits for t in plan.of_stage("refit"))
+    assert plan.study.stages["refit"].needs == ("samples", "fit")
+    plain = RENAMED.replace("samples", "data").replace("{data: data}", "[data]")
+    assert {t.key for t in plan} == {t.key for t in plan_of(tmp_path, plain, "plain.yaml")}

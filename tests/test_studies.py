@@ -100,14 +100,10 @@ def test_student_can_weight_labels_by_teacher_score(pipeline, tmp_path):
     ctx = InlineContext(tmp_path / "student", upstreams=up)
     result = studies.train_student(ctx, epochs=1, weighting="teacher_score")
     assert result["n_train"] == len(labels)
-    with pytest.raises(ValueError, match="weighting='loudest'.*uniform, teacher_score"):
-        studies.train_student(ctx, epochs=1, weighting="loudest")
     # one label per scene and step (the released code's top-n training), weighted within each scene
     drawn = studies.train_student(InlineContext(tmp_path / "student-per-scene", upstreams=up), epochs=1,
                                   weighting="teacher_score", label_draw="one_per_scene")
     assert drawn["n_train"] == len(labels)
-    with pytest.raises(ValueError, match="label_draw='some'.*all, one_per_scene"):
-        studies.train_student(ctx, epochs=1, label_draw="some")
 
 
 def test_pseudo_labels_do_not_depend_on_the_engine_or_batching(pipeline, tmp_path):
@@ -126,8 +122,6 @@ def test_pseudo_labels_do_not_depend_on_the_engine_or_batching(pipeline, tmp_pat
     assert list(a.scene_id) == list(b.scene_id)
     assert (a.row == b.row).all() and (a.col == b.col).all() and (a.angle_index == b.angle_index).all()
     np.testing.assert_allclose(sa, sb, rtol=1e-6)
-    with pytest.raises(ValueError, match="engine='spark'.*auto, inline, ray_data"):
-        studies.pseudo_label(ctx, engine="spark")
 
 
 def test_label_sets_give_each_studys_labels_from_one_pass(pipeline, tmp_path):
@@ -158,10 +152,8 @@ def test_label_sets_give_each_studys_labels_from_one_pass(pipeline, tmp_path):
     for bad in ({"angles_sampled": 8, "top_n": 1}, {"angles_sampled": 4, "top_n": 3}):
         with pytest.raises(ValueError, match=r"labelled angle counts \[2, 4\] with top_n up to 2"):
             studies.select_pseudo_labels(taken, **bad)
-    with pytest.raises(ValueError, match=r"angle_counts=\[0, 4\]: must be a non-empty list of integers in \[1, "):
-        studies.label_sets(sets, angle_counts=[0, 4])
-    with pytest.raises(ValueError, match="label_sets engine='spark': must be one of auto, inline, ray_data"):
-        studies.label_sets(sets, angle_counts=[4], engine="spark")
+    with pytest.raises(ValueError, match=r"angle_counts=\[4, 65\]: at most the 64 angles of scale 'smoke'"):
+        studies.label_sets(sets, angle_counts=[4, 65])
 
 
 def test_a_teacher_replicate_draws_other_labels_and_its_student_follows(pipeline, tmp_path):
@@ -181,8 +173,6 @@ def test_a_teacher_replicate_draws_other_labels_and_its_student_follows(pipeline
         return all(torch.equal(sa[k], sb[k]) for k in sa)
 
     assert same(weights["r0"], base) and not same(weights["r1"], base)
-    with pytest.raises(ValueError, match="replicate=-1: must be an integer >= 0"):
-        studies.train_teacher(InlineContext(tmp_path / "bad", upstreams=dict(up)), label_fraction=0.5, replicate=-1)
 
 
 def test_a_student_replicate_retrains_from_the_same_labels(pipeline, tmp_path):
@@ -201,8 +191,6 @@ def test_a_student_replicate_retrains_from_the_same_labels(pipeline, tmp_path):
     base = torch.load(again.artifact_root / studies.MODEL_FILE, weights_only=False)["state_dict"]
     assert all(torch.equal(weights["r0"][k], base[k]) for k in base)
     assert not all(torch.equal(weights["r1"][k], base[k]) for k in base)
-    with pytest.raises(ValueError, match="replicate=-2: must be an integer >= 0"):
-        studies.train_student(InlineContext(tmp_path / "bad", upstreams=dict(up)), epochs=1, replicate=-2)
 
 
 def test_the_student_is_also_judged_at_its_teachers_angles(pipeline):
@@ -251,5 +239,41 @@ def test_the_online_student_step_trains_and_is_judged_both_ways(pipeline):
     assert 0.0 <= result["proxy_success_rate"] <= 1.0 and result["n_train"] == out["pseudo_labels"]["n_scenes"]
     meta = read_model_file(student.artifact_root / studies.MODEL_FILE)["meta"]
     assert meta["role"] == "student" and meta["labels"] == "online" and meta["top_n"] == 2
-    with pytest.raises(ValueError, match="train_student_online top_n=0: must be an integer >= 1"):
-        studies.train_student_online(InlineContext(student.root.parent / "bad", upstreams=dict(up)), top_n=0)
+
+
+LABEL_FRACTION = Path(__file__).resolve().parents[1] / "experiments" / "label_fraction.yaml"
+
+
+@pytest.mark.parametrize(("old", "new", "field", "words"), [
+    ("label_fraction: [0.01,", "label_fraction: [0,", "stages.teacher.grid.label_fraction[0]",
+     ["0 does not fit label_fraction: float > 0 and <= 1 of grasping.studies:train_teacher"]),
+    ("label_fraction: [0.01,", "label_fraction: [1.5,", "stages.teacher.grid.label_fraction[0]", ["<= 1"]),
+    ("needs: [data, proxy]\n    grid:", "needs: [data, proxy]\n    params: {replicate: -1}\n    grid:",
+     "stages.teacher.params.replicate", ["-1 does not fit replicate: int >= 0"]),
+    ("params: {angles_sampled: 16, top_n: 1}", "params: {angles_sampled: 16, top_n: 0}",
+     "stages.pseudo_labels.params.top_n", ["0 does not fit top_n: int >= 1"]),
+    ("params: {angles_sampled: 16, top_n: 1}", "params: {angles_sampled: 16, engine: spark}",
+     "stages.pseudo_labels.params.engine", ["'auto' or 'inline' or 'ray_data'"]),
+    ("needs: [data, proxy, teacher, pseudo_labels]", "needs: [data, proxy, teacher, pseudo_labels]\n"
+     "    params: {weighting: loudest}", "stages.student.params.weighting", ["'uniform' or 'teacher_score'"]),
+    ("params: {n_states: 1000, stride: 3}", "params: {n_states: 0, stride: 3}", "stages.bank.params.n_states",
+     ["0 does not fit n_states: int >= 1"]),
+    ("params: {n_states: 1000, stride: 3}", "params: {n_states: 10, labeller: oracle}",
+     "stages.bank.params.labeller", ["'human' or 'robot'"]),
+], ids=["fraction 0", "fraction 1.5", "replicate", "top_n", "engine", "weighting", "n_states", "labeller"])
+def test_a_steps_signature_refuses_out_of_range_values_when_the_file_loads(tmp_path, old, new, field, words):
+    """The ranges live in the steps' signatures, so a study file is refused at load, at the value's line."""
+    from ablations.spec import SpecError, load_study
+
+    text = LABEL_FRACTION.read_text()
+    assert old in text
+    path = tmp_path / "label_fraction.yaml"
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises(SpecError) as info:
+        load_study(path)
+    message = str(info.value)
+    needle = next(row for row in new.split("\n") if row not in old.split("\n"))  # the line the value is on
+    line = next(i for i, row in enumerate(path.read_text().splitlines(), 1) if needle in row)
+    assert message.startswith(f"{path}:{line}: {field}: "), message
+    for word in words:
+        assert word in message, message
