@@ -32,13 +32,14 @@ def main() -> None:
     ap.add_argument("--tracking-uri", help="an MLflow server instead of the runs dir's")
     args = ap.parse_args()
     import pandas as pd
+    from ablations.readback import read_sweep
     from ablations.server import embedded_server
     from ablations.track import FINISHED, REUSED, Tracker
     from mlflow import MlflowClient
 
     def measure(uri: str) -> dict:
         client = MlflowClient(uri)
-        found = Tracker(uri).read_sweep(args.sweep)
+        found = read_sweep(Tracker(uri), args.sweep)
         if found is None:
             print(f"proxy_judge: no sweep named {args.sweep!r} on {uri}", file=sys.stderr)
             raise SystemExit(2)

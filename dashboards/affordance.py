@@ -17,12 +17,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from ablations.trialrecord import TrialRecord
 from matplotlib.figure import Figure
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
 from dashboards.aggregate import Missing
-from dashboards.collect import MAPS, SweepData, TrialRun
+from dashboards.collect import MAPS, SweepData
 from dashboards.figures import Rendered, to_png
 
 MAPS_FILE = "affordance_maps/maps.npz"
@@ -41,19 +42,22 @@ def _logged(client: MlflowClient, run_id: str) -> bool:
         return False
 
 
-def maps_run(data: SweepData, client: MlflowClient) -> TrialRun | Missing:
+def maps_run(data: SweepData, client: MlflowClient) -> TrialRecord | Missing:
     """The first finished maps run (plan order) that logged ``MAPS_FILE``, or why there is none."""
     runs = [t for t in data.of_role(MAPS) if t.run_id]
     if not runs:
-        return Missing(f"{NOT_LOGGED} (the sweep has no finished stage of step {MAPS_STEP}, as sweeps that "
-                       f"predate it have none): add one (needs data, teacher, student; see "
-                       f"experiments/quickstart.yaml) and run the sweep again: it reuses every finished trial "
-                       f"and only makes the maps")  # fmt: skip
+        return Missing(
+            f"{NOT_LOGGED} (the sweep has no finished stage of step {MAPS_STEP}, as sweeps that "
+            f"predate it have none): add one (needs data, teacher, student; see "
+            f"experiments/quickstart.yaml) and run the sweep again: it reuses every finished trial "
+            f"and only makes the maps"
+        )
     for trial in runs:
         if _logged(client, trial.run_id or ""):
             return trial
-    return Missing(f"{NOT_LOGGED} (run {runs[0].run_id} of stage {runs[0].stage} has no {MAPS_FILE}: "
-                   f"it predates that artifact)")  # fmt: skip
+    return Missing(
+        f"{NOT_LOGGED} (run {runs[0].run_id} of stage {runs[0].stage} has no {MAPS_FILE}: it predates that artifact)"
+    )
 
 
 def read_maps(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -95,14 +99,17 @@ def affordance_figure(data: SweepData, *, workdir: Path, scenes: int = 3) -> Ren
             for strip in arrays[f"model{c - 1}_strips"][r]:
                 ax.plot(strip[:, 0] - 0.5, strip[:, 1] - 0.5, color="#ff3030", linewidth=1.2)
             p_max, entropy = arrays[f"model{c - 1}_p_max"][r], arrays[f"model{c - 1}_entropy"][r]
-            ax.set_title(f"{model.get('role') or model.get('stage')}: p_max={p_max:.3g}, H={entropy:.2f} nats",
-                         fontsize=8)  # fmt: skip
+            ax.set_title(
+                f"{model.get('role') or model.get('stage')}: p_max={p_max:.3g}, H={entropy:.2f} nats", fontsize=8
+            )
     for ax in axes.flat:
         ax.set_xticks([])
         ax.set_yticks([])
     fig.suptitle(" vs ".join(str(m.get("name") or m.get("stage")) for m in models), fontsize=9)
-    caption = (f"Best-angle probability of the deployment policy (Softmax3D over {meta.get('n_angles_deploy', '?')} "
-               f"angles and the graspable pixels), each map on its own colour scale; red: the chosen grasp. "
-               f"Human-labelled validation scenes of {meta.get('data') or 'the dataset'} where there are enough; "
-               f"drawn from the arrays run {trial.run_id} ({trial.name}) logged.")  # fmt: skip
+    caption = (
+        f"Best-angle probability of the deployment policy (Softmax3D over {meta.get('n_angles_deploy', '?')} "
+        f"angles and the graspable pixels), each map on its own colour scale; red: the chosen grasp. "
+        f"Human-labelled validation scenes of {meta.get('data') or 'the dataset'} where there are enough; "
+        f"drawn from the arrays run {trial.run_id} ({trial.name}) logged."
+    )
     return Rendered(TITLE, to_png(fig), caption)

@@ -14,9 +14,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ablations.plan import format_value
+from ablations.trialrecord import TrialRecord
 from rates.intervals import wilson_interval  # the one interval the whole project reports
 
-from dashboards.collect import EVALUATION, GRASP_METRIC, STUDENT, TEACHER, SweepData, TrialRun
+from dashboards.collect import EVALUATION, GRASP_METRIC, STUDENT, TEACHER, SweepData
 
 
 @dataclass(frozen=True)
@@ -89,8 +90,9 @@ def pooled(*, series: str, x: Any, counts: list[tuple[int, int]], ema: list[floa
     successes, trials = sum(c[0] for c in counts), sum(c[1] for c in counts)
     low, high = wilson_interval(successes, trials)
     ema_mean = sum(ema) / len(ema) if ema else None
-    return Estimate(series, x, successes / trials if trials else math.nan, low, high, successes, trials,
-                    len(counts), ema_mean)  # fmt: skip
+    return Estimate(
+        series, x, successes / trials if trials else math.nan, low, high, successes, trials, len(counts), ema_mean
+    )
 
 
 TEACHER_ANGLE = "teacher_angle_"
@@ -98,14 +100,14 @@ TEACHER_ANGLE = "teacher_angle_"
 AT_TEACHER_ANGLES = "at the teacher's angles"
 
 
-def _proxy_counts(trial: TrialRun, prefix: str = "") -> tuple[int, int] | None:
+def _proxy_counts(trial: TrialRecord, prefix: str = "") -> tuple[int, int] | None:
     m = trial.metrics
     if f"{prefix}proxy_successes" not in m or f"{prefix}n_scenes" not in m:
         return None
     return int(round(m[f"{prefix}proxy_successes"])), int(round(m[f"{prefix}n_scenes"]))
 
 
-def trainers(data: SweepData) -> list[TrialRun]:
+def trainers(data: SweepData) -> list[TrialRecord]:
     return [t for t in data.of_role(TEACHER) + data.of_role(STUDENT) if GRASP_METRIC in t.metrics]
 
 
@@ -121,7 +123,7 @@ def proxy_success_vs(data: SweepData, param: str) -> Panel | Missing:
         return Missing(f"no teacher or student run has parameter {param}")
     if len(values) < 2:
         return Missing(f"{param} takes one value in this sweep ({values.pop()}): nothing to compare")
-    groups: dict[tuple[str, str, str], list[TrialRun]] = {}
+    groups: dict[tuple[str, str, str], list[TrialRecord]] = {}
     notes = []
     for t in runs:
         counts = _proxy_counts(t)
@@ -133,30 +135,39 @@ def proxy_success_vs(data: SweepData, param: str) -> Panel | Missing:
         series = t.stage + (f" [{other}]" if other else "")
         groups.setdefault((series, repr(x), ""), []).append(t)
         if _proxy_counts(t, TEACHER_ANGLE) is not None:  # a student judged the paper's way as well
-            groups.setdefault((f"{t.stage} {AT_TEACHER_ANGLES}" + (f" [{other}]" if other else ""), repr(x),
-                               TEACHER_ANGLE), []).append(t)
+            groups.setdefault(
+                (f"{t.stage} {AT_TEACHER_ANGLES}" + (f" [{other}]" if other else ""), repr(x), TEACHER_ANGLE), []
+            ).append(t)
     points = []
     for (series, _, prefix), members in groups.items():
         x = members[0].lineage_params.get(param)
-        ema = [t.metrics[f"{prefix}proxy_success_rate_ema"] for t in members
-               if f"{prefix}proxy_success_rate_ema" in t.metrics]
+        ema = [
+            t.metrics[f"{prefix}proxy_success_rate_ema"]
+            for t in members
+            if f"{prefix}proxy_success_rate_ema" in t.metrics
+        ]
         points.append(pooled(series=series, x=x, counts=[_proxy_counts(t, prefix) for t in members], ema=ema))  # type: ignore[misc]
     points.sort(key=lambda p: (not p.series.startswith(TEACHER), p.series, sort_key(p.x)))  # teacher first
     return Panel(points, notes)
 
 
-def model_names(trial: TrialRun) -> list[str]:
+def model_names(trial: TrialRecord) -> list[str]:
     """Models an evaluation run judged: ``<name>`` for each ``<name>_success_rate`` + ``<name>_ci_low``."""
-    return [k[: -len("_success_rate")] for k in trial.metrics
-            if k.endswith("_success_rate") and f"{k[: -len('_success_rate')]}_ci_low" in trial.metrics]  # fmt: skip
+    return [
+        k[: -len("_success_rate")]
+        for k in trial.metrics
+        if k.endswith("_success_rate") and f"{k[: -len('_success_rate')]}_ci_low" in trial.metrics
+    ]
 
 
 def simulated_evaluation(data: SweepData) -> Panel | Missing:
     """Success rate of each judged model in the simulated picks, per setting, pooled over seeds."""
     runs = [t for t in data.of_role(EVALUATION) if model_names(t)]
     if not runs:
-        return Missing("no finished runs of a simulated evaluation stage (metrics <model>_success_rate and "
-                       "<model>_ci_low, as evaluate_in_sim logs them)")  # fmt: skip
+        return Missing(
+            "no finished runs of a simulated evaluation stage (metrics <model>_success_rate and "
+            "<model>_ci_low, as evaluate_in_sim logs them)"
+        )
     groups: dict[tuple[str, str], list[tuple[int, int]]] = {}
     notes = []
     several = len({t.stage for t in runs}) > 1
@@ -165,7 +176,7 @@ def simulated_evaluation(data: SweepData) -> Panel | Missing:
         x = f"{t.stage}: {label}" if several and label else label or t.stage
         for name in model_names(t):
             # evaluate_in_sim returns the pick counts; the cell's evaluation logs them as metrics
-            attempts = t.result.get(f"{name}_attempts", t.metrics.get(f"{name}_attempts"))
+            attempts = t.outputs.get(f"{name}_attempts", t.metrics.get(f"{name}_attempts"))
             if not isinstance(attempts, (int, float)):
                 notes.append(f"{t.name}: no {name}_attempts in its result or metrics, left out")
                 continue

@@ -14,10 +14,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from ablations.trialrecord import TrialRecord
 from matplotlib.figure import Figure
 
 from dashboards.aggregate import Estimate, Missing, Panel, model_names, pooled, setting
-from dashboards.collect import EVALUATION, PROXY, SweepData, TrialRun
+from dashboards.collect import EVALUATION, PROXY, SweepData
 from dashboards.figures import Rendered, colour, to_png
 
 TITLE = "Proxy agreement with simulated outcomes"
@@ -52,17 +53,19 @@ class Agreement:
     runs: int
 
 
-def _successes(t: TrialRun, picks: int, prefix: str) -> int | None:
+def _successes(t: TrialRecord, picks: int, prefix: str) -> int | None:
     """Simulated successes among the ``picks`` the proxy scored in run ``t``; None if they are other picks."""
     names = [prefix[:-1]] if prefix else model_names(t)
-    attempts = [t.result.get(f"{m}_attempts") for m in names]
+    attempts = [t.outputs.get(f"{m}_attempts") for m in names]
     if not all(isinstance(a, (int, float)) for a in attempts) or sum(attempts) != picks:
         return None
     return int(round(sum(t.metrics[f"{m}_success_rate"] * a for m, a in zip(names, attempts))))
 
 
-def _pool(series: str, runs: list[TrialRun], prefix: str) -> Agreement | None:
-    rows = [t for t in runs if f"{prefix}proxy_balanced_accuracy" in t.metrics and t.metrics.get(f"{prefix}proxy_picks")]
+def _pool(series: str, runs: list[TrialRecord], prefix: str) -> Agreement | None:
+    rows = [
+        t for t in runs if f"{prefix}proxy_balanced_accuracy" in t.metrics and t.metrics.get(f"{prefix}proxy_picks")
+    ]
     if not rows:
         return None
     picks = [int(t.metrics[f"{prefix}proxy_picks"]) for t in rows]
@@ -83,18 +86,24 @@ def _pool(series: str, runs: list[TrialRun], prefix: str) -> Agreement | None:
 
 
 def _validation(data: SweepData) -> Agreement | None:
-    runs = [t for t in data.of_role(PROXY) if isinstance(t.result.get("balanced_accuracy"), (int, float))]
-    runs = [t for t in runs if not math.isnan(t.result["balanced_accuracy"])]
+    runs = [t for t in data.of_role(PROXY) if isinstance(t.outputs.get("balanced_accuracy"), (int, float))]
+    runs = [t for t in runs if not math.isnan(t.outputs["balanced_accuracy"])]
     if not runs:
         return None
-    counted = [t for t in runs if isinstance(t.result.get("accuracy"), (int, float)) and t.result.get("n_val")]
+    counted = [t for t in runs if isinstance(t.outputs.get("accuracy"), (int, float)) and t.outputs.get("n_val")]
     accuracy = None
     if counted:
-        counts = [(int(round(t.result["accuracy"] * t.result["n_val"])), int(t.result["n_val"])) for t in counted]
+        counts = [(int(round(t.outputs["accuracy"] * t.outputs["n_val"])), int(t.outputs["n_val"])) for t in counted]
         accuracy = pooled(series=VALIDATION, x="accuracy", counts=counts)
-    return Agreement(series=VALIDATION, balanced_accuracy=float(np.mean([t.result["balanced_accuracy"] for t in runs])),
-                     accuracy=accuracy, mean_prob=None, success=None,
-                     picks=sum(int(t.result.get("n_val", 0)) for t in runs), runs=len(runs))  # fmt: skip
+    return Agreement(
+        series=VALIDATION,
+        balanced_accuracy=float(np.mean([t.outputs["balanced_accuracy"] for t in runs])),
+        accuracy=accuracy,
+        mean_prob=None,
+        success=None,
+        picks=sum(int(t.outputs.get("n_val", 0)) for t in runs),
+        runs=len(runs),
+    )
 
 
 def proxy_agreement(data: SweepData) -> Panel | Missing:
@@ -102,9 +111,11 @@ def proxy_agreement(data: SweepData) -> Panel | Missing:
     setting, then the proxy's validation figure."""
     runs = [t for t in data.of_role(EVALUATION) if "proxy_balanced_accuracy" in t.metrics]
     if not runs:
-        return Missing("no finished simulated evaluation scored its picks with the proxy (evaluate_in_sim with "
-                       "score_with_proxy: true logs proxy_balanced_accuracy)")  # fmt: skip
-    by_setting: dict[str, list[TrialRun]] = {}
+        return Missing(
+            "no finished simulated evaluation scored its picks with the proxy (evaluate_in_sim with "
+            "score_with_proxy: true logs proxy_balanced_accuracy)"
+        )
+    by_setting: dict[str, list[TrialRecord]] = {}
     for t in runs:
         by_setting.setdefault(setting(t.labels) or t.stage, []).append(t)
     points: list[Agreement] = []
@@ -126,6 +137,7 @@ def proxy_agreement(data: SweepData) -> Panel | Missing:
 
 def _values(p: Agreement) -> list[tuple[float, float, float] | None]:
     """(value, low, high) per entry of ``METRICS``; None where the point has no such number."""
+
     def rate(e: Estimate | None) -> tuple[float, float, float] | None:
         return None if e is None else (e.rate, e.low, e.high)
 
@@ -150,9 +162,17 @@ def figure(panel: Panel) -> Rendered:
             xs.append(g + (i - (len(points) - 1) / 2) * width)
             ys.append(value[0])
             errs.append((max(0.0, value[0] - value[1]), max(0.0, value[2] - value[0])))
-        ax.bar(xs, ys, width=width * 0.95, yerr=np.array(errs).T, capsize=3, label=f"{p.series} (n={p.picks})",
-               color=_FIXED.get(base) or colour(base, i), hatch=_HATCHES[settings.index(where) % len(_HATCHES)],
-               edgecolor="white")  # fmt: skip
+        ax.bar(
+            xs,
+            ys,
+            width=width * 0.95,
+            yerr=np.array(errs).T,
+            capsize=3,
+            label=f"{p.series} (n={p.picks})",
+            color=_FIXED.get(base) or colour(base, i),
+            hatch=_HATCHES[settings.index(where) % len(_HATCHES)],
+            edgecolor="white",
+        )
     ax.axhline(0.5, xmin=0.0, xmax=0.25, color="black", linestyle="--", linewidth=1)
     ax.set_xticks(np.arange(len(METRICS)), METRICS, fontsize=8)
     ax.set_ylim(0, 1.02)
@@ -163,12 +183,29 @@ def figure(panel: Panel) -> Rendered:
 
 
 def rows(panel: Panel) -> tuple[list[str], list[list[str]]]:
-    columns = ["picks of", "balanced accuracy", "accuracy [95% CI]", "mean proxy P(success)", "simulated success [95% CI]",
-               "picks", "runs"]  # fmt: skip
+    columns = [
+        "picks of",
+        "balanced accuracy",
+        "accuracy [95% CI]",
+        "mean proxy P(success)",
+        "simulated success [95% CI]",
+        "picks",
+        "runs",
+    ]
 
     def est(e: Estimate | None) -> str:
         return "" if e is None else f"{e.rate:.3f} [{e.low:.3f}, {e.high:.3f}]"
 
-    body = [[p.series, f"{p.balanced_accuracy:.3f}", est(p.accuracy), "" if p.mean_prob is None else f"{p.mean_prob:.3f}",
-             est(p.success), str(p.picks), str(p.runs)] for p in panel.points]  # fmt: skip
+    body = [
+        [
+            p.series,
+            f"{p.balanced_accuracy:.3f}",
+            est(p.accuracy),
+            "" if p.mean_prob is None else f"{p.mean_prob:.3f}",
+            est(p.success),
+            str(p.picks),
+            str(p.runs),
+        ]
+        for p in panel.points
+    ]
     return columns, body

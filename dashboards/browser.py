@@ -18,10 +18,17 @@ from pathlib import Path
 
 CHROMIUM = "/usr/bin/chromium"
 _FLAGS = (
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-    "--virtual-time-budget=5000", "--dump-dom",
-)  # fmt: skip
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--virtual-time-budget=5000",
+    "--dump-dom",
+)
 
 
 @dataclass(frozen=True)
@@ -74,8 +81,13 @@ def check_page(path: Path, *, timeout_s: float = 60.0) -> PageCheck:
     has no such element or its script did not run."""
     path = Path(path).resolve()
     with tempfile.TemporaryDirectory(prefix="ablations-chromium-") as profile:
-        done = subprocess.run([chromium(), *_FLAGS, f"--user-data-dir={profile}", path.as_uri()],
-                              capture_output=True, text=True, timeout=timeout_s, check=False)  # fmt: skip
+        done = subprocess.run(
+            [chromium(), *_FLAGS, f"--user-data-dir={profile}", path.as_uri()],
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            check=False,
+        )
     if done.returncode != 0 or not done.stdout.strip():
         raise ValueError(f"chromium could not render {path} (exit {done.returncode}): {done.stderr[-2000:]}")
     reader = _Reader()
@@ -84,7 +96,9 @@ def check_page(path: Path, *, timeout_s: float = 60.0) -> PageCheck:
     if check is None or not check.get("data-total"):
         raise ValueError(f"{path}: no #image-check filled in by the page's script")
     return PageCheck(
-        total=int(check["data-total"] or 0), loaded=int(check.get("data-loaded") or 0),
-        titles=json.loads(check.get("data-titles") or "[]"), failed=json.loads(check.get("data-failed") or "[]"),
+        total=int(check["data-total"] or 0),
+        loaded=int(check.get("data-loaded") or 0),
+        titles=json.loads(check.get("data-titles") or "[]"),
+        failed=json.loads(check.get("data-failed") or "[]"),
         text=" ".join(" ".join(reader.chunks).split()),
-    )  # fmt: skip
+    )

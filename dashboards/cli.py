@@ -33,8 +33,14 @@ def _report(args: argparse.Namespace) -> int:
     with tracking(args, must_exist=True) as (uri, _):
         try:
             with console.status(f"building the report of {args.sweep}"):
-                outcome = build_report(tracking_uri=uri, sweep=args.sweep, out_dir=Path(out), scenes=args.scenes,
-                                       log=not args.no_log, figures_dir=args.figures)  # fmt: skip
+                outcome = build_report(
+                    tracking_uri=uri,
+                    sweep=args.sweep,
+                    out_dir=Path(out),
+                    scenes=args.scenes,
+                    log=not args.no_log,
+                    figures_dir=args.figures,
+                )
         except UnknownSweep as e:
             raise UsageError(str(e)) from None
     for w in outcome.warnings:
@@ -69,7 +75,9 @@ def register(sub: Any) -> None:
     p = sub.add_parser("report", help="HTML report of a sweep: tables, figures with intervals, affordance maps")
     p.add_argument("sweep", help="sweep name (the study's name)")
     p.add_argument("--out", type=Path, help="folder for the page (default: <runs dir>/reports)")
-    p.add_argument("--scenes", type=int, default=3, help="scenes of the logged affordance maps to draw (default 3; 0: none)")
+    p.add_argument(
+        "--scenes", type=int, default=3, help="scenes of the logged affordance maps to draw (default 3; 0: none)"
+    )
     p.add_argument("--figures", type=Path, metavar="DIR", help="also write each drawn figure there as a PNG file")
     p.add_argument("--no-log", action="store_true", help="do not log the page to the sweep's parent run")
     add_tracking_options(p)

@@ -54,7 +54,9 @@ def success_vs(panel: Panel, *, title: str, xlabel: str, log2_x: bool = False, c
         pts = sorted((p for p in panel.points if p.series == name and p.x is not None), key=lambda p: sort_key(p.x))
         xs = [float(p.x) for p in pts]
         ticks.update(xs)
-        ax.errorbar(xs, [p.rate for p in pts], yerr=_yerr(pts), marker="o", capsize=4, label=name, color=colour(name, i))
+        ax.errorbar(
+            xs, [p.rate for p in pts], yerr=_yerr(pts), marker="o", capsize=4, label=name, color=colour(name, i)
+        )
         ema = [(x, p.ema) for x, p in zip(xs, pts) if p.ema is not None]
         if ema:  # one legend entry would be one per series twice over: the caption says what dotted is
             ax.plot(*zip(*ema), linestyle=":", color=colour(name, i), alpha=0.7)
@@ -96,11 +98,23 @@ def bars(panel: Panel, *, title: str, ylabel: str, caption: str = "", rates: boo
             xs.append(g + (i - (len(series) - 1) / 2) * width)
             ys.append(y)
             errs.append((max(0.0, y - p.low), max(0.0, p.high - y)))
-        ax.bar(xs, ys, width=width * 0.95, yerr=np.array(errs).T if errs else None, capsize=4, label=name,
-               color=colour(name, i))  # fmt: skip
+        ax.bar(
+            xs,
+            ys,
+            width=width * 0.95,
+            yerr=np.array(errs).T if errs else None,
+            capsize=4,
+            label=name,
+            color=colour(name, i),
+        )
     tilt = len(groups) > 3
-    ax.set_xticks(np.arange(len(groups)), [g or "(one setting)" for g in groups], rotation=20 if tilt else 0,
-                  ha="right" if tilt else "center", fontsize=8)  # fmt: skip
+    ax.set_xticks(
+        np.arange(len(groups)),
+        [g or "(one setting)" for g in groups],
+        rotation=20 if tilt else 0,
+        ha="right" if tilt else "center",
+        fontsize=8,
+    )
     ax.legend(fontsize=8)
     ax.grid(axis="y", alpha=0.3)
     ax.set_ylabel(ylabel)

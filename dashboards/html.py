@@ -77,8 +77,10 @@ def _item_html(item: Item) -> str:
     parts = [f'<section class="item"><h3>{escape(item.title)}</h3>']
     if item.figure is not None:
         data = base64.b64encode(item.figure.png).decode("ascii")
-        parts.append(f'<figure><img alt="{escape(item.title, quote=True)}" src="data:image/png;base64,{data}">'
-                     f"<figcaption>{escape(item.figure.caption)}</figcaption></figure>")  # fmt: skip
+        parts.append(
+            f'<figure><img alt="{escape(item.title, quote=True)}" src="data:image/png;base64,{data}">'
+            f"<figcaption>{escape(item.figure.caption)}</figcaption></figure>"
+        )
     else:
         parts.append(f'<div class="missing">Not drawn: {escape(item.missing or "no data")}</div>')
     if item.notes:
@@ -99,15 +101,15 @@ def page(
     generated: dt.datetime | None = None,
 ) -> str:
     """The whole page as a string."""
-    when = (generated or dt.datetime.now(dt.timezone.utc)).strftime("%Y-%m-%d %H:%M UTC")
+    when = (generated or dt.datetime.now(dt.UTC)).strftime("%Y-%m-%d %H:%M UTC")
     meta_html = " &middot; ".join(f"{escape(k)}: <code>{escape(str(v))}</code>" for k, v in meta.items())
     warn_html = "".join(f'<div class="warning">{escape(w)}</div>' for w in warnings)
     items_html = "".join(_item_html(i) for i in items)
     tables_html = "".join(table_html(t) for t in tables) or "<p>No trials.</p>"
     return (
-        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
         f"<title>{escape(sweep)}: ablations report</title><style>{_STYLE}</style></head><body>"
-        f"<h1>Sweep <code>{escape(sweep)}</code></h1><p class=\"meta\">{meta_html} &middot; generated {when}</p>"
+        f'<h1>Sweep <code>{escape(sweep)}</code></h1><p class="meta">{meta_html} &middot; generated {when}</p>'
         f"{warn_html}<h2>Figures</h2>{items_html}<h2>Trials</h2>{tables_html}"
         f'<p id="image-check" data-total="" data-loaded="">figures not checked yet</p>'
         f"<script>{_CHECK}</script></body></html>\n"

@@ -31,6 +31,7 @@ import pytest
 from mlflow import MlflowClient
 
 from ablations.server import free_port
+from ablations.readback import read_sweep
 from ablations.track import Tracker
 from tests.conftest import REPO_ROOT
 
@@ -146,7 +147,7 @@ def test_a_robot_cell_stage_runs_only_on_the_node_that_has_the_cell(
     assert done.returncode == 0, done.stdout + done.stderr
     assert "ran 6, failed 0" in done.stdout
 
-    _, records = Tracker(mlflow_server).read_sweep(name)
+    _, records = read_sweep(Tracker(mlflow_server), name)
     results = {r.name: r.result for r in records}
     on_cell = [v for k, v in results.items() if k.startswith("on_cell[")]
     assert len(on_cell) == 3
@@ -193,7 +194,7 @@ def test_simulation_shards_run_on_both_nodes_and_give_the_same_bank(
                "--tracking-uri", mlflow_server, "--runs-dir", str(tmp_path / "runs")]  # fmt: skip
     done = subprocess.run(command, env=env, cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
-    (rec,) = Tracker(mlflow_server).read_sweep(name)[1]
+    (rec,) = read_sweep(Tracker(mlflow_server), name)[1]
     client = MlflowClient(mlflow_server)
     metrics = client.get_run(rec.run_id).data.metrics
     assert metrics["pool_workers"] == 2 and metrics["pool_nodes"] == 2  # shards ran on both nodes

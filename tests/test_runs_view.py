@@ -10,22 +10,21 @@ import re
 from importlib.metadata import version
 from typing import Any
 
+import ablations
 import pandas as pd
 import pytest
-from rich.console import Console
-
-import ablations
 from ablations.cli import UsageError, main
 from ablations.plan import build_plan
 from ablations.progress import Summary, SummaryRow, SummaryTable, print_summary
 from ablations.spec import load_study
 from ablations.tablefit import DELTA, format_value
+from rich.console import Console
+
 from tests.toy_lineage import lineage_sweep
 
 
 def _numbers(rows: list[dict[str, Any]]) -> list[tuple[str, Any]]:
-    return [(c, v) for row in rows for c, v in row.items()
-            if isinstance(v, (int, float)) and not isinstance(v, bool)]  # fmt: skip
+    return [(c, v) for row in rows for c, v in row.items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
 
 
 def _whole(text: str, shown: str) -> bool:
@@ -41,14 +40,27 @@ def _assert_fits(text: str, rows: list[dict[str, Any]], *, width: int) -> None:
 
 
 def test_wide_tables_fit_any_console_in_blocks() -> None:
-    long_names = ["teacher_angle_proxy_success_rate_ema", "teacher_angle_proxy_success_rate", "paired/a vs b/diff",
-                  "proxy_success_rate_ema", "entropy", "top5_rate", "val_loss", "n_train", f"{DELTA}entropy"]
+    long_names = [
+        "teacher_angle_proxy_success_rate_ema",
+        "teacher_angle_proxy_success_rate",
+        "paired/a vs b/diff",
+        "proxy_success_rate_ema",
+        "entropy",
+        "top5_rate",
+        "val_loss",
+        "n_train",
+        f"{DELTA}entropy",
+    ]
     rows = tuple(
-        SummaryRow(name=f"student[label_fraction={f},angles_sampled=16,top_n=1,seed=0]", status="finished",
-                   run_id=f"{i:032x}", params={"label_fraction": f},
-                   values={c: (123456 if c == "n_train" else 0.7254321 * (i + 1) - 0.3) for c in long_names})
+        SummaryRow(
+            name=f"student[label_fraction={f},angles_sampled=16,top_n=1,seed=0]",
+            status="finished",
+            run_id=f"{i:032x}",
+            params={"label_fraction": f},
+            values={c: (123456 if c == "n_train" else 0.7254321 * (i + 1) - 0.3) for c in long_names},
+        )
         for i, f in enumerate((0.25, 0.5, 1.0))
-    )  # fmt: skip
+    )
     table = SummaryTable(stage="student", param_columns=("label_fraction",), value_columns=tuple(long_names), rows=rows)
     cells = [{**r.params, **r.values} for r in rows]
     for width in (60, 80, 100, 160):
@@ -70,7 +82,9 @@ def _cli(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
     return capsys.readouterr().out
 
 
-def test_json_round_trips_to_the_api_frame(lineage: Any, mlflow_server: str, capsys: pytest.CaptureFixture[str]) -> None:
+def test_json_round_trips_to_the_api_frame(
+    lineage: Any, mlflow_server: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     study_file, _, outcome = lineage
     name = load_study(study_file).name
     rows = json.loads(_cli(capsys, "runs", name, "--json", "--tracking-uri", mlflow_server))
@@ -100,9 +114,9 @@ def test_students_show_their_own_teachers_difference(lineage: Any, mlflow_server
 
 
 @pytest.mark.parametrize("columns", [80, 100])
-def test_no_number_is_cut_at_the_terminals_width(lineage: Any, mlflow_server: str, columns: int,
-                                                 capsys: pytest.CaptureFixture[str],
-                                                 monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+def test_no_number_is_cut_at_the_terminals_width(
+    lineage: Any, mlflow_server: str, columns: int, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     study_file, _, _ = lineage
     name = load_study(study_file).name
     rows = json.loads(_cli(capsys, "runs", name, "--json", "--tracking-uri", mlflow_server))
@@ -114,8 +128,9 @@ def test_no_number_is_cut_at_the_terminals_width(lineage: Any, mlflow_server: st
 
 def test_sweep_api_resumes_in_process(lineage: Any, mlflow_server: str) -> None:
     study_file, runs, first = lineage
-    again = ablations.sweep(study_file, tracking_uri=mlflow_server, runs_dir=runs, console=Console(file=io.StringIO()),
-                            report=False)  # fmt: skip
+    again = ablations.sweep(
+        study_file, tracking_uri=mlflow_server, runs_dir=runs, console=Console(file=io.StringIO()), report=False
+    )
     assert again.exit_code == 0 and again.ran == 0 and again.reused == len(first.records)
     assert again.parent_run_id == first.parent_run_id
     with pytest.raises(UsageError, match="no sweep named"):
@@ -125,3 +140,27 @@ def test_sweep_api_resumes_in_process(lineage: Any, mlflow_server: str) -> None:
 def test_version(capsys: pytest.CaptureFixture[str]) -> None:
     assert version("grasping-student") in _cli(capsys, "--version")
     assert ablations.__version__ == version("grasping-student")
+
+
+def test_a_result_table_that_is_not_a_mapping_is_refused_naming_the_trial() -> None:
+    from ablations.progress import build_summary
+    from ablations.stepresult import ResultError
+    from ablations.track import FINISHED, TrialRecord
+
+    good = TrialRecord(
+        key="a",
+        stage="s",
+        name="s[seed=0]",
+        labels={"seed": 0},
+        status=FINISHED,
+        result={"role": "teacher", "loss": 0.5, "table": {"score": 1.0, "_hidden": 2}},
+    )
+    bad = TrialRecord(
+        key="b", stage="s", name="s[seed=1]", labels={"seed": 1}, status=FINISHED, result={"loss": 0.5, "table": [1, 2]}
+    )
+    (table,) = build_summary(["s"], [good]).tables
+    assert table.value_columns == ("score",)  # the table's own columns; no role, nothing hidden
+    with pytest.raises(
+        ResultError, match=r"trial s\[seed=1\]: result key 'table' is list \[1, 2\]; it must be a mapping"
+    ):
+        build_summary(["s"], [good, bad])

@@ -11,6 +11,7 @@ from mlflow import MlflowClient
 from rich.console import Console
 
 from ablations.cli import compare, main
+from ablations.readback import read_sweep
 from ablations.spec import load_study
 from ablations.sweep import SweepOutcome, run_sweep
 from ablations.track import FINISHED, REUSED, Tracker
@@ -175,7 +176,7 @@ def test_child_left_running_is_killed_and_rerun(main_sweep, mlflow_server: str) 
 
 def test_force_reruns_stage_and_downstream(main_sweep, mlflow_server: str) -> None:
     study_file, runs, _ = main_sweep
-    before = {r.name: r.run_id for r in Tracker(mlflow_server).read_sweep(load_study(study_file).name)[1]}
+    before = {r.name: r.run_id for r in read_sweep(Tracker(mlflow_server), load_study(study_file).name)[1]}
     forced = run_sweep(
         load_study(study_file), tracking_uri=mlflow_server, runs_root=runs, force=["distill"], console=Console(width=160)
     )
@@ -240,7 +241,7 @@ def test_failure_fails_trial_and_dependants_only(
     assert "failed: broken[seed=0]" in out and "returned list" in out
 
     client = MlflowClient(mlflow_server)
-    parent, records = Tracker(mlflow_server).read_sweep(name)
+    parent, records = read_sweep(Tracker(mlflow_server), name)
     assert parent.info.status == "FAILED"
     assert parent.info.run_id in out
     status = {r.name: client.get_run(r.run_id).info.status for r in records}

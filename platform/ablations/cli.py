@@ -127,17 +127,14 @@ def _register_sweep(sub: Any) -> None:
 
 def compare(tracking_uri: str, sweep: str) -> tuple[str, Any] | None:
     """(parent run id, Summary) of the most recently opened parent run of ``sweep``; None if unknown."""
-    import json
-
     from ablations.progress import build_summary
-    from ablations.track import TAG_SUMMARY, Tracker
+    from ablations.readback import read_sweep
+    from ablations.track import Tracker
 
-    found = Tracker(tracking_uri).read_sweep(sweep)
+    found = read_sweep(Tracker(tracking_uri), sweep)
     if found is None:
         return None
-    parent, records = found
-    stages = json.loads(parent.data.tags.get(TAG_SUMMARY, "[]")) or sorted({r.stage for r in records})
-    return parent.info.run_id, build_summary(stages, records)
+    return found.parent.info.run_id, build_summary(found.summary_stages, found.records)
 
 
 def _register_runs(sub: Any) -> None:

@@ -1,7 +1,8 @@
 """The terminal side of a sweep: a live progress display while it runs, and the summary tables after.
 
 The summary is built as plain data (``Summary``) first and rendered second, so tests and
-``ablations runs`` compare values, and the terminal gets the same tables either way.
+``ablations runs`` compare values, and the terminal gets the same tables either way. A trial's columns
+are what its result says the table shows (``ablations.stepresult``: its ``table``, else its scalars).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from ablations.stepresult import table_values
 from ablations.track import FAILED, FINISHED, REUSED, RUNNING, SKIPPED, TrialRecord
 from ablations.trialprogress import TrialProgress
 
@@ -57,23 +59,6 @@ class Summary:
         return next(t for t in self.tables if t.stage == stage)
 
 
-def _scalar(value: Any) -> bool:
-    return isinstance(value, (int, float, str, bool))
-
-
-ROLE = "role"
-"""A result's declaration of what its run is (e.g. ``teacher``), for readers of runs such as the report;
-the same in every row of a stage, so not a column of the tables."""
-
-
-def result_values(result: Mapping[str, Any] | None) -> dict[str, Any]:
-    """The scalar entries to show: the nested ``table`` mapping if present, else top-level scalars."""
-    if not result:
-        return {}
-    source = result["table"] if isinstance(result.get("table"), Mapping) else result
-    return {k: v for k, v in source.items() if not str(k).startswith("_") and k != ROLE and _scalar(v)}
-
-
 def format_cell(value: Any) -> str:
     """Numbers to 4 significant digits (integers whole), strings as they are."""
     if isinstance(value, bool) or isinstance(value, str):
@@ -99,7 +84,7 @@ def build_summary(stages: Sequence[str], records: Iterable[TrialRecord]) -> Summ
         value_keys: list[str] = []
         rows = []
         for r in rows_of:
-            values = result_values(r.result)
+            values = table_values(r.result, trial=f"trial {r.name}")
             value_keys += [k for k in values if k not in value_keys]
             rows.append(
                 SummaryRow(
@@ -113,9 +98,8 @@ def build_summary(stages: Sequence[str], records: Iterable[TrialRecord]) -> Summ
             )
         # A result entry that only repeats a varying param (same value in every row) is not shown twice.
         shown = tuple(
-            k for k in value_keys
-            if k not in varying or any(row.values.get(k) != row.params.get(k) for row in rows)
-        )  # fmt: skip
+            k for k in value_keys if k not in varying or any(row.values.get(k) != row.params.get(k) for row in rows)
+        )
         tables.append(SummaryTable(stage, varying, shown, tuple(rows)))
     replay = next((r.run_id for r in records if r.episodes > 0 and r.status in (FINISHED, REUSED)), None)
     return Summary(tables=tuple(tables), replay_run_id=replay)

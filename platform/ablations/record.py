@@ -67,7 +67,7 @@ def _rank(stem: str, names: Sequence[str]) -> int:
     character: ``teacher-episode000``, ``teacher:label_fraction:0.1-episode000``); ``len(names)`` if none."""
     best, length = len(names), -1
     for i, name in enumerate(names):
-        rest = stem[len(name):]
+        rest = stem[len(name) :]
         if stem.startswith(name) and (not rest or not rest[0].isalnum()) and len(name) > length:
             best, length = i, len(name)
     return best
@@ -151,9 +151,18 @@ def describe_episodes(*, tracking_uri: str, run_id: str, cache_root: Path) -> li
         except ValueError as e:
             raise ReplayError(f"run {run_id}, {rel}: {e}") from None
         stem = PurePosixPath(rel).stem
-        out.append(Episode(index=i, artifact=rel, path=path, model=str(said.get("model", stem)),
-                           rank=_rank(stem, names), number=_int(said.get("episode")), picks=_int(said.get("picks")),
-                           successes=_int(said.get("successes"))))  # fmt: skip
+        out.append(
+            Episode(
+                index=i,
+                artifact=rel,
+                path=path,
+                model=str(said.get("model", stem)),
+                rank=_rank(stem, names),
+                number=_int(said.get("episode")),
+                picks=_int(said.get("picks")),
+                successes=_int(said.get("successes")),
+            )
+        )
     return out
 
 
@@ -161,10 +170,12 @@ def format_episodes(episodes: Sequence[Episode]) -> str:
     """The ``--list`` table: one line per episode, columns aligned, ``-`` where a recording does not say."""
     head = ("#", "model", "episode", "picks", "successes", "file")
     rows = [head] + [
-        tuple("-" if v is None else str(v) for v in (e.index, e.model, e.number, e.picks, e.successes,
-                                                     PurePosixPath(e.artifact).name))
+        tuple(
+            "-" if v is None else str(v)
+            for v in (e.index, e.model, e.number, e.picks, e.successes, PurePosixPath(e.artifact).name)
+        )
         for e in episodes
-    ]  # fmt: skip
+    ]
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
 
@@ -240,9 +251,16 @@ def viewer_launch(
         return ViewerLaunch([exe, *files], None)
     # rerun binds 0.0.0.0 unless told otherwise; its web viewer connects to the gRPC proxy it hosts.
     command = [
-        exe, "--web-viewer", "--bind", "127.0.0.1",
-        "--web-viewer-port", str(port), "--port", str(grpc_port), *files,
-    ]  # fmt: skip
+        exe,
+        "--web-viewer",
+        "--bind",
+        "127.0.0.1",
+        "--web-viewer-port",
+        str(port),
+        "--port",
+        str(grpc_port),
+        *files,
+    ]
     proxy = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
     return ViewerLaunch(command, f"http://127.0.0.1:{port}/?url={proxy}")
 

@@ -11,8 +11,7 @@ The machine-readable forms hold the same rows and columns as the text: one objec
 trial with ``stage``, ``trial``, ``status`` and ``run_id`` first, null where a stage has no such column.
 Values are the results' own (full precision; a NaN is null); the text rounds them to 4 digits.
 
-Reading is one search for the sweep's child runs and parallel reads of the results (reused trials may
-live in another sweep's experiment: fetched by id).
+The sweep is read by ``ablations.readback``, the reader the report uses too.
 """
 
 from __future__ import annotations
@@ -22,18 +21,15 @@ import io
 import json
 import math
 from collections import deque
-from collections.abc import Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
-from mlflow.entities import Run
-
-from ablations.progress import Summary, SummaryRow, SummaryTable, build_summary, result_values
+from ablations.progress import Summary, SummaryRow, SummaryTable, build_summary
+from ablations.readback import read_sweep
+from ablations.stepresult import declared_role, table_values
 from ablations.tablefit import DELTA
-from ablations.track import (
-    FAILED, FINISHED, RUNNING, SKIPPED, TAG_EPISODES, TAG_ERROR, TAG_SUMMARY, TAG_UPSTREAM, Tracker, TrialRecord,
-)  # fmt: skip
+from ablations.track import Tracker, TrialRecord
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -41,7 +37,6 @@ if TYPE_CHECKING:
 ID_COLUMNS = ("stage", "trial", "status", "run_id")
 STUDENT, TEACHER = "student", "teacher"
 """The roles (a result's ``role`` entry) whose difference the table shows."""
-_READERS = 8
 
 
 @dataclass(frozen=True)
@@ -66,8 +61,14 @@ class RunsView:
         out = []
         for table in self.summary.tables:
             for row in table.rows:
-                cells = {"stage": table.stage, "trial": row.name, "status": row.status, "run_id": row.run_id,
-                         **{c: row.params.get(c) for c in table.param_columns}, **row.values}  # fmt: skip
+                cells = {
+                    "stage": table.stage,
+                    "trial": row.name,
+                    "status": row.status,
+                    "run_id": row.run_id,
+                    **{c: row.params.get(c) for c in table.param_columns},
+                    **row.values,
+                }
                 out.append({c: _plain(cells.get(c)) for c in self.columns})
         return out
 
@@ -94,47 +95,17 @@ def _plain(value: Any) -> Any:
     return None if isinstance(value, float) and not math.isfinite(value) else value
 
 
-def _status(run: Run) -> str:
-    """A trial's status from its run's (KILLED: skipped, as ``Tracker.read_sweep`` says)."""
-    return {"FINISHED": FINISHED, "FAILED": FAILED, "RUNNING": RUNNING}.get(run.info.status, SKIPPED)
-
-
-def read_records(tracker: Tracker, sweep: str) -> tuple[Run, list[TrialRecord], dict[str, Run]] | None:
-    """The newest parent run of ``sweep``, its trials (results of finished ones read) and their runs."""
-    exp_id = tracker.experiment_id(sweep, create=False)
-    parents = tracker.parents(sweep, exp_id) if exp_id is not None else []
-    if not parents:
-        return None
-    children = tracker.children(parents[0], exp_id or "")
-    runs = {r.info.run_id: r for r in children}
-    records = [TrialRecord(key=i["key"], stage=i["stage"], name=i["name"], labels=i["labels"], run_id=i.get("run_id"))
-               for i in tracker.listed_trials(parents[0], children)]  # fmt: skip
-    with ThreadPoolExecutor(max_workers=_READERS) as pool:
-        missing = [r.run_id for r in records if r.run_id and r.run_id not in runs]
-        runs.update({run.info.run_id: run for run in pool.map(tracker.client.get_run, missing)})
-        for rec in records:  # a trial with no run yet stays pending
-            if rec.run_id in runs:
-                run = runs[rec.run_id]
-                rec.status, rec.error = _status(run), run.data.tags.get(TAG_ERROR)
-                rec.episodes = int(run.data.tags.get(TAG_EPISODES, "0"))
-        done = [rec for rec in records if rec.status == FINISHED]
-        for rec, result in zip(done, pool.map(lambda r: tracker.read_result(r.run_id or ""), done)):
-            rec.result = result
-    return parents[0], records, runs
-
-
 def _role(records: Sequence[TrialRecord]) -> str | None:
     """The role every finished trial of a stage declares, if they agree."""
-    roles = [(r.result or {}).get("role") for r in records if r.result is not None]
+    roles = [declared_role(r.result) for r in records if r.result is not None]
     return roles[0] if roles and all(role == roles[0] for role in roles) else None
 
 
-def _teachers(records: Sequence[TrialRecord], runs: Mapping[str, Run]) -> dict[str, TrialRecord]:
+def _teachers(records: Sequence[TrialRecord]) -> dict[str, TrialRecord]:
     """Student trial key -> its own teacher: the nearest ancestor, by upstream tags, of a teacher stage."""
     by_key = {r.key: r for r in records}
     roles = {s: _role([r for r in records if r.stage == s]) for s in {r.stage for r in records}}
-    upstream = {r.key: json.loads(runs[r.run_id].data.tags.get(TAG_UPSTREAM, "{}")).values()
-                for r in records if r.run_id in runs}  # fmt: skip
+    upstream = {r.key: r.upstream.values() for r in records if r.run_id}
     found: dict[str, TrialRecord] = {}
     for student in (r for r in records if roles[r.stage] == STUDENT):
         pending, seen = deque(upstream.get(student.key, ())), set()
@@ -156,18 +127,21 @@ def _measure(value: Any) -> bool:
     return isinstance(value, float) and math.isfinite(value)
 
 
-def with_differences(summary: Summary, records: Sequence[TrialRecord], runs: Mapping[str, Run]) -> Summary:
+def with_differences(summary: Summary, records: Sequence[TrialRecord]) -> Summary:
     """``summary`` with a ``Δ METRIC`` column after each real-valued metric a student shares with its teacher."""
-    teachers = _teachers(records, runs)
+    teachers = _teachers(records)
     by_run = {r.run_id: r for r in records if r.run_id}
     tables = []
     for table in summary.tables:
         rows, columns = [], list(table.value_columns)
         for row in table.rows:
             teacher = teachers.get(by_run[row.run_id].key) if row.run_id in by_run else None
-            theirs = result_values(teacher.result) if teacher else {}
-            deltas = {f"{DELTA}{c}": row.values[c] - theirs[c] for c in table.value_columns
-                      if _measure(row.values.get(c)) and _measure(theirs.get(c))}  # fmt: skip
+            theirs = table_values(teacher.result, trial=f"trial {teacher.name}") if teacher else {}
+            deltas = {
+                f"{DELTA}{c}": row.values[c] - theirs[c]
+                for c in table.value_columns
+                if _measure(row.values.get(c)) and _measure(theirs.get(c))
+            }
             rows.append(replace(row, values={**row.values, **deltas}))
             for c in table.value_columns:
                 name = f"{DELTA}{c}"
@@ -186,23 +160,27 @@ def _distinct(table: SummaryTable) -> SummaryTable:
     if not rename and not params:
         return table
     rows = tuple(
-        SummaryRow(name=r.name, status=r.status, run_id=r.run_id,
-                   params={params.get(k, k): v for k, v in r.params.items()},
-                   values={rename.get(k, k): v for k, v in r.values.items()})
+        SummaryRow(
+            name=r.name,
+            status=r.status,
+            run_id=r.run_id,
+            params={params.get(k, k): v for k, v in r.params.items()},
+            values={rename.get(k, k): v for k, v in r.values.items()},
+        )
         for r in table.rows
-    )  # fmt: skip
-    return SummaryTable(stage=table.stage, rows=rows,
-                        param_columns=tuple(params.get(c, c) for c in table.param_columns),
-                        value_columns=tuple(rename.get(c, c) for c in table.value_columns))  # fmt: skip
+    )
+    return SummaryTable(
+        stage=table.stage,
+        rows=rows,
+        param_columns=tuple(params.get(c, c) for c in table.param_columns),
+        value_columns=tuple(rename.get(c, c) for c in table.value_columns),
+    )
 
 
 def read_view(tracking_uri: str, sweep: str) -> RunsView | None:
     """The ``ablations runs`` view of ``sweep`` on the server, or None if it has no parent run there."""
-    tracker = Tracker(tracking_uri)
-    found = read_records(tracker, sweep)
+    found = read_sweep(Tracker(tracking_uri), sweep)
     if found is None:
         return None
-    parent, records, runs = found
-    stages = json.loads(parent.data.tags.get(TAG_SUMMARY, "[]")) or sorted({r.stage for r in records})
-    summary = with_differences(build_summary(stages, records), records, runs)
-    return RunsView(sweep=sweep, parent_run_id=parent.info.run_id, summary=summary)
+    summary = with_differences(build_summary(found.summary_stages, found.records), found.records)
+    return RunsView(sweep=sweep, parent_run_id=found.parent.info.run_id, summary=summary)

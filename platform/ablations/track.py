@@ -8,22 +8,19 @@ artifacts verify against the digests logged at finish). The driver owns each run
 ``result.json``, terminal status); workers only log params, metrics and artifacts into it.
 
 An artifact the server refuses to store (a read-only or full store: HTTP 500) fails at once with the
-server's reason (``guard_uploads``); the driver then keeps a trial's error in the run's description and a
-local file, and still ends every run, so no run stays RUNNING because its store broke.
+server's reason (``ablations.uploads``, which every ``Tracker`` sets up); the driver then keeps a trial's
+error in the run's description and a local file, and still ends every run, so no run stays RUNNING
+because its store broke. The names here are the ones on runs (tags, artifacts); the trial record the
+driver fills in is ``ablations.trialrecord``'s, and a sweep is read back by ``ablations.readback``.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import re
 import tempfile
-import threading
 import time
-import urllib.parse
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +28,21 @@ from mlflow import MlflowClient
 from mlflow.entities import Experiment, Metric, Param, Run, RunTag, ViewType
 from mlflow.exceptions import MlflowException
 
-from ablations.server import ServerError
+from ablations.trialrecord import (  # the trial record and its statuses, for the modules that write runs
+    FAILED as FAILED,
+    FINISHED as FINISHED,
+    PENDING as PENDING,
+    REUSED as REUSED,
+    RUNNING as RUNNING,
+    SKIPPED as SKIPPED,
+    TrialRecord as TrialRecord,
+    status_of as status_of,
+)
+from ablations.uploads import (  # the upload guard, for the modules that log artifacts through a Tracker
+    ArtifactRejected as ArtifactRejected,
+    guard_uploads,
+    uploaded_digests as uploaded_digests,
+)
 
 TAG_SWEEP = "ablations.sweep"
 TAG_ROLE = "ablations.role"
@@ -74,139 +85,11 @@ _PARAM_MAX = 6000
 _TAG_MAX = 8000  # MLflow's limit on a tag's value
 _BATCH = 100
 
-# Statuses of a trial as the platform sees them (MLflow's are FINISHED/FAILED/KILLED/RUNNING).
-FINISHED, REUSED, FAILED, SKIPPED, RUNNING, PENDING = "finished", "reused", "failed", "skipped", "running", "pending"
-
 
 def quiet_mlflow() -> None:
     """Keep MLflow from printing run URLs and download progress bars into the sweep's display."""
     os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-
-
-# ---------------------------------------------------------------------- refused artifact uploads
-
-UPLOAD_RETRY_CODES = frozenset({408, 429, 502, 503, 504})
-"""What an artifact upload retries. Not 500: MLflow's artifact proxy answers 500 when its store refuses
-the write (read-only, full, no permission), which no retry mends; the client's default retries of it
-(seven, with backoff: about four minutes a file) only delay the failure and hide its cause."""
-REASON_WAIT_S = 2.0
-"""How long to wait for the server's log to show why: it logs the traceback after answering."""
-SERVER_RECORD, SERVER_LOG = "server.json", "server.log"  # what ablations.server keeps in a runs root
-_ARTIFACTS_ROUTE = "/mlflow-artifacts/artifacts/"
-_EXCEPTION_LINE = re.compile(r"^[\w.]*(Error|Exception): .+$", re.MULTILINE)
-_server_logs: dict[str, Path] = {}
-_guard_lock = threading.Lock()
-_RUN_ARTIFACT = re.compile(r"/([0-9a-f]{32})/artifacts/(.+)$")  # MLflow's <run id>/artifacts/<path>
-_uploaded: dict[str, dict[str, str]] = {}
-"""Run id -> artifact path -> SHA-256 of what this process uploaded there (``ablations.manifest``)."""
-
-
-class ArtifactRejected(ServerError):
-    """The tracking server refused to store an artifact; the message says which, and why where known."""
-
-
-def _base(url: str) -> str:
-    parts = urllib.parse.urlparse(url)
-    return f"{parts.scheme}://{parts.netloc}"
-
-
-def _server_log(tracking_uri: str, runs_root: Path) -> Path | None:
-    """The log of the embedded server behind ``tracking_uri``, if ``runs_root`` holds it (same machine)."""
-    try:
-        info = json.loads((runs_root / SERVER_RECORD).read_text())
-        served = f"{info['host']}:{info['port']}"
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-    log = runs_root / SERVER_LOG
-    return log if served == urllib.parse.urlparse(tracking_uri).netloc and log.is_file() else None
-
-
-def _size(path: Path | None) -> int:
-    try:
-        return path.stat().st_size if path is not None else 0
-    except OSError:
-        return 0
-
-
-def _logged_reason(log: Path, offset: int) -> str | None:
-    """The last exception line the server logged after ``offset`` (waiting up to ``REASON_WAIT_S``)."""
-    deadline = time.monotonic() + REASON_WAIT_S
-    while True:
-        try:
-            with open(log, "rb") as f:
-                f.seek(offset if offset <= log.stat().st_size else 0)
-                text = f.read(1 << 20).decode(errors="replace")
-            lines = [m.group(0) for m in _EXCEPTION_LINE.finditer(text)]
-        except OSError:
-            return None
-        if lines or time.monotonic() > deadline:
-            return lines[-1].strip() if lines else None
-        time.sleep(0.05)
-
-
-def _rejection(host: str, endpoint: str, response: Any, log: Path | None, offset: int) -> str:
-    what = host.split(_ARTIFACTS_ROUTE, 1)[-1].rstrip("/") + endpoint if _ARTIFACTS_ROUTE in host else endpoint
-    text = f"the tracking server {_base(host)} refused to store artifact {what} (HTTP {response.status_code} {response.reason})"
-    body = (response.text or "").strip()
-    if body and body != response.reason:
-        text += f": {body[:500]}"
-    reason = _logged_reason(log, offset) if log is not None else None
-    return text + (f"; its log {log} says: {reason}" if reason else "; the cause is in the tracking server's log")
-
-
-def _record_upload(url: str, local_file: Any) -> None:
-    """Remember the digest of a file just stored at ``url``, if it is a run's artifact."""
-    found = _RUN_ARTIFACT.search(urllib.parse.unquote(urllib.parse.urlparse(url).path))
-    if found is None or not isinstance(local_file, str | os.PathLike):
-        return
-    h = hashlib.sha256()
-    with open(local_file, "rb") as f:
-        while chunk := f.read(1 << 20):
-            h.update(chunk)
-    with _guard_lock:
-        _uploaded.setdefault(found.group(1), {})[found.group(2)] = h.hexdigest()
-
-
-def uploaded_digests(run_id: str) -> dict[str, str]:
-    """Artifact path -> SHA-256 of each file this process uploaded to run ``run_id``, forgotten once read."""
-    with _guard_lock:
-        return _uploaded.pop(run_id, {})
-
-
-def guard_uploads(*, tracking_uri: str, runs_root: Path | None = None) -> None:
-    """Make every artifact upload of this process fail at once, with the server's reason, on a 500.
-
-    MLflow's artifact client has no per-call retry setting, so its module's ``http_request`` is wrapped
-    (once per process) to upload without retrying 500 and to raise ``ArtifactRejected`` then; each file
-    it stores is digested on the way (``uploaded_digests``). The
-    server answers only "Internal Server Error": with ``runs_root`` (the embedded server's, on this
-    machine) the reason is read from its log. Other requests keep MLflow's retries.
-    """
-    from mlflow.store.artifact import http_artifact_repo
-
-    if runs_root is not None and (log := _server_log(tracking_uri, Path(runs_root))) is not None:
-        _server_logs[_base(tracking_uri)] = log
-    with _guard_lock:
-        original = getattr(http_artifact_repo, "http_request", None)
-        if original is None or getattr(original, "ablations_guard", False):
-            return  # None: an MLflow that moved it; uploads then keep its own retries
-
-        def http_request(host_creds: Any, endpoint: str, method: str, *args: Any, **kwargs: Any) -> Any:
-            if method != "PUT":
-                return original(host_creds, endpoint, method, *args, **kwargs)
-            kwargs.setdefault("retry_codes", UPLOAD_RETRY_CODES)
-            log = _server_logs.get(_base(host_creds.host))
-            offset = _size(log)
-            response = original(host_creds, endpoint, method, *args, **kwargs)
-            if response.status_code >= 500:
-                raise ArtifactRejected(_rejection(host_creds.host, endpoint, response, log, offset))
-            if response.status_code < 300:  # what was stored, digested for the run's manifest
-                _record_upload(host_creds.host + endpoint, getattr(kwargs.get("data"), "name", None))
-            return response
-
-        http_request.ablations_guard = True  # type: ignore[attr-defined]
-        http_artifact_repo.http_request = http_request
 
 
 def _tail(text: str, limit: int = _TAG_MAX) -> str:
@@ -243,39 +126,6 @@ def log_metrics(client: MlflowClient, run_id: str, metrics: Mapping[str, float],
 def log_result(client: MlflowClient, run_id: str, result: Mapping[str, Any]) -> None:
     """A step's result as the run's ``result.json`` (key order kept: the summary table's column order)."""
     client.log_text(run_id, json.dumps(result, indent=1), RESULT_ARTIFACT)
-
-
-@dataclass
-class TrialRecord:
-    """A trial as the sweep (or ``ablations runs``) knows it: where it ran and what it returned."""
-
-    key: str
-    stage: str
-    name: str
-    labels: Mapping[str, Any]
-    status: str = PENDING
-    run_id: str | None = None
-    result: Mapping[str, Any] | None = None
-    episodes: int = 0
-    error: str | None = None
-    skipped_because: str | None = None
-    duration_s: float | None = None
-    """Seconds from launch to end, as the driver saw them (a wait for CPUs included)."""
-    step_s: float | None = None
-    """Seconds the step itself took in its worker."""
-    error_file: str | None = None
-    """Where the error was kept when the server refused ``error.txt`` (None: it is the run's artifact)."""
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "key": self.key,
-            "stage": self.stage,
-            "name": self.name,
-            "labels": dict(self.labels),
-            "status": self.status,
-            "run_id": self.run_id,
-            "episodes": self.episodes,
-        }
 
 
 class Tracker:
@@ -397,12 +247,14 @@ class Tracker:
     def finished_runs(self, key: str, *, experiment_ids: list[str], limit: int = 10) -> list[Run]:
         """The newest ``limit`` FINISHED runs with trial key ``key`` in those experiments, newest first
         (which of them may be reused is ``ablations.reuse``'s to say)."""
-        return list(self.client.search_runs(
-            experiment_ids,
-            filter_string=f"tags.`{TAG_KEY}` = '{_q(key)}' and attributes.status = 'FINISHED'",
-            order_by=["attributes.start_time DESC"],
-            max_results=limit,
-        ))  # fmt: skip
+        return list(
+            self.client.search_runs(
+                experiment_ids,
+                filter_string=f"tags.`{TAG_KEY}` = '{_q(key)}' and attributes.status = 'FINISHED'",
+                order_by=["attributes.start_time DESC"],
+                max_results=limit,
+            )
+        )
 
     def create_trial_run(
         self,
@@ -472,31 +324,7 @@ class Tracker:
             local = self.client.download_artifacts(run_id, RESULT_ARTIFACT, tmp)
             return json.loads(Path(local).read_text())
 
-    # ------------------------------------------------------------------ reading a sweep back
-
-    def read_sweep(self, sweep: str) -> tuple[Run, list[TrialRecord]] | None:
-        """The most recently opened parent run of ``sweep`` and its trials (results re-read)."""
-        exp_id = self.experiment_id(sweep, create=False)
-        if exp_id is None:
-            return None
-        parents = self.parents(sweep, exp_id)
-        if not parents:
-            return None
-        parent = parents[0]
-        listed = self.listed_trials(parent, self.children(parent, exp_id))
-        records = []
-        for item in listed:
-            rec = TrialRecord(key=item["key"], stage=item["stage"], name=item["name"], labels=item["labels"])
-            rec.run_id = item.get("run_id")
-            if rec.run_id:
-                run = self.client.get_run(rec.run_id)
-                rec.status = {"FINISHED": FINISHED, "FAILED": FAILED, "RUNNING": RUNNING}.get(run.info.status, SKIPPED)
-                rec.episodes = int(run.data.tags.get(TAG_EPISODES, "0"))
-                rec.error = run.data.tags.get(TAG_ERROR)
-                if rec.status == FINISHED:
-                    rec.result = self.read_result(rec.run_id)
-            records.append(rec)
-        return parent, records
+    # ------------------------------------------------------------------ a sweep's runs (ablations.readback reads them)
 
     def children(self, parent: Run, experiment_id: str) -> list[Run]:
         """The child runs of a parent run, oldest first."""
@@ -512,13 +340,20 @@ class Tracker:
         newest = {r.data.tags.get(TAG_KEY, ""): r.info.run_id for r in children}  # oldest first: the last wins
         try:
             with tempfile.TemporaryDirectory(prefix="ablations-trials-") as tmp:
-                listed = json.loads(Path(self.client.download_artifacts(parent.info.run_id, TRIALS_ARTIFACT, tmp)).read_text())
+                listed = json.loads(
+                    Path(self.client.download_artifacts(parent.info.run_id, TRIALS_ARTIFACT, tmp)).read_text()
+                )
         except (MlflowException, OSError, ValueError):
             return [
-                {"key": r.data.tags.get(TAG_KEY, ""), "stage": r.data.tags.get(TAG_STAGE, ""), "name": r.info.run_name,
-                 "labels": json.loads(r.data.tags.get(TAG_LABELS, "{}")), "run_id": r.info.run_id}
+                {
+                    "key": r.data.tags.get(TAG_KEY, ""),
+                    "stage": r.data.tags.get(TAG_STAGE, ""),
+                    "name": r.info.run_name,
+                    "labels": json.loads(r.data.tags.get(TAG_LABELS, "{}")),
+                    "run_id": r.info.run_id,
+                }
                 for r in children
-            ]  # fmt: skip
+            ]
         for item in listed:
             item["run_id"] = newest.get(item["key"]) or item.get("run_id")
         return listed
