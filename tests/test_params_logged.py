@@ -4,17 +4,22 @@ the real server's REST API; the experiment opens in MLflow's classic ML view; ke
 
 from __future__ import annotations
 
+import hashlib
 import json
 import urllib.parse
 import urllib.request
+from importlib import metadata
+from pathlib import Path
 from typing import Any
 
 import pytest
-
+from ablations.environment import ENVIRONMENT_ARTIFACT, TAG_ENV
 from ablations.plan import build_plan, step_scale_description, trial_key
 from ablations.runconfig import KEY_MAX, bounded_key, mlflow_params
 from ablations.spec import load_study
 from ablations.track import EXPERIMENT_KIND, EXPERIMENT_KIND_TAG
+from mlflow import MlflowClient
+
 from tests.toy_lineage import LONG_KEY, LONG_VALUE, SETTINGS, lineage_sweep
 
 pytestmark = pytest.mark.usefixtures("ray_session", "mlflow_server")
@@ -67,6 +72,24 @@ def test_each_run_logs_only_what_its_stage_reads(lineage: Any, mlflow_server: st
     pseudo = params_of(mlflow_server, runs[plan.of_stage("pseudo")[0].key])
     # The labeller reads the scale's net settings only (the toy's describe_scale), and inherits the teacher's grid.
     assert "scale.net.width" in pseudo and "scale.train.lr" not in pseudo and "label_fraction" in pseudo
+
+
+def test_every_run_names_the_environment_it_ran_in(lineage: Any, mlflow_server: str) -> None:
+    """The parent run holds the installed packages (environment.txt) and it and every trial run the digest
+    of that list, so runs made on machines with another pybullet or numpy can be told apart."""
+    _, outcome = lineage
+    parent = rest(mlflow_server, "runs/get", run_id=outcome.parent_run_id)["run"]
+    text = MlflowClient(mlflow_server).download_artifacts(outcome.parent_run_id, ENVIRONMENT_ARTIFACT)
+    lines = Path(text).read_text().splitlines()
+    assert lines[0].startswith("python==3.11.")
+    versions = dict(line.split("==", 1) for line in lines)
+    assert versions["torch"] == metadata.version("torch") and versions["pybullet"] == metadata.version("pybullet")
+    digest = hashlib.sha256(Path(text).read_text().encode()).hexdigest()[:16]
+    tags = {t["key"]: t["value"] for t in parent["data"]["tags"]}
+    assert tags[TAG_ENV] == digest
+    for record in outcome.records:
+        run = rest(mlflow_server, "runs/get", run_id=record.run_id)["run"]
+        assert {t["key"]: t["value"] for t in run["data"]["tags"]}[TAG_ENV] == digest, record.stage
 
 
 def test_experiment_opens_in_the_classic_ml_view(lineage: Any, mlflow_server: str) -> None:

@@ -19,6 +19,7 @@ import ray
 from mlflow import MlflowClient
 
 from ablations.context import TrialTask, UpstreamInfo, cpus_for, run_trial
+from ablations.environment import TAG_ENV, environment_digest
 from ablations.gitinfo import GitInfo
 from ablations.manifest import write_manifest
 from ablations.plan import Plan, Trial
@@ -121,6 +122,7 @@ class Driver:
                 TAG_GIT: self.git.commit_tag,
                 TAG_GIT_DIRTY: str(self.git.dirty).lower(),
                 TAG_DRIVER: self.driver_tag,
+                TAG_ENV: environment_digest(),
             },
             upstream=dict(trial.upstream),
             upstream_runs={s: self.records[k].run_id or "" for s, k in trial.upstream.items()},

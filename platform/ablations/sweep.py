@@ -35,6 +35,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from ablations.driver import Driver
+from ablations.environment import ENVIRONMENT_ARTIFACT, TAG_ENV, environment_digest, environment_text
 from ablations.gitinfo import git_info
 from ablations.plan import build_plan
 from ablations.pool import cluster_cpus
@@ -222,8 +223,10 @@ def _run_locked(
                 TAG_SUMMARY: json.dumps(list(study.summary)),
                 "mlflow.note.content": study.description,
                 "ablations.study_file": str(study.path),
+                TAG_ENV: environment_digest(),
             },
         )
+        tracker.client.log_text(parent_id, environment_text(), ENVIRONMENT_ARTIFACT)
         stale, spared = tracker.kill_stale_children(
             parent_id, experiment_id, proven_dead=lambda tag: proven_dead(tag, me=me)
         )
