@@ -249,3 +249,35 @@ def test_a_default_study_retries_a_lost_worker_but_not_an_exception(tmp_path: Pa
     # The step's own exception is not the cluster's fault: one attempt, the trial fails with it.
     assert by_stage["raises"].status == FAILED and "first attempt fails on purpose" in (by_stage["raises"].error or "")
     assert {s.retries for s in study.stages.values()} == {DEFAULT_RETRIES} and DEFAULT_RETRIES >= 1
+
+
+RENAMED = """\
+name: {name}
+stages:
+  samples:
+    step: tests.toy_steps:make_data
+    params: {{n: 3, salt: {salt}}}
+  fit:
+    step: tests.toy_steps:learn
+    needs: {{data: samples}}
+    params: {{lr: 0.5, salt: {salt}}}
+  refit:
+    step: tests.toy_steps:learn
+    needs: {{data: samples, prior: fit}}
+    params: {{lr: 0.1, salt: {salt}}}
+"""
+
+
+@pytest.mark.usefixtures("ray_session")
+def test_a_step_reads_its_inputs_from_the_stages_the_study_maps_to_them(tmp_path: Path, mlflow_server: str) -> None:
+    """Stage names are the study's own: ``learn`` reads ``ctx.upstream("data")`` from stage ``samples``."""
+    salt = uuid.uuid4().hex[:8]
+    path = tmp_path / "renamed.yaml"
+    path.write_text(RENAMED.format(name=f"toy-renamed-{salt}", salt=salt))
+    out = run_sweep(load_study(path), tracking_uri=mlflow_server, runs_root=tmp_path / "runs",
+                    console=Console(width=160))  # fmt: skip
+    by_stage = {r.stage: r for r in out.records}
+    assert out.exit_code == 0, {s: r.error for s, r in by_stage.items()}
+    fit, refit = by_stage["fit"].result, by_stage["refit"].result
+    assert fit["data_stage"] == refit["data_stage"] == "samples"
+    assert refit["loss"] == pytest.approx(fit["loss"] / 0.5 * 0.9 + fit["loss"])  # its prior is fit's loss

@@ -1,5 +1,8 @@
 """What a step sees as ``ctx`` inside a Ray worker, and the worker-side entry point of a trial.
 
+The task it runs is ``ablations.trialtask``'s, the upstream trials it reads ``ablations.upstream``'s (both
+re-exported here, where the driver and the cell's job runner import them from).
+
 ``TrialContext`` satisfies the step-context protocol structurally (the platform does not import the
 science): ``scale``, ``seed``, ``cpus``, ``workdir``, ``checkpoint_dir``, ``upstream(stage)``,
 ``log_params``, ``log_metrics``, ``log_artifact``, ``log_episode``, ``log_model``, ``registered_model`` and
@@ -13,34 +16,24 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import math
 import os
 import shutil
 import tempfile
 import time
-import uuid
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
-import mlflow.artifacts
 from mlflow import MlflowClient
 from mlflow.entities import LoggedModelInput
 
 from ablations.checkpoints import CheckpointSync
 from ablations.datasets import INPUT, PRODUCED, log_parquet_input
 from ablations.pool import PoolMapper, PoolStats, in_process
-from ablations.registry import (
-    TAG_MODEL,
-    TAG_REGISTERED,
-    AliasRef,
-    logged_model_id,
-    parse_alias_ref,
-    resolve_alias,
-)
+from ablations.registry import TAG_MODEL, TAG_REGISTERED, AliasRef, logged_model_id, parse_alias_ref, resolve_alias
 from ablations.runlog import RunLog
-from ablations.spec import import_step
+from ablations.stepsig import import_step
 from ablations.track import (
     EPISODES_DIR,
     RESULT_ARTIFACT,
@@ -57,56 +50,17 @@ from ablations.track import (
     quiet_mlflow,
 )
 from ablations.trialprogress import PROGRESS_TAG, TrialProgress
+from ablations.trialtask import TrialTask, claim_checkpoint_dir, cpus_for, writable_root
+from ablations.upstream import UpstreamInfo, UpstreamRun
+
+__all__ = [
+    "InProcessMapper", "Mapper", "TrialContext", "TrialTask", "UpstreamInfo", "UpstreamRun", "claim_checkpoint_dir",
+    "cpus_for", "run_trial", "tensor_signature",
+]
 
 T = TypeVar("T")
 R = TypeVar("R")
 _log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class UpstreamInfo:
-    """The driver's description of one finished upstream trial (picklable, shipped to the worker)."""
-
-    stage: str
-    key: str
-    run_id: str
-    params: Mapping[str, Any]
-    result: Mapping[str, Any]
-    name: str = ""
-    """The trial's display name, e.g. ``teacher[label_fraction=0.1,seed=0]`` (how a gathered trial is named)."""
-
-
-@dataclass(frozen=True)
-class TrialTask:
-    """Everything a worker needs to run one trial attempt."""
-
-    key: str
-    stage: str
-    step: str
-    params: Mapping[str, Any]
-    seed: int
-    scale: str
-    cpus: int
-    run_id: str
-    tracking_uri: str
-    runs_root: str
-    upstream: Mapping[str, UpstreamInfo] = field(default_factory=dict)
-    logged_params: Mapping[str, Any] | None = None
-    """The run's params (``ablations.runconfig``: step params with ``seed``, inherited grid values, the
-    scale's settings), logged by the worker when the attempt starts (None: the driver logged them).
-    Optional fields have class-level defaults, so a task pickled by an older driver still unpickles in a
-    worker running newer code."""
-    reserved_cpus: float = 1.0
-    """The stage's ``resources.cpus`` (``cpus`` is it rounded down): what ``ctx.map``'s pool may use."""
-    gpus: float = 0.0
-    """The stage's ``resources.gpus``."""
-    actors: int | str = 0
-    """The stage's ``resources.actors``: the size of ``ctx.map``'s pool beyond the trial's own CPUs."""
-    sync_checkpoints: bool = False
-    """Mirror ``checkpoint_dir`` to the run (a multi-node cluster: a retry may land on another node)."""
-    fresh_checkpoint: bool = False
-    """``--force``: the first attempt of this run empties ``checkpoint_dir`` (what is in it was trained by
-    an earlier run, perhaps with other code); a retry of the same run still resumes from it."""
 
 
 class Mapper(Protocol):
@@ -124,78 +78,6 @@ class InProcessMapper:
         return in_process(fn, items, on_done=on_done)
 
 
-class UpstreamRun:
-    """A finished upstream trial: its stage, params (seed included), result and artifacts."""
-
-    def __init__(self, info: UpstreamInfo, *, tracking_uri: str, cache_root: Path,
-                 on_read: Callable[[UpstreamRun, str, Path], None] | None = None) -> None:
-        """``on_read(self, path, local)``: told of every artifact read (the trial logs Parquet ones as inputs)."""
-        self._info = info
-        self._uri = tracking_uri
-        self._cache = cache_root
-        self._on_read = on_read
-
-    @property
-    def stage(self) -> str:
-        return self._info.stage
-
-    @property
-    def name(self) -> str:
-        """The trial's display name (its stage when the driver gave none)."""
-        return self._info.name or self._info.stage
-
-    @property
-    def key(self) -> str:
-        return self._info.key
-
-    @property
-    def run_id(self) -> str:
-        return self._info.run_id
-
-    @property
-    def params(self) -> Mapping[str, Any]:
-        return self._info.params
-
-    @property
-    def result(self) -> Mapping[str, Any]:
-        return self._info.result
-
-    def artifact(self, path: str) -> Path:
-        """A local copy of artifact ``path`` of the upstream run, cached by run id and path."""
-        target = self._fetch(path)
-        if self._on_read is not None:
-            self._on_read(self, path.strip("/"), target)
-        return target
-
-    def _fetch(self, path: str) -> Path:
-        rel = path.strip("/")
-        target = self._cache / self.run_id / rel
-        if target.exists():
-            return target
-        staging = self._cache / self.run_id / f".partial-{uuid.uuid4().hex}"
-        staging.mkdir(parents=True, exist_ok=True)
-        try:
-            try:
-                local = mlflow.artifacts.download_artifacts(
-                    run_id=self.run_id, artifact_path=rel, dst_path=str(staging), tracking_uri=self._uri
-                )
-            except Exception as e:  # noqa: BLE001 - turn a missing artifact into a readable error
-                listed = [f.path for f in MlflowClient(tracking_uri=self._uri).list_artifacts(self.run_id)]
-                raise FileNotFoundError(
-                    f"upstream {self.stage} (run {self.run_id}) has no artifact {rel!r}; it has: {listed} ({e})"
-                ) from e
-            target.parent.mkdir(parents=True, exist_ok=True)
-            try:
-                # Atomic publish: concurrent trials reading the same artifact never see a partial copy.
-                os.replace(local, target)
-            except OSError:
-                if not target.exists():
-                    raise
-        finally:
-            shutil.rmtree(staging, ignore_errors=True)
-        return target
-
-
 class TrialContext:
     """The ``ctx`` of one trial attempt."""
 
@@ -206,7 +88,7 @@ class TrialContext:
         guard_uploads(tracking_uri=task.tracking_uri, runs_root=Path(task.runs_root))
         self._task = task
         self._client = MlflowClient(tracking_uri=task.tracking_uri)
-        root = _writable_root(Path(task.runs_root))
+        root = writable_root(Path(task.runs_root))
         self._root = root
         # Kept across retries on this node; mirrored to the run when the task asks (ablations.checkpoints).
         self._checkpoint_dir = root / "checkpoints" / task.key
@@ -423,42 +305,6 @@ def tensor_signature(spec: Mapping[str, Any]) -> Any:
         return Schema([TensorSpec(np.dtype(s["dtype"]), tuple(s["shape"]), s.get("name")) for s in specs])
 
     return ModelSignature(inputs=schema(spec["inputs"]), outputs=schema(spec["outputs"]) if "outputs" in spec else None)
-
-
-def _writable_root(root: Path) -> Path:
-    """The driver's runs root if this node can write there (one machine, or a shared mount), else a
-    node-local one: a laptop's path rarely exists on a cluster's workers."""
-    try:
-        (root / "checkpoints").mkdir(parents=True, exist_ok=True)
-        return root
-    except OSError:
-        fallback = Path(tempfile.gettempdir()) / "ablations-runs"
-        (fallback / "checkpoints").mkdir(parents=True, exist_ok=True)
-        return fallback
-
-
-def claim_checkpoint_dir(*, directory: Path, run_id: str) -> bool:
-    """Empty ``directory`` for run ``run_id`` unless that run already claimed it; True if it was emptied.
-
-    The owner is written beside the directory (``<key>.run``), not in it: a step, or a restore from the
-    run's mirror, takes any file inside as a checkpoint. A retry of the same run (a lost worker) finds
-    itself the owner and resumes; a forced run, a new run id, starts from nothing.
-    """
-    owner = directory.with_name(f"{directory.name}.run")
-    with contextlib.suppress(OSError):
-        if owner.read_text().strip() == run_id:
-            return False
-    shutil.rmtree(directory, ignore_errors=True)
-    directory.mkdir(parents=True, exist_ok=True)
-    tmp = owner.with_name(f".{owner.name}.{uuid.uuid4().hex}")
-    tmp.write_text(run_id)
-    tmp.replace(owner)  # atomic: a retry never reads a half-written owner and clears the dir again
-    return True
-
-
-def cpus_for(reserved: float) -> int:
-    """``ctx.cpus`` for a reservation: whole CPUs, at least one."""
-    return max(1, math.floor(reserved))
 
 
 def run_trial(task: TrialTask, *, context: Callable[[TrialTask], TrialContext] | None = None) -> dict[str, Any]:

@@ -5,8 +5,11 @@ Validation happens entirely at load time, before anything is started: the YAML i
 each stage's step against its signature (``ablations.stepsig``: the module a study may name, ``ctx``
 first, parameter names, required ones, and every value against its type hint and the constraints the
 hint carries); the scales are the step modules' (``ablations.scales``). Line numbers come from the
-composed YAML node tree, so errors point into the file.
+composed YAML node tree, so errors point into the file. Checks across stages are ``ablations.stagegraph``'s;
+the validated records are ``ablations.study``'s (re-exported here, where the rest of the platform imports
+them from).
 """
+
 from __future__ import annotations
 
 import builtins
@@ -14,42 +17,26 @@ import importlib
 import json
 import re
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from ablations.inputs import check_inputs, input_entries
 from ablations.scales import check_scale, common_scales
-from ablations.stepsig import RESERVED_PARAMS, check_step
-from ablations.stepsig import import_step as import_step  # re-exported: what the workers import steps by
-from ablations.studyfile import StudyFileError, parse_yaml, read_text
+from ablations.stagegraph import check_exclude, check_with_step_module, find_cycle
+from ablations.stepsig import RESERVED_PARAMS, check_step, import_step
+from ablations.study import DEFAULT_MAX_TRIALS, DEFAULT_RETRIES, Resources, SpecError, Stage, Study
+from ablations.studyfile import Locator, StudyFileError, find_duplicate_key, format_loc, parse_yaml, read_text
 
 _STAGE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
 _MODULE_NAME = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*$")
-# A lost worker or node is the cluster's fault, not the step's: rerun the trial (it resumes from its
-# checkpoint dir). An exception the step raises is retried only when the stage lists it.
-DEFAULT_RETRIES = 2
-# Planned trials at most, unless the study raises it (max_trials): far above any real study (the
-# largest here plans 25), low enough that a typo'd grid is refused in a second, not after minutes of
-# planning gigabytes.
-DEFAULT_MAX_TRIALS = 10_000
-
 Loc = tuple[str | int, ...]
 
-
-class SpecError(ValueError):
-    """A study file is invalid; ``str()`` is one line ``file:line: field: what is wrong``."""
-
-    def __init__(self, *, file: Path | str, path: str, message: str, line: int | None = None) -> None:
-        self.file = str(file)
-        self.path = path
-        self.line = line
-        self.message = message
-        where = f"{self.file}:{line}" if line is not None else self.file
-        super().__init__(f"{where}: {path or '<top level>'}: {message}" if path else f"{where}: {message}")
+__all__ = [  # with what other modules import from here: the records, the error, the step importer
+    "DEFAULT_MAX_TRIALS", "DEFAULT_RETRIES", "Resources", "SpecError", "Stage", "Study", "import_step", "load_study",
+    "resolve_exception", "study_scale",
+]
 
 
 # ----------------------------------------------------------------------------- raw structure (pydantic)
@@ -116,183 +103,7 @@ def _model_at(loc: Loc) -> type[BaseModel] | None:
     return None
 
 
-# ----------------------------------------------------------------------------- validated study
-
-
-@dataclass(frozen=True)
-class Resources:
-    """What one trial of a stage reserves on the cluster."""
-
-    cpus: float = 1.0
-    """CPUs per trial (Ray ``num_cpus``); ``ctx.cpus`` is this rounded down, at least 1."""
-    gpus: float = 0.0
-    """GPUs per trial (Ray ``num_gpus``)."""
-    custom: Mapping[str, float] = field(default_factory=dict)
-    """Custom Ray resources, e.g. ``{"robot_cell": 1}``."""
-    actors: int | str = 0
-    """Actors of a trial's ``ctx.map`` pool, each reserving 1 CPU of its own anywhere on the cluster
-    (the trial's own CPUs are lent to them while it waits); ``"auto"``: one per CPU of the cluster; 0:
-    the pool shares the trial's CPUs, one actor per CPU."""
-
-    def __post_init__(self) -> None:
-        if self.cpus <= 0:
-            raise ValueError(f"resources.cpus={self.cpus}: must be > 0")
-        if self.gpus < 0:
-            raise ValueError(f"resources.gpus={self.gpus}: must be >= 0")
-
-
-@dataclass(frozen=True)
-class Stage:
-    """One stage of a study: a step function, its fixed params, a grid, and how to run it."""
-
-    name: str
-    """Stage name, unique in the study."""
-    step: str
-    """Import path ``module:function``."""
-    needs: tuple[str, ...]
-    """Upstream stage names."""
-
-    params: Mapping[str, Any]
-    """Fixed keyword parameters."""
-    grid: Mapping[str, tuple[Any, ...]]
-    """Parameter -> values; the cartesian product gives one trial each."""
-    resources: Resources
-    """Per-trial reservation."""
-    retries: int = DEFAULT_RETRIES
-    """Ray ``max_retries``: reruns after a lost worker or node (and after the listed exceptions)."""
-    retry_exceptions: tuple[str, ...] = ()
-    """Exception class names (builtin or ``module.Class``) the step raises that are retried too; any other
-    exception fails the trial at once."""
-    max_concurrent: int | None = None
-    """Driver-enforced bound on running trials of this stage."""
-    exclude: tuple[Mapping[str, Any], ...] = ()
-    """Trials left out of the plan: one whose labels (grid values along its lineage, ``seed``) match every
-    item of one of these mappings, e.g. ``{top_n: 1}`` where a variant cannot differ at n = 1."""
-    gather: tuple[str, ...] = ()
-    """Upstream stages whose every trial of the same seed feeds each trial of this one (e.g. an evaluation
-    of the teachers and students of every grid point at once); the step finds them by ``ctx.gathered``."""
-    input_map: Mapping[str, str] = field(default_factory=dict)
-    """Input name -> needed stage: the step reads the stage's trial as ``ctx.upstream(input)``
-    (``ablations.inputs``); a list of needs in the file maps each stage to its own name."""
-
-    def input_name(self, stage: str) -> str:
-        """The name the step reads needed ``stage`` by (its own where the map does not rename it)."""
-        return next((name for name, s in self.input_map.items() if s == stage), stage)
-
-    @property
-    def inputs(self) -> tuple[str, ...]:
-        """Every upstream stage: ``needs`` then ``gather``."""
-        return (*self.needs, *self.gather)
-
-
-@dataclass(frozen=True)
-class Study:
-    """A validated study file."""
-
-    name: str
-    """Sweep / MLflow experiment name."""
-    description: str
-    """Free text."""
-    scale: str
-    """Default scale preset passed as ``ctx.scale``."""
-    seeds: tuple[int, ...]
-    """Every root trial runs once per seed."""
-    stages: Mapping[str, Stage]
-    """Stages in file order."""
-    summary: tuple[str, ...]
-    """Stages whose results form the final table."""
-    path: Path
-    """The file it was loaded from."""
-    step_modules: tuple[str, ...] = ()
-    """Modules (or packages) outside the project that its steps may come from."""
-    max_trials: int = DEFAULT_MAX_TRIALS
-    """The most trials its plan may have (``ablations.plan`` refuses more)."""
-    scales: tuple[str, ...] = ()
-    """The scales its step modules declare in common (``ablations.scales``); ``()``: any name."""
-
-    def downstream(self, stage: str) -> set[str]:
-        """``stage`` and every stage that (transitively) needs it."""
-        out = {stage}
-        changed = True
-        while changed:
-            changed = False
-            for s in self.stages.values():
-                if s.name not in out and out.intersection(s.inputs):
-                    out.add(s.name)
-                    changed = True
-        return out
-
-    def topological(self) -> list[str]:
-        """Stage names so that every stage comes after its needs (file order among equals)."""
-        done: list[str] = []
-        while len(done) < len(self.stages):
-            for s in self.stages.values():
-                if s.name not in done and all(n in done for n in s.inputs):
-                    done.append(s.name)
-                    break
-        return done
-
-
 # ----------------------------------------------------------------------------- helpers
-
-
-def format_loc(loc: Loc) -> str:
-    """``('stages', 'teacher', 'grid', 'lf', 1)`` -> ``stages.teacher.grid.lf[1]``."""
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            out += ("." if out else "") + str(part)
-    return out
-
-
-class _Locator:
-    """Maps a field path to a 1-based line in the YAML file, using the composed node tree."""
-
-    def __init__(self, root: yaml.Node | None) -> None:
-        self.root = root
-
-    def line(self, loc: Loc, *, key: bool = False) -> int | None:
-        """Line of the value at ``loc`` (of its key if ``key``); for a missing entry, of its owner's key."""
-        node = self.root
-        if node is None:
-            return None
-        owner_line = node.start_mark.line + 1
-        for i, part in enumerate(loc):
-            found: tuple[yaml.Node, yaml.Node] | None = None
-            if isinstance(node, yaml.MappingNode):
-                found = next(
-                    ((k, v) for k, v in node.value if isinstance(k, yaml.ScalarNode) and k.value == str(part)), None
-                )
-            elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value):
-                found = (node.value[part], node.value[part])
-            if found is None:
-                return owner_line
-            if key and i == len(loc) - 1:
-                return found[0].start_mark.line + 1
-            owner_line = found[0].start_mark.line + 1
-            node = found[1]
-        return node.start_mark.line + 1
-
-
-def _find_duplicate_key(node: yaml.Node | None, loc: Loc = ()) -> tuple[Loc, int] | None:
-    if isinstance(node, yaml.MappingNode):
-        seen: set[str] = set()
-        for k, v in node.value:
-            name = k.value if isinstance(k, yaml.ScalarNode) else str(k)
-            if name in seen:
-                return (*loc, name), k.start_mark.line + 1
-            seen.add(name)
-            found = _find_duplicate_key(v, (*loc, name))
-            if found:
-                return found
-    elif isinstance(node, yaml.SequenceNode):
-        for i, v in enumerate(node.value):
-            found = _find_duplicate_key(v, (*loc, i))
-            if found:
-                return found
-    return None
 
 
 def _pydantic_message(err: Mapping[str, Any], loc: Loc) -> str:
@@ -330,14 +141,14 @@ def load_study(path: Path | str) -> Study:
         raise SpecError(file=path, path="", message=f"cannot read study file ({e.strerror})") from None
     except StudyFileError as e:
         raise SpecError(file=path, path="", line=e.line, message=e.message) from None
-    where = _Locator(root)
+    where = Locator(root)
 
     def fail(loc: Loc, message: str, *, key: bool = False) -> SpecError:
         return SpecError(file=path, path=format_loc(loc), line=where.line(loc, key=key), message=message)
 
     if not isinstance(data, dict):
         raise fail((), "a study file is a mapping with at least 'name' and 'stages'")
-    dup = _find_duplicate_key(root)
+    dup = find_duplicate_key(root)
     if dup:
         raise SpecError(file=path, path=format_loc(dup[0]), line=dup[1], message="duplicate key")
     try:
@@ -411,13 +222,13 @@ def load_study(path: Path | str) -> Study:
             exclude=tuple(dict(entry) for entry in st.exclude),
         )
 
-    cycle = _find_cycle(stages)
+    cycle = find_cycle(stages)
     if cycle:
         raise fail(("stages", cycle[0], "needs"), f"cycle: {' -> '.join(cycle)}")
     for name, stage in stages.items():
-        _check_exclude(stages, name, stage.exclude, fail)
-    for name, stage in stages.items():
-        _check_with_step_module(stages, name, fail)
+        check_exclude(stages, name, stage.exclude, fail)
+    for name in stages:
+        check_with_step_module(stages, name, fail)
     scales, scale = _study_scales(raw, stages, fail)
     if len(set(raw.seeds)) != len(raw.seeds):
         raise fail(("seeds",), "seeds must be distinct")
@@ -443,96 +254,9 @@ def load_study(path: Path | str) -> Study:
     )
 
 
-def _lineage_grid(stages: Mapping[str, Stage], name: str) -> dict[str, list[Any]]:
-    """The grid values a trial of ``name`` carries: its own grid's and its needed ancestors'."""
-    out: dict[str, list[Any]] = {}
-    known: dict[str, set[str]] = {}  # canonical JSON of the values kept: linear in a long grid, not quadratic
-    pending, seen = [name], set()
-    while pending:
-        current = pending.pop()
-        if current in seen:
-            continue
-        seen.add(current)
-        for key, values in stages[current].grid.items():
-            kept, canon = out.setdefault(key, []), known.setdefault(key, set())
-            for v in values:
-                text = json.dumps(v, sort_keys=True)
-                if text not in canon:
-                    canon.add(text)
-                    kept.append(v)
-        pending.extend(stages[current].needs)
-    return out
-
-
-def _check_with_step_module(stages: Mapping[str, Stage], name: str, fail: Callable[..., SpecError]) -> None:
-    """A step module may define ``check_stage(*, step, params, grid, needs, cpus, gather, grids) -> (field,
-    message) | None`` (``step``: the function's name; ``needs``: each needed (by input name) or gathered
-    stage's step path;
-    ``gather``: the gathered ones; ``grids``: the grid values each of them carries along its lineage;
-    ``field`` a dotted path in the stage, e.g. ``params.models``): what the step would refuse is refused
-    when the file loads."""
-    stage = stages[name]
-    module_name, _, function = stage.step.partition(":")
-    hook = getattr(importlib.import_module(module_name), "check_stage", None)
-    if hook is None:
-        return
-    # keyed as the step reads them: a needed stage by its input name, a gathered one by its stage name
-    read_as = {n: (stage.input_name(n) if n in stage.needs else n) for n in stage.inputs}
-    problem = hook(step=function, params=dict(stage.params), grid={k: list(v) for k, v in stage.grid.items()},
-                   needs={read_as[n]: stages[n].step for n in stage.inputs}, cpus=stage.resources.cpus,
-                   gather=tuple(stage.gather), grids={read_as[n]: _lineage_grid(stages, n) for n in stage.inputs})
-    if problem:
-        field_path, message = problem
-        loc: Loc = ("stages", name, *(int(p) if p.isdigit() else p for p in field_path.split(".")))
-        raise fail(loc, f"{stage.step}: {message}")
-
-
-def _check_exclude(
-    stages: Mapping[str, Stage], name: str, exclude: tuple[Mapping[str, Any], ...], fail: Callable[..., SpecError]
-) -> None:
-    """Every ``exclude`` item names grid values this stage's trials carry, each one a value its grid has."""
-    values: dict[str, set[str]] = {"seed": set()}
-    for key, grid in _lineage_grid(stages, name).items():
-        values[key] = {json.dumps(v, sort_keys=True) for v in grid}
-    for i, entry in enumerate(exclude):
-        loc = ("stages", name, "exclude", i)
-        if not entry:
-            raise fail(loc, "an empty mapping would leave out every trial; name grid values, e.g. {top_n: 1}")
-        for key, value in entry.items():
-            if key not in values:
-                allowed = ", ".join(sorted(values))
-                raise fail((*loc, key), f"{key!r} is not a grid parameter of this stage or its upstreams; allowed: {allowed}", key=True)
-            if key != "seed" and json.dumps(value, sort_keys=True) not in values[key]:
-                raise fail((*loc, key), f"{value!r} is not among the grid values of {key!r}, so it excludes nothing")
-
-
-def _find_cycle(stages: Mapping[str, Stage]) -> list[str] | None:
-    state: dict[str, int] = {}
-    stack: list[str] = []
-
-    def visit(name: str) -> list[str] | None:
-        state[name] = 1
-        stack.append(name)
-        for need in stages[name].inputs:
-            if state.get(need) == 1:
-                return [*stack[stack.index(need):], need]
-            if need not in state:
-                found = visit(need)
-                if found:
-                    return found
-        stack.pop()
-        state[name] = 2
-        return None
-
-    for name in stages:
-        if name not in state:
-            found = visit(name)
-            if found:
-                return found
-    return None
-
-
-def _study_scales(raw: _StudyModel, stages: Mapping[str, Stage], fail: Callable[..., SpecError]) -> tuple[tuple[str, ...], str]:
+def _study_scales(
+    raw: _StudyModel, stages: Mapping[str, Stage], fail: Callable[..., SpecError]
+) -> tuple[tuple[str, ...], str]:
     """(the scales the study's step modules declare in common, its default scale), checked."""
     for name, stage in stages.items():
         try:

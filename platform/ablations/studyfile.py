@@ -7,7 +7,9 @@ a few thousand nested brackets end in a ``RecursionError``; bytes that are not U
 ``UnicodeDecodeError``. Here the composer itself counts: every node it builds, an alias counting as
 the whole node it names, and the depth it is at, so a bomb is refused at the first alias that would go
 past the budget, before anything has been expanded, and deep nesting before the parser recurses.
-Problems are ``StudyFileError`` (a line, when there is one, and what is wrong and allowed).
+Problems are ``StudyFileError`` (a line, when there is one, and what is wrong and allowed). The node
+tree also tells where a field is (``Locator``: its line) and finds a key written twice, which the data
+no longer shows.
 """
 
 from __future__ import annotations
@@ -17,6 +19,9 @@ from typing import Any
 
 import yaml
 from yaml.events import AliasEvent
+
+Loc = tuple[str | int, ...]
+"""A field's path in the document: keys and list indices."""
 
 MAX_BYTES = 1 << 20
 """A study file is a few kB; a megabyte is far past any real one and still parses in seconds."""
@@ -118,3 +123,62 @@ def parse_yaml(text: str) -> tuple[yaml.Node | None, Any]:
         raise StudyFileError(f"not valid YAML: {e}") from None
     finally:
         loader.dispose()
+
+
+def format_loc(loc: Loc) -> str:
+    """``('stages', 'teacher', 'grid', 'lf', 1)`` -> ``stages.teacher.grid.lf[1]``."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+class Locator:
+    """Maps a field path to a 1-based line in the YAML file, using the composed node tree."""
+
+    def __init__(self, root: yaml.Node | None) -> None:
+        self.root = root
+
+    def line(self, loc: Loc, *, key: bool = False) -> int | None:
+        """Line of the value at ``loc`` (of its key if ``key``); for a missing entry, of its owner's key."""
+        node = self.root
+        if node is None:
+            return None
+        owner_line = node.start_mark.line + 1
+        for i, part in enumerate(loc):
+            found: tuple[yaml.Node, yaml.Node] | None = None
+            if isinstance(node, yaml.MappingNode):
+                found = next(
+                    ((k, v) for k, v in node.value if isinstance(k, yaml.ScalarNode) and k.value == str(part)), None
+                )
+            elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value):
+                found = (node.value[part], node.value[part])
+            if found is None:
+                return owner_line
+            if key and i == len(loc) - 1:
+                return found[0].start_mark.line + 1
+            owner_line = found[0].start_mark.line + 1
+            node = found[1]
+        return node.start_mark.line + 1
+
+
+def find_duplicate_key(node: yaml.Node | None, loc: Loc = ()) -> tuple[Loc, int] | None:
+    if isinstance(node, yaml.MappingNode):
+        seen: set[str] = set()
+        for k, v in node.value:
+            name = k.value if isinstance(k, yaml.ScalarNode) else str(k)
+            if name in seen:
+                return (*loc, name), k.start_mark.line + 1
+            seen.add(name)
+            found = find_duplicate_key(v, (*loc, name))
+            if found:
+                return found
+    elif isinstance(node, yaml.SequenceNode):
+        for i, v in enumerate(node.value):
+            found = find_duplicate_key(v, (*loc, i))
+            if found:
+                return found
+    return None
