@@ -9,7 +9,7 @@
 from __future__ import annotations
 
 import time
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -64,14 +64,17 @@ def train_tiny_models(root: Path, *, names: tuple[str, ...] = ("teacher", "stude
     data = GraspDataset(read_dataset(root / "dataset", load_rgb=False), n_angles=sc.n_angles, augment=None, seed=0)
     out = {}
     for i, name in enumerate(names):
-        model, _ = train_teacher(data, net_config=sc.grasp_net, train_config=replace(sc.grasp_train, epochs=1),
-                                 seed=i, progress=False)
+        model, _ = train_teacher(
+            data, net_config=sc.grasp_net, train_config=replace(sc.grasp_train, epochs=1), seed=i, progress=False
+        )
         out[name] = save_model(model, root / name / "model.pt", meta={"role": name})
     _TRAINED[names] = dict(out)
     return out
 
 
-def log_model_runs(tracking_uri: str, paths: dict[str, Path], *, experiment: str = "cell-test-models") -> dict[str, str]:
+def log_model_runs(
+    tracking_uri: str, paths: dict[str, Path], *, experiment: str = "cell-test-models"
+) -> dict[str, str]:
     """One MLflow run per model, holding it at ``model/model.pt`` as a training trial would; name -> run id."""
     from mlflow import MlflowClient
 
@@ -106,7 +109,7 @@ class JumpClock:
         self.offset = timedelta(0)
 
     def __call__(self) -> datetime:
-        return datetime.now(timezone.utc) + self.offset
+        return datetime.now(UTC) + self.offset
 
     def jump_to(self, when: datetime) -> None:
         self.offset += max(when - self(), timedelta(0))

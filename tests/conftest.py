@@ -62,11 +62,28 @@ def ray_session() -> Iterator[None]:
         yield
         return
     # Workers inherit the driver's environment at ray.init: set what they need first.
-    os.environ.update({k: v for k, v in worker_env().items() if k in ("PYTHONPATH", "RAY_USAGE_STATS_ENABLED",
-                       "MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR")})  # fmt: skip
+    os.environ.update(
+        {
+            k: v
+            for k, v in worker_env().items()
+            if k
+            in (
+                "PYTHONPATH",
+                "RAY_USAGE_STATS_ENABLED",
+                "MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT",
+                "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR",
+            )
+        }
+    )
     # address="local": never attach to a cluster some `ray start` left on this machine.
-    ray.init(address="local", num_cpus=2, resources={"robot_cell": 1}, include_dashboard=False, logging_level="WARNING",
-             log_to_driver=False)  # robot_cell: the node the hardware actor needs (tests/test_cell_*.py)
+    ray.init(
+        address="local",
+        num_cpus=2,
+        resources={"robot_cell": 1},
+        include_dashboard=False,
+        logging_level="WARNING",
+        log_to_driver=False,
+    )  # robot_cell: the node the hardware actor needs (tests/test_cell_*.py)
     try:
         yield
     finally:

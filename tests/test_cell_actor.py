@@ -10,7 +10,6 @@ from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 import ray
-
 from cellbook.cell import (
     CellBusy,
     CellFaulted,
@@ -22,6 +21,7 @@ from cellbook.cell import (
     start_cell_actor,
     stop_cell_actor,
 )
+
 from grasping.real.calibration import CalibrationError
 from grasping.real.cell import RealCell
 from grasping.real.faults import CellFault, FaultKind
@@ -41,8 +41,13 @@ def _wait_for(path, timeout_s=60.0):
 def gated(ray_session, tmp_path):
     gate = tmp_path / "gate"
     gate.mkdir()
-    kwargs = {"gate_dir": str(gate), "factory": "tests.cell_rigs:sim_cell", "kwargs": {"seed": 1},
-              "fault_at_picks": [1], "kind": "protective_stop"}
+    kwargs = {
+        "gate_dir": str(gate),
+        "factory": "tests.cell_rigs:sim_cell",
+        "kwargs": {"seed": 1},
+        "fault_at_picks": [1],
+        "kind": "protective_stop",
+    }
     cell = start_cell_actor(factory="tests.cell_rigs:GatedCell", kwargs=kwargs, name=f"cell-{uuid.uuid4().hex[:6]}")
     yield cell, gate
     stop_cell_actor(cell)
@@ -100,8 +105,11 @@ def test_one_actor_per_name(gated, ray_session):
 
 def test_a_non_recoverable_fault_blocks_motions_until_an_operator_clears_it(tmp_path):
     cap = new_capability()
-    host = CellHost(factory="grasping.real.drill:FaultDrill", verifier=capability_digest(cap),
-                    kwargs={"factory": "tests.cell_rigs:sim_cell", "fault_at_picks": [0], "kind": "emergency_stop"})
+    host = CellHost(
+        factory="grasping.real.drill:FaultDrill",
+        verifier=capability_digest(cap),
+        kwargs={"factory": "tests.cell_rigs:sim_cell", "fault_at_picks": [0], "kind": "emergency_stop"},
+    )
     host.start(capability=cap)
     try:
         with pytest.raises(CellFault, match="emergency_stop"):
@@ -120,11 +128,11 @@ def test_a_non_recoverable_fault_blocks_motions_until_an_operator_clears_it(tmp_
 
 
 def test_a_corrupt_calibration_is_refused_when_the_actor_starts(ray_session, tmp_path):
-    (tmp_path / "calibration.json").write_text(json.dumps(
-        {"format": "grasping-student/camera-calibration", "version": 1, "cam_to_base": [[1, 0, 0]]}))
+    (tmp_path / "calibration.json").write_text(
+        json.dumps({"format": "grasping-student/camera-calibration", "version": 1, "cam_to_base": [[1, 0, 0]]})
+    )
     config = tmp_path / "real_cell.json"
-    config.write_text(json.dumps({"image_px": 64, "calibration_path": "calibration.json",
-                                  "robot_host": "192.0.2.1"}))
+    config.write_text(json.dumps({"image_px": 64, "calibration_path": "calibration.json", "robot_host": "192.0.2.1"}))
     # in process: the cell's constructor already refuses it, before __enter__ would connect or move
     with pytest.raises(CalibrationError, match=r"calibration.json: field 'cam_to_base': must be a 4x4 list"):
         RealCell.from_file(str(config))

@@ -20,17 +20,34 @@ from tests.cdp import Browser
 
 REPO = Path(__file__).resolve().parents[1]
 STUDY = REPO / "experiments" / "real_eval.yaml"
-ENDPOINTS = {("/status", "get"), ("/me", "get"), ("/calendar.ics", "get"), ("/windows", "get"), ("/windows", "post"),
-             ("/bookings", "get"), ("/bookings", "post"), ("/bookings/{booking_id}/cancel", "post"),
-             ("/bookings/{booking_id}/change", "post"), ("/jobs/{job_id}", "get"), ("/operators", "post"),
-             ("/fault/clear", "post")}
+ENDPOINTS = {
+    ("/status", "get"),
+    ("/me", "get"),
+    ("/calendar.ics", "get"),
+    ("/windows", "get"),
+    ("/windows", "post"),
+    ("/bookings", "get"),
+    ("/bookings", "post"),
+    ("/bookings/{booking_id}/cancel", "post"),
+    ("/bookings/{booking_id}/change", "post"),
+    ("/jobs/{job_id}", "get"),
+    ("/operators", "post"),
+    ("/fault/clear", "post"),
+}
 
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory, mlflow_server, ray_session):
     root = tmp_path_factory.mktemp("cell-api")
-    config = CellServiceConfig(book=root / "slots.sqlite", cell_factory="tests.cell_rigs:sim_cell", studies=[STUDY],
-                               port=0, actor_name=f"cell-{uuid.uuid4().hex[:6]}", resource=None, operators=["olga"])
+    config = CellServiceConfig(
+        book=root / "slots.sqlite",
+        cell_factory="tests.cell_rigs:sim_cell",
+        studies=[STUDY],
+        port=0,
+        actor_name=f"cell-{uuid.uuid4().hex[:6]}",
+        resource=None,
+        operators=["olga"],
+    )
     with CellService(config, tracking_uri=mlflow_server, runs_root=root / "runs") as svc:
         yield svc
 
@@ -52,9 +69,13 @@ def test_openapi_lists_every_endpoint_with_its_request_schema(service):
     listed = {(path, method) for path, ops in doc["paths"].items() for method in ops}
     assert listed == ENDPOINTS, listed ^ ENDPOINTS
     schemas = doc["components"]["schemas"]
-    for path, model in (("/bookings", "BookRequest"), ("/windows", "WindowRequest"), ("/operators", "OperatorRequest"),
-                        ("/bookings/{booking_id}/cancel", "CancelRequest"),
-                        ("/bookings/{booking_id}/change", "ChangeRequest")):
+    for path, model in (
+        ("/bookings", "BookRequest"),
+        ("/windows", "WindowRequest"),
+        ("/operators", "OperatorRequest"),
+        ("/bookings/{booking_id}/cancel", "CancelRequest"),
+        ("/bookings/{booking_id}/change", "ChangeRequest"),
+    ):
         body = doc["paths"][path]["post"]["requestBody"]["content"]["application/json"]["schema"]
         assert body == {"$ref": f"#/components/schemas/{model}"} and model in schemas
     book = schemas["BookRequest"]
@@ -81,8 +102,9 @@ def test_malformed_requests_answer_400_naming_the_field(service):
 
     e = refused("POST", "/bookings", {"study": "real_eval", "models": ["m"], "length_s": 60})
     assert (e.status, e.field) == (400, "start") and "required" in e.message and "ISO 8601" in e.message
-    e = refused("POST", "/bookings", {"study": "real_eval", "models": "m", "start": "2030-05-06T08:00:00+00:00",
-                                      "length_s": 60})
+    e = refused(
+        "POST", "/bookings", {"study": "real_eval", "models": "m", "start": "2030-05-06T08:00:00+00:00", "length_s": 60}
+    )
     assert (e.status, e.field) == (400, "models") and "list" in e.message
     e = refused("POST", "/bookings/abc/cancel", {})
     assert (e.status, e.field) == (400, "booking id") and f"from 1 to {MAX_ID}" in e.message
@@ -116,8 +138,10 @@ def test_the_api_page_draws_every_endpoint_in_chromium(service):
     with Browser() as browser:
         tab = browser.open(service.url + "/docs")
         tab.wait_for("document.body.dataset.state === 'ready'", what="the API page")
-        drawn = tab.evaluate("JSON.stringify([...document.querySelectorAll('section')].map("
-                             "(s) => [s.dataset.path, s.dataset.method.toLowerCase()]))")
+        drawn = tab.evaluate(
+            "JSON.stringify([...document.querySelectorAll('section')].map("
+            "(s) => [s.dataset.path, s.dataset.method.toLowerCase()]))"
+        )
         assert {tuple(x) for x in json.loads(drawn)} == ENDPOINTS
         book = tab.evaluate("document.querySelector('section[data-path=\"/bookings\"][data-method=POST]').innerText")
     assert "note" in book and f"a text of at most {MAX_TEXT} characters" in book and "length_s (required)" in book

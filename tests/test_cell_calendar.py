@@ -8,7 +8,7 @@ import http.client
 import subprocess
 import sys
 import urllib.parse
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import pytest
@@ -66,22 +66,31 @@ def book_on_page(page: Page, *, models: str, start: str, hours: str, picks: str 
     for field, value in (("models", models), ("start", start), ("length", hours), ("picks", picks)):
         page.fill(field, value)
     acted(page, "#book", what="the booking")
-    return page.evaluate("(() => { const m = document.getElementById('message'); "
-                         "return {kind: m.dataset.kind, status: m.dataset.status, field: m.dataset.field, "
-                         "text: m.textContent}; })()")
+    return page.evaluate(
+        "(() => { const m = document.getElementById('message'); "
+        "return {kind: m.dataset.kind, status: m.dataset.status, field: m.dataset.field, "
+        "text: m.textContent}; })()"
+    )
 
 
 def rows(page: Page) -> dict[int, dict]:
     """The bookings the page shows: id -> owner, state, and whether it offers a cancel button."""
-    found = page.evaluate("[...document.querySelectorAll('tr[data-booking-id]')].map(tr => ({id: "
-                          "Number(tr.dataset.bookingId), owner: tr.dataset.owner, state: tr.dataset.state, "
-                          "cancel: !!tr.querySelector('button[data-cancel]'), text: tr.textContent}))")
+    found = page.evaluate(
+        "[...document.querySelectorAll('tr[data-booking-id]')].map(tr => ({id: "
+        "Number(tr.dataset.bookingId), owner: tr.dataset.owner, state: tr.dataset.state, "
+        "cancel: !!tr.querySelector('button[data-cancel]'), text: tr.textContent}))"
+    )
     return {r["id"]: r for r in found}
 
 
 def cli(url: str, user: str, *args: str, env: dict[str, str]) -> subprocess.CompletedProcess:
-    return subprocess.run([str(ABLATIONS), "cell", *args, "--url", url, "--user", user], capture_output=True,
-                          text=True, env={**env, "COLUMNS": "250"}, timeout=120)
+    return subprocess.run(
+        [str(ABLATIONS), "cell", *args, "--url", url, "--user", user],
+        capture_output=True,
+        text=True,
+        env={**env, "COLUMNS": "250"},
+        timeout=120,
+    )
 
 
 def test_the_page_books_and_cancels_and_agrees_with_the_cli(cell, browser, subprocess_env):
@@ -91,23 +100,43 @@ def test_the_page_books_and_cancels_and_agrees_with_the_cli(cell, browser, subpr
     olga.fill("win-start", "2031-03-03T08:00")
     olga.fill("win-end", "2031-03-03T18:00")
     assert acted(olga, "#open-window", what="opening a window").endswith(" opened")
-    assert [(w["start"], w["end"]) for w in CellClient(url, user="olga").windows()
-            if w["start"].startswith("2031-03-03")] == [("2031-03-03T08:00:00+00:00", "2031-03-03T18:00:00+00:00")]
+    assert [
+        (w["start"], w["end"]) for w in CellClient(url, user="olga").windows() if w["start"].startswith("2031-03-03")
+    ] == [("2031-03-03T08:00:00+00:00", "2031-03-03T18:00:00+00:00")]
 
     ben = signed_in(browser, url, "ben")
     assert ben.evaluate("document.getElementById('operator').hidden")  # no operator's view for a user
-    shown = book_on_page(ben, models=f"teacher={runs['teacher']} student={runs['student']}",
-                         start="2031-03-03T09:00", hours="2", picks="40")
+    shown = book_on_page(
+        ben,
+        models=f"teacher={runs['teacher']} student={runs['student']}",
+        start="2031-03-03T09:00",
+        hours="2",
+        picks="40",
+    )
     assert shown["kind"] == "ok" and "booked" in shown["text"], shown
     mine = CellClient(url, user="ben").bookings(owner="ben")
     assert [(b["start"], b["end"], b["budget"], b["state"]) for b in mine] == [
-        ("2031-03-03T09:00:00+00:00", "2031-03-03T11:00:00+00:00", {"picks": 40}, "booked")]
+        ("2031-03-03T09:00:00+00:00", "2031-03-03T11:00:00+00:00", {"picks": 40}, "booked")
+    ]
     listed = cli(url, "ben", "list", "--mine", env=subprocess_env)
     line = next(ln for ln in listed.stdout.splitlines() if f"│ {mine[0]['id']} " in ln)
     assert listed.returncode == 0 and "ben" in line and "2031-03-03T09:00:00" in line and "booked" in line
 
-    made = cli(url, "carl", "book", "real_eval", "--models", runs["teacher"], "--start", "2031-03-03T13:00+00:00",
-               "--length", "1h", "--picks", "5", env=subprocess_env)
+    made = cli(
+        url,
+        "carl",
+        "book",
+        "real_eval",
+        "--models",
+        runs["teacher"],
+        "--start",
+        "2031-03-03T13:00+00:00",
+        "--length",
+        "1h",
+        "--picks",
+        "5",
+        env=subprocess_env,
+    )
     assert made.returncode == 0, made.stderr
     carls = CellClient(url, user="carl").bookings(owner="carl")[0]["id"]
     reloaded(ben)
@@ -129,11 +158,13 @@ def test_the_page_books_and_cancels_and_agrees_with_the_cli(cell, browser, subpr
 
 def test_refusals_on_the_page_name_the_reason_and_field_and_leave_the_book_as_it_was(cell, browser):
     url, runs = cell
-    CellClient(url, user="olga").open_window(start=datetime(2031, 4, 4, 8, tzinfo=timezone.utc),
-                                             end=datetime(2031, 4, 4, 12, tzinfo=timezone.utc))
+    CellClient(url, user="olga").open_window(
+        start=datetime(2031, 4, 4, 8, tzinfo=UTC), end=datetime(2031, 4, 4, 12, tzinfo=UTC)
+    )
     dana = CellClient(url, user="dana")
-    dana.book(study="real_eval", models=[runs["teacher"]], start=datetime(2031, 4, 4, 9, tzinfo=timezone.utc),
-              length_s=3600, picks=5)
+    dana.book(
+        study="real_eval", models=[runs["teacher"]], start=datetime(2031, 4, 4, 9, tzinfo=UTC), length_s=3600, picks=5
+    )
     before = CellClient(url, user="olga").bookings()
     eve = signed_in(browser, url, "eve")
     cases = [  # what the page sends -> the status, reason and field the page shows
@@ -152,8 +183,13 @@ def test_refusals_on_the_page_name_the_reason_and_field_and_leave_the_book_as_it
     assert (shown["status"], shown["field"]) == ("409", "models") and "unknown_model" in shown["text"]
     assert CellClient(url, user="olga").bookings() == before
     with pytest.raises(CellServiceError) as refused:  # the API says the same to any client
-        dana.book(study="real_eval", models=[runs["teacher"]], start=datetime(2031, 4, 4, 9, 30, tzinfo=timezone.utc),
-                  length_s=600, picks=5)
+        dana.book(
+            study="real_eval",
+            models=[runs["teacher"]],
+            start=datetime(2031, 4, 4, 9, 30, tzinfo=UTC),
+            length_s=600,
+            picks=5,
+        )
     assert (refused.value.status, refused.value.reason, refused.value.field) == (409, "overlap", "start")
 
 
@@ -187,20 +223,33 @@ def _get(url: str, path: str, headers: dict[str, str]) -> tuple[int, dict[str, s
 
 def test_the_ical_feed_has_one_event_per_booking_at_its_times(cell):
     url, runs = cell
-    CellClient(url, user="olga").open_window(start=datetime(2031, 5, 5, 8, tzinfo=timezone.utc),
-                                             end=datetime(2031, 5, 5, 18, tzinfo=timezone.utc))
+    CellClient(url, user="olga").open_window(
+        start=datetime(2031, 5, 5, 8, tzinfo=UTC), end=datetime(2031, 5, 5, 18, tzinfo=UTC)
+    )
     fay = CellClient(url, user="fay")
     note = "calibrated; bin, refilled \\ twice\n" + "long " * 40  # escaped and folded, then read back whole
-    made = [fay.book(study="real_eval", models=[runs["teacher"]], start=datetime(2031, 5, 5, h, tzinfo=timezone.utc),
-                     length_s=1800 * (i + 1), picks=10, note=note) for i, h in enumerate((9, 11, 14))]
+    made = [
+        fay.book(
+            study="real_eval",
+            models=[runs["teacher"]],
+            start=datetime(2031, 5, 5, h, tzinfo=UTC),
+            length_s=1800 * (i + 1),
+            picks=10,
+            note=note,
+        )
+        for i, h in enumerate((9, 11, 14))
+    ]
     fay.cancel(made[1]["id"])
-    CellClient(url, user="gus").book(study="real_eval", models=[runs["teacher"]], length_s=600, picks=3,
-                                     start=datetime(2031, 5, 5, 16, tzinfo=timezone.utc))
+    CellClient(url, user="gus").book(
+        study="real_eval", models=[runs["teacher"]], length_s=600, picks=3, start=datetime(2031, 5, 5, 16, tzinfo=UTC)
+    )
     status, headers, feed = _get(url, "/calendar.ics", {"X-Cell-User": "fay"})  # owner: the caller
     assert status == 200 and headers["content-type"].startswith("text/calendar")
     events = _events(feed)
-    assert [(e["DTSTART"], e["DTEND"]) for e in events] == [("20310505T090000Z", "20310505T093000Z"),
-                                                            ("20310505T140000Z", "20310505T153000Z")]
+    assert [(e["DTSTART"], e["DTEND"]) for e in events] == [
+        ("20310505T090000Z", "20310505T093000Z"),
+        ("20310505T140000Z", "20310505T153000Z"),
+    ]
     assert len({e["UID"] for e in events}) == 2 and all(e["SUMMARY"].startswith("real_eval") for e in events)
     assert "calibrated\\; bin\\, refilled \\\\ twice\\n" + "long " * 40 in events[0]["DESCRIPTION"]
     _, _, gus = _get(url, "/calendar.ics?owner=gus", {"X-Cell-User": "fay"})

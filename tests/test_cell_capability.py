@@ -19,10 +19,10 @@ from pathlib import Path
 
 import pytest
 import ray
-
 from cellbook.cellclient import CellClient
 from cellbook.cellconfig import CellServiceConfig
 from cellbook.cellservice import CellService
+
 from grasping.real.faults import CellFault
 from grasping.types import Grasp, Observation
 from tests.conftest import REPO_ROOT, worker_env
@@ -61,11 +61,22 @@ print("RESULT " + json.dumps(out))
 @pytest.fixture
 def faulted_service(tmp_path, mlflow_server, ray_session):
     """A cell service whose cell latched an e-stop during the service's own pick (no motion counted)."""
-    drill = {"factory": "tests.cell_rigs:sim_cell", "kwargs": {"seed": 3}, "fault_at_picks": [0],
-             "kind": "emergency_stop"}
-    config = CellServiceConfig(book=tmp_path / "slots.sqlite", cell_factory="grasping.real.drill:FaultDrill",
-                               cell_kwargs=drill, studies=[STUDY], port=0, actor_name=f"cell-{uuid.uuid4().hex[:6]}",
-                               operators=["olga"], min_slot_s=1)
+    drill = {
+        "factory": "tests.cell_rigs:sim_cell",
+        "kwargs": {"seed": 3},
+        "fault_at_picks": [0],
+        "kind": "emergency_stop",
+    }
+    config = CellServiceConfig(
+        book=tmp_path / "slots.sqlite",
+        cell_factory="grasping.real.drill:FaultDrill",
+        cell_kwargs=drill,
+        studies=[STUDY],
+        port=0,
+        actor_name=f"cell-{uuid.uuid4().hex[:6]}",
+        operators=["olga"],
+        min_slot_s=1,
+    )
     service = CellService(config, tracking_uri=mlflow_server, runs_root=tmp_path / "runs")
     service.start()
     try:
@@ -79,8 +90,14 @@ def faulted_service(tmp_path, mlflow_server, ray_session):
 def _python(script: str, *args: str, cwd: Path) -> dict:
     """Run ``script`` in a fresh Python process (no RAY_ADDRESS); the JSON it printed after ``RESULT``."""
     env = {k: v for k, v in worker_env().items() if k != "RAY_ADDRESS"}
-    proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, env=env,
-                          timeout=STRANGER_TIMEOUT_S, cwd=cwd)
+    proc = subprocess.run(
+        [sys.executable, "-c", script, *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=STRANGER_TIMEOUT_S,
+        cwd=cwd,
+    )
     lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, f"the script did not run:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     return json.loads(lines[-1].removeprefix("RESULT "))
@@ -171,9 +188,24 @@ def test_cell_serve_starts_its_own_loopback_ray_and_the_service(tmp_path, mlflow
     env = {k: v for k, v in worker_env().items() if k != "RAY_ADDRESS"}
     env["RAY_TMPDIR"] = str(ray_tmp)
     try:
-        done = subprocess.run([str(Path(sys.executable).with_name("ablations")), "cell", "serve", "--config", str(config),
-                               "--tracking-uri", mlflow_server, "--runs-dir", str(tmp_path / "runs"), "--once"],
-                              capture_output=True, text=True, env=env, timeout=STRANGER_TIMEOUT_S)
+        done = subprocess.run(
+            [
+                str(Path(sys.executable).with_name("ablations")),
+                "cell",
+                "serve",
+                "--config",
+                str(config),
+                "--tracking-uri",
+                mlflow_server,
+                "--runs-dir",
+                str(tmp_path / "runs"),
+                "--once",
+            ],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=STRANGER_TIMEOUT_S,
+        )
     finally:
         shutil.rmtree(ray_tmp, ignore_errors=True)
     assert done.returncode == 0 and "cell service on http://127.0.0.1:" in done.stdout, (done.stdout, done.stderr)

@@ -9,7 +9,7 @@ import socket
 import threading
 import time
 import uuid
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -30,11 +30,18 @@ def service(tmp_path_factory, mlflow_server, ray_session):
     root = tmp_path_factory.mktemp("cell-limits")
     runs = log_model_runs(mlflow_server, train_tiny_models(root / "models"))
     # resource=None: this module's cell needs no robot_cell node, so it never competes with other modules'
-    config = CellServiceConfig(book=root / "slots.sqlite", cell_factory="tests.cell_rigs:sim_cell", studies=[STUDY],
-                               port=0, actor_name=f"cell-{uuid.uuid4().hex[:6]}", resource=None, min_slot_s=1,
-                               operators=["olga"])
+    config = CellServiceConfig(
+        book=root / "slots.sqlite",
+        cell_factory="tests.cell_rigs:sim_cell",
+        studies=[STUDY],
+        port=0,
+        actor_name=f"cell-{uuid.uuid4().hex[:6]}",
+        resource=None,
+        min_slot_s=1,
+        operators=["olga"],
+    )
     with CellService(config, tracking_uri=mlflow_server, runs_root=root / "runs") as svc:
-        now = datetime.now(timezone.utc)
+        now = datetime.now(UTC)
         CellClient(svc.url, user="olga").open_window(start=now, end=now + timedelta(days=2))
         yield svc, [f"teacher={runs['teacher']}", f"student={runs['student']}"]
 
@@ -43,8 +50,17 @@ def _port(svc: CellService) -> int:
     return int(urlsplit(svc.url).port)
 
 
-def send(port: int, method: str, path: str, body: bytes | None = None, *, host: str | None = None,
-         user: str = "ann", headers: dict[str, str] | None = None, timeout_s: float = 15.0) -> tuple[int, dict]:
+def send(
+    port: int,
+    method: str,
+    path: str,
+    body: bytes | None = None,
+    *,
+    host: str | None = None,
+    user: str = "ann",
+    headers: dict[str, str] | None = None,
+    timeout_s: float = 15.0,
+) -> tuple[int, dict]:
     """One request by http.client with the Host header chosen by the test; (status, JSON payload)."""
     conn = http.client.HTTPConnection("127.0.0.1", port, timeout=timeout_s)
     try:
@@ -135,8 +151,10 @@ def test_half_open_connections_are_dropped_and_hold_no_handler_thread(service):
         dripper.join()
         for s in stalled + bodiless + dripping:
             s.close()
-    print(f"200 half-open: {held_threads} threads held, normal client answered in {answered_s:.2f}s, "
-          f"{len(closed)} closed, last after {max(closed.values(), default=t0) - t0:.1f}s")
+    print(
+        f"200 half-open: {held_threads} threads held, normal client answered in {answered_s:.2f}s, "
+        f"{len(closed)} closed, last after {max(closed.values(), default=t0) - t0:.1f}s"
+    )
     assert held_threads <= 2, f"{held_threads} threads held by 200 half-open connections"
     assert answered_s < 3.0
     assert len(closed) == 200, f"{200 - len(closed)} half-open connections still open"
@@ -170,22 +188,42 @@ def test_oversized_text_fields_are_refused_naming_the_field_and_the_limit(servic
     svc, models = service
     port = _port(svc)
     olga, ann = CellClient(svc.url, user="olga"), CellClient(svc.url, user="ann")
-    start = datetime.now(timezone.utc) + timedelta(hours=1)
+    start = datetime.now(UTC) + timedelta(hours=1)
     grown = _book_bytes(svc)
     for i in range(4):  # the probe's cycles: each wrote a 10 MB note and reason into the book
         at = start + timedelta(minutes=10 * i)
-        status, payload = send(port, "POST", "/bookings", json.dumps(
-            {"study": "real_eval", "models": models, "start": at.isoformat(), "length_s": 60, "picks": 5,
-             "note": "n" * 60_000}).encode())
+        status, payload = send(
+            port,
+            "POST",
+            "/bookings",
+            json.dumps(
+                {
+                    "study": "real_eval",
+                    "models": models,
+                    "start": at.isoformat(),
+                    "length_s": 60,
+                    "picks": 5,
+                    "note": "n" * 60_000,
+                }
+            ).encode(),
+        )
         assert (status, payload["field"]) == (400, "note") and "at most 1000 characters" in payload["message"]
         b = ann.book(study="real_eval", models=models, start=at, length_s=60, picks=5, note="fine", new_job=True)
-        status, payload = send(port, "POST", f"/bookings/{b['id']}/cancel", json.dumps({"reason": "r" * 60_000}).encode())
+        status, payload = send(
+            port, "POST", f"/bookings/{b['id']}/cancel", json.dumps({"reason": "r" * 60_000}).encode()
+        )
         assert (status, payload["field"]) == (400, "reason") and "at most 1000 characters" in payload["message"]
         assert ann.cancel(b["id"], reason="r" * 1000)["state"] == "cancelled"
     assert _book_bytes(svc) - grown < 200_000, "the slot book grew by the refused texts"
-    status, payload = send(port, "POST", "/windows", json.dumps(
-        {"start": start.isoformat(), "end": (start + timedelta(hours=1)).isoformat(), "note": "w" * 1001}).encode(),
-        user="olga")
+    status, payload = send(
+        port,
+        "POST",
+        "/windows",
+        json.dumps(
+            {"start": start.isoformat(), "end": (start + timedelta(hours=1)).isoformat(), "note": "w" * 1001}
+        ).encode(),
+        user="olga",
+    )
     assert (status, payload["field"]) == (400, "note")
     status, payload = send(port, "POST", "/operators", json.dumps({"name": "o" * 201}).encode(), user="olga")
     assert (status, payload["field"]) == (400, "name") and "at most 200 characters" in payload["message"]
@@ -200,32 +238,40 @@ def _deep(depth: int) -> str:
     return "[" * depth + "]" * depth
 
 
-@pytest.mark.parametrize(("field", "value", "allowed"), [
-    ("length_s", "NaN", "finite"),
-    ("length_s", "Infinity", "finite"),
-    ("length_s", "-Infinity", "finite"),
-    ("length_s", "1e300", "at most 31622400"),
-    ("length_s", "1e400", "finite"),
-    ("picks", str(10**30), "at most 10000000"),
-    ("picks", "true", "whole number"),
-    ("picks", "2.5", "whole number"),
-    ("epochs", str(-(10**30)), "at least 1"),
-    ("budget", '{"picks": 0}', "budget.picks=0"),
-    ("budget", '{"picks": 2.5}', "whole number"),
-    ("budget", "{}", "an object of 1 to 16"),
-    ("start", '"9999-12-31T22:00:00+00:00"', "2200-01-01"),
-    ("start", '"0001-01-01T00:00:00+00:00"', "2000-01-01"),
-    ("start", '"2030-05-06T08:00:00"', "zone"),
-    ("models", json.dumps([f"m{i}" for i in range(1000)]), "at most 16"),
-    ("models", _deep(5000), "nests deeper than"),
-    ("note", '"\\ud800"', "not valid JSON"),  # a lone surrogate: no text SQLite can store
-    ("study", '"' + "s" * 300 + '"', "at most 200 characters"),
-    ("colour", '"red"', "allowed fields"),
-])
+@pytest.mark.parametrize(
+    ("field", "value", "allowed"),
+    [
+        ("length_s", "NaN", "finite"),
+        ("length_s", "Infinity", "finite"),
+        ("length_s", "-Infinity", "finite"),
+        ("length_s", "1e300", "at most 31622400"),
+        ("length_s", "1e400", "finite"),
+        ("picks", str(10**30), "at most 10000000"),
+        ("picks", "true", "whole number"),
+        ("picks", "2.5", "whole number"),
+        ("epochs", str(-(10**30)), "at least 1"),
+        ("budget", '{"picks": 0}', "budget.picks=0"),
+        ("budget", '{"picks": 2.5}', "whole number"),
+        ("budget", "{}", "an object of 1 to 16"),
+        ("start", '"9999-12-31T22:00:00+00:00"', "2200-01-01"),
+        ("start", '"0001-01-01T00:00:00+00:00"', "2000-01-01"),
+        ("start", '"2030-05-06T08:00:00"', "zone"),
+        ("models", json.dumps([f"m{i}" for i in range(1000)]), "at most 16"),
+        ("models", _deep(5000), "nests deeper than"),
+        ("note", '"\\ud800"', "not valid JSON"),  # a lone surrogate: no text SQLite can store
+        ("study", '"' + "s" * 300 + '"', "at most 200 characters"),
+        ("colour", '"red"', "allowed fields"),
+    ],
+)
 def test_invalid_booking_values_answer_400_naming_the_field(service, field, value, allowed):
     svc, models = service
-    body = {"study": "real_eval", "models": models, "start": (datetime.now(timezone.utc) + timedelta(hours=30)).isoformat(),
-            "length_s": 60, "picks": 5}
+    body = {
+        "study": "real_eval",
+        "models": models,
+        "start": (datetime.now(UTC) + timedelta(hours=30)).isoformat(),
+        "length_s": 60,
+        "picks": 5,
+    }
     text = json.dumps({**body, field: "@@"}).replace('"@@"', value)  # the value as raw JSON text
     status, payload = send(_port(svc), "POST", "/bookings", text.encode())
     assert status == 400, payload
@@ -236,8 +282,13 @@ def test_a_budget_the_study_step_does_not_declare_is_refused_naming_it(service):
     """The budget is the step's own: its entries must be parameters the study's step takes and the study
     leaves unset (real_eval's evaluate_on_cell: picks, epochs), or the booking is refused (409) naming it."""
     svc, models = service
-    body = {"study": "real_eval", "models": models, "start": (datetime.now(timezone.utc) + timedelta(hours=30)).isoformat(),
-            "length_s": 60, "budget": {"spins": 3}}
+    body = {
+        "study": "real_eval",
+        "models": models,
+        "start": (datetime.now(UTC) + timedelta(hours=30)).isoformat(),
+        "length_s": 60,
+        "budget": {"spins": 3},
+    }
     status, payload = send(_port(svc), "POST", "/bookings", json.dumps(body).encode())
     assert (status, payload["error"]) == (409, "bad_quantity"), payload
     assert "budget.spins=3" in payload["message"] and "it takes picks, epochs" in payload["message"], payload
@@ -258,8 +309,13 @@ def test_values_out_of_range_elsewhere_answer_4xx_naming_them(service):
     assert (status, payload["field"]) == (400, "picks")
     status, payload = send(port, "POST", "/windows", _deep(100_000).encode(), user="olga")  # past the body limit
     assert status == 413 and payload["field"] == "Content-Length"
-    status, payload = send(port, "POST", "/windows", b'{"start": "2030-05-06T08:00:00+00:00", "end": ' + _deep(900).encode()
-                           + b"}", user="olga")
+    status, payload = send(
+        port,
+        "POST",
+        "/windows",
+        b'{"start": "2030-05-06T08:00:00+00:00", "end": ' + _deep(900).encode() + b"}",
+        user="olga",
+    )
     assert (status, payload["field"]) == (400, "end") and "nests deeper than" in payload["message"]
     status, payload = send(port, "POST", "/windows", b"[1, 2]", user="olga")
     assert status == 400 and "a JSON object" in payload["message"]

@@ -82,8 +82,9 @@ def test_epoch_until_empty_then_reset_and_max_picks_leaves_the_scene():
 @pytest.mark.parametrize("labeller, n_angles", [("human", 64), ("robot", 16)])
 def test_collect_attempts(labeller, n_angles):
     cfg = SimConfig.preset("smoke")
-    attempts = collect_attempts(config=cfg, seed=3, n_attempts=14, labeller=labeller, n_angles=n_angles,
-                                scene_prefix="t-")
+    attempts = collect_attempts(
+        config=cfg, seed=3, n_attempts=14, labeller=labeller, n_angles=n_angles, scene_prefix="t-"
+    )
     assert len(attempts) == 14
     assert len({a.scene_id for a in attempts}) == 14 and all(a.scene_id.startswith("t-s3-") for a in attempts)
     ws = cfg.workspace
@@ -94,10 +95,10 @@ def test_collect_attempts(labeller, n_angles):
         assert a.depth_m.max() > 0.002
     # the pre-pick image differs from pick to pick: the scene changed in between
     assert not np.array_equal(attempts[0].depth_m, attempts[1].depth_m)
-    again = collect_attempts(config=cfg, seed=3, n_attempts=14, labeller=labeller, n_angles=n_angles,
-                             scene_prefix="t-")
-    assert [(a.row, a.col, a.angle_index, a.success) for a in again] == \
-        [(a.row, a.col, a.angle_index, a.success) for a in attempts]
+    again = collect_attempts(config=cfg, seed=3, n_attempts=14, labeller=labeller, n_angles=n_angles, scene_prefix="t-")
+    assert [(a.row, a.col, a.angle_index, a.success) for a in again] == [
+        (a.row, a.col, a.angle_index, a.success) for a in attempts
+    ]
 
 
 def test_collect_attempts_bad_labeller():
@@ -116,7 +117,11 @@ def test_collected_attempts_round_trip_through_the_dataset_format(tmp_path):
     assert len(table) == 12 and table.n_angles == 64 and table.workspace == cfg.workspace
     for i, a in enumerate(human + robot):
         assert (table.scene_id[i], table.source[i]) == (a.scene_id, a.source)
-        assert (table.row[i], table.col[i], table.angle_index[i], bool(table.success[i])) == \
-            (a.row, a.col, a.angle_index, a.success)
+        assert (table.row[i], table.col[i], table.angle_index[i], bool(table.success[i])) == (
+            a.row,
+            a.col,
+            a.angle_index,
+            a.success,
+        )
         np.testing.assert_array_equal(table.depth[i], a.depth_m)
         np.testing.assert_array_equal(table.rgb[i], a.rgb)

@@ -7,15 +7,12 @@ Real local Ray, real ``mlflow server`` (the session fixtures), real pybullet and
 from __future__ import annotations
 
 import uuid
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
 import pytest
 import torch
-from mlflow import MlflowClient
-from rich.console import Console
-
 from ablations.cli import main
 from ablations.datasets import CONTEXT_TAG, INPUT, PRODUCED, parquet_digest
 from ablations.registry import TAG_MODEL, alias_for, parse_alias_ref, registered_name
@@ -24,6 +21,9 @@ from ablations.sweep import run_sweep
 from cellbook.cellclient import CellClient, CellServiceError
 from cellbook.cellconfig import CellServiceConfig
 from cellbook.cellservice import CellService
+from mlflow import MlflowClient
+from rich.console import Console
+
 from grasping.learning.persist import load_model
 from tests.cell_rigs import wait_until
 
@@ -87,8 +87,9 @@ def trained(tmp_path_factory: pytest.TempPathFactory, mlflow_server: str) -> dic
     return {"study": name, "runs": runs, "labels": labels, "tmp": tmp, "file": study.path}
 
 
-def test_the_alias_of_a_smoke_sweeps_model_resolves_to_its_runs_model(trained: dict[str, Any], mlflow_server: str,
-                                                                        tmp_path: Path) -> None:
+def test_the_alias_of_a_smoke_sweeps_model_resolves_to_its_runs_model(
+    trained: dict[str, Any], mlflow_server: str, tmp_path: Path
+) -> None:
     import mlflow.pytorch
 
     client = MlflowClient(mlflow_server)
@@ -116,14 +117,19 @@ def test_the_alias_of_a_smoke_sweeps_model_resolves_to_its_runs_model(trained: d
     assert info.metadata["net_config"]["architecture"] == own.config.architecture
     assert [s.name for s in info.signature.inputs.inputs] == ["depth", "angle_indices"]
     # a resumed sweep reuses every trial and registers nothing again
-    again = run_sweep(load_study(trained["file"]), tracking_uri=mlflow_server, runs_root=trained["tmp"] / "runs",
-                      console=Console(width=160))
+    again = run_sweep(
+        load_study(trained["file"]),
+        tracking_uri=mlflow_server,
+        runs_root=trained["tmp"] / "runs",
+        console=Console(width=160),
+    )
     assert again.exit_code == 0 and again.ran == 0
     assert len(client.search_model_versions(f"name = '{study}-student'")) == 1
 
 
-def test_a_student_run_has_its_parquet_datasets_as_inputs(trained: dict[str, Any], mlflow_server: str,
-                                                           tmp_path: Path) -> None:
+def test_a_student_run_has_its_parquet_datasets_as_inputs(
+    trained: dict[str, Any], mlflow_server: str, tmp_path: Path
+) -> None:
     client = MlflowClient(mlflow_server)
     runs = trained["runs"]
 
@@ -146,7 +152,8 @@ def test_a_student_run_has_its_parquet_datasets_as_inputs(trained: dict[str, Any
 
 
 def test_an_evaluation_stage_judges_a_registered_model_and_names_an_unknown_one(
-        trained: dict[str, Any], mlflow_server: str, tmp_path: Path) -> None:
+    trained: dict[str, Any], mlflow_server: str, tmp_path: Path
+) -> None:
     study = trained["study"]
     ref = f"models:/{study}-teacher@f0.5"
     judge = _study(tmp_path, JUDGE, name=f"{study}-judge", models=ref)
@@ -168,34 +175,78 @@ def test_an_evaluation_stage_judges_a_registered_model_and_names_an_unknown_one(
 
 
 def test_a_booking_by_alias_starts_and_an_unknown_alias_is_refused_with_its_field(
-        trained: dict[str, Any], mlflow_server: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    trained: dict[str, Any], mlflow_server: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     study = trained["study"]
-    config = CellServiceConfig(book=tmp_path / "slots.sqlite", cell_factory="tests.cell_rigs:sim_cell",
-                               studies=[REAL_EVAL], port=0, actor_name=f"cell-{uuid.uuid4().hex[:6]}",
-                               stop_margin_s=0.0, min_slot_s=1, poll_s=0.1, operators=["olga"])
+    config = CellServiceConfig(
+        book=tmp_path / "slots.sqlite",
+        cell_factory="tests.cell_rigs:sim_cell",
+        studies=[REAL_EVAL],
+        port=0,
+        actor_name=f"cell-{uuid.uuid4().hex[:6]}",
+        stop_margin_s=0.0,
+        min_slot_s=1,
+        poll_s=0.1,
+        operators=["olga"],
+    )
     with CellService(config, tracking_uri=mlflow_server, runs_root=tmp_path / "runs") as service:
-        now = datetime.now(timezone.utc)
+        now = datetime.now(UTC)
         CellClient(service.url, user="olga").open_window(start=now, end=now + timedelta(hours=1))
         alice = CellClient(service.url, user="alice")
         ghost = f"models:/{study}-student@f0.7"
         with pytest.raises(CellServiceError) as refused:
-            alice.book(study="real_eval", models=[f"teacher=models:/{study}-teacher@f0.5", f"student={ghost}"],
-                       start=now + timedelta(minutes=30), length_s=60, picks=2)
+            alice.book(
+                study="real_eval",
+                models=[f"teacher=models:/{study}-teacher@f0.5", f"student={ghost}"],
+                start=now + timedelta(minutes=30),
+                length_s=60,
+                picks=2,
+            )
         e = refused.value
         assert (e.status, e.reason, e.field) == (409, "unknown_model", "models")
         assert "models[1]" in e.message and repr(ghost) in e.message and "its aliases: f0_5" in e.message
         # the CLI: one line naming the field and the value, exit 2
-        code = main(["cell", "book", "real_eval", "--models", f"models:/{study}-nobody@f1", "--start", "now+30m",
-                     "--length", "1m", "--picks", "2", "--url", service.url, "--user", "alice"])
+        code = main(
+            [
+                "cell",
+                "book",
+                "real_eval",
+                "--models",
+                f"models:/{study}-nobody@f1",
+                "--start",
+                "now+30m",
+                "--length",
+                "1m",
+                "--picks",
+                "2",
+                "--url",
+                service.url,
+                "--user",
+                "alice",
+            ]
+        )
         err = capsys.readouterr().err
-        assert code == 2 and "unknown_model" in err and "models[0]" in err and f"no registered model '{study}-nobody'" in err
+        assert (
+            code == 2
+            and "unknown_model" in err
+            and "models[0]" in err
+            and f"no registered model '{study}-nobody'" in err
+        )
         assert alice.bookings() == []  # the book stays as it was
         # a booking by alias starts: its job picks with the models the aliases name
-        b = alice.book(study="real_eval", models=[f"models:/{study}-teacher@f0.5", f"models:/{study}-student@f0.5"],
-                       start=now + timedelta(seconds=1), length_s=600, picks=2)
-        wait_until(lambda: alice.job(b["job_id"])["progress"]["picks_done"] >= 1, timeout_s=300, what="a pick of the job")
-        wait_until(lambda: service.runner.current is None and service.runner.outcomes, timeout_s=300,
-                   what="the job to end")
+        b = alice.book(
+            study="real_eval",
+            models=[f"models:/{study}-teacher@f0.5", f"models:/{study}-student@f0.5"],
+            start=now + timedelta(seconds=1),
+            length_s=600,
+            picks=2,
+        )
+        wait_until(
+            lambda: alice.job(b["job_id"])["progress"]["picks_done"] >= 1, timeout_s=300, what="a pick of the job"
+        )
+        wait_until(
+            lambda: service.runner.current is None and service.runner.outcomes, timeout_s=300, what="the job to end"
+        )
     (outcome,) = service.runner.outcomes
     assert outcome.error is None and outcome.state == "done", outcome
     params = MlflowClient(mlflow_server).get_run(outcome.run_id).data.params

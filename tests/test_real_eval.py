@@ -12,12 +12,12 @@ from datetime import datetime, timedelta
 from pathlib import Path
 
 import pytest
-from mlflow import MlflowClient
-
 from cellbook.cellclient import CellClient
 from cellbook.cellconfig import CellServiceConfig
 from cellbook.celljob import TAG_JOB, TAG_STATE
 from cellbook.cellservice import CellService
+from mlflow import MlflowClient
+
 from grasping.real.drill import FaultDrill
 from grasping.real_evaluation import LEDGER, CellStepContext, Ledger, evaluate_on_cell, summarise_ledger
 from grasping.stats import wilson_interval
@@ -117,9 +117,17 @@ def test_bad_input_is_refused_before_the_cell_moves(models, tmp_path):
 
 def test_the_study_runs_end_to_end_from_booked_slots(models, mlflow_server, ray_session, tmp_path):
     runs = log_model_runs(mlflow_server, models)
-    config = CellServiceConfig(book=tmp_path / "slots.sqlite", cell_factory="tests.cell_rigs:sim_cell",
-                               cell_kwargs={"n_blocks": 20}, studies=[REPO / "experiments" / "real_eval.yaml"],
-                               port=0, actor_name="robot-cell-e2e", stop_margin_s=0.0, min_slot_s=1, poll_s=0.1)
+    config = CellServiceConfig(
+        book=tmp_path / "slots.sqlite",
+        cell_factory="tests.cell_rigs:sim_cell",
+        cell_kwargs={"n_blocks": 20},
+        studies=[REPO / "experiments" / "real_eval.yaml"],
+        port=0,
+        actor_name="robot-cell-e2e",
+        stop_margin_s=0.0,
+        min_slot_s=1,
+        poll_s=0.1,
+    )
     picks = 28
     clock = JumpClock()  # the slot book's clock: the test ends the first slot after a few picks
     with CellService(config, tracking_uri=mlflow_server, runs_root=tmp_path / "runs", clock=clock) as service:
@@ -128,21 +136,34 @@ def test_the_study_runs_end_to_end_from_booked_slots(models, mlflow_server, ray_
         now = clock()
         olga.open_window(start=now, end=now + timedelta(hours=1))
         models_arg = [f"teacher={runs['teacher']}", f"student={runs['student']}"]
-        first = alice.book(study="real_eval", models=models_arg, start=now + timedelta(seconds=1), length_s=600,
-                           picks=picks)
-        second = alice.book(study="real_eval", models=models_arg, picks=picks, length_s=600,
-                            start=datetime.fromisoformat(first["end"]) + timedelta(seconds=1))
+        first = alice.book(
+            study="real_eval", models=models_arg, start=now + timedelta(seconds=1), length_s=600, picks=picks
+        )
+        second = alice.book(
+            study="real_eval",
+            models=models_arg,
+            picks=picks,
+            length_s=600,
+            start=datetime.fromisoformat(first["end"]) + timedelta(seconds=1),
+        )
         assert second["job_id"] == first["job_id"]
         # 3 picks into the first epoch (20 blocks; five failures in a row cannot have happened yet), end the slot
         wait_until(lambda: alice.job(first["job_id"])["progress"]["picks_done"] >= 3, timeout_s=300, what="three picks")
         clock.jump_to(datetime.fromisoformat(first["end"]))
         wait_until(lambda: alice.bookings(states=["interrupted"]), timeout_s=300, what="the first slot to end")
-        job = wait_until(lambda: (j := alice.job(first["job_id"]))["finished"] and j, timeout_s=300,
-                         poll_s=0.5, what="the job to finish in the second slot")
+        job = wait_until(
+            lambda: (j := alice.job(first["job_id"]))["finished"] and j,
+            timeout_s=300,
+            poll_s=0.5,
+            what="the job to finish in the second slot",
+        )
         slots = {b["id"]: b for b in alice.bookings(owner="alice")}
     b1, b2 = slots[first["id"]], slots[second["id"]]
     assert b1["state"] == "interrupted" and 3 <= b1["progress"]["picks_done"] < picks
-    assert b2["state"] == "done" and b1["progress"]["picks_done"] + b2["progress"]["picks_done"] == picks == job["progress"]["picks_done"]
+    assert (
+        b2["state"] == "done"
+        and b1["progress"]["picks_done"] + b2["progress"]["picks_done"] == picks == job["progress"]["picks_done"]
+    )
 
     ledger = Ledger(tmp_path / "runs" / "checkpoints" / first["job_id"] / LEDGER)
     assert [p["i"] for p in ledger.picks] == list(range(picks))

@@ -26,11 +26,11 @@ import pytest
 from ablations.cli import main
 from ablations.plan import build_plan
 from ablations.spec import load_study
-from ablations.track import FINISHED, TrialRecord, Tracker, log_metrics
+from ablations.track import FINISHED, Tracker, TrialRecord, log_metrics
 from mlflow import MlflowClient
+from rates.intervals import mcnemar_exact_p, paired_interval, paired_mdd, wilson_interval
 
 from dashboards.browser import check_page
-from rates.intervals import mcnemar_exact_p, paired_interval, paired_mdd, wilson_interval
 from tests.test_affordance_maps import make_maps_inputs, run_maps_step
 
 FULL = """\
@@ -126,8 +126,14 @@ def student_successes(labels: dict) -> int:
 
 def _grasp_metrics(successes: int, *, entropy: float | None) -> dict[str, float]:
     low, high = wilson_interval(successes, 20)
-    out = {"proxy_success_rate": successes / 20, "proxy_successes": successes, "n_scenes": 20,
-           "proxy_success_ci_low": low, "proxy_success_ci_high": high, "proxy_success_rate_ema": successes / 20 - 0.05}
+    out = {
+        "proxy_success_rate": successes / 20,
+        "proxy_successes": successes,
+        "n_scenes": 20,
+        "proxy_success_ci_low": low,
+        "proxy_success_ci_high": high,
+        "proxy_success_rate_ema": successes / 20 - 0.05,
+    }
     return out | ({"entropy": entropy} if entropy is not None else {})
 
 
@@ -139,7 +145,11 @@ def artifacts(tmp_path_factory) -> dict[str, Path]:
     inputs = make_maps_inputs(root)
     ctx, result = run_maps_step(root, inputs)
     (root / "maps-result.json").write_text(json.dumps(result))
-    return {**inputs, "maps": ctx.artifact_root / "affordance_maps" / "maps.npz", "maps_result": root / "maps-result.json"}
+    return {
+        **inputs,
+        "maps": ctx.artifact_root / "affordance_maps" / "maps.npz",
+        "maps_result": root / "maps-result.json",
+    }
 
 
 def log_sweep(uri: str, study_file: Path, *, artifacts: dict[str, Path] | None, student_entropy: bool = True) -> str:
@@ -147,23 +157,35 @@ def log_sweep(uri: str, study_file: Path, *, artifacts: dict[str, Path] | None, 
     plan = build_plan(load_study(study_file))
     tracker = Tracker(uri)
     exp = tracker.experiment_id(plan.study.name) or ""
-    parent, _ = tracker.open_parent(experiment_id=exp, sweep=plan.study.name, spec_hash=plan.spec_hash,
-                                    tags={"ablations.scale": plan.scale})  # fmt: skip
+    parent, _ = tracker.open_parent(
+        experiment_id=exp, sweep=plan.study.name, spec_hash=plan.spec_hash, tags={"ablations.scale": plan.scale}
+    )
     records: dict[str, TrialRecord] = {}
 
     def log_trial(trial) -> TrialRecord:  # noqa: ANN001
         rec = TrialRecord(key=trial.key, stage=trial.stage, name=trial.name, labels=dict(trial.labels))
         ups = {s: records[k].run_id or "" for s, k in trial.upstream.items()}
-        rec.run_id = tracker.create_trial_run(experiment_id=exp, parent_id=parent, record=rec, params=trial.logged_params,
-                                              tags={}, upstream=dict(trial.upstream), upstream_runs=ups)  # fmt: skip
+        rec.run_id = tracker.create_trial_run(
+            experiment_id=exp,
+            parent_id=parent,
+            record=rec,
+            params=trial.logged_params,
+            tags={},
+            upstream=dict(trial.upstream),
+            upstream_runs=ups,
+        )
         labels, metrics, result = trial.labels, {}, {}
         if trial.stage == "teacher":
-            metrics = _grasp_metrics(teacher_successes(labels["label_fraction"], labels["seed"]), entropy=6.0 - labels["label_fraction"])
+            metrics = _grasp_metrics(
+                teacher_successes(labels["label_fraction"], labels["seed"]), entropy=6.0 - labels["label_fraction"]
+            )
         elif trial.stage == "student":
             metrics = _grasp_metrics(student_successes(labels), entropy=2.0 if student_entropy else None)
             if student_entropy:  # judged the paper's way too: at its teacher's angles, one success fewer
-                metrics |= {f"teacher_angle_{k}": v for k, v in
-                            _grasp_metrics(student_successes(labels) - 1, entropy=None).items()}
+                metrics |= {
+                    f"teacher_angle_{k}": v
+                    for k, v in _grasp_metrics(student_successes(labels) - 1, entropy=None).items()
+                }
         elif trial.stage == "proxy":
             result = {"balanced_accuracy": 0.8, "accuracy": 0.75, "n_val": 20}
         elif trial.stage == "evaluate":
@@ -173,8 +195,12 @@ def log_sweep(uri: str, study_file: Path, *, artifacts: dict[str, Path] | None, 
                 result |= {f"{name}_success_rate": k / 40, f"{name}_attempts": 40}
             # the proxy's verdicts on those picks: right on 30 (teacher) and 32 (student) of 40
             for prefix, (bal, correct, prob, n) in PROXY_VERDICTS.items():
-                metrics |= {f"{prefix}proxy_balanced_accuracy": bal, f"{prefix}proxy_accuracy": correct / n,
-                            f"{prefix}proxy_mean_prob": prob, f"{prefix}proxy_picks": n}  # fmt: skip
+                metrics |= {
+                    f"{prefix}proxy_balanced_accuracy": bal,
+                    f"{prefix}proxy_accuracy": correct / n,
+                    f"{prefix}proxy_mean_prob": prob,
+                    f"{prefix}proxy_picks": n,
+                }
         elif trial.stage == "paired":
             both, only_student, only_teacher, neither = PAIRED
             n = sum(PAIRED)
@@ -183,11 +209,23 @@ def log_sweep(uri: str, study_file: Path, *, artifacts: dict[str, Path] | None, 
                 metrics |= {f"{name}_success_rate": k / n, f"{name}_ci_low": low, f"{name}_ci_high": high}
                 result |= {f"{name}_success_rate": k / n, f"{name}_attempts": n}
             low, high = paired_interval(*PAIRED)
-            metrics |= {f"paired/student vs teacher/{k}": v for k, v in {
-                "n": n, "diff": (only_student - only_teacher) / n, "ci_low": low, "ci_high": high,
-                "boot_ci_low": low - 0.01, "boot_ci_high": high + 0.01, "mcnemar_p": mcnemar_exact_p(8, 3),
-                "only_first": only_student, "only_second": only_teacher, "mdd80": paired_mdd(n, 11 / n),
-                "proxy_human_last": 0.05, "proxy_teacher_last": 0.075}.items()}
+            metrics |= {
+                f"paired/student vs teacher/{k}": v
+                for k, v in {
+                    "n": n,
+                    "diff": (only_student - only_teacher) / n,
+                    "ci_low": low,
+                    "ci_high": high,
+                    "boot_ci_low": low - 0.01,
+                    "boot_ci_high": high + 0.01,
+                    "mcnemar_p": mcnemar_exact_p(8, 3),
+                    "only_first": only_student,
+                    "only_second": only_teacher,
+                    "mdd80": paired_mdd(n, 11 / n),
+                    "proxy_human_last": 0.05,
+                    "proxy_teacher_last": 0.075,
+                }.items()
+            }
         # the step's own time, as workers log it: 60 s per trial of the stage's position in the plan
         metrics["step_seconds"] = 60.0 * (1 + plan.study.topological().index(trial.stage))
         log_metrics(tracker.client, rec.run_id, metrics)
@@ -200,7 +238,9 @@ def log_sweep(uri: str, study_file: Path, *, artifacts: dict[str, Path] | None, 
             result = json.loads(artifacts["maps_result"].read_text()) if artifacts else {"role": "affordance_maps"}
             if artifacts:
                 tracker.client.log_artifact(rec.run_id, str(artifacts["maps"]), "affordance_maps")
-        tracker.finish_trial(rec.run_id, result=result or {k: v for k, v in metrics.items() if k == "proxy_success_rate"})
+        tracker.finish_trial(
+            rec.run_id, result=result or {k: v for k, v in metrics.items() if k == "proxy_success_rate"}
+        )
         rec.status = FINISHED
         return rec
 
@@ -236,7 +276,9 @@ def full_report(mlflow_server, artifacts, tmp_path_factory) -> tuple[str, Path, 
     parent = log_sweep(mlflow_server, study, artifacts=artifacts)
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(["report", name, "--tracking-uri", mlflow_server, "--out", str(tmp / "out"), "--figures", str(tmp / "png")])
+        code = main(
+            ["report", name, "--tracking-uri", mlflow_server, "--out", str(tmp / "out"), "--figures", str(tmp / "png")]
+        )
     assert code == 0, err.getvalue()
     found = re.search(r"^report: (.+\.html)$", out.getvalue(), re.M)
     assert found, out.getvalue()
@@ -259,16 +301,23 @@ def test_full_sweep_report_renders_every_figure_in_chromium(full_report, mlflow_
     assert "teacher evaluate: label_fraction=1, angles_sampled=16, top_n=2 0.500" in shown.text  # 20 of 40 picks
     # the paired differences: student - teacher = (8 - 3) / 40 on every bank evaluation, with its numbers
     low, high = paired_interval(*PAIRED)
-    assert (f"label_fraction=0.1, angles_sampled=4, top_n=1 student - teacher 40 +12.5 "
-            f"[{100 * low:+.1f}, {100 * high:+.1f}]") in shown.text
-    verdict = "first higher" if low > 0 else f"not resolved (|difference| < {100 * paired_mdd(40, 11 / 40):.1f} pts unseen)"
-    assert (f"{mcnemar_exact_p(8, 3):.3g} 8 / 3 {100 * paired_mdd(40, 11 / 40):.1f} {verdict} +5.0 +7.5"
-            in shown.text), shown.text  # the verdict, then the proxy's differences in both protocols (last epoch)
+    assert (
+        f"label_fraction=0.1, angles_sampled=4, top_n=1 student - teacher 40 +12.5 "
+        f"[{100 * low:+.1f}, {100 * high:+.1f}]"
+    ) in shown.text
+    verdict = (
+        "first higher" if low > 0 else f"not resolved (|difference| < {100 * paired_mdd(40, 11 / 40):.1f} pts unseen)"
+    )
+    assert f"{mcnemar_exact_p(8, 3):.3g} 8 / 3 {100 * paired_mdd(40, 11 / 40):.1f} {verdict} +5.0 +7.5" in shown.text, (
+        shown.text
+    )  # the verdict, then the proxy's differences in both protocols (last epoch)
     assert "proxy, teacher's angle (paper), last epoch" in shown.text and "proxy, human angle, EMA" not in shown.text
     assert "Paired differences on banked bin states: numbers" in out  # the verdict table, in the terminal too
     setting = "[label_fraction=1, angles_sampled=16, top_n=2]"
     low, high = wilson_interval(62, 80)
-    assert f"all picks {setting} 0.710 0.775 [{low:.3f}, {high:.3f}] 0.625" in shown.text  # teacher 20 + student 30 of 80
+    assert (
+        f"all picks {setting} 0.710 0.775 [{low:.3f}, {high:.3f}] 0.625" in shown.text
+    )  # teacher 20 + student 30 of 80
     low, high = wilson_interval(50, 80)
     assert f"0.625 [{low:.3f}, {high:.3f}] 80 1" in shown.text
     low, high = wilson_interval(15, 20)
@@ -318,8 +367,10 @@ def test_missing_metrics_are_named_and_the_rest_still_renders(mlflow_server, tmp
     assert "Not drawn: no finished simulated evaluation scored its picks with the proxy" in text
     assert "Not drawn: no finished simulated evaluation in bank mode" in text
     assert "Not drawn: no finished runs of stage student with metric entropy" in text
-    assert ("Not drawn: no affordance maps logged (the sweep has no finished stage of step "
-            "grasping.studies:affordance_maps, as sweeps that predate it have none)") in text
+    assert (
+        "Not drawn: no affordance maps logged (the sweep has no finished stage of step "
+        "grasping.studies:affordance_maps, as sweeps that predate it have none)"
+    ) in text
     assert "stage teacher (teacher)" in text and "stage student (student)" in text
 
 
@@ -351,9 +402,24 @@ def test_the_report_draws_the_logged_maps_with_grasping_unimportable(full_report
     """The maps come from the maps step's artifact alone: no model runs, nothing of grasping (or torch,
     or pybullet) is imported, and the figure is the same one the in-process report drew."""
     sweep = full_report[1].stem
-    done = subprocess.run([sys.executable, "-c", WITHOUT_GRASPING, "report", sweep, "--tracking-uri", mlflow_server,
-                           "--out", str(tmp_path), "--no-log"], capture_output=True, text=True, timeout=600,
-                          env={**os.environ, "COLUMNS": "200"})  # fmt: skip
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            WITHOUT_GRASPING,
+            "report",
+            sweep,
+            "--tracking-uri",
+            mlflow_server,
+            "--out",
+            str(tmp_path),
+            "--no-log",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "COLUMNS": "200"},
+    )
     assert done.returncode == 0, done.stderr
     assert "imported: []" in done.stdout, done.stdout
     shown = check_page(tmp_path / f"{sweep}.html")
@@ -367,6 +433,9 @@ def test_maps_runs_that_predate_the_artifact_are_named(mlflow_server, tmp_path, 
     code, page, err = _report(mlflow_server, name, tmp_path, capsys)
     assert code == 0 and page is not None, err
     text = check_page(page).text
-    found = re.search(r"Not drawn: no affordance maps logged \(run (\w+) of stage maps has no "
-                      r"affordance_maps/maps.npz: it predates that artifact\)", text)  # fmt: skip
+    found = re.search(
+        r"Not drawn: no affordance maps logged \(run (\w+) of stage maps has no "
+        r"affordance_maps/maps.npz: it predates that artifact\)",
+        text,
+    )
     assert found, text

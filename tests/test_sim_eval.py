@@ -3,10 +3,9 @@ actor's episode redone and counted once, bank states paired across models."""
 
 from __future__ import annotations
 
-
 import pytest
-
 from ablations.pool import PoolConfig, run_pool
+
 from grasping.sim.bank import collect_episode, number_states
 from grasping.sim_eval import paired_summary, run_bank, run_episodes
 from tests.eval_rigs import DiesOnceWorker, smoke_setup
@@ -19,6 +18,7 @@ def _pool_map(actors: int, stats: list):
         out = run_pool(fn, list(items), config=PoolConfig(num_workers=actors))
         stats.append(out.stats)
         return out.ordered()
+
     return map_fn
 
 

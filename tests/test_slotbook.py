@@ -8,13 +8,12 @@ import sys
 import textwrap
 import threading
 import time
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 
 import pytest
-
 from cellbook.slotbook import BookingRefused, NotFound, PermissionDenied, SlotBook, SlotBookError
 
-T0 = datetime(2030, 5, 6, 8, 0, tzinfo=timezone.utc)
+T0 = datetime(2030, 5, 6, 8, 0, tzinfo=UTC)
 H = timedelta(hours=1)
 
 
@@ -46,14 +45,18 @@ def _book(b, who="ann", study="real_eval", start=T0, length=H, **kw):
 
 def test_book_and_refusals_name_their_reason(book):
     a = _book(book, start=T0 + H, length=2 * H)
-    assert a.state == "booked" and a.length == 2 * H and a.models == ("teacher", "student") and a.budget == {"picks": 100}
+    assert (
+        a.state == "booked" and a.length == 2 * H and a.models == ("teacher", "student") and a.budget == {"picks": 100}
+    )
     with pytest.raises(BookingRefused, match=rf"overlap: .*overlaps booking {a.id} of 'ann'") as info:
         _book(book, who="bob", start=T0 + 2 * H, length=2 * H)
     assert info.value.reason == "overlap"
     with pytest.raises(BookingRefused, match="outside_window: .*not inside an availability window") as info:
         _book(book, who="bob", start=T0 + 7 * H, length=2 * H)  # runs past the window's end
     assert info.value.reason == "outside_window"
-    with pytest.raises(BookingRefused, match=r"bad_quantity: budget.picks=0: must be a whole number from 1 to 10000000"):
+    with pytest.raises(
+        BookingRefused, match=r"bad_quantity: budget.picks=0: must be a whole number from 1 to 10000000"
+    ):
         _book(book, who="bob", start=T0 + 4 * H, budget={"picks": 0})
     with pytest.raises(BookingRefused, match="bad_quantity: budget={}: give how much cell work the job is for"):
         _book(book, who="bob", start=T0 + 4 * H, budget={})
@@ -75,15 +78,19 @@ def test_values_past_the_books_limits_are_refused_naming_the_field(book, tmp_pat
     """Called directly (not over HTTP), the book refuses what it cannot hold, never an OverflowError or an
     unbounded write: 10^30 picks, year 9999, a 10^30 booking id, a 10 MB note or reason."""
     size = sum(p.stat().st_size for p in tmp_path.glob("slots.sqlite*"))
-    with pytest.raises(BookingRefused, match=r"bad_quantity: budget.picks=1000000000000000000000000000000: .* to 10000000"):
+    with pytest.raises(
+        BookingRefused, match=r"bad_quantity: budget.picks=1000000000000000000000000000000: .* to 10000000"
+    ):
         _book(book, start=T0 + H, budget={"picks": 10**30})
     with pytest.raises(BookingRefused, match=r"bad_time: start=9999-12-31T22:00:00\+00:00: must lie from 2000-01-01"):
-        _book(book, start=datetime(9999, 12, 31, 22, tzinfo=timezone.utc))
+        _book(book, start=datetime(9999, 12, 31, 22, tzinfo=UTC))
     with pytest.raises(BookingRefused, match=r"bad_time: end=9999-12-31T23:00:00\+00:00"):
-        book.open_window(by="olga", start=T0, end=datetime(9999, 12, 31, 23, tzinfo=timezone.utc))
+        book.open_window(by="olga", start=T0, end=datetime(9999, 12, 31, 23, tzinfo=UTC))
     with pytest.raises(NotFound, match="no booking 1000000000000000000000000000000: booking ids are whole numbers"):
         book.cancel(10**30, by="olga")
-    with pytest.raises(BookingRefused, match=r"bad_request: note='nnnn.*\(10000000 chars\): must be a text of at most 1000"):
+    with pytest.raises(
+        BookingRefused, match=r"bad_request: note='nnnn.*\(10000000 chars\): must be a text of at most 1000"
+    ):
         _book(book, start=T0 + H, note="n" * 10_000_000)
     a = _book(book, start=T0 + H, note="n" * 1000)
     with pytest.raises(BookingRefused, match=r"bad_request: reason=.*at most 1000 characters"):
@@ -91,7 +98,9 @@ def test_values_past_the_books_limits_are_refused_naming_the_field(book, tmp_pat
     with pytest.raises(BookingRefused, match=r"bad_request: note=.*at most 1000 characters"):
         book.open_window(by="olga", start=T0 + 9 * H, end=T0 + 10 * H, note="w" * 1001)
     with pytest.raises(BookingRefused, match=r"bad_request: models=.*a list of 1 to 16 model names"):
-        book.book(who="ann", study="s", models=[f"m{i}" for i in range(17)], start=T0 + 3 * H, length=H, budget={"picks": 5})
+        book.book(
+            who="ann", study="s", models=[f"m{i}" for i in range(17)], start=T0 + 3 * H, length=H, budget={"picks": 5}
+        )
     assert sum(p.stat().st_size for p in tmp_path.glob("slots.sqlite*")) - size < 100_000
 
 
@@ -207,11 +216,16 @@ def test_a_schema_1_book_opens_with_its_picks_and_epochs_as_budget_and_progress(
         CREATE INDEX bookings_time ON bookings (start_us, end_us);
         CREATE INDEX bookings_job ON bookings (job_id);
         PRAGMA user_version=1;""")
-    us = int((T0 - datetime(1970, 1, 1, tzinfo=timezone.utc)) / timedelta(microseconds=1))
+    us = int((T0 - datetime(1970, 1, 1, tzinfo=UTC)) / timedelta(microseconds=1))
     hour = 3600 * 10**6
-    conn.executemany("INSERT INTO bookings VALUES (?, 'ann', 'real_eval', '[\"t\", \"s\"]', ?, ?, ?, ?, ?, 'job-1', ?, ?, "
-                     "'old', ?, ?)", [(3, 300, None, us, us + hour, "interrupted", 140, 2, us, us),
-                                      (5, 300, 20, us + 2 * hour, us + 3 * hour, "booked", 0, 0, us, us)])
+    conn.executemany(
+        "INSERT INTO bookings VALUES (?, 'ann', 'real_eval', '[\"t\", \"s\"]', ?, ?, ?, ?, ?, 'job-1', ?, ?, "
+        "'old', ?, ?)",
+        [
+            (3, 300, None, us, us + hour, "interrupted", 140, 2, us, us),
+            (5, 300, 20, us + 2 * hour, us + 3 * hour, "booked", 0, 0, us, us),
+        ],
+    )
     conn.commit()
     conn.close()
     book = SlotBook(path, clock=Clock(T0 - H))
@@ -256,7 +270,10 @@ def test_two_threads_booking_at_once_get_non_overlapping_slots(book):
         except BookingRefused as exc:
             results[name] = exc
 
-    threads = [threading.Thread(target=worker, args=("ann", T0 + H)), threading.Thread(target=worker, args=("bob", T0 + 2 * H))]
+    threads = [
+        threading.Thread(target=worker, args=("ann", T0 + H)),
+        threading.Thread(target=worker, args=("bob", T0 + 2 * H)),
+    ]
     for t in threads:
         t.start()
     for t in threads:
@@ -281,7 +298,8 @@ _CHILD = textwrap.dedent("""
     for i in range(25):
         start = t0 + timedelta(minutes=15 * rng.randrange(0, 28)) if i else t0  # everyone first tries the same slot
         try:
-            book.book(who=who, study="s", models=["m"], start=start, length=timedelta(minutes=15 * rng.randint(1, 4)), budget={"picks": 10})
+            length = timedelta(minutes=15 * rng.randint(1, 4))
+            book.book(who=who, study="s", models=["m"], start=start, length=length, budget={"picks": 10})
             won += 1
         except BookingRefused as exc:
             assert exc.reason == "overlap", exc
@@ -294,13 +312,20 @@ def test_processes_booking_at_once_get_non_overlapping_slots(book, tmp_path):
     script = tmp_path / "child.py"
     script.write_text(_CHILD)
     go_at = time.time() + 1.5  # after every child has started and opened the book
-    procs = [subprocess.Popen([sys.executable, str(script), str(book.path), who, str(go_at)], stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for who in ("ann", "bob", "cyd")]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(script), str(book.path), who, str(go_at)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for who in ("ann", "bob", "cyd")
+    ]
     outs = [p.communicate(timeout=60) for p in procs]
     assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
     counts = [tuple(map(int, o[0].split())) for o in outs]
     print("\nprocess (won, refused):", counts)
-    assert all(w + l == 25 for w, l in counts)
+    assert all(won + lost == 25 for won, lost in counts)
     slots = sorted((b.start, b.end, b.owner) for b in book.bookings(states=["booked"]))
     assert sum(w for w, _ in counts) == len(slots) >= 3
     assert sum(1 for s in slots if s[0] == T0) == 1  # the slot all three wanted went to exactly one

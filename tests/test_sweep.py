@@ -7,14 +7,13 @@ import uuid
 from pathlib import Path
 
 import pytest
-from mlflow import MlflowClient
-from rich.console import Console
-
 from ablations.cli import compare, main
 from ablations.readback import read_sweep
 from ablations.spec import load_study
 from ablations.sweep import SweepOutcome, run_sweep
 from ablations.track import FINISHED, REUSED, Tracker
+from mlflow import MlflowClient
+from rich.console import Console
 
 pytestmark = pytest.mark.usefixtures("ray_session", "mlflow_server")
 
@@ -178,7 +177,11 @@ def test_force_reruns_stage_and_downstream(main_sweep, mlflow_server: str) -> No
     study_file, runs, _ = main_sweep
     before = {r.name: r.run_id for r in read_sweep(Tracker(mlflow_server), load_study(study_file).name)[1]}
     forced = run_sweep(
-        load_study(study_file), tracking_uri=mlflow_server, runs_root=runs, force=["distill"], console=Console(width=160)
+        load_study(study_file),
+        tracking_uri=mlflow_server,
+        runs_root=runs,
+        force=["distill"],
+        console=Console(width=160),
     )
     assert forced.exit_code == 0 and forced.ran == 4 and forced.reused == 3
     after = {r.name: r.run_id for r in forced.records}
@@ -275,15 +278,24 @@ def test_failure_fails_trial_and_dependants_only(
 
 
 def test_trial_context_satisfies_the_step_protocol(tmp_path: Path, mlflow_server: str) -> None:
-    from grasping.context import StepContext, Upstream
-
     from ablations.context import TrialContext, TrialTask, UpstreamInfo
+
+    from grasping.context import StepContext, Upstream
 
     up = UpstreamInfo(stage="data", key="k0", run_id="r0", params={"n": 1, "seed": 0}, result={"n": 1})
     task = TrialTask(
-        key="k1", stage="train", step="tests.toy_steps:train", params={"lr": 0.1}, seed=3, scale="cpu", cpus=2,
-        run_id="r1", tracking_uri=mlflow_server, runs_root=str(tmp_path), upstream={"data": up},
-    )  # fmt: skip
+        key="k1",
+        stage="train",
+        step="tests.toy_steps:train",
+        params={"lr": 0.1},
+        seed=3,
+        scale="cpu",
+        cpus=2,
+        run_id="r1",
+        tracking_uri=mlflow_server,
+        runs_root=str(tmp_path),
+        upstream={"data": up},
+    )
     ctx = TrialContext(task)
     try:
         assert isinstance(ctx, StepContext) and isinstance(ctx.upstream("data"), Upstream)

@@ -21,9 +21,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from ablations.server import embedded_server
 from mlflow import MlflowClient
 
-from ablations.server import embedded_server
 from tests.toy_steps import wait_for
 
 SWEEP_TIMEOUT_S = 150
@@ -140,12 +140,16 @@ def test_a_store_that_turns_read_only_fails_the_trial_in_seconds_with_the_reason
     exp = client.get_experiment_by_name(name).experiment_id
     runs = {r.info.run_name: r for r in client.search_runs([exp], max_results=100)}
     assert {n: r.info.status for n, r in runs.items()} == {
-        name: "FAILED", "work[seed=0]": "FAILED", "after[seed=0]": "KILLED"
+        name: "FAILED",
+        "work[seed=0]": "FAILED",
+        "after[seed=0]": "KILLED",
     }
     work = runs["work[seed=0]"]
     failed_in_s = work.info.end_time / 1000 - refused_at
-    print(f"read-only store: trial FAILED {failed_in_s:.1f} s after the store turned read-only, "
-          f"sweep ended after {ended_in_s:.1f} s")  # fmt: skip
+    print(
+        f"read-only store: trial FAILED {failed_in_s:.1f} s after the store turned read-only, "
+        f"sweep ended after {ended_in_s:.1f} s"
+    )
     assert failed_in_s < 60
     assert reason in work.data.tags["ablations.error"] and "result.json" in work.data.tags["ablations.error"]
     assert reason in work.data.tags["mlflow.note.content"]  # the run's description, seen in the UI

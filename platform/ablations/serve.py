@@ -49,8 +49,10 @@ class _BatchServer:
             while count < self._max_batch:
                 timeout = deadline - loop.time()
                 try:
-                    nxt = self._queue.get_nowait() if timeout <= 0 else await asyncio.wait_for(self._queue.get(), timeout)
-                except (asyncio.QueueEmpty, asyncio.TimeoutError):
+                    nxt = (
+                        self._queue.get_nowait() if timeout <= 0 else await asyncio.wait_for(self._queue.get(), timeout)
+                    )
+                except (TimeoutError, asyncio.QueueEmpty):
                     break
                 pending.append(nxt)
                 count += len(nxt[0])
@@ -89,14 +91,21 @@ class Served:
 
 
 @contextlib.contextmanager
-def serve(factory: Callable[[], Callable[[list], list]], *, num_gpus: float = 0.0, num_cpus: float = 0.0,
-          max_batch: int = 64, max_wait_ms: float = 2.0) -> Iterator[Served]:
+def serve(
+    factory: Callable[[], Callable[[list], list]],
+    *,
+    num_gpus: float = 0.0,
+    num_cpus: float = 0.0,
+    max_batch: int = 64,
+    max_wait_ms: float = 2.0,
+) -> Iterator[Served]:
     """Start one batching actor for ``factory()`` (reserving ``num_gpus``, ``num_cpus``), yield its handle,
     and stop it on exit. ``max_wait_ms``: how long a batch waits for more requests once one arrived."""
     if max_batch < 1 or max_wait_ms < 0:
         raise ValueError(f"serve: max_batch={max_batch} must be >= 1 and max_wait_ms={max_wait_ms} >= 0")
     actor = _BatchServer.options(num_gpus=num_gpus, num_cpus=num_cpus, max_concurrency=1000).remote(
-        factory, max_batch, max_wait_ms / 1e3)
+        factory, max_batch, max_wait_ms / 1e3
+    )
     try:
         yield Served(actor)
     finally:

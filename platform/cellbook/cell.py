@@ -90,13 +90,17 @@ def _authorize(expected_digest: bytes, capability: object, call: str) -> None:
     presented = capability if isinstance(capability, bytes) else b""
     if not hmac.compare_digest(hashlib.sha256(presented).digest(), expected_digest):
         given = "no capability" if capability is None else "a wrong capability"
-        raise CellForbidden(f"{call} refused: this hardware actor obeys only the cell service that started it "
-                            f"({given} was given); book a slot through the cell service instead")
+        raise CellForbidden(
+            f"{call} refused: this hardware actor obeys only the cell service that started it "
+            f"({given} was given); book a slot through the cell service instead"
+        )
 
 
 def _no_closures(self: object, fn: object, *args: object, **kwargs: object) -> None:
-    raise CellForbidden("__ray_call__ refused: this hardware actor obeys only the cell service that started it; "
-                        "it runs no closures (one would reach the cell without the capability)")
+    raise CellForbidden(
+        "__ray_call__ refused: this hardware actor obeys only the cell service that started it; "
+        "it runs no closures (one would reach the cell without the capability)"
+    )
 
 
 def _portable(exc: Exception) -> Exception:
@@ -110,8 +114,13 @@ def _portable(exc: Exception) -> Exception:
 
 def _fault_of(exc: BaseException, motion: str) -> dict[str, Any]:
     kind = getattr(exc, "kind", None)
-    return {"motion": motion, "kind": getattr(kind, "value", kind) or type(exc).__name__, "message": str(exc),
-            "recoverable": bool(getattr(exc, "recoverable", False)), "at": time.time()}
+    return {
+        "motion": motion,
+        "kind": getattr(kind, "value", kind) or type(exc).__name__,
+        "message": str(exc),
+        "recoverable": bool(getattr(exc, "recoverable", False)),
+        "at": time.time(),
+    }
 
 
 class CellHost:
@@ -166,9 +175,15 @@ class CellHost:
                 cell_status = self._cell.status()
             except Exception as exc:  # noqa: BLE001 - a status call must answer even when the cell cannot
                 cell_status = {"error": f"{type(exc).__name__}: {exc}"}
-        return {"started": self._cell is not None, "factory": self.factory,
-                "busy": None if busy is None else {"motion": busy[0], "for_s": round(time.time() - busy[1], 3)},
-                "fault": fault, "motions": motions, "up_s": round(time.time() - self._started, 1), "cell": cell_status}
+        return {
+            "started": self._cell is not None,
+            "factory": self.factory,
+            "busy": None if busy is None else {"motion": busy[0], "for_s": round(time.time() - busy[1], 3)},
+            "fault": fault,
+            "motions": motions,
+            "up_s": round(time.time() - self._started, 1),
+            "cell": cell_status,
+        }
 
     def workspace(self) -> Any:
         return _cell_of(self).workspace
@@ -180,7 +195,8 @@ class CellHost:
             self._cell.stop()
 
     def clear_fault(self, *, only_recoverable: bool = True, capability: bytes | None = None) -> dict[str, Any] | None:
-        """Clear the latched fault (a recoverable one only, unless an operator asks for all); returns what was cleared."""
+        """Clear the latched fault (a recoverable one only, unless an operator asks for all); returns what was
+        cleared."""
         _authorize(self._verifier, capability, f"clear_fault(only_recoverable={only_recoverable})")
         with self._state_lock:
             fault = self._fault
@@ -203,8 +219,10 @@ class CellHost:
             with self._state_lock:
                 fault = self._fault
                 if fault is not None and not fault["recoverable"]:
-                    raise CellFaulted(f"the cell latched a {fault['kind']} fault ({fault['message']}); "
-                                      "an operator must clear it first")
+                    raise CellFaulted(
+                        f"the cell latched a {fault['kind']} fault ({fault['message']}); "
+                        "an operator must clear it first"
+                    )
                 self._busy = (name, time.time())
             try:
                 out = getattr(cell, name)(*args)
@@ -255,28 +273,43 @@ def start_cell_actor(
     actor holds it (one cell, one actor)."""
     try:
         ray.get_actor(name, namespace=NAMESPACE)
-        raise RuntimeError(f"a hardware actor named {name!r} already runs in namespace {NAMESPACE!r}; "
-                           "one cell, one actor: stop the other service first")
+        raise RuntimeError(
+            f"a hardware actor named {name!r} already runs in namespace {NAMESPACE!r}; "
+            "one cell, one actor: stop the other service first"
+        )
     except ValueError:
         pass  # no such actor: the normal case
     if resource:
         if ray.cluster_resources().get(resource, 0) < 1:
-            raise RuntimeError(f"no Ray node has the {resource!r} resource: start the cell service on the robot's "
-                               f"computer, or join it to the cluster with --resources='{{\"{resource}\": 1}}'")
+            raise RuntimeError(
+                f"no Ray node has the {resource!r} resource: start the cell service on the robot's "
+                f"computer, or join it to the cluster with --resources='{{\"{resource}\": 1}}'"
+            )
         # an actor just killed frees its resource a moment later: allow that moment before refusing
         deadline = time.monotonic() + release_grace_s
         while ray.available_resources().get(resource, 0) < 1 and time.monotonic() < deadline:
             time.sleep(0.2)
         if ray.available_resources().get(resource, 0) < 1:
-            raise RuntimeError(f"the {resource!r} resource is held by another actor (another cell service?); "
-                               "one cell, one actor: stop the other one first")
-    options: dict[str, Any] = {"name": name, "namespace": NAMESPACE, "max_concurrency": max_concurrency,
-                               "max_restarts": 0, "max_task_retries": 0, "num_cpus": 0}
+            raise RuntimeError(
+                f"the {resource!r} resource is held by another actor (another cell service?); "
+                "one cell, one actor: stop the other one first"
+            )
+    options: dict[str, Any] = {
+        "name": name,
+        "namespace": NAMESPACE,
+        "max_concurrency": max_concurrency,
+        "max_restarts": 0,
+        "max_task_retries": 0,
+        "num_cpus": 0,
+    }
     if resource:
         options["resources"] = {resource: 1}
     capability = new_capability()
-    actor = ray.remote(CellHost).options(**options).remote(factory=factory, kwargs=dict(kwargs or {}),
-                                                           verifier=capability_digest(capability))
+    actor = (
+        ray.remote(CellHost)
+        .options(**options)
+        .remote(factory=factory, kwargs=dict(kwargs or {}), verifier=capability_digest(capability))
+    )
     try:
         ray.get(actor.start.remote(capability=capability), timeout=start_timeout_s)
     except ray.exceptions.GetTimeoutError:
@@ -340,8 +373,12 @@ class RemoteCell:
             return ray.get(getattr(self.actor, method).remote(*args, **kwargs), timeout=self._timeout)
         except ray.exceptions.GetTimeoutError:
             raise CellUnavailable(f"the hardware actor did not answer {method} within {self._timeout} s") from None
-        except (ray.exceptions.RayTaskError, ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError,
-                ray.exceptions.UnserializableException) as exc:
+        except (
+            ray.exceptions.RayTaskError,
+            ray.exceptions.RayActorError,
+            ray.exceptions.ActorUnavailableError,
+            ray.exceptions.UnserializableException,
+        ) as exc:
             raise _unwrap(exc) from None
 
     def __getattr__(self, name: str) -> Any:
@@ -355,11 +392,13 @@ class RemoteCell:
         if name == "workspace":  # fixed for the cell's lifetime: asked once, then an attribute
             self.workspace = self._call("workspace")
             return self.workspace
-        raise AttributeError(f"{type(self).__name__} has no {name!r}: the cell's motions are {list(MOTIONS)}, "
-                             f"and it answers {sorted(ANSWERED)} and workspace")
+        raise AttributeError(
+            f"{type(self).__name__} has no {name!r}: the cell's motions are {list(MOTIONS)}, "
+            f"and it answers {sorted(ANSWERED)} and workspace"
+        )
 
     # dunders are looked up on the class, never through __getattr__
-    def __enter__(self) -> "RemoteCell":
+    def __enter__(self) -> RemoteCell:
         return self
 
     def __exit__(self, *exc: object) -> None:

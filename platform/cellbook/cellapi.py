@@ -101,8 +101,11 @@ def body(model: type[Any]) -> Any:
 
 def takes(model: type[Any]) -> dict[str, Any]:
     schema = {"$ref": f"#/components/schemas/{model.__name__}"}
-    return {"openapi_extra": {"requestBody": {"required": model is not EmptyRequest,
-                                              "content": {"application/json": {"schema": schema}}}}}
+    return {
+        "openapi_extra": {
+            "requestBody": {"required": model is not EmptyRequest, "content": {"application/json": {"schema": schema}}}
+        }
+    }
 
 
 class HostCheck:
@@ -132,11 +135,18 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
             schemas[model.__name__] = model.model_json_schema(ref_template="#/components/schemas/{model}")
         schemas.pop("HTTPValidationError", None)
         schemas.pop("ValidationError", None)
-        schemas["Refusal"] = {"type": "object", "properties": {
-            "error": {"type": "string", "description": "the reason, e.g. bad_time, overlap, forbidden"},
-            "message": {"type": "string"}, "field": {"type": ["string", "null"], "description": "the field refused"}}}
-        refusal = {"description": "refused: the reason, and the field where one is to blame",
-                   "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Refusal"}}}}
+        schemas["Refusal"] = {
+            "type": "object",
+            "properties": {
+                "error": {"type": "string", "description": "the reason, e.g. bad_time, overlap, forbidden"},
+                "message": {"type": "string"},
+                "field": {"type": ["string", "null"], "description": "the field refused"},
+            },
+        }
+        refusal = {
+            "description": "refused: the reason, and the field where one is to blame",
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Refusal"}}},
+        }
         for ops in doc["paths"].values():
             for op in ops.values():
                 op["responses"].pop("422", None)
@@ -154,9 +164,16 @@ def cell_app(service: "CellService") -> FastAPI:
         anyio.to_thread.current_default_thread_limiter().total_tokens = service.config.handlers
         yield
 
-    app = FastAPI(title="ablations cell service", version=version(), docs_url=None, redoc_url=None,
-                  openapi_url="/openapi.json", lifespan=lifespan, default_response_class=JSON,
-                  description=__doc__.split("\n\n")[1])
+    app = FastAPI(
+        title="ablations cell service",
+        version=version(),
+        docs_url=None,
+        redoc_url=None,
+        openapi_url="/openapi.json",
+        lifespan=lifespan,
+        default_response_class=JSON,
+        description=__doc__.split("\n\n")[1],
+    )
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     app.add_middleware(HostCheck, allowed=lambda: service.hosts)
     _handlers(app)
@@ -164,8 +181,10 @@ def cell_app(service: "CellService") -> FastAPI:
     user_header = APIKeyHeader(name=USER_HEADER, auto_error=False, description="who you are (a user name)")
     bearer = HTTPBearer(auto_error=False, description="your token, where the service has a tokens file")
 
-    async def caller(user: Annotated[str | None, Security(user_header)],
-                     token: Annotated[HTTPAuthorizationCredentials | None, Security(bearer)]) -> str:
+    async def caller(
+        user: Annotated[str | None, Security(user_header)],
+        token: Annotated[HTTPAuthorizationCredentials | None, Security(bearer)],
+    ) -> str:
         return service.identify(user=user, token=token.credentials if token else None)
 
     User = Annotated[str, Depends(caller)]
@@ -190,7 +209,9 @@ def cell_app(service: "CellService") -> FastAPI:
     @app.get("/calendar.ics", summary="an iCalendar feed of a user's bookings (default: yours)")
     def calendar(user: User, owner: str | None = None) -> Any:
         who = parse_query(BookingsQuery, {"owner": owner or user}).owner
-        return ical_feed(b.bookings(owner=who, states=list(FEED_STATES)), owner=who, service=service.url.split("://")[1])
+        return ical_feed(
+            b.bookings(owner=who, states=list(FEED_STATES)), owner=who, service=service.url.split("://")[1]
+        )
 
     @app.get("/windows", summary="the availability windows")
     def windows(user: User) -> Any:
@@ -209,8 +230,9 @@ def cell_app(service: "CellService") -> FastAPI:
     def book(user: User, req: Annotated[BookRequest, body(BookRequest)]) -> Any:
         return _jsonable(service.book_slot(req, user=user))
 
-    @app.post("/bookings/{booking_id}/cancel", summary="cancel a booking (its owner or an operator)",
-              **takes(CancelRequest))
+    @app.post(
+        "/bookings/{booking_id}/cancel", summary="cancel a booking (its owner or an operator)", **takes(CancelRequest)
+    )
     def cancel(user: User, booking_id: BookingId, c: Annotated[CancelRequest, body(CancelRequest)]) -> Any:
         return _jsonable(b.cancel(booking_id, by=user, reason=c.reason))
 

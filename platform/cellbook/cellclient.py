@@ -28,8 +28,9 @@ class CellClient:
     def __init__(self, url: str, *, user: str, token: str | None = None, timeout_s: float = 30.0) -> None:
         self.url, self.user, self.token, self.timeout_s = url.rstrip("/"), user, token, timeout_s
 
-    def request(self, method: str, path: str, body: dict[str, Any] | None = None,
-                query: dict[str, str] | None = None) -> Any:
+    def request(
+        self, method: str, path: str, body: dict[str, Any] | None = None, query: dict[str, str] | None = None
+    ) -> Any:
         url = self.url + path + (("?" + urllib.parse.urlencode(query)) if query else "")
         data = json.dumps(body).encode() if body is not None else None
         headers = {USER_HEADER: self.user, "Content-Type": "application/json"}
@@ -44,8 +45,9 @@ class CellClient:
                 payload = json.loads(e.read())
             except ValueError:
                 payload = {"error": "http", "message": str(e)}
-            raise CellServiceError(e.code, payload.get("error", "http"), payload.get("message", ""),
-                                   field=payload.get("field")) from None
+            raise CellServiceError(
+                e.code, payload.get("error", "http"), payload.get("message", ""), field=payload.get("field")
+            ) from None
         except urllib.error.URLError as e:
             raise CellServiceError(0, "unreachable", f"no cell service at {self.url} ({e.reason})") from None
 
@@ -62,12 +64,33 @@ class CellClient:
         query = {k: v for k, v in (("owner", owner), ("states", ",".join(states) if states else None)) if v}
         return self.request("GET", "/bookings", query=query)
 
-    def book(self, *, study: str, models: list[str], start: datetime, length_s: float,
-             budget: dict[str, int] | None = None, picks: int | None = None, epochs: int | None = None,
-             note: str = "", new_job: bool = False, job_id: str | None = None) -> Any:
+    def book(
+        self,
+        *,
+        study: str,
+        models: list[str],
+        start: datetime,
+        length_s: float,
+        budget: dict[str, int] | None = None,
+        picks: int | None = None,
+        epochs: int | None = None,
+        note: str = "",
+        new_job: bool = False,
+        job_id: str | None = None,
+    ) -> Any:
         """``budget``: the job's, in its study step's names; ``picks``/``epochs`` are shorthand for its entries."""
-        body = {"study": study, "models": models, "start": start.isoformat(), "length_s": length_s, "budget": budget,
-                "picks": picks, "epochs": epochs, "note": note, "new_job": new_job, "job_id": job_id}
+        body = {
+            "study": study,
+            "models": models,
+            "start": start.isoformat(),
+            "length_s": length_s,
+            "budget": budget,
+            "picks": picks,
+            "epochs": epochs,
+            "note": note,
+            "new_job": new_job,
+            "job_id": job_id,
+        }
         return self.request("POST", "/bookings", body)
 
     def cancel(self, booking_id: int, *, reason: str = "") -> Any:

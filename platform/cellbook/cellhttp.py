@@ -64,23 +64,38 @@ def _refusal(head: bytes, limits: HTTPLimits) -> tuple[int, str, str, str] | int
         chunked = chunked or name == b"transfer-encoding"
     limit = limits.max_body_bytes
     if chunked:
-        return (411, "length_required", "Transfer-Encoding is not accepted: send the body with a Content-Length",
-                "Transfer-Encoding")
+        return (
+            411,
+            "length_required",
+            "Transfer-Encoding is not accepted: send the body with a Content-Length",
+            "Transfer-Encoding",
+        )
     if length is None:
         return 0
     if not _DIGITS.match(length):
         shown = length[:40].decode("latin-1")
-        return (400, "bad_request", f"Content-Length={shown!r}: must be a whole number of bytes from 0 to {limit}",
-                "Content-Length")
+        return (
+            400,
+            "bad_request",
+            f"Content-Length={shown!r}: must be a whole number of bytes from 0 to {limit}",
+            "Content-Length",
+        )
     if int(length) > limit:
-        return 413, "too_large", f"Content-Length={int(length)}: the body may be at most {limit} bytes", "Content-Length"
+        return (
+            413,
+            "too_large",
+            f"Content-Length={int(length)}: the body may be at most {limit} bytes",
+            "Content-Length",
+        )
     return int(length)
 
 
 def _answer(status: int, reason: str, message: str, field: str | None) -> bytes:
     body = json.dumps({"error": reason, "message": message, "field": field}).encode()
-    return (f"HTTP/1.1 {status} {reason.replace('_', ' ')}\r\ncontent-type: application/json\r\n"
-            f"content-length: {len(body)}\r\nconnection: close\r\n\r\n").encode() + body
+    return (
+        f"HTTP/1.1 {status} {reason.replace('_', ' ')}\r\ncontent-type: application/json\r\n"
+        f"content-length: {len(body)}\r\nconnection: close\r\n\r\n"
+    ).encode() + body
 
 
 class _GuardedH11(H11Protocol):
@@ -116,8 +131,13 @@ class _GuardedH11(H11Protocol):
 
     def _expire(self) -> None:
         self._timer = None
-        self._refuse(408, "request_timeout", "the request's head and body must arrive within "
-                     f"{self.limits.request_timeout_s:g} s", None, drain=False)
+        self._refuse(
+            408,
+            "request_timeout",
+            f"the request's head and body must arrive within {self.limits.request_timeout_s:g} s",
+            None,
+            drain=False,
+        )
 
     def _refuse(self, status: int, reason: str, message: str, field: str | None, *, drain: bool = True) -> None:
         """Answer now and close; an answer already under way (a response to the previous request) is
@@ -150,12 +170,17 @@ class _GuardedH11(H11Protocol):
                 if self._timer is None:  # the first byte of the next request on this connection
                     self._arm()
                 start = len(self._head)
-                self._head += data[pos:pos + limits.max_head_bytes + 4]
+                self._head += data[pos : pos + limits.max_head_bytes + 4]
                 end = self._head.find(b"\r\n\r\n")
                 if end < 0 or end > limits.max_head_bytes:
                     if end >= 0 or len(self._head) > limits.max_head_bytes:
-                        self._refuse(431, "head_too_large", f"the request's head may be at most "
-                                     f"{limits.max_head_bytes} bytes", None, drain=False)
+                        self._refuse(
+                            431,
+                            "head_too_large",
+                            f"the request's head may be at most {limits.max_head_bytes} bytes",
+                            None,
+                            drain=False,
+                        )
                         return
                     break
                 framing = _refusal(bytes(self._head[:end]), limits)
@@ -202,15 +227,25 @@ class CellServer:
             raise
         self.server_address: tuple[str, int] = self._socket.getsockname()[:2]
         config = uvicorn.Config(
-            app, http=_protocol_for(limits), ws="none", lifespan="on", interface="asgi3",
+            app,
+            http=_protocol_for(limits),
+            ws="none",
+            lifespan="on",
+            interface="asgi3",
             timeout_keep_alive=max(1, int(limits.request_timeout_s)),  # an idle kept-alive connection
             h11_max_incomplete_event_size=limits.max_head_bytes,
             limit_concurrency=limits.max_pending + limits.max_queued + limits.handlers,
-            proxy_headers=False, server_header=False, access_log=False, log_level="warning",
-            timeout_graceful_shutdown=5, backlog=128)
+            proxy_headers=False,
+            server_header=False,
+            access_log=False,
+            log_level="warning",
+            timeout_graceful_shutdown=5,
+            backlog=128,
+        )
         self._server = uvicorn.Server(config)
-        self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [self._socket]},
-                                        name="cell-http", daemon=True)
+        self._thread = threading.Thread(
+            target=self._server.run, kwargs={"sockets": [self._socket]}, name="cell-http", daemon=True
+        )
 
     def start(self, *, timeout_s: float = 30.0) -> None:
         self._thread.start()

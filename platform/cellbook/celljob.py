@@ -32,13 +32,13 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
-from mlflow import MlflowClient
-from mlflow.exceptions import MlflowException
-
 from ablations.context import TrialContext, TrialTask, UpstreamInfo, UpstreamRun, run_trial
 from ablations.registry import MODELS_SCHEME, UnknownModel, resolve_alias
 from ablations.spec import Study, import_step
 from ablations.track import TAG_EPISODES, TAG_ERROR, TAG_ROLE, TAG_STAGE, Tracker, log_params
+from mlflow import MlflowClient
+from mlflow.exceptions import MlflowException
+
 from cellbook.cell import RemoteCell, describe_error
 from cellbook.cellconfig import MODEL_ARTIFACT
 from cellbook.slotbook import Booking, BookingRefused, SlotBook
@@ -71,14 +71,21 @@ def resolve_models(client: MlflowClient, models: Sequence[str], *, artifact: str
         try:
             run = client.get_run(run_id)
         except MlflowException:
-            raise BookingRefused("unknown_model", f"model {ref!r}: no MLflow run {run_id!r} on the tracking server") from None
+            raise BookingRefused(
+                "unknown_model", f"model {ref!r}: no MLflow run {run_id!r} on the tracking server"
+            ) from None
         listed = {f.path for f in client.list_artifacts(run_id, folder or None)}
         if artifact not in listed:
-            raise BookingRefused("unknown_model", f"model {ref!r}: run {run_id} has no model file {artifact!r} "
-                                 f"(it has {sorted(listed) or 'nothing'} there)")
+            raise BookingRefused(
+                "unknown_model",
+                f"model {ref!r}: run {run_id} has no model file {artifact!r} "
+                f"(it has {sorted(listed) or 'nothing'} there)",
+            )
         name = name or run.data.tags.get(TAG_STAGE) or run.info.run_name or run_id[:8]
         if name in out:
-            raise BookingRefused("bad_request", f"model name {name!r} is given twice; write name=RUN_ID to tell them apart")
+            raise BookingRefused(
+                "bad_request", f"model name {name!r} is given twice; write name=RUN_ID to tell them apart"
+            )
         out[name] = run_id
     return out
 
@@ -101,8 +108,11 @@ def check_budget_names(study: Study, budget: Mapping[str, int]) -> None:
     allowed = budget_names(study)
     for name, amount in budget.items():
         if name not in allowed:
-            raise BookingRefused("bad_quantity", f"budget.{name}={amount!r}: study {study.name!r}'s step takes no such "
-                                 f"budget; it takes {', '.join(allowed) or 'none'}")
+            raise BookingRefused(
+                "bad_quantity",
+                f"budget.{name}={amount!r}: study {study.name!r}'s step takes no such "
+                f"budget; it takes {', '.join(allowed) or 'none'}",
+            )
 
 
 class CellJobContext(TrialContext):
@@ -215,22 +225,41 @@ class JobRunner:
         try:
             study = self.studies.get(booking.study)
             if study is None:  # booked while the service ran another config: the slot ends, the job waits
-                raise BookingRefused("unknown_study", f"booking {booking.id} names study {booking.study!r}; "
-                                     f"this cell runs: {sorted(self.studies)}")
+                raise BookingRefused(
+                    "unknown_study",
+                    f"booking {booking.id} names study {booking.study!r}; this cell runs: {sorted(self.studies)}",
+                )
             check_budget_names(study, booking.budget)
             stage = next(iter(study.stages.values()))
             models = resolve_models(self.tracker.client, booking.models, artifact=self.model_artifact)
             run_id = self._job_run(study.name, stage.name, booking, models)
-            paths = {name: str(UpstreamRun(UpstreamInfo(stage=name, key=rid, run_id=rid, params={}, result={}),
-                                           tracking_uri=self.tracking_uri, cache_root=self.runs_root / "cache")
-                               .artifact(self.model_artifact)) for name, rid in models.items()}
+            paths = {
+                name: str(
+                    UpstreamRun(
+                        UpstreamInfo(stage=name, key=rid, run_id=rid, params={}, result={}),
+                        tracking_uri=self.tracking_uri,
+                        cache_root=self.runs_root / "cache",
+                    ).artifact(self.model_artifact)
+                )
+                for name, rid in models.items()
+            }
             self.cell.clear_fault(only_recoverable=True)  # a protective stop of an earlier slot is over by now
-            task = TrialTask(key=booking.job_id, stage=stage.name, step=stage.step,
-                             params={**stage.params, CELL_MODELS: paths, **booking.budget}, seed=study.seeds[0],
-                             scale=study.scale, cpus=self.cpus, run_id=run_id, tracking_uri=self.tracking_uri,
-                             runs_root=str(self.runs_root))
+            task = TrialTask(
+                key=booking.job_id,
+                stage=stage.name,
+                step=stage.step,
+                params={**stage.params, CELL_MODELS: paths, **booking.budget},
+                seed=study.seeds[0],
+                scale=study.scale,
+                cpus=self.cpus,
+                run_id=run_id,
+                tracking_uri=self.tracking_uri,
+                runs_root=str(self.runs_root),
+            )
             # the trial runner of sweep trials: the same JSON rules, result.json and step timing
-            result = run_trial(task, context=lambda t: CellJobContext(t, cell=self.cell, keep_going=keep_going))["result"]
+            result = run_trial(task, context=lambda t: CellJobContext(t, cell=self.cell, keep_going=keep_going))[
+                "result"
+            ]
         except Exception as exc:  # noqa: BLE001 - any failure ends the slot interrupted; the job stays resumable
             error = describe_error(exc)
             log.warning("booking %s (job %s) stopped: %s", booking.id, booking.job_id, error)
@@ -242,8 +271,9 @@ class JobRunner:
             self._close_run(run_id, state=ended.state, error=error)
         if error is None and result is not None and result.get("fault"):
             error = json.dumps(result["fault"])
-        outcome = JobOutcome(booking_id=booking.id, job_id=booking.job_id, state=ended.state, result=result,
-                             error=error, run_id=run_id)
+        outcome = JobOutcome(
+            booking_id=booking.id, job_id=booking.job_id, state=ended.state, result=result, error=error, run_id=run_id
+        )
         self.outcomes.append(outcome)
         return outcome
 

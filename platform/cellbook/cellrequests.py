@@ -67,8 +67,10 @@ _TEXT = f"a text of at most {MAX_TEXT} characters"
 _TIME = f"an ISO 8601 time with a zone, from {TIME_MIN.date()} to {TIME_MAX.date()}, e.g. 2030-05-06T08:00:00+00:00"
 _SECONDS = f"seconds, a finite number above 0 and at most {MAX_SECONDS}"
 _QUANTITY = f"a whole number, at least 1 and at most {MAX_QUANTITY}, or null"
-_BUDGET = (f"an object of 1 to {MAX_BUDGET_KEYS} of the study step's budget names, each a whole number from 1 to "
-           f'{MAX_QUANTITY}, e.g. {{"picks": 400}}, or null')
+_BUDGET = (
+    f"an object of 1 to {MAX_BUDGET_KEYS} of the study step's budget names, each a whole number from 1 to "
+    f'{MAX_QUANTITY}, e.g. {{"picks": 400}}, or null'
+)
 _MODELS = f"a list of 1 to at most {MAX_MODELS} MLflow run ids (NAME=RUN_ID), each {_NAME}"
 
 
@@ -149,7 +151,8 @@ class BookingsQuery(_Request):
 
     owner: Name | None = Field(None, description=_NAME)
     states: Annotated[list[Literal[STATES]] | None, BeforeValidator(_comma_list)] = Field(
-        None, description=f"a comma-separated list of {', '.join(STATES)}")
+        None, description=f"a comma-separated list of {', '.join(STATES)}"
+    )
 
 
 PATH_PARAMS = {"booking_id": ("booking id", f"a whole number from 1 to {MAX_ID}"), "job_id": ("job id", _NAME)}
@@ -158,8 +161,14 @@ routes declare (``cellbook.cellapi``) and ``param_refusal`` words its error."""
 
 
 # the reason codes the slot book uses for the same fields, so a client sees one vocabulary
-_REASONS = {"budget": "bad_quantity", "picks": "bad_quantity", "epochs": "bad_quantity", "start": "bad_time", "end": "bad_time",
-            "length_s": "bad_time"}
+_REASONS = {
+    "budget": "bad_quantity",
+    "picks": "bad_quantity",
+    "epochs": "bad_quantity",
+    "start": "bad_time",
+    "end": "bad_time",
+    "length_s": "bad_time",
+}
 _STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"|[\[\]{}]')  # a JSON string (skipped whole) or a bracket
 _COLON = re.compile(r"\s*:")
 _POSITION = re.compile(r"at line (\d+) column (\d+)")
@@ -226,14 +235,18 @@ def parse_query(model: type[R], values: dict[str, Any]) -> R:
         raise _refusal(model, e, text="", keys=[]) from None
 
 
-def _refusal(model: type[_Request], error: ValidationError, *, text: str, keys: list[tuple[int, str]]) -> CellServiceError:
+def _refusal(
+    model: type[_Request], error: ValidationError, *, text: str, keys: list[tuple[int, str]]
+) -> CellServiceError:
     errors = error.errors(include_url=False)
     # an unknown field first: it is most likely a misspelt one, which also makes the real one look missing
     err = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
     loc = [str(p) for p in err["loc"]]
     if err["type"] == "json_invalid":
         field = _field_at(text, keys, err["msg"])
-        return refuse(field, f"{field + ': ' if field else ''}the body is not valid JSON ({err['msg'].split(': ', 1)[-1]})")
+        return refuse(
+            field, f"{field + ': ' if field else ''}the body is not valid JSON ({err['msg'].split(': ', 1)[-1]})"
+        )
     if not loc:
         return refuse(None, f"the body must be a JSON object with the fields {sorted(model.model_fields)}")
     field = loc[0]
@@ -277,5 +290,9 @@ def check_host(value: str | None, *, allowed: frozenset[str]) -> None:
     """Refuse (421) a request whose Host is another name: a page of another site that a DNS rebinding
     pointed at 127.0.0.1 sends its own name, so it cannot drive a service that trusts loopback."""
     if (value or "").strip().lower() not in allowed:
-        raise refuse("Host", f"Host {_shown(value or '')} is not this service's name; on loopback it answers only "
-                     f"{', '.join(sorted(allowed))}", status=421)
+        raise refuse(
+            "Host",
+            f"Host {_shown(value or '')} is not this service's name; on loopback it answers only "
+            f"{', '.join(sorted(allowed))}",
+            status=421,
+        )

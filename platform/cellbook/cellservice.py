@@ -27,19 +27,14 @@ from pathlib import Path
 from typing import Any
 
 from ablations.spec import load_study
+
 from cellbook.cell import RemoteCell, start_cell_actor, stop_cell_actor
 from cellbook.cellapi import cell_app
 from cellbook.cellclient import CellServiceError
 from cellbook.cellconfig import CellServiceConfig, is_loopback
 from cellbook.cellhttp import CellServer, HTTPLimits
 from cellbook.celljob import JobRunner, check_budget_names, resolve_models
-from cellbook.cellrequests import (
-    BookRequest,
-    ChangeRequest,
-    check_user,
-    loopback_hosts,
-    requested_budget,
-)
+from cellbook.cellrequests import BookRequest, ChangeRequest, check_user, loopback_hosts, requested_budget
 from cellbook.slotbook import Booking, BookingRefused, PermissionDenied, SlotBook
 
 log = logging.getLogger(__name__)
@@ -48,13 +43,23 @@ log = logging.getLogger(__name__)
 class CellService:
     """The running service: ``start()`` returns its URL, ``stop()`` ends the actor, scheduler and server."""
 
-    def __init__(self, config: CellServiceConfig, *, tracking_uri: str, runs_root: Path,
-                 clock: Callable[[], datetime] | None = None) -> None:
+    def __init__(
+        self,
+        config: CellServiceConfig,
+        *,
+        tracking_uri: str,
+        runs_root: Path,
+        clock: Callable[[], datetime] | None = None,
+    ) -> None:
         """``clock``: the slot book's notion of now (default: the system clock, UTC)."""
         self.config = config
         self.tracking_uri, self.runs_root = tracking_uri, Path(runs_root)
-        self.book = SlotBook(config.book, clock=clock, min_length=timedelta(seconds=config.min_slot_s),
-                             max_length=timedelta(seconds=config.max_slot_s))
+        self.book = SlotBook(
+            config.book,
+            clock=clock,
+            min_length=timedelta(seconds=config.min_slot_s),
+            max_length=timedelta(seconds=config.max_slot_s),
+        )
         self.studies = {}
         for path in config.studies:
             study = load_study(path)
@@ -84,15 +89,23 @@ class CellService:
         # one service per book: a slot still marked running was left so by a service that died
         for stale in self.book.bookings(states=["running"]):
             self.book.end_run(stale.id, finished=False)
-        self.cell = start_cell_actor(factory=cfg.cell_factory, kwargs=cfg.cell_kwargs, name=cfg.actor_name,
-                                     resource=cfg.resource)
+        self.cell = start_cell_actor(
+            factory=cfg.cell_factory, kwargs=cfg.cell_kwargs, name=cfg.actor_name, resource=cfg.resource
+        )
         try:
-            self.runner = JobRunner(book=self.book, cell=self.cell, studies=self.studies,
-                                    tracking_uri=self.tracking_uri, runs_root=self.runs_root,
-                                    model_artifact=cfg.model_artifact, stop_margin=timedelta(seconds=cfg.stop_margin_s),
-                                    cpus=cfg.cpus)
-            limits = HTTPLimits(request_timeout_s=cfg.request_timeout_s, max_body_bytes=cfg.max_body_bytes,
-                                handlers=cfg.handlers)
+            self.runner = JobRunner(
+                book=self.book,
+                cell=self.cell,
+                studies=self.studies,
+                tracking_uri=self.tracking_uri,
+                runs_root=self.runs_root,
+                model_artifact=cfg.model_artifact,
+                stop_margin=timedelta(seconds=cfg.stop_margin_s),
+                cpus=cfg.cpus,
+            )
+            limits = HTTPLimits(
+                request_timeout_s=cfg.request_timeout_s, max_body_bytes=cfg.max_body_bytes, handlers=cfg.handlers
+            )
             self._http = CellServer((cfg.host, cfg.port), app=cell_app(self), limits=limits)
             if is_loopback(cfg.host):
                 self.hosts = loopback_hosts(self._http.server_address[1], bound=cfg.host)
@@ -102,8 +115,13 @@ class CellService:
                 self._http.stop()
             stop_cell_actor(self.cell, resource=self.config.resource)
             raise
-        t = threading.Thread(target=self.runner.serve, args=(self._stop,), kwargs={"poll_s": cfg.poll_s},
-                             name="cell-scheduler", daemon=True)
+        t = threading.Thread(
+            target=self.runner.serve,
+            args=(self._stop,),
+            kwargs={"poll_s": cfg.poll_s},
+            name="cell-scheduler",
+            daemon=True,
+        )
         t.start()
         self._threads.append(t)
         return self.url
@@ -119,7 +137,7 @@ class CellService:
             stop_cell_actor(self.cell, resource=self.config.resource)
             self.cell = None
 
-    def __enter__(self) -> "CellService":
+    def __enter__(self) -> CellService:
         self.start()
         return self
 
@@ -140,8 +158,12 @@ class CellService:
     def status(self) -> dict[str, Any]:
         current = self.runner.current if self.runner else None
         running = None if current is None else {"booking_id": current.id, "job_id": current.job_id}
-        return {"cell": self.cell.status(), "active": self.book.active(), "running": running,
-                "studies": sorted(self.studies)}
+        return {
+            "cell": self.cell.status(),
+            "active": self.book.active(),
+            "running": running,
+            "studies": sorted(self.studies),
+        }
 
     def book_slot(self, req: BookRequest, *, user: str) -> Booking:
         study = self.studies.get(req.study)
@@ -150,9 +172,17 @@ class CellService:
         budget = requested_budget(req) or {}
         check_budget_names(study, budget)
         self._check_models(req.models)
-        return self.book.book(who=user, study=req.study, models=req.models, start=req.start,
-                              length=timedelta(seconds=req.length_s), budget=budget,
-                              job_id=req.job_id, new_job=req.new_job, note=req.note)
+        return self.book.book(
+            who=user,
+            study=req.study,
+            models=req.models,
+            start=req.start,
+            length=timedelta(seconds=req.length_s),
+            budget=budget,
+            job_id=req.job_id,
+            new_job=req.new_job,
+            note=req.note,
+        )
 
     def change_slot(self, booking_id: int, c: ChangeRequest, *, user: str) -> Booking:
         budget = requested_budget(c)
@@ -162,8 +192,14 @@ class CellService:
                 check_budget_names(study, budget)
         if c.models is not None:
             self._check_models(c.models)
-        return self.book.change(booking_id, by=user, start=c.start, budget=budget, models=c.models,
-                                length=None if c.length_s is None else timedelta(seconds=c.length_s))
+        return self.book.change(
+            booking_id,
+            by=user,
+            start=c.start,
+            budget=budget,
+            models=c.models,
+            length=None if c.length_s is None else timedelta(seconds=c.length_s),
+        )
 
     def clear_fault(self, *, user: str) -> dict[str, Any]:
         if not self.book.is_operator(user):

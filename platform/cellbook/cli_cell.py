@@ -15,7 +15,7 @@ import getpass
 import os
 import re
 import threading
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +37,7 @@ def parse_length(text: str) -> timedelta:
 
 
 def parse_time(text: str, *, now: datetime | None = None) -> datetime:
-    now = now or datetime.now(timezone.utc)
+    now = now or datetime.now(UTC)
     text = text.strip()
     if text == "now":
         return now
@@ -46,8 +46,10 @@ def parse_time(text: str, *, now: datetime | None = None) -> datetime:
     try:
         value = datetime.fromisoformat(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: write an ISO 8601 time (2030-05-06T08:00+00:00), now or now+10m") from None
-    return value if value.tzinfo is not None else value.replace(tzinfo=timezone.utc)
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: write an ISO 8601 time (2030-05-06T08:00+00:00), now or now+10m"
+        ) from None
+    return value if value.tzinfo is not None else value.replace(tzinfo=UTC)
 
 
 def parse_budget_entry(text: str) -> tuple[str, int]:
@@ -69,8 +71,17 @@ def _bookings_table(rows: list[dict[str, Any]], title: str) -> Table:
     for col in ("id", "owner", "study", "start", "end", "state", "budget", "done", "job"):
         table.add_column(col)
     for b in rows:
-        table.add_row(str(b["id"]), b["owner"], b["study"], b["start"][:19], b["end"][:19], b["state"],
-                      shown_counts(b["budget"]), shown_counts(b["progress"]), b["job_id"])
+        table.add_row(
+            str(b["id"]),
+            b["owner"],
+            b["study"],
+            b["start"][:19],
+            b["end"][:19],
+            b["state"],
+            shown_counts(b["budget"]),
+            shown_counts(b["progress"]),
+            b["job_id"],
+        )
     return table
 
 
@@ -91,10 +102,18 @@ def _windows(args: argparse.Namespace) -> int:
 
 def _book(args: argparse.Namespace) -> int:
     client, console = _client(args), Console(highlight=False)
-    b = client.book(study=args.study, models=args.models, start=parse_time(args.start),
-                    length_s=args.length.total_seconds(), budget=dict(args.budget) or None, picks=args.picks,
-                    epochs=args.epochs, note=args.note,
-                    new_job=args.new_job, job_id=args.job)
+    b = client.book(
+        study=args.study,
+        models=args.models,
+        start=parse_time(args.start),
+        length_s=args.length.total_seconds(),
+        budget=dict(args.budget) or None,
+        picks=args.picks,
+        epochs=args.epochs,
+        note=args.note,
+        new_job=args.new_job,
+        job_id=args.job,
+    )
     console.print(_bookings_table([b], f"booked slot {b['id']} (job {b['job_id']})"))
     return 0
 
@@ -119,10 +138,14 @@ def _status(args: argparse.Namespace) -> int:
     table.add_column("what")
     table.add_column("value")
     busy = cell["busy"]
-    rows = [("started", str(cell["started"])), ("busy", busy["motion"] if busy else "idle"),
-            ("fault", f"{cell['fault']['kind']}: {cell['fault']['message']}" if cell["fault"] else "none"),
-            ("motions", str(cell["motions"])), ("active slot", str(s["active"]["id"]) if s["active"] else "none"),
-            ("studies", ", ".join(s["studies"]))]
+    rows = [
+        ("started", str(cell["started"])),
+        ("busy", busy["motion"] if busy else "idle"),
+        ("fault", f"{cell['fault']['kind']}: {cell['fault']['message']}" if cell["fault"] else "none"),
+        ("motions", str(cell["motions"])),
+        ("active slot", str(s["active"]["id"]) if s["active"] else "none"),
+        ("studies", ", ".join(s["studies"])),
+    ]
     for row in rows:
         table.add_row(*row)
     Console(highlight=False).print(table)
@@ -147,6 +170,7 @@ def _grant_operator(args: argparse.Namespace) -> int:
 
 def _serve(args: argparse.Namespace) -> int:
     from ablations.cli import UsageError
+
     from cellbook.cellconfig import CellConfigError, check_before_start, load_cell_config
 
     try:  # every file the service reads, read before Ray or MLflow start: one message, exit 2
@@ -155,10 +179,10 @@ def _serve(args: argparse.Namespace) -> int:
     except CellConfigError as e:
         raise UsageError(str(e)) from None
     import ray
-
     from ablations.cli import tracking
     from ablations.runtime import init_local_ray
     from ablations.server import resolve_runs_root
+
     from cellbook.cellservice import CellService
 
     console = Console(highlight=False)
@@ -180,7 +204,9 @@ def _serve(args: argparse.Namespace) -> int:
                 url = service.start()
             except Exception as e:  # noqa: BLE001 - a cell that cannot start is the operator's config to fix
                 raise UsageError(f"the cell did not start: {type(e).__name__}: {e}") from None
-            console.print(f"cell service on {url} (Ctrl-C to stop); slot book {config.book}; cell {config.cell_factory}")
+            console.print(
+                f"cell service on {url} (Ctrl-C to stop); slot book {config.book}; cell {config.cell_factory}"
+            )
             try:
                 if not args.once:
                     threading.Event().wait()
@@ -195,12 +221,15 @@ def _serve(args: argparse.Namespace) -> int:
 def _client_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--url", default=os.environ.get("ABLATIONS_CELL_URL", DEFAULT_URL), help="the cell service")
     p.add_argument("--user", default=os.environ.get("ABLATIONS_CELL_USER") or getpass.getuser(), help="who you are")
-    p.add_argument("--token", default=os.environ.get("ABLATIONS_CELL_TOKEN"), help="your token, if the service checks them")
+    p.add_argument(
+        "--token", default=os.environ.get("ABLATIONS_CELL_TOKEN"), help="your token, if the service checks them"
+    )
 
 
 def _run(handler: Any) -> Any:
     def run(args: argparse.Namespace) -> int:
         from ablations.cli import UsageError
+
         from cellbook.cellclient import CellServiceError
 
         try:
@@ -224,13 +253,24 @@ def register(sub: Any) -> None:
     clients.append(p)
     p = csub.add_parser("book", help="book a slot of cell time for a study")
     p.add_argument("study", help="a study the cell runs, e.g. real_eval")
-    p.add_argument("--models", nargs="+", required=True, metavar="NAME=RUN_ID",
-                   help="the models, in order: MLflow run ids or registered models models:/NAME@ALIAS "
-                        "(e.g. models:/label_fraction-student@f0.2), each bare or as name=REF")
+    p.add_argument(
+        "--models",
+        nargs="+",
+        required=True,
+        metavar="NAME=RUN_ID",
+        help="the models, in order: MLflow run ids or registered models models:/NAME@ALIAS "
+        "(e.g. models:/label_fraction-student@f0.2), each bare or as name=REF",
+    )
     p.add_argument("--start", required=True, help="ISO time, now or now+10m")
     p.add_argument("--length", required=True, type=parse_length, help="e.g. 90s, 30m, 4h")
-    p.add_argument("--budget", action="append", type=parse_budget_entry, default=[], metavar="NAME=N",
-                   help="what the job wants in all (over all its slots), in its study step's names (repeatable)")
+    p.add_argument(
+        "--budget",
+        action="append",
+        type=parse_budget_entry,
+        default=[],
+        metavar="NAME=N",
+        help="what the job wants in all (over all its slots), in its study step's names (repeatable)",
+    )
     p.add_argument("--picks", type=int, help="shorthand for --budget picks=N")
     p.add_argument("--epochs", type=int, help="shorthand for --budget epochs=N")
     p.add_argument("--new-job", action="store_true", help="start a new job instead of continuing your unfinished one")
@@ -252,7 +292,9 @@ def register(sub: Any) -> None:
     p = csub.add_parser("status", help="the cell's state: busy, faults, the active slot")
     p.set_defaults(handler=_run(_status))
     clients.append(p)
-    p = csub.add_parser("clear-fault", help="clear the cell's latched fault after a person has checked the cell (operators)")
+    p = csub.add_parser(
+        "clear-fault", help="clear the cell's latched fault after a person has checked the cell (operators)"
+    )
     p.set_defaults(handler=_run(_clear_fault))
     clients.append(p)
     p = csub.add_parser("grant-operator", help="make another user an operator (operators)")

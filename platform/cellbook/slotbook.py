@@ -43,8 +43,19 @@ from cellbook.slots import (
 from cellbook.slotstore import SCHEMA_VERSION
 from cellbook.slotwindows import SlotWindows
 
-__all__ = ["SCHEMA_VERSION", "STATES", "HOLDING", "Booking", "BookingRefused", "JobProgress", "NotFound",
-           "PermissionDenied", "SlotBook", "SlotBookError", "Window"]
+__all__ = [
+    "SCHEMA_VERSION",
+    "STATES",
+    "HOLDING",
+    "Booking",
+    "BookingRefused",
+    "JobProgress",
+    "NotFound",
+    "PermissionDenied",
+    "SlotBook",
+    "SlotBookError",
+    "Window",
+]
 
 
 class SlotBook(SlotRuns, SlotWindows):
@@ -55,20 +66,31 @@ class SlotBook(SlotRuns, SlotWindows):
         if e <= s:
             raise BookingRefused("bad_time", f"the slot's length {length} must be positive")
         if length < self.min_length or length > self.max_length:
-            raise BookingRefused("bad_time", f"the slot's length {length} must lie in [{self.min_length}, {self.max_length}]")
+            raise BookingRefused(
+                "bad_time", f"the slot's length {length} must lie in [{self.min_length}, {self.max_length}]"
+            )
         now = self._now_us()
         if s < now - 60_000_000:
             raise BookingRefused("bad_time", f"the slot starts at {fmt_us(s)}, in the past (now {fmt_us(now)})")
         gap = self._coverage_gap(conn, s, e)
         if gap is not None:
-            raise BookingRefused("outside_window", f"the slot {fmt_us(s)}..{fmt_us(e)} is not inside an availability window "
-                                 f"(uncovered from {fmt_us(gap)}); see the open windows")
+            raise BookingRefused(
+                "outside_window",
+                f"the slot {fmt_us(s)}..{fmt_us(e)} is not inside an availability window "
+                f"(uncovered from {fmt_us(gap)}); see the open windows",
+            )
         q = ",".join("?" * len(HOLDING))
-        clash = conn.execute(f"SELECT * FROM bookings WHERE state IN ({q}) AND start_us < ? AND end_us > ? AND id != ? "
-                             "ORDER BY start_us LIMIT 1", (*HOLDING, e, s, -1 if exclude is None else exclude)).fetchone()
+        clash = conn.execute(
+            f"SELECT * FROM bookings WHERE state IN ({q}) AND start_us < ? AND end_us > ? AND id != ? "
+            "ORDER BY start_us LIMIT 1",
+            (*HOLDING, e, s, -1 if exclude is None else exclude),
+        ).fetchone()
         if clash is not None:
-            raise BookingRefused("overlap", f"the slot {fmt_us(s)}..{fmt_us(e)} overlaps booking {clash['id']} of "
-                                 f"{clash['owner']!r} ({fmt_us(clash['start_us'])}..{fmt_us(clash['end_us'])})")
+            raise BookingRefused(
+                "overlap",
+                f"the slot {fmt_us(s)}..{fmt_us(e)} overlaps booking {clash['id']} of "
+                f"{clash['owner']!r} ({fmt_us(clash['start_us'])}..{fmt_us(clash['end_us'])})",
+            )
 
     def book(
         self,
@@ -102,9 +124,10 @@ class SlotBook(SlotRuns, SlotWindows):
             job = self._job_for(conn, who, study, job_id=job_id, new_job=new_job)
             now = self._now_us()
             cur = conn.execute(
-                "INSERT INTO bookings (owner, study, models, budget, start_us, end_us, state, job_id, note, created_us, "
-                "updated_us) VALUES (?, ?, ?, ?, ?, ?, 'booked', ?, ?, ?, ?)",
-                (who, study, json.dumps(models), json.dumps(budget), s, e, job, note, now, now))
+                "INSERT INTO bookings (owner, study, models, budget, start_us, end_us, state, job_id, note, "
+                "created_us, updated_us) VALUES (?, ?, ?, ?, ?, ?, 'booked', ?, ?, ?, ?)",
+                (who, study, json.dumps(models), json.dumps(budget), s, e, job, note, now, now),
+            )
             self._log(conn, now, who, "book", booking_id=cur.lastrowid, detail=f"{fmt_us(s)}..{fmt_us(e)} job {job}")
             return self._booking(self._get(conn, cur.lastrowid))
 
@@ -122,8 +145,10 @@ class SlotBook(SlotRuns, SlotWindows):
             q = ",".join("?" * len(HOLDING))
             row = conn.execute(
                 f"SELECT job_id FROM bookings b WHERE owner = ? AND study = ? AND state IN ({q}) AND NOT EXISTS "
-                "(SELECT 1 FROM bookings d WHERE d.job_id = b.job_id AND d.state = 'done') ORDER BY created_us DESC LIMIT 1",
-                (who, study, *HOLDING)).fetchone()
+                "(SELECT 1 FROM bookings d WHERE d.job_id = b.job_id AND d.state = 'done') "
+                "ORDER BY created_us DESC LIMIT 1",
+                (who, study, *HOLDING),
+            ).fetchone()
             if row is not None:
                 return row["job_id"]
         return "job-" + uuid.uuid4().hex[:12]
@@ -143,7 +168,9 @@ class SlotBook(SlotRuns, SlotWindows):
             row = self._get(conn, booking_id)
             self._may_manage(conn, row, by, "change")
             if row["state"] != "booked":
-                raise BookingRefused("bad_state", f"booking {booking_id} is {row['state']}; only a booked slot can be changed")
+                raise BookingRefused(
+                    "bad_state", f"booking {booking_id} is {row['state']}; only a booked slot can be changed"
+                )
             s = to_us(start, "start") if start is not None else row["start_us"]
             if length is not None and not isinstance(length, timedelta):
                 raise BookingRefused("bad_time", f"length={length!r}: must be a timedelta")
@@ -154,8 +181,10 @@ class SlotBook(SlotRuns, SlotWindows):
             if models is not None:
                 new_models = json.dumps(check_models(models))
             now = self._now_us()
-            conn.execute("UPDATE bookings SET start_us = ?, end_us = ?, budget = ?, models = ?, updated_us = ? "
-                         "WHERE id = ?", (s, e, new_budget, new_models, now, booking_id))
+            conn.execute(
+                "UPDATE bookings SET start_us = ?, end_us = ?, budget = ?, models = ?, updated_us = ? WHERE id = ?",
+                (s, e, new_budget, new_models, now, booking_id),
+            )
             self._log(conn, now, by, "change", booking_id=booking_id, detail=f"{fmt_us(s)}..{fmt_us(e)}")
             return self._booking(self._get(conn, booking_id))
 
@@ -191,7 +220,10 @@ class SlotBook(SlotRuns, SlotWindows):
         end: datetime | None = None,
     ) -> list[Booking]:
         """Bookings in time order, filtered by owner, study, states and the span they touch."""
-        where, args = ["start_us < ?", "end_us > ?"], [to_us(end, "end") if end else 2**62, to_us(start, "start") if start else -(2**62)]
+        where, args = (
+            ["start_us < ?", "end_us > ?"],
+            [to_us(end, "end") if end else 2**62, to_us(start, "start") if start else -(2**62)],
+        )
         if owner is not None:
             where.append("owner = ?")
             args.append(owner)
@@ -207,7 +239,9 @@ class SlotBook(SlotRuns, SlotWindows):
             args.extend(states)
         conn = self._connect()
         try:
-            rows = conn.execute(f"SELECT * FROM bookings WHERE {' AND '.join(where)} ORDER BY start_us", args).fetchall()
+            rows = conn.execute(
+                f"SELECT * FROM bookings WHERE {' AND '.join(where)} ORDER BY start_us", args
+            ).fetchall()
         finally:
             conn.close()
         return [self._booking(r) for r in rows]
@@ -218,8 +252,9 @@ class SlotBook(SlotRuns, SlotWindows):
         q = ",".join("?" * len(HOLDING))
         conn = self._connect()
         try:
-            row = conn.execute(f"SELECT * FROM bookings WHERE state IN ({q}) AND start_us <= ? AND end_us > ?",
-                               (*HOLDING, t, t)).fetchone()
+            row = conn.execute(
+                f"SELECT * FROM bookings WHERE state IN ({q}) AND start_us <= ? AND end_us > ?", (*HOLDING, t, t)
+            ).fetchone()
         finally:
             conn.close()
         return self._booking(row) if row is not None else None
@@ -250,6 +285,12 @@ class SlotBook(SlotRuns, SlotWindows):
         for r in rows:
             for key, count in json.loads(r["progress"]).items():
                 progress[key] = progress.get(key, 0) + count
-        return JobProgress(job_id=job_id, owner=latest["owner"], study=latest["study"],
-                           budget=json.loads(latest["budget"]), progress=progress,
-                           booking_ids=tuple(r["id"] for r in rows), finished=any(r["state"] == "done" for r in rows))
+        return JobProgress(
+            job_id=job_id,
+            owner=latest["owner"],
+            study=latest["study"],
+            budget=json.loads(latest["budget"]),
+            progress=progress,
+            booking_ids=tuple(r["id"] for r in rows),
+            finished=any(r["state"] == "done" for r in rows),
+        )

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 STATES = ("booked", "running", "interrupted", "done", "cancelled")
 HOLDING = ("booked", "running", "interrupted")  # states whose time is taken
-_EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
+_EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
 
 # Limits of what the book stores, shared by every entry point (the HTTP requests check the same ones):
 # each bounds the book's size or keeps a value inside what SQLite's integers and datetime can hold.
@@ -28,8 +28,8 @@ MAX_QUANTITY = 10_000_000
 """The largest amount of a budget's entry (the paper's evaluation is 25 000 picks per model)."""
 MAX_BUDGET_KEYS = 16
 """Entries of one budget or one slot's progress."""
-TIME_MIN = datetime(2000, 1, 1, tzinfo=timezone.utc)
-TIME_MAX = datetime(2200, 1, 1, tzinfo=timezone.utc)
+TIME_MIN = datetime(2000, 1, 1, tzinfo=UTC)
+TIME_MAX = datetime(2200, 1, 1, tzinfo=UTC)
 """Times the book accepts: far from datetime's limits, so a slot's end (start + length) always exists."""
 MAX_ID = 2**63 - 1
 """The largest row id SQLite holds."""
@@ -118,8 +118,9 @@ def to_us(value: datetime, field: str) -> int:
     if value.tzinfo is None or value.utcoffset() is None:
         raise BookingRefused("bad_time", f"{field}={value.isoformat()}: must be timezone-aware (e.g. UTC)")
     if not TIME_MIN <= value < TIME_MAX:
-        raise BookingRefused("bad_time", f"{field}={value.isoformat()}: must lie from {TIME_MIN.date()} to "
-                             f"{TIME_MAX.date()} (UTC)")
+        raise BookingRefused(
+            "bad_time", f"{field}={value.isoformat()}: must lie from {TIME_MIN.date()} to {TIME_MAX.date()} (UTC)"
+        )
     return (value - _EPOCH) // timedelta(microseconds=1)
 
 
@@ -139,8 +140,9 @@ def _shown(value: Any) -> str:
 
 def check_name(value: Any, field: str) -> str:
     if not isinstance(value, str) or not value.strip() or len(value) > MAX_NAME:
-        raise BookingRefused("bad_request", f"{field}={_shown(value)}: must be a non-empty name of at most "
-                             f"{MAX_NAME} characters")
+        raise BookingRefused(
+            "bad_request", f"{field}={_shown(value)}: must be a non-empty name of at most {MAX_NAME} characters"
+        )
     return value.strip()
 
 
@@ -158,14 +160,18 @@ def check_models(value: Any, field: str = "models") -> list[str]:
 
 def check_quantity(value: Any, field: str) -> int:
     if not isinstance(value, int) or isinstance(value, bool) or not 1 <= value <= MAX_QUANTITY:
-        raise BookingRefused("bad_quantity", f"{field}={_shown(value)}: must be a whole number from 1 to {MAX_QUANTITY}")
+        raise BookingRefused(
+            "bad_quantity", f"{field}={_shown(value)}: must be a whole number from 1 to {MAX_QUANTITY}"
+        )
     return value
 
 
 def _check_counts(value: Any, field: str) -> Mapping[str, Any]:
     if not isinstance(value, Mapping) or len(value) > MAX_BUDGET_KEYS:
-        raise BookingRefused("bad_quantity", f"{field}={_shown(value)}: must be a mapping of at most {MAX_BUDGET_KEYS} "
-                             "names to whole numbers")
+        raise BookingRefused(
+            "bad_quantity",
+            f"{field}={_shown(value)}: must be a mapping of at most {MAX_BUDGET_KEYS} names to whole numbers",
+        )
     for key in value:
         check_name(key, f"{field} key")
     return value
@@ -174,8 +180,10 @@ def _check_counts(value: Any, field: str) -> Mapping[str, Any]:
 def check_budget(value: Any, field: str = "budget") -> dict[str, int]:
     """A job's budget: 1 to ``MAX_BUDGET_KEYS`` names, each with a whole number from 1 to ``MAX_QUANTITY``."""
     if not _check_counts(value, field):
-        raise BookingRefused("bad_quantity", f"{field}={{}}: give how much cell work the job is for, in its step's "
-                             'units (e.g. {"picks": 400})')
+        raise BookingRefused(
+            "bad_quantity",
+            f'{field}={{}}: give how much cell work the job is for, in its step\'s units (e.g. {{"picks": 400}})',
+        )
     return {key.strip(): check_quantity(amount, f"{field}.{key}") for key, amount in value.items()}
 
 
@@ -185,8 +193,9 @@ def check_progress(value: Any, recorded: Mapping[str, int], field: str = "progre
     for key, count in _check_counts(value, field).items():
         before = recorded.get(key, 0)
         if not isinstance(count, int) or isinstance(count, bool) or not before <= count <= MAX_ID:
-            raise BookingRefused("bad_quantity", f"{field}.{key}={_shown(count)}: must be a whole number >= the "
-                                 f"recorded {before}")
+            raise BookingRefused(
+                "bad_quantity", f"{field}.{key}={_shown(count)}: must be a whole number >= the recorded {before}"
+            )
         out[key] = count
     if len(out) > MAX_BUDGET_KEYS:
         raise BookingRefused("bad_quantity", f"{field}: at most {MAX_BUDGET_KEYS} names in all (has {sorted(out)})")

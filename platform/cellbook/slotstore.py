@@ -18,7 +18,7 @@ import json
 import sqlite3
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 from cellbook.slots import MAX_ID, Booking, NotFound, PermissionDenied, SlotBookError, from_us, to_us
@@ -43,8 +43,9 @@ CREATE TABLE IF NOT EXISTS events (
     booking_id INTEGER, window_id INTEGER, detail TEXT NOT NULL DEFAULT '');
 """
 _V1_COLUMNS = ("picks", "epochs", "picks_done", "epochs_done")
-_V2_COLUMNS = ("id, owner, study, models, budget, start_us, end_us, state, job_id, progress, note, created_us, "
-               "updated_us")
+_V2_COLUMNS = (
+    "id, owner, study, models, budget, start_us, end_us, state, job_id, progress, note, created_us, updated_us"
+)
 
 
 def _migrate_v1(conn: sqlite3.Connection) -> None:
@@ -59,9 +60,24 @@ def _migrate_v1(conn: sqlite3.Connection) -> None:
     for r in rows:
         budget = {k: r[k] for k in ("picks", "epochs") if r[k] is not None}
         progress = {f"{k}_done": r[f"{k}_done"] for k in ("picks", "epochs") if r[f"{k}_done"] or r[k] is not None}
-        conn.execute(f"INSERT INTO bookings ({_V2_COLUMNS}) VALUES ({', '.join('?' * 13)})",
-                     (r["id"], r["owner"], r["study"], r["models"], json.dumps(budget), r["start_us"], r["end_us"],
-                      r["state"], r["job_id"], json.dumps(progress), r["note"], r["created_us"], r["updated_us"]))
+        conn.execute(
+            f"INSERT INTO bookings ({_V2_COLUMNS}) VALUES ({', '.join('?' * 13)})",
+            (
+                r["id"],
+                r["owner"],
+                r["study"],
+                r["models"],
+                json.dumps(budget),
+                r["start_us"],
+                r["end_us"],
+                r["state"],
+                r["job_id"],
+                json.dumps(progress),
+                r["note"],
+                r["created_us"],
+                r["updated_us"],
+            ),
+        )
     conn.execute("DROP TABLE bookings_v1")
 
 
@@ -78,7 +94,7 @@ class SlotStore:
         busy_timeout_s: float = 30.0,
     ) -> None:
         self.path = Path(path)
-        self._clock = clock or (lambda: datetime.now(timezone.utc))
+        self._clock = clock or (lambda: datetime.now(UTC))
         self.min_length, self.max_length = min_length, max_length
         self.busy_timeout_s = busy_timeout_s
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -92,7 +108,9 @@ class SlotStore:
                 version = conn.execute("PRAGMA user_version").fetchone()[0]
                 if version > SCHEMA_VERSION:
                     conn.execute("ROLLBACK")
-                    raise SlotBookError(f"{self.path}: slot book schema {version} is newer than this code's {SCHEMA_VERSION}")
+                    raise SlotBookError(
+                        f"{self.path}: slot book schema {version} is newer than this code's {SCHEMA_VERSION}"
+                    )
                 columns = {r["name"] for r in conn.execute("PRAGMA table_info(bookings)")}
                 if version == 1 and set(_V1_COLUMNS) <= columns:
                     _migrate_v1(conn)
@@ -133,10 +151,20 @@ class SlotStore:
         return to_us(now if now is not None else self._clock(), "now")
 
     @staticmethod
-    def _log(conn: sqlite3.Connection, at_us: int, who: str, what: str, *, booking_id: int | None = None,
-             window_id: int | None = None, detail: str = "") -> None:
-        conn.execute("INSERT INTO events (at_us, who, what, booking_id, window_id, detail) VALUES (?, ?, ?, ?, ?, ?)",
-                     (at_us, who, what, booking_id, window_id, detail))
+    def _log(
+        conn: sqlite3.Connection,
+        at_us: int,
+        who: str,
+        what: str,
+        *,
+        booking_id: int | None = None,
+        window_id: int | None = None,
+        detail: str = "",
+    ) -> None:
+        conn.execute(
+            "INSERT INTO events (at_us, who, what, booking_id, window_id, detail) VALUES (?, ?, ?, ?, ?, ?)",
+            (at_us, who, what, booking_id, window_id, detail),
+        )
 
     @staticmethod
     def _is_operator(conn: sqlite3.Connection, name: str) -> bool:
@@ -148,10 +176,21 @@ class SlotStore:
 
     @staticmethod
     def _booking(row: sqlite3.Row) -> Booking:
-        return Booking(id=row["id"], owner=row["owner"], study=row["study"], models=tuple(json.loads(row["models"])),
-                       budget=json.loads(row["budget"]), start=from_us(row["start_us"]), end=from_us(row["end_us"]),
-                       state=row["state"], job_id=row["job_id"], progress=json.loads(row["progress"]),
-                       note=row["note"], created=from_us(row["created_us"]), updated=from_us(row["updated_us"]))
+        return Booking(
+            id=row["id"],
+            owner=row["owner"],
+            study=row["study"],
+            models=tuple(json.loads(row["models"])),
+            budget=json.loads(row["budget"]),
+            start=from_us(row["start_us"]),
+            end=from_us(row["end_us"]),
+            state=row["state"],
+            job_id=row["job_id"],
+            progress=json.loads(row["progress"]),
+            note=row["note"],
+            created=from_us(row["created_us"]),
+            updated=from_us(row["updated_us"]),
+        )
 
     def _get(self, conn: sqlite3.Connection, booking_id: int) -> sqlite3.Row:
         if isinstance(booking_id, bool) or not isinstance(booking_id, int) or not 0 < booking_id <= MAX_ID:
@@ -163,5 +202,7 @@ class SlotStore:
 
     def _may_manage(self, conn: sqlite3.Connection, row: sqlite3.Row, by: str, action: str) -> None:
         if by != row["owner"] and not self._is_operator(conn, by):
-            raise PermissionDenied(f"{by!r} may not {action} booking {row['id']}: it belongs to {row['owner']!r}; "
-                                   "only its owner or an operator may")
+            raise PermissionDenied(
+                f"{by!r} may not {action} booking {row['id']}: it belongs to {row['owner']!r}; "
+                "only its owner or an operator may"
+            )

@@ -9,8 +9,18 @@ from __future__ import annotations
 import sqlite3
 from datetime import datetime
 
-from cellbook.slots import HOLDING, BookingRefused, NotFound, PermissionDenied, Window, check_name, check_text, fmt_us, \
-    from_us, to_us
+from cellbook.slots import (
+    HOLDING,
+    BookingRefused,
+    NotFound,
+    PermissionDenied,
+    Window,
+    check_name,
+    check_text,
+    fmt_us,
+    from_us,
+    to_us,
+)
 from cellbook.slotstore import SlotStore
 
 
@@ -27,7 +37,9 @@ class SlotWindows(SlotStore):
             elif by != name:
                 raise PermissionDenied(f"the book has no operator yet: the first one must grant itself (by={name!r})")
             now = self._now_us()
-            conn.execute("INSERT OR IGNORE INTO operators (name, granted_by, granted_us) VALUES (?, ?, ?)", (name, by, now))
+            conn.execute(
+                "INSERT OR IGNORE INTO operators (name, granted_by, granted_us) VALUES (?, ?, ?)", (name, by, now)
+            )
             self._log(conn, now, by, "grant_operator", detail=name)
 
     def revoke_operator(self, name: str, *, by: str) -> None:
@@ -65,8 +77,10 @@ class SlotWindows(SlotStore):
             now = self._now_us()
             if e <= now:
                 raise BookingRefused("bad_time", f"window end {fmt_us(e)} is in the past")
-            cur = conn.execute("INSERT INTO windows (start_us, end_us, opened_by, note, created_us) VALUES (?, ?, ?, ?, ?)",
-                               (s, e, by, note, now))
+            cur = conn.execute(
+                "INSERT INTO windows (start_us, end_us, opened_by, note, created_us) VALUES (?, ?, ?, ?, ?)",
+                (s, e, by, note, now),
+            )
             self._log(conn, now, by, "open_window", window_id=cur.lastrowid, detail=f"{fmt_us(s)}..{fmt_us(e)}")
             return Window(id=cur.lastrowid, start=from_us(s), end=from_us(e), opened_by=by, note=note)
 
@@ -79,12 +93,17 @@ class SlotWindows(SlotStore):
                 raise NotFound(f"no window {window_id}")
             conn.execute("DELETE FROM windows WHERE id = ?", (window_id,))
             q = ",".join("?" * len(HOLDING))
-            for b in conn.execute(f"SELECT * FROM bookings WHERE state IN ({q}) AND start_us < ? AND end_us > ? AND end_us > ?",
-                                  (*HOLDING, row["end_us"], row["start_us"], self._now_us())).fetchall():
+            for b in conn.execute(
+                f"SELECT * FROM bookings WHERE state IN ({q}) AND start_us < ? AND end_us > ? AND end_us > ?",
+                (*HOLDING, row["end_us"], row["start_us"], self._now_us()),
+            ).fetchall():
                 gap = self._coverage_gap(conn, max(b["start_us"], self._now_us()), b["end_us"])
                 if gap is not None:
-                    raise BookingRefused("window_in_use", f"window {window_id} is needed by booking {b['id']} of "
-                                         f"{b['owner']!r} ({fmt_us(b['start_us'])}..{fmt_us(b['end_us'])}); cancel or move it first")
+                    raise BookingRefused(
+                        "window_in_use",
+                        f"window {window_id} is needed by booking {b['id']} of "
+                        f"{b['owner']!r} ({fmt_us(b['start_us'])}..{fmt_us(b['end_us'])}); cancel or move it first",
+                    )
             self._log(conn, self._now_us(), by, "close_window", window_id=window_id)
 
     def windows(self, *, start: datetime | None = None, end: datetime | None = None) -> list[Window]:
@@ -92,18 +111,29 @@ class SlotWindows(SlotStore):
         e = to_us(end, "end") if end else 2**62
         conn = self._connect()
         try:
-            rows = conn.execute("SELECT * FROM windows WHERE start_us < ? AND end_us > ? ORDER BY start_us", (e, s)).fetchall()
+            rows = conn.execute(
+                "SELECT * FROM windows WHERE start_us < ? AND end_us > ? ORDER BY start_us", (e, s)
+            ).fetchall()
         finally:
             conn.close()
-        return [Window(id=r["id"], start=from_us(r["start_us"]), end=from_us(r["end_us"]), opened_by=r["opened_by"], note=r["note"])
-                for r in rows]
+        return [
+            Window(
+                id=r["id"],
+                start=from_us(r["start_us"]),
+                end=from_us(r["end_us"]),
+                opened_by=r["opened_by"],
+                note=r["note"],
+            )
+            for r in rows
+        ]
 
     @staticmethod
     def _coverage_gap(conn: sqlite3.Connection, s: int, e: int) -> int | None:
         """First instant of [s, e) that no window covers, or None (windows may overlap or adjoin)."""
         cursor = s
-        for w in conn.execute("SELECT start_us, end_us FROM windows WHERE start_us < ? AND end_us > ? ORDER BY start_us",
-                              (e, s)):
+        for w in conn.execute(
+            "SELECT start_us, end_us FROM windows WHERE start_us < ? AND end_us > ? ORDER BY start_us", (e, s)
+        ):
             if w["start_us"] > cursor:
                 return cursor
             cursor = max(cursor, w["end_us"])
