@@ -8,8 +8,9 @@ in-memory ctx. Nothing here imports ray or mlflow.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping
+from contextlib import AbstractContextManager
 from pathlib import Path
-from typing import Any, ContextManager, Protocol, TypeVar, runtime_checkable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -112,14 +113,21 @@ class StepContext(Protocol):
         ``ValueError`` naming ``field`` and the value where it names no model."""
         ...
 
-    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None = None,
-            on_done: Callable[[T, R], None] | None = None) -> list[R]:
+    def map(
+        self,
+        fn: Callable[[T], R],
+        items: Iterable[T],
+        *,
+        num_workers: int | None = None,
+        on_done: Callable[[T, R], None] | None = None,
+    ) -> list[R]:
         """Apply a picklable ``fn`` to every item, possibly in parallel on a pool; results in item order.
         ``on_done(item, result)`` runs in the step's process as each item finishes (to count progress)."""
         ...
 
-    def serve(self, factory: Callable[[], Callable[[list], list]], *, max_batch: int = 64,
-              max_wait_ms: float = 2.0) -> ContextManager[Callable[[list], list]]:
+    def serve(
+        self, factory: Callable[[], Callable[[list], list]], *, max_batch: int = 64, max_wait_ms: float = 2.0
+    ) -> AbstractContextManager[Callable[[list], list]]:
         """A batching service for the duration of a ``with`` block: one process builds ``fn = factory()``
         once (on the trial's GPUs, if it has any) and answers the picklable handle it yields,
         ``handle(items) -> results``, from any process of the trial's pool, calling ``fn`` on the items

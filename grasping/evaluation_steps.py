@@ -71,9 +71,15 @@ def bank_states(
     path = write_bank(ctx.workdir / BANK_FILE, states, config=scale.sim, seed=seed, labeller=labeller)
     ctx.log_artifact(path)
     blocks = [len(s.blocks) for s in states]
-    result = {"n_states": len(states), "episodes": len({s.episode for s in states}),
-              "full_bins": sum(1 for s in states if s.pick == 0), "mean_blocks": float(np.mean(blocks)),
-              "min_blocks": int(min(blocks)), "max_blocks": int(max(blocks)), "sim_fingerprint": sim_fingerprint(scale.sim)}
+    result = {
+        "n_states": len(states),
+        "episodes": len({s.episode for s in states}),
+        "full_bins": sum(1 for s in states if s.pick == 0),
+        "mean_blocks": float(np.mean(blocks)),
+        "min_blocks": int(min(blocks)),
+        "max_blocks": int(max(blocks)),
+        "sim_fingerprint": sim_fingerprint(scale.sim),
+    }
     ctx.log_metrics({k: float(v) for k, v in result.items() if not isinstance(v, str)})
     return result
 
@@ -117,9 +123,15 @@ def evaluate_in_sim(
     trial's GPUs (``ctx.serve``) instead of each running the models (``"local"``); the same grasps.
     Every pick is logged as a row of ``outcomes.parquet``."""
     scale = _begin(ctx)
-    problem = evaluation_problem(mode=mode, picks=picks, models=models, record_episodes=record_episodes,
-                                 inference=inference, proxy_protocols=proxy_protocols,
-                                 proxy_statistics=proxy_statistics)
+    problem = evaluation_problem(
+        mode=mode,
+        picks=picks,
+        models=models,
+        record_episodes=record_episodes,
+        inference=inference,
+        proxy_protocols=proxy_protocols,
+        proxy_statistics=proxy_statistics,
+    )
     if problem:
         raise ValueError(f"evaluate_in_sim {problem[0]}: {problem[1]}")
     model_bytes, trained = {}, {}
@@ -128,27 +140,59 @@ def evaluate_in_sim(
         path = up.artifact(MODEL_FILE)
         meta = read_model_file(path).get("meta", {})
         if meta.get("scale", scale.name) != scale.name:
-            raise ValueError(f"evaluate_in_sim models: {name!r} was trained at scale {meta.get('scale')!r}; "
-                             f"this evaluation runs at {scale.name!r}")
+            raise ValueError(
+                f"evaluate_in_sim models: {name!r} was trained at scale {meta.get('scale')!r}; "
+                f"this evaluation runs at {scale.name!r}"
+            )
         model_bytes[name] = path.read_bytes()
     proxy = ctx.upstream("proxy").artifact(MODEL_FILE).read_bytes() if score_with_proxy else None
     states = _banked_states(ctx, bank=bank, scale=scale, picks=picks) if mode == "bank" else None
     # One thread per actor: every pool actor holds one CPU (the in-process case runs on one as well).
-    setup = EvalSetup(sim=scale.sim, seed=_seed(ctx, 50), n_angles=scale.n_angles,
-                      n_angles_deploy=scale.n_angles_deploy, models=model_bytes, proxy=proxy, threads=1,
-                      chunk_size=deploy_chunk(device="cpu", image_px=scale.sim.image_px))
+    setup = EvalSetup(
+        sim=scale.sim,
+        seed=_seed(ctx, 50),
+        n_angles=scale.n_angles,
+        n_angles_deploy=scale.n_angles_deploy,
+        models=model_bytes,
+        proxy=proxy,
+        threads=1,
+        chunk_size=deploy_chunk(device="cpu", image_px=scale.sim.image_px),
+    )
     if inference == "served":
-        factory = functools.partial(BatchScorer, models=model_bytes, workspace=scale.sim.workspace,
-                                    n_angles=scale.n_angles, n_angles_deploy=scale.n_angles_deploy)
+        factory = functools.partial(
+            BatchScorer,
+            models=model_bytes,
+            workspace=scale.sim.workspace,
+            n_angles=scale.n_angles,
+            n_angles_deploy=scale.n_angles_deploy,
+        )
         with ctx.serve(factory) as served:
             # the actors keep only the models' names: the service holds the networks
             setup = dataclasses.replace(setup, served=served, models={name: b"" for name in model_bytes})
-            return _evaluate(ctx, setup, mode=mode, picks=picks, states=states, record_episodes=record_episodes,
-                             score_with_proxy=score_with_proxy, pairs=pairs, trained=trained,
-                             proxy=(proxy_protocols, proxy_statistics))
-    return _evaluate(ctx, setup, mode=mode, picks=picks, states=states, record_episodes=record_episodes,
-                     score_with_proxy=score_with_proxy, pairs=pairs, trained=trained,
-                     proxy=(proxy_protocols, proxy_statistics))
+            return _evaluate(
+                ctx,
+                setup,
+                mode=mode,
+                picks=picks,
+                states=states,
+                record_episodes=record_episodes,
+                score_with_proxy=score_with_proxy,
+                pairs=pairs,
+                trained=trained,
+                proxy=(proxy_protocols, proxy_statistics),
+            )
+    return _evaluate(
+        ctx,
+        setup,
+        mode=mode,
+        picks=picks,
+        states=states,
+        record_episodes=record_episodes,
+        score_with_proxy=score_with_proxy,
+        pairs=pairs,
+        trained=trained,
+        proxy=(proxy_protocols, proxy_statistics),
+    )
 
 
 def _models(ctx: StepContext, models: tuple[str, ...] | list[str]) -> dict[str, Any]:
@@ -183,22 +227,35 @@ def _banked_states(ctx: StepContext, *, bank: str, scale: Scale, picks: int | No
     """The bank stage's states (its first ``picks``), refused when built in another cell than this scale's."""
     stored = read_bank(ctx.upstream(bank).artifact(BANK_FILE))
     if stored.sim_fingerprint != sim_fingerprint(scale.sim):
-        raise ValueError(f"evaluate_in_sim bank: the bank of stage {bank!r} ({stored.path}) was built in another "
-                         f"cell (sim config {stored.sim_fingerprint}) than this {scale.name!r} evaluation's "
-                         f"({sim_fingerprint(scale.sim)})")
+        raise ValueError(
+            f"evaluate_in_sim bank: the bank of stage {bank!r} ({stored.path}) was built in another "
+            f"cell (sim config {stored.sim_fingerprint}) than this {scale.name!r} evaluation's "
+            f"({sim_fingerprint(scale.sim)})"
+        )
     return list(stored.states[: picks or len(stored.states)])
 
 
-def _evaluate(ctx: StepContext, setup: EvalSetup, *, mode: str, picks: int | None, states: list[BankState] | None,
-              record_episodes: int, score_with_proxy: bool, pairs: list[list[str]] | None,
-              trained: dict[str, Any], proxy: tuple[Sequence[str], Sequence[str]]) -> dict[str, Any]:
+def _evaluate(
+    ctx: StepContext,
+    setup: EvalSetup,
+    *,
+    mode: str,
+    picks: int | None,
+    states: list[BankState] | None,
+    record_episodes: int,
+    score_with_proxy: bool,
+    pairs: list[list[str]] | None,
+    trained: dict[str, Any],
+    proxy: tuple[Sequence[str], Sequence[str]],
+) -> dict[str, Any]:
     started = time.perf_counter()
     per_model = int(picks) if mode == "episodes" else len(states or [])
     # Each finished job's picks count towards the trial's progress while the pool still works.
     map_fn = functools.partial(ctx.map, on_done=PickMeter(ctx, total=per_model * len(setup.models)))
     if mode == "episodes":
-        by_model, recordings, jobs = run_episodes(setup=setup, picks=int(picks), map_fn=map_fn,
-                                                  record_episodes=record_episodes)
+        by_model, recordings, jobs = run_episodes(
+            setup=setup, picks=int(picks), map_fn=map_fn, record_episodes=record_episodes
+        )
         for (name, episode), blob in sorted(recordings.items()):
             path = ctx.workdir / "episodes" / f"{name}-episode{episode:03d}.rrd"
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -207,10 +264,18 @@ def _evaluate(ctx: StepContext, setup: EvalSetup, *, mode: str, picks: int | Non
     else:
         by_model, jobs = run_bank(setup=setup, states=states or [], map_fn=map_fn)
     wall = time.perf_counter() - started
-    return report_evaluation(ctx, mode=mode, by_model=by_model, jobs=jobs, wall_s=wall,
-                             score_with_proxy=score_with_proxy,
-                             compare=None if pairs is None else [(str(a), str(b)) for a, b in pairs],
-                             trained=trained, proxy_protocols=proxy[0], proxy_statistics=proxy[1])
+    return report_evaluation(
+        ctx,
+        mode=mode,
+        by_model=by_model,
+        jobs=jobs,
+        wall_s=wall,
+        score_with_proxy=score_with_proxy,
+        compare=None if pairs is None else [(str(a), str(b)) for a, b in pairs],
+        trained=trained,
+        proxy_protocols=proxy[0],
+        proxy_statistics=proxy[1],
+    )
 
 
 class PickMeter:
@@ -237,13 +302,13 @@ trial runs: ``ctx.registered_model``), rather than a stage."""
 def registered_label(model: str) -> str:
     """How an evaluation names ``models:/NAME@ALIAS`` in its metrics and ``pairs``: ``NAME:ALIAS``, the alias
     in the characters MLflow allows it (``.`` as ``_``: ``label_fraction-student:f0_2``)."""
-    name, _, alias = model[len(REGISTERED_PREFIX):].rpartition("@")
+    name, _, alias = model[len(REGISTERED_PREFIX) :].rpartition("@")
     return f"{name}:{_NOT_ALIAS.sub('_', alias)}"
 
 
 def _registered_problem(model: str) -> str | None:
     """Why a ``models:/`` entry is not ``models:/NAME@ALIAS``, or None."""
-    name, at, alias = model[len(REGISTERED_PREFIX):].rpartition("@")
+    name, at, alias = model[len(REGISTERED_PREFIX) :].rpartition("@")
     if at and name and alias:
         return None
     return f"{model!r}: a registered model is named models:/NAME@ALIAS, e.g. models:/label_fraction-student@f0.2"
@@ -265,8 +330,9 @@ def _label_value(value: Any) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
-def _pair_problem(name: Any, *, models: list[str], gather: tuple[str, ...], grids: Mapping[str, Mapping[str, list]]
-                  ) -> str | None:
+def _pair_problem(
+    name: Any, *, models: list[str], gather: tuple[str, ...], grids: Mapping[str, Mapping[str, list]]
+) -> str | None:
     """Why ``name`` is not a model of this evaluation (a needed model stage, or ``stage:param:value...`` of a
     gathered one with values of its grid), or None."""
     if not isinstance(name, str):
@@ -290,9 +356,16 @@ def _pair_problem(name: Any, *, models: list[str], gather: tuple[str, ...], grid
     return None
 
 
-def check_stage(*, step: str, params: Mapping[str, Any], grid: Mapping[str, list], needs: Mapping[str, str],
-                cpus: float, gather: tuple[str, ...] = (), grids: Mapping[str, Mapping[str, list]] | None = None,
-                ) -> tuple[str, str] | None:
+def check_stage(
+    *,
+    step: str,
+    params: Mapping[str, Any],
+    grid: Mapping[str, list],
+    needs: Mapping[str, str],
+    cpus: float,
+    gather: tuple[str, ...] = (),
+    grids: Mapping[str, Mapping[str, list]] | None = None,
+) -> tuple[str, str] | None:
     """What ``evaluate_in_sim`` would refuse beyond its signature (combinations of its parameters, the
     models its upstream stages hold), found when the study file loads (the platform calls this for every
     stage of this module): the field and what is allowed, or None."""
@@ -303,13 +376,23 @@ def check_stage(*, step: str, params: Mapping[str, Any], grid: Mapping[str, list
             for models_at, models in _values(params, grid, "models", ["teacher", "student"]):
                 for rec_at, record in _values(params, grid, "record_episodes", 1):
                     for inf_at, inference in _values(params, grid, "inference", "local"):
-                        problem = evaluation_problem(mode=mode, picks=picks, models=models, record_episodes=record,
-                                                     inference=inference,
-                                                     proxy_protocols=params.get("proxy_protocols", list(PROXY_PROTOCOLS)),
-                                                     proxy_statistics=params.get("proxy_statistics", list(PROXY_STATISTICS)))
+                        problem = evaluation_problem(
+                            mode=mode,
+                            picks=picks,
+                            models=models,
+                            record_episodes=record,
+                            inference=inference,
+                            proxy_protocols=params.get("proxy_protocols", list(PROXY_PROTOCOLS)),
+                            proxy_statistics=params.get("proxy_statistics", list(PROXY_STATISTICS)),
+                        )
                         if problem:
-                            at = {"mode": mode_at, "picks": picks_at, "models": models_at,
-                                  "record_episodes": rec_at, "inference": inf_at}.get(problem[0], f"params.{problem[0]}")
+                            at = {
+                                "mode": mode_at,
+                                "picks": picks_at,
+                                "models": models_at,
+                                "record_episodes": rec_at,
+                                "inference": inf_at,
+                            }.get(problem[0], f"params.{problem[0]}")
                             return at, problem[1]
                 for i, model in enumerate(models):
                     if isinstance(model, str) and model.startswith(REGISTERED_PREFIX):
@@ -318,11 +401,14 @@ def check_stage(*, step: str, params: Mapping[str, Any], grid: Mapping[str, list
                             return f"{models_at}.{i}", problem
                         continue
                     if model not in needs:
-                        return f"{models_at}.{i}", (f"model {model!r} is not a stage this one needs; needs: "
-                                                    f"{', '.join(needs) or 'none'}")
+                        return f"{models_at}.{i}", (
+                            f"model {model!r} is not a stage this one needs; needs: {', '.join(needs) or 'none'}"
+                        )
                     if needs[model].rpartition(":")[2] not in MODEL_STEPS:
-                        return f"{models_at}.{i}", (f"stage {model!r} runs {needs[model]}, which holds no model; "
-                                                    f"a model comes from {', '.join(MODEL_STEPS)}")
+                        return f"{models_at}.{i}", (
+                            f"stage {model!r} runs {needs[model]}, which holds no model; "
+                            f"a model comes from {', '.join(MODEL_STEPS)}"
+                        )
                 for pairs_at, listed in _values(params, grid, "pairs", None):
                     if listed is None:
                         continue
@@ -330,15 +416,16 @@ def check_stage(*, step: str, params: Mapping[str, Any], grid: Mapping[str, list
                         return pairs_at, f"{listed!r}: must be a list of [first, second] model names"
                     for i, pair in enumerate(listed):
                         for j, name in enumerate(pair):
-                            problem = _pair_problem(name, models=list(models), gather=tuple(gather),
-                                                    grids=grids or {})
+                            problem = _pair_problem(name, models=list(models), gather=tuple(gather), grids=grids or {})
                             if problem:
                                 return f"{pairs_at}.{i}.{j}", problem
             if mode == "bank":
                 for bank_at, bank in _values(params, grid, "bank", "bank"):
                     if bank not in needs or needs[bank].rpartition(":")[2] != "bank_states":
-                        return bank_at, (f"bank mode reads the bank of stage {bank!r}, which must be a needed "
-                                         f"stage running grasping.studies:bank_states")
+                        return bank_at, (
+                            f"bank mode reads the bank of stage {bank!r}, which must be a needed "
+                            f"stage running grasping.studies:bank_states"
+                        )
     for where, proxy in _values(params, grid, "score_with_proxy", False):
         if proxy and "proxy" not in needs:
             return where, "score_with_proxy needs the proxy stage in needs"

@@ -45,9 +45,7 @@ class Scale:
         if self.name not in SCALES:
             raise ValueError(f"Scale.name={self.name!r}: must be one of {', '.join(SCALES)}")
         if self.n_angles % self.n_angles_deploy:
-            raise ValueError(
-                f"Scale.n_angles_deploy={self.n_angles_deploy}: must divide n_angles={self.n_angles}"
-            )
+            raise ValueError(f"Scale.n_angles_deploy={self.n_angles_deploy}: must divide n_angles={self.n_angles}")
 
 
 CPU_STUDENT_EPOCHS = 2

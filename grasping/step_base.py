@@ -54,8 +54,10 @@ class _Declared:
         if name.startswith("_"):  # not a part (and, while unpickling, before __init__ has run)
             raise AttributeError(name)
         if name in SCALE_PARTS and name != "name" and name not in self._parts:
-            raise AttributeError(f"{self._step} reads scale part {name!r}, which its @reads does not declare "
-                                 f"({', '.join(sorted(self._parts))}): declare it, so that its trial keys cover it")
+            raise AttributeError(
+                f"{self._step} reads scale part {name!r}, which its @reads does not declare "
+                f"({', '.join(sorted(self._parts))}): declare it, so that its trial keys cover it"
+            )
         return getattr(self._scale, name)
 
 

@@ -55,7 +55,16 @@ from grasping.learning.training import (
 from grasping.live_training import LiveTraining
 from grasping.model_card import log_network
 from grasping.presets import SCALES, Scale, scale as scale_named
-from grasping.step_base import MODEL_FILE, Count, Fraction, Replicate, begin as _begin, derived_seed as _seed, inputs, reads
+from grasping.step_base import (
+    MODEL_FILE,
+    Count,
+    Fraction,
+    Replicate,
+    begin as _begin,
+    derived_seed as _seed,
+    inputs,
+    reads,
+)
 
 SPLITS = {"train": 0.8, "val": 0.1, "test": 0.1}
 LABEL_SCORES = "label_scores.npy"
@@ -92,7 +101,7 @@ def _read_settings(scale: str, step: str) -> dict[str, Any]:
     return content
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def scale_fingerprint(scale: str, step: str) -> str:
     """Hash of what the named scale sets for ``step`` (sim, networks, training, augmentation): the
     platform puts it in the step's trial keys, so re-sizing a preset never reuses runs of the old one."""
@@ -195,12 +204,20 @@ def train_affordance(ctx: StepContext, *, epochs: Count | None = None) -> dict[s
     """Algorithm 3: the affordance proxy on all robot experience (human-chosen and exploring picks)."""
     scale = _begin(ctx)
     table, splits = _dataset(ctx)
-    train = GraspDataset(_part(table, splits, "train"), n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 10))
+    train = GraspDataset(
+        _part(table, splits, "train"), n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 10)
+    )
     val = GraspDataset(_part(table, splits, "val"), n_angles=scale.n_angles, augment=None, seed=0)
     live = LiveTraining(ctx)  # epochs, step losses, progress and system metrics as it trains
     model, history = train_proxy(
-        train, val_ds=val, net_config=scale.proxy_net, train_config=_train_config(scale.proxy_train, epochs),
-        seed=_seed(ctx, 11), checkpoint_dir=ctx.checkpoint_dir, progress=False, hooks=live.hooks,
+        train,
+        val_ds=val,
+        net_config=scale.proxy_net,
+        train_config=_train_config(scale.proxy_train, epochs),
+        seed=_seed(ctx, 11),
+        checkpoint_dir=ctx.checkpoint_dir,
+        progress=False,
+        hooks=live.hooks,
     )
     live.finish(history)
     _save(ctx, model, role="proxy", meta={"scale": scale.name})
@@ -218,8 +235,15 @@ def train_affordance(ctx: StepContext, *, epochs: Count | None = None) -> dict[s
 def _grasp_result(history: list[dict[str, float]], n_train: int, *, role: str) -> dict[str, Any]:
     """The last epoch's judged metrics, and the role the model plays (what the report groups by)."""
     last = history[-1]
-    keys = ("proxy_success_rate_ema", "proxy_success_rate", "entropy", "top5_rate", "val_loss",
-            "teacher_angle_proxy_success_rate_ema", "teacher_angle_proxy_success_rate")
+    keys = (
+        "proxy_success_rate_ema",
+        "proxy_success_rate",
+        "entropy",
+        "top5_rate",
+        "val_loss",
+        "teacher_angle_proxy_success_rate_ema",
+        "teacher_angle_proxy_success_rate",
+    )
     out = {k: float(last[k]) for k in keys if k in last}
     out["n_train"] = n_train
     out["role"] = role
@@ -245,9 +269,15 @@ def train_teacher(
     proxy = load_model(ctx.upstream("proxy").artifact(MODEL_FILE))
     live = LiveTraining(ctx)  # epochs, step losses, progress and system metrics as it trains
     model, history = fit_teacher(
-        train, val_ds=val, proxy=proxy, net_config=scale.grasp_net,
-        train_config=_train_config(scale.grasp_train, epochs), seed=_seed(ctx, 22, *salt),
-        checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
+        train,
+        val_ds=val,
+        proxy=proxy,
+        net_config=scale.grasp_net,
+        train_config=_train_config(scale.grasp_train, epochs),
+        seed=_seed(ctx, 22, *salt),
+        checkpoint_dir=ctx.checkpoint_dir,
+        progress=False,
+        allowed_mask=scale.sim.workspace.graspable_mask(),
         hooks=live.hooks,
     )
     live.finish(history)
@@ -257,8 +287,9 @@ def train_teacher(
 
 @inputs("data", "teacher")
 @reads("sim", "grasp_train", "n_angles")
-def pseudo_label(ctx: StepContext, *, angles_sampled: Count = 16, top_n: Count = 1,
-                 engine: Engine = "auto") -> dict[str, Any]:
+def pseudo_label(
+    ctx: StepContext, *, angles_sampled: Count = 16, top_n: Count = 1, engine: Engine = "auto"
+) -> dict[str, Any]:
     """Algorithm 2, first half: the teacher labels every training scene (labelled and unlabelled alike)
     with its argmax over ``angles_sampled`` angles of the 64 grid, ``top_n`` grasps per scene.
 
@@ -273,18 +304,22 @@ def pseudo_label(ctx: StepContext, *, angles_sampled: Count = 16, top_n: Count =
 
 @inputs("data", "teacher")
 @reads("sim", "grasp_train", "n_angles")
-def label_sets(ctx: StepContext, *, angle_counts: Annotated[list[Count], MinLen(1)], top_n: Count = 1,
-               engine: Engine = "auto") -> dict[str, Any]:
+def label_sets(
+    ctx: StepContext, *, angle_counts: Annotated[list[Count], MinLen(1)], top_n: Count = 1, engine: Engine = "auto"
+) -> dict[str, Any]:
     """``pseudo_label`` for several angle counts K at once, up to ``top_n`` grasps each, from one teacher
     pass at the largest K: a scene's K angles are the first K of one draw, so each K's labels are the
     ones its own ``pseudo_label`` trial would give. ``select_pseudo_labels`` takes one K and n <= top_n
     out of it; the angles and top-n studies label once instead of once per value."""
     scale = _begin(ctx)
     if max(angle_counts) > scale.n_angles:  # the scale's grid: the signature cannot know it
-        raise ValueError(f"label_sets angle_counts={angle_counts!r}: at most the {scale.n_angles} angles of "
-                         f"scale {scale.name!r}")
+        raise ValueError(
+            f"label_sets angle_counts={angle_counts!r}: at most the {scale.n_angles} angles of scale {scale.name!r}"
+        )
     cols, scenes, used = _label_pass(ctx, scale, angle_counts=angle_counts, top_n=top_n, engine=engine)
-    np.savez_compressed(ctx.workdir / LABEL_SETS, **{k: (v.astype(str) if k == "scene_id" else v) for k, v in cols.items()})
+    np.savez_compressed(
+        ctx.workdir / LABEL_SETS, **{k: (v.astype(str) if k == "scene_id" else v) for k, v in cols.items()}
+    )
     ctx.log_artifact(ctx.workdir / LABEL_SETS)
     return {"n_scenes": len(scenes), "n_labels": len(cols["rank"]), "engine": used}
 
@@ -298,47 +333,69 @@ def select_pseudo_labels(ctx: StepContext, *, angles_sampled: Count = 16, top_n:
     upstream = ctx.upstream("label_sets")
     counts, most = list(upstream.params.get("angle_counts", [])), int(upstream.params.get("top_n", 1))
     if angles_sampled not in counts or not 1 <= top_n <= most:
-        raise ValueError(f"select_pseudo_labels angles_sampled={angles_sampled}, top_n={top_n}: stage "
-                         f"{upstream.stage!r} labelled angle counts {counts} with top_n up to {most}")
+        raise ValueError(
+            f"select_pseudo_labels angles_sampled={angles_sampled}, top_n={top_n}: stage "
+            f"{upstream.stage!r} labelled angle counts {counts} with top_n up to {most}"
+        )
     with np.load(upstream.artifact(LABEL_SETS), allow_pickle=False) as stored:
         cols = {name: stored[name] for name in stored.files}
     table, splits = _dataset(ctx)
     chosen = select_labels(cols, angles_sampled=angles_sampled, top_n=top_n)
-    return {**_write_pseudo_labels(ctx, scale, _part(table, splits, "train"), chosen),
-            "engine": upstream.result.get("engine", "")}
+    return {
+        **_write_pseudo_labels(ctx, scale, _part(table, splits, "train"), chosen),
+        "engine": upstream.result.get("engine", ""),
+    }
 
 
-def _label_pass(ctx: StepContext, scale: Scale, *, angle_counts: list[int], top_n: int,
-                engine: str) -> tuple[dict[str, np.ndarray], GraspTable, str]:
+def _label_pass(
+    ctx: StepContext, scale: Scale, *, angle_counts: list[int], top_n: int, engine: str
+) -> tuple[dict[str, np.ndarray], GraspTable, str]:
     """One teacher pass over every training scene: the label columns of every K, the scenes, the engine."""
     table, splits = _dataset(ctx)
     scenes = _part(table, splits, "train")
     use_ray = engine == "ray_data" or (engine == "auto" and len(scenes) >= RAY_DATA_MIN_SCENES)
     labeller = {
         "model_path": str(ctx.upstream("teacher").artifact(MODEL_FILE)),
-        "height": scenes.height, "width": scenes.width, "angle_counts": [int(k) for k in angle_counts],
-        "top_n": top_n, "n_angles": scale.n_angles, "ban_radius_px": scale.grasp_train.ban_radius_px(scenes.width),
-        "seed": _seed(ctx, 30), "batch_size": scale.grasp_train.eval_batch_size, "chunk_size": LABEL_CHUNK_IMAGES,
-        "scene_ids": sorted(splits["train"]), "allowed_mask": scale.sim.workspace.graspable_mask().tolist(),
+        "height": scenes.height,
+        "width": scenes.width,
+        "angle_counts": [int(k) for k in angle_counts],
+        "top_n": top_n,
+        "n_angles": scale.n_angles,
+        "ban_radius_px": scale.grasp_train.ban_radius_px(scenes.width),
+        "seed": _seed(ctx, 30),
+        "batch_size": scale.grasp_train.eval_batch_size,
+        "chunk_size": LABEL_CHUNK_IMAGES,
+        "scene_ids": sorted(splits["train"]),
+        "allowed_mask": scale.sim.workspace.graspable_mask().tolist(),
         # A pool's workers share the trial's CPUs one each; inline, the trial's process takes them all.
         "threads": 1 if use_ray else max(1, int(ctx.cpus)),
     }
     dataset_dir = ctx.upstream("data").artifact("dataset")
     if use_ray:
-        parts = ctx.map_batches(TeacherBatchLabeller, dataset=dataset_dir, fn_kwargs=labeller,
-                                columns=list(INPUT_COLUMNS), rows_per_batch=64)
+        parts = ctx.map_batches(
+            TeacherBatchLabeller,
+            dataset=dataset_dir,
+            fn_kwargs=labeller,
+            columns=list(INPUT_COLUMNS),
+            rows_per_batch=64,
+        )
     else:
         parts = label_dataset_inline(dataset_dir, **labeller)
     return concat_columns(parts), scenes, "ray_data" if use_ray else "inline"
 
 
-def _write_pseudo_labels(ctx: StepContext, scale: Scale, scenes: GraspTable, cols: dict[str, np.ndarray]) -> dict[str, Any]:
+def _write_pseudo_labels(
+    ctx: StepContext, scale: Scale, scenes: GraspTable, cols: dict[str, np.ndarray]
+) -> dict[str, Any]:
     """One label set on ``scenes`` as the ``labels`` dataset artifact and its teacher scores; the result."""
     row_of = {str(scene): i for i, scene in enumerate(scenes.scene_id)}
     index = np.array([row_of[str(scene)] for scene in cols["scene_id"]], dtype=np.int64)
     labelled = scenes.subset(index).with_labels(
-        rows=cols["row"].astype(np.int64), cols=cols["col"].astype(np.int64),
-        angles=cols["angle_index"].astype(np.int64), success=True, source="teacher",
+        rows=cols["row"].astype(np.int64),
+        cols=cols["col"].astype(np.int64),
+        angles=cols["angle_index"].astype(np.int64),
+        success=True,
+        source="teacher",
     )
     out = ctx.workdir / "labels"
     write_dataset(out, labelled, workspace=scenes.workspace, n_angles=scale.n_angles)
@@ -356,8 +413,14 @@ def _write_pseudo_labels(ctx: StepContext, scale: Scale, scenes: GraspTable, col
 
 @inputs("data", "pseudo_labels", "proxy", optional=("teacher",))
 @reads("sim", "grasp_net", "student_train", "augment", "n_angles", via_inputs=("grasp_train",))
-def train_student(ctx: StepContext, *, epochs: Count | None = None, weighting: Weighting = "uniform",
-                  label_draw: LabelDraw = "all", replicate: Replicate = 0) -> dict[str, Any]:
+def train_student(
+    ctx: StepContext,
+    *,
+    epochs: Count | None = None,
+    weighting: Weighting = "uniform",
+    label_draw: LabelDraw = "all",
+    replicate: Replicate = 0,
+) -> dict[str, Any]:
     """Algorithm 2, second half: a fresh network trained exactly as the teacher on the pseudo-labels,
     judged by the proxy on the same validation scenes as the teacher.
 
@@ -394,18 +457,33 @@ def train_student(ctx: StepContext, *, epochs: Count | None = None, weighting: W
         teacher = None
     if teacher is not None:
         at_teacher = GraspDataset(
-            _at_teacher_angles(ctx, scale, val_table, teacher_path=teacher.artifact(MODEL_FILE),
-                               angles_sampled=int(upstream.params.get("angles_sampled", 16)),
-                               top_n=int(upstream.params.get("top_n", 1))),
-            n_angles=scale.n_angles, augment=None, seed=0)
+            _at_teacher_angles(
+                ctx,
+                scale,
+                val_table,
+                teacher_path=teacher.artifact(MODEL_FILE),
+                angles_sampled=int(upstream.params.get("angles_sampled", 16)),
+                top_n=int(upstream.params.get("top_n", 1)),
+            ),
+            n_angles=scale.n_angles,
+            augment=None,
+            seed=0,
+        )
     proxy = load_model(ctx.upstream("proxy").artifact(MODEL_FILE))
     live = LiveTraining(ctx)  # epochs, step losses, progress and system metrics as it trains
     model, history = fit_student(
-        train, val_ds=val, proxy=proxy, net_config=scale.grasp_net,
-        train_config=_train_config(scale.student_train, epochs), seed=_seed(ctx, 41, *salt),
-        checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
+        train,
+        val_ds=val,
+        proxy=proxy,
+        net_config=scale.grasp_net,
+        train_config=_train_config(scale.student_train, epochs),
+        seed=_seed(ctx, 41, *salt),
+        checkpoint_dir=ctx.checkpoint_dir,
+        progress=False,
+        allowed_mask=scale.sim.workspace.graspable_mask(),
         hooks=live.hooks,
-        sample_weights=weights, groups=list(labels.scene_id) if label_draw == "one_per_scene" else None,
+        sample_weights=weights,
+        groups=list(labels.scene_id) if label_draw == "one_per_scene" else None,
         teacher_angle_ds=at_teacher,
     )
     live.finish(history)
@@ -415,16 +493,24 @@ def train_student(ctx: StepContext, *, epochs: Count | None = None, weighting: W
 
 @inputs("data", "teacher", "proxy")
 @reads("sim", "grasp_net", "student_train", "augment", "n_angles", via_inputs=("grasp_train",))
-def train_student_online(ctx: StepContext, *, angles_sampled: Count = 16, top_n: Count = 1,
-                         epochs: Count | None = None, replicate: Replicate = 0) -> dict[str, Any]:
+def train_student_online(
+    ctx: StepContext,
+    *,
+    angles_sampled: Count = 16,
+    top_n: Count = 1,
+    epochs: Count | None = None,
+    replicate: Replicate = 0,
+) -> dict[str, Any]:
     """The released code's student: every training scene (labelled and unlabelled, its own label unused)
     labelled by the teacher on each augmented batch as it trains, ``angles_sampled`` of the 64 angles and
     the n-th of ``top_n`` grasps drawn per batch (``grasping.learning.online_labels``); no pseudo-label
     stage. Trained and judged as ``train_student`` (both judging protocols); ``replicate`` as there."""
     scale = _begin(ctx)
     if angles_sampled > scale.n_angles:  # the scale's grid: the signature cannot know it
-        raise ValueError(f"train_student_online angles_sampled={angles_sampled}: at most the {scale.n_angles} "
-                         f"angles of scale {scale.name!r}")
+        raise ValueError(
+            f"train_student_online angles_sampled={angles_sampled}: at most the {scale.n_angles} "
+            f"angles of scale {scale.name!r}"
+        )
     teacher = ctx.upstream("teacher")
     salt = _replicate_salt(teacher.params.get("replicate", 0))
     if _replicate_salt(replicate):
@@ -437,35 +523,64 @@ def train_student_online(ctx: StepContext, *, angles_sampled: Count = 16, top_n:
     val_table = _part(table, splits, "val", source="human")
     val = GraspDataset(val_table, n_angles=scale.n_angles, augment=None, seed=0)
     at_teacher = GraspDataset(
-        _at_teacher_angles(ctx, scale, val_table, teacher_path=teacher.artifact(MODEL_FILE),
-                           angles_sampled=angles_sampled, top_n=top_n),
-        n_angles=scale.n_angles, augment=None, seed=0)
+        _at_teacher_angles(
+            ctx, scale, val_table, teacher_path=teacher.artifact(MODEL_FILE), angles_sampled=angles_sampled, top_n=top_n
+        ),
+        n_angles=scale.n_angles,
+        augment=None,
+        seed=0,
+    )
     live = LiveTraining(ctx)  # epochs, step losses, progress and system metrics as it trains
     model, history = fit_student_online(
-        train, teacher=load_model(teacher.artifact(MODEL_FILE)), angles_sampled=angles_sampled, top_n=top_n,
-        val_ds=val, proxy=load_model(ctx.upstream("proxy").artifact(MODEL_FILE)), net_config=scale.grasp_net,
-        train_config=_train_config(scale.student_train, epochs), seed=_seed(ctx, 41, *salt),
-        checkpoint_dir=ctx.checkpoint_dir, progress=False, allowed_mask=scale.sim.workspace.graspable_mask(),
+        train,
+        teacher=load_model(teacher.artifact(MODEL_FILE)),
+        angles_sampled=angles_sampled,
+        top_n=top_n,
+        val_ds=val,
+        proxy=load_model(ctx.upstream("proxy").artifact(MODEL_FILE)),
+        net_config=scale.grasp_net,
+        train_config=_train_config(scale.student_train, epochs),
+        seed=_seed(ctx, 41, *salt),
+        checkpoint_dir=ctx.checkpoint_dir,
+        progress=False,
+        allowed_mask=scale.sim.workspace.graspable_mask(),
         hooks=live.hooks,
         teacher_angle_ds=at_teacher,
     )
     live.finish(history)
-    _save(ctx, model, role="student", meta={"scale": scale.name, "labels": "online", "angles_sampled": angles_sampled,
-                                             "top_n": top_n})
+    _save(
+        ctx,
+        model,
+        role="student",
+        meta={"scale": scale.name, "labels": "online", "angles_sampled": angles_sampled, "top_n": top_n},
+    )
     return _grasp_result(history, len(train), role="student")
 
 
-def _at_teacher_angles(ctx: StepContext, scale: Scale, val: GraspTable, *, teacher_path: Path, angles_sampled: int,
-                       top_n: int) -> GraspTable:
+def _at_teacher_angles(
+    ctx: StepContext, scale: Scale, val: GraspTable, *, teacher_path: Path, angles_sampled: int, top_n: int
+) -> GraspTable:
     """The validation scenes at the angle the teacher chooses among ``angles_sampled`` of the 64 (drawn as
     when labelling), its ``top_n``-th label where it has that many: where the paper judges a student."""
     scene_ids = sorted(set(val.scene_id.astype(str)))
-    cols = concat_columns(label_dataset_inline(
-        ctx.upstream("data").artifact("dataset"), model_path=str(teacher_path), height=val.height, width=val.width,
-        angle_counts=[angles_sampled], top_n=top_n, n_angles=scale.n_angles,
-        ban_radius_px=scale.grasp_train.ban_radius_px(val.width), seed=_seed(ctx, 30),
-        batch_size=scale.grasp_train.eval_batch_size, chunk_size=LABEL_CHUNK_IMAGES, scene_ids=scene_ids,
-        allowed_mask=scale.sim.workspace.graspable_mask().tolist(), threads=max(1, int(ctx.cpus))))
+    cols = concat_columns(
+        label_dataset_inline(
+            ctx.upstream("data").artifact("dataset"),
+            model_path=str(teacher_path),
+            height=val.height,
+            width=val.width,
+            angle_counts=[angles_sampled],
+            top_n=top_n,
+            n_angles=scale.n_angles,
+            ban_radius_px=scale.grasp_train.ban_radius_px(val.width),
+            seed=_seed(ctx, 30),
+            batch_size=scale.grasp_train.eval_batch_size,
+            chunk_size=LABEL_CHUNK_IMAGES,
+            scene_ids=scene_ids,
+            allowed_mask=scale.sim.workspace.graspable_mask().tolist(),
+            threads=max(1, int(ctx.cpus)),
+        )
+    )
     chosen: dict[str, int] = {}  # scene -> the row of its top_n-th label (or its last, if fewer)
     for i, (scene, rank) in enumerate(zip(cols["scene_id"].astype(str), cols["rank"].astype(np.int64))):
         if rank < top_n and (scene not in chosen or rank > cols["rank"][chosen[scene]]):
@@ -474,8 +589,13 @@ def _at_teacher_angles(ctx: StepContext, scale: Scale, val: GraspTable, *, teach
     if missing:
         raise ValueError(f"train_student: the teacher labelled no grasp in validation scene {missing[0]!r}")
     rows = [chosen[str(sc)] for sc in val.scene_id]
-    return val.with_labels(rows=cols["row"][rows].astype(np.int64), cols=cols["col"][rows].astype(np.int64),
-                           angles=cols["angle_index"][rows].astype(np.int64), success=True, source="teacher")
+    return val.with_labels(
+        rows=cols["row"][rows].astype(np.int64),
+        cols=cols["col"][rows].astype(np.int64),
+        angles=cols["angle_index"][rows].astype(np.int64),
+        success=True,
+        source="teacher",
+    )
 
 
 # Steps of other modules, named here in study files, and the scales the steps run at (the platform reads SCALES).

@@ -32,18 +32,32 @@ def make_maps_inputs(root: Path) -> dict[str, Path]:
     (root / "splits.json").write_text(json.dumps({"train": ids[1:], "val": ids[:1], "test": []}))
     for i, role in enumerate(("teacher", "student")):
         torch.manual_seed(i)
-        save_model(RotationNet.from_config(smoke.grasp_net), root / role / "model" / "model.pt",
-                   meta={"role": role, "scale": "smoke"})  # fmt: skip
-    return {"dataset": root / "dataset", "splits": root / "splits.json",
-            "teacher": root / "teacher" / "model" / "model.pt", "student": root / "student" / "model" / "model.pt"}  # fmt: skip
+        save_model(
+            RotationNet.from_config(smoke.grasp_net),
+            root / role / "model" / "model.pt",
+            meta={"role": role, "scale": "smoke"},
+        )
+    return {
+        "dataset": root / "dataset",
+        "splits": root / "splits.json",
+        "teacher": root / "teacher" / "model" / "model.pt",
+        "student": root / "student" / "model" / "model.pt",
+    }
 
 
 def run_maps_step(root: Path, inputs: dict[str, Path], **params) -> tuple[InlineContext, dict]:
-    ctx = InlineContext(root / "maps-trial", upstreams={
-        "data": InlineUpstream("data", {}, {}, inputs["dataset"].parent, name="data[seed=0]"),
-        "teacher": InlineUpstream("teacher", {}, {}, inputs["teacher"].parents[1], name="teacher[label_fraction=0.1,seed=0]"),
-        "student": InlineUpstream("student", {}, {}, inputs["student"].parents[1], name="student[label_fraction=0.1,seed=0]"),
-    })  # fmt: skip
+    ctx = InlineContext(
+        root / "maps-trial",
+        upstreams={
+            "data": InlineUpstream("data", {}, {}, inputs["dataset"].parent, name="data[seed=0]"),
+            "teacher": InlineUpstream(
+                "teacher", {}, {}, inputs["teacher"].parents[1], name="teacher[label_fraction=0.1,seed=0]"
+            ),
+            "student": InlineUpstream(
+                "student", {}, {}, inputs["student"].parents[1], name="student[label_fraction=0.1,seed=0]"
+            ),
+        },
+    )
     return ctx, affordance_maps(ctx, **params)
 
 
@@ -94,10 +108,13 @@ def test_the_scenes_are_the_human_validation_scenes_where_there_are_enough(smoke
     assert pick_scenes(table, val_scenes=val, count=0) == []
 
 
-@pytest.mark.parametrize("params, message", [
-    ({"scenes": 0}, "scenes=0: must be an integer in [1, 32]"),
-    ({"models": []}, "models=[]: must be a non-empty list of stage names"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "params, message",
+    [
+        ({"scenes": 0}, "scenes=0: must be an integer in [1, 32]"),
+        ({"models": []}, "models=[]: must be a non-empty list of stage names"),
+    ],
+)
 def test_bad_params_are_refused_with_the_value(tmp_path, params, message):
     ctx = InlineContext(tmp_path)
     with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):

@@ -20,8 +20,9 @@ class Double:
 
 
 def _trial(folder: str, cpus: float) -> list[int]:
-    out = map_batches(Double, dataset=folder, fn_kwargs={"offset": 1}, columns=["x"], reserved_cpus=cpus,
-                      rows_per_batch=4)  # fmt: skip
+    out = map_batches(
+        Double, dataset=folder, fn_kwargs={"offset": 1}, columns=["x"], reserved_cpus=cpus, rows_per_batch=4
+    )
     return sorted(int(v) for b in out for v in b["twice"])
 
 

@@ -5,9 +5,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from mlflow import MlflowClient
-
 from ablations.checkpoints import CheckpointSync
+from mlflow import MlflowClient
 
 
 def _run(client: MlflowClient) -> str:

@@ -28,11 +28,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from ablations.readback import read_sweep
+from ablations.server import free_port
+from ablations.track import Tracker
 from mlflow import MlflowClient
 
-from ablations.server import free_port
-from ablations.readback import read_sweep
-from ablations.track import Tracker
 from tests.conftest import REPO_ROOT
 
 RAY = str(Path(sys.executable).parent / "ray")
@@ -47,14 +47,26 @@ def _node_env(marker: str) -> dict[str, str]:
 
 
 def _start_node(args: list[str], *, marker: str, log: Path) -> subprocess.Popen:
-    ports = ["--node-manager-port", "--object-manager-port", "--metrics-export-port", "--runtime-env-agent-port",
-             "--dashboard-agent-grpc-port", "--dashboard-agent-listen-port"]  # fmt: skip
+    ports = [
+        "--node-manager-port",
+        "--object-manager-port",
+        "--metrics-export-port",
+        "--runtime-env-agent-port",
+        "--dashboard-agent-grpc-port",
+        "--dashboard-agent-listen-port",
+    ]
     command = [RAY, "start", "--block", "--node-ip-address", "127.0.0.1", "--num-gpus", "0", "--disable-usage-stats"]
     for flag in ports:
         command += [flag, str(free_port())]
     with open(log, "wb") as out:
-        return subprocess.Popen([*command, *args], env=_node_env(marker), stdout=out, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+        return subprocess.Popen(
+            [*command, *args],
+            env=_node_env(marker),
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
 
 
 def _wait_started(proc: subprocess.Popen, log: Path) -> None:
@@ -94,14 +106,43 @@ def two_nodes() -> Iterator[str]:
     procs: list[subprocess.Popen] = []
     try:
         head_log, cell_log = temp / "head.log", temp / "cell.log"
-        procs.append(_start_node(["--head", "--port", str(port), "--num-cpus", "1", "--include-dashboard", "false",
-                                  "--ray-client-server-port", str(free_port()), "--temp-dir", str(temp / "h")],
-                                 marker="head", log=head_log))  # fmt: skip
+        procs.append(
+            _start_node(
+                [
+                    "--head",
+                    "--port",
+                    str(port),
+                    "--num-cpus",
+                    "1",
+                    "--include-dashboard",
+                    "false",
+                    "--ray-client-server-port",
+                    str(free_port()),
+                    "--temp-dir",
+                    str(temp / "h"),
+                ],
+                marker="head",
+                log=head_log,
+            )
+        )
         # The second node may start as soon as the head's GCS listens: both finish starting in parallel.
         _wait_listening(port)
-        procs.append(_start_node(["--address", f"127.0.0.1:{port}", "--num-cpus", "1",
-                                  "--resources", json.dumps({"robot_cell": 1}), "--temp-dir", str(temp / "c")],
-                                 marker="cell", log=cell_log))  # fmt: skip
+        procs.append(
+            _start_node(
+                [
+                    "--address",
+                    f"127.0.0.1:{port}",
+                    "--num-cpus",
+                    "1",
+                    "--resources",
+                    json.dumps({"robot_cell": 1}),
+                    "--temp-dir",
+                    str(temp / "c"),
+                ],
+                marker="cell",
+                log=cell_log,
+            )
+        )
         _wait_started(procs[0], head_log)
         _wait_started(procs[1], cell_log)
         yield f"127.0.0.1:{port}"
@@ -141,8 +182,17 @@ def test_a_robot_cell_stage_runs_only_on_the_node_that_has_the_cell(
     study_file.write_text(STUDY.format(name=name, salt=salt))
     # The driver imports the steps to validate the study (as a user's checkout does); the nodes cannot.
     env = {**_node_env("driver"), "PYTHONPATH": str(REPO_ROOT)}
-    command = [str(Path(sys.executable).parent / "ablations"), "sweep", str(study_file), "--address", two_nodes,
-               "--tracking-uri", mlflow_server, "--runs-dir", str(tmp_path / "runs")]  # fmt: skip
+    command = [
+        str(Path(sys.executable).parent / "ablations"),
+        "sweep",
+        str(study_file),
+        "--address",
+        two_nodes,
+        "--tracking-uri",
+        mlflow_server,
+        "--runs-dir",
+        str(tmp_path / "runs"),
+    ]
     done = subprocess.run(command, env=env, cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "ran 6, failed 0" in done.stdout
@@ -190,8 +240,17 @@ def test_simulation_shards_run_on_both_nodes_and_give_the_same_bank(
     study_file = tmp_path / "bank.yaml"
     study_file.write_text(BANK_STUDY.format(name=name))
     env = {**_node_env("driver"), "PYTHONPATH": str(REPO_ROOT)}
-    command = [str(Path(sys.executable).parent / "ablations"), "sweep", str(study_file), "--address", two_nodes,
-               "--tracking-uri", mlflow_server, "--runs-dir", str(tmp_path / "runs")]  # fmt: skip
+    command = [
+        str(Path(sys.executable).parent / "ablations"),
+        "sweep",
+        str(study_file),
+        "--address",
+        two_nodes,
+        "--tracking-uri",
+        mlflow_server,
+        "--runs-dir",
+        str(tmp_path / "runs"),
+    ]
     done = subprocess.run(command, env=env, cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
     (rec,) = read_sweep(Tracker(mlflow_server), name)[1]

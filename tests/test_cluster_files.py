@@ -11,8 +11,8 @@ from typing import Any
 
 import pytest
 import yaml
-
 from ablations.cli import build_parser
+
 from tests.conftest import REPO_ROOT
 
 CLUSTER = REPO_ROOT / "cluster"

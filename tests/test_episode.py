@@ -107,7 +107,7 @@ def test_collect_attempts_bad_labeller():
 
 
 def test_collected_attempts_round_trip_through_the_dataset_format(tmp_path):
-    from grasping.data.format import read_dataset, write_dataset
+    from grasping.data import read_dataset, write_dataset
 
     cfg = SimConfig.preset("smoke")
     human = collect_attempts(config=cfg, seed=5, n_attempts=6, labeller="human", scene_prefix="h")

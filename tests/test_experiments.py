@@ -10,8 +10,7 @@ from ablations.plan import build_plan
 from ablations.spec import load_study
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
-SIMULATED = ("label_fraction", "label_fraction_replicates", "angles_sampled", "top_n", "top_n_every_label",
-             "sim_eval")
+SIMULATED = ("label_fraction", "label_fraction_replicates", "angles_sampled", "top_n", "top_n_every_label", "sim_eval")
 
 
 @pytest.mark.parametrize("path", sorted(EXPERIMENTS.glob("*.yaml")), ids=lambda p: p.stem)
@@ -28,6 +27,7 @@ def test_simulated_studies_share_the_dataset_proxy_and_teachers():
     teachers = {t.key: t.labels for t in plans["label_fraction"].of_stage("teacher")}
     for name in ("angles_sampled", "top_n", "sim_eval"):
         assert {t.key for t in plans[name].of_stage("teacher")} <= set(teachers), name
+
     # the angles and top-n studies label once: one label_sets trial, from which each takes its sets;
     # the 16-angle top-1 labels (and the student trained on every label) are one trial in all of them
     def at(name: str, stage: str, param: str, value: float) -> set[str]:
@@ -39,7 +39,9 @@ def test_simulated_studies_share_the_dataset_proxy_and_teachers():
         assert at("angles_sampled", stage, "angles_sampled", 16) == at("top_n_every_label", stage, "top_n", 1), stage
     assert at("top_n", "pseudo_labels", "top_n", 1) == at("angles_sampled", "pseudo_labels", "angles_sampled", 16)
     assert not at("top_n", "student", "top_n", 1) & at("angles_sampled", "student", "angles_sampled", 16)
-    assert {t.params.get("label_draw") for t in plans["top_n"].trials if t.stage.startswith("student")} == {"one_per_scene"}
+    assert {t.params.get("label_draw") for t in plans["top_n"].trials if t.stage.startswith("student")} == {
+        "one_per_scene"
+    }
     # every study judged by paired picks judges on the one bank (built once), its own stage's models
     judged = ("label_fraction", "label_fraction_replicates", "angles_sampled", "top_n")
     assert len({t.key for name in (*judged, "sim_eval") for t in plans[name].of_stage("bank")}) == 1

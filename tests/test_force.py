@@ -14,12 +14,12 @@ import uuid
 from pathlib import Path
 
 import pytest
-from mlflow import MlflowClient
-from rich.console import Console
-
 from ablations.context import claim_checkpoint_dir
 from ablations.spec import load_study
 from ablations.sweep import SweepOutcome, run_sweep
+from mlflow import MlflowClient
+from rich.console import Console
+
 from tests.toy_steps import wait_for
 
 pytestmark = pytest.mark.usefixtures("ray_session", "mlflow_server")
@@ -34,8 +34,9 @@ stages:
 """
 
 
-def _sweep_killing_the_first_attempt(study_file: Path, *, runs: Path, sig: Path, salt: str,
-                                     force: list[str]) -> SweepOutcome:  # fmt: skip
+def _sweep_killing_the_first_attempt(
+    study_file: Path, *, runs: Path, sig: Path, salt: str, force: list[str]
+) -> SweepOutcome:
     """One sweep; its trial's first attempt parks after two epochs (``hold_at``) and is SIGKILLed."""
     pid_file = sig / f"{salt}-0.pid"
     pid_file.unlink(missing_ok=True)  # the previous sweep's
@@ -48,8 +49,13 @@ def _sweep_killing_the_first_attempt(study_file: Path, *, runs: Path, sig: Path,
 
     killer = threading.Thread(target=kill, daemon=True)
     killer.start()
-    out = run_sweep(load_study(study_file), tracking_uri=os.environ["MLFLOW_TRACKING_URI"], runs_root=runs,
-                    force=force, console=Console(width=160))  # fmt: skip
+    out = run_sweep(
+        load_study(study_file),
+        tracking_uri=os.environ["MLFLOW_TRACKING_URI"],
+        runs_root=runs,
+        force=force,
+        console=Console(width=160),
+    )
     killer.join(timeout=10)
     assert len(killed) == 1, "the first attempt never parked: it did not train from epoch 0"
     return out

@@ -22,8 +22,13 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-ROOTS = {"grasping": REPO / "grasping", "dashboards": REPO / "dashboards", "rates": REPO / "platform" / "rates",
-         "ablations": REPO / "platform" / "ablations", "cellbook": REPO / "platform" / "cellbook"}  # fmt: skip
+ROOTS = {
+    "grasping": REPO / "grasping",
+    "dashboards": REPO / "dashboards",
+    "rates": REPO / "platform" / "rates",
+    "ablations": REPO / "platform" / "ablations",
+    "cellbook": REPO / "platform" / "cellbook",
+}
 
 FORBIDDEN = {
     "dashboards": {"grasping", "cellbook"},
@@ -76,9 +81,11 @@ def crossings(package: str) -> dict[str, set[str]]:
 
 def test_the_checker_sees_imports_inside_functions_and_by_name(tmp_path):
     source = tmp_path / "probe.py"
-    source.write_text("import os\n\ndef f():\n    from grasping.policy import GraspPolicy\n"
-                      "    import importlib\n    importlib.import_module('mlflow.tracking')\n"
-                      "    from . import sibling\n")  # fmt: skip
+    source.write_text(
+        "import os\n\ndef f():\n    from grasping.policy import GraspPolicy\n"
+        "    import importlib\n    importlib.import_module('mlflow.tracking')\n"
+        "    from . import sibling\n"
+    )
     assert imported_names(source, "pkg.probe") == {"os", "grasping.policy", "importlib", "mlflow.tracking", "pkg"}
 
 

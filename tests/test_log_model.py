@@ -6,11 +6,10 @@ import uuid
 from pathlib import Path
 
 import pytest
-from mlflow import MlflowClient
-from rich.console import Console
-
 from ablations.spec import load_study
 from ablations.sweep import run_sweep
+from mlflow import MlflowClient
+from rich.console import Console
 
 pytestmark = pytest.mark.usefixtures("ray_session")
 
@@ -30,8 +29,9 @@ def test_a_step_logs_a_torch_model_into_its_run(tmp_path: Path, mlflow_server: s
     salt = uuid.uuid4().hex[:8]
     study_file = tmp_path / "model.yaml"
     study_file.write_text(STUDY.format(name=f"toy-model-{salt}", salt=salt))
-    out = run_sweep(load_study(study_file), tracking_uri=mlflow_server, runs_root=tmp_path / "runs",
-                    console=Console(width=160))  # fmt: skip
+    out = run_sweep(
+        load_study(study_file), tracking_uri=mlflow_server, runs_root=tmp_path / "runs", console=Console(width=160)
+    )
     assert out.exit_code == 0
     (rec,) = out.records
     uri = rec.result["model_uri"]

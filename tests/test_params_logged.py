@@ -104,8 +104,13 @@ def test_logged_settings_never_enter_trial_keys(lineage: Any) -> None:
     for trial in plan:
         # The toy module describes its scale but has no fingerprint: its keys are the plain hash.
         assert step_scale_description(trial.step, trial.scale)
-        assert trial.key == trial_key(step=trial.step, params=trial.params, seed=trial.seed, scale=trial.scale,
-                                      upstream_keys=list(trial.upstream.values()))  # fmt: skip
+        assert trial.key == trial_key(
+            step=trial.step,
+            params=trial.params,
+            seed=trial.seed,
+            scale=trial.scale,
+            upstream_keys=list(trial.upstream.values()),
+        )
 
 
 def test_mlflow_limits_on_keys_and_values() -> None:

@@ -114,7 +114,9 @@ def test_keys_are_stable_and_sensitive(tmp_path: Path) -> None:
     assert lr06 and all(changed[n] not in base.values() for n in lr06)
 
     # An upstream param change propagates: data params -> every key changes.
-    up = plan_of(tmp_path, STUDY.replace("    grid: {n: [3, 4]}", "    grid: {n: [3, 4]}\n    params: {offset: 1.0}"), "u.yaml")
+    up = plan_of(
+        tmp_path, STUDY.replace("    grid: {n: [3, 4]}", "    grid: {n: [3, 4]}\n    params: {offset: 1.0}"), "u.yaml"
+    )
     assert not {t.key for t in up} & set(base.values())
 
     # Scale is part of the key.
@@ -140,8 +142,9 @@ def test_spec_hash_tracks_the_plan(tmp_path: Path) -> None:
 
 def test_a_step_modules_scale_fingerprint_is_part_of_the_key(tmp_path: Path, monkeypatch) -> None:  # noqa: ANN001
     """Re-sizing a preset keeps its name; the step module's fingerprint of it still changes every key."""
-    import grasping.studies
     from ablations.plan import step_scale_fingerprint
+
+    import grasping.studies
 
     study = """\
     name: fingerprint-test
@@ -194,8 +197,9 @@ def test_a_steps_key_follows_exactly_the_scale_parts_it_declares_reading(monkeyp
 
     for part in (p for p in SCALE_PARTS if p != "name"):
         before = {name: scale_fingerprint("cpu", name) for name in steps}
-        monkeypatch.setattr(grasping.studies, "scale_named", lambda n, part=part: dataclasses.replace(
-            real(n), **{part: other(part)}))  # fmt: skip
+        monkeypatch.setattr(
+            grasping.studies, "scale_named", lambda n, part=part: dataclasses.replace(real(n), **{part: other(part)})
+        )
         scale_fingerprint.cache_clear()
         try:
             changed = {name for name in steps if scale_fingerprint("cpu", name) != before[name]}
@@ -233,14 +237,19 @@ def test_what_a_step_reads_through_its_inputs_their_keys_cover() -> None:
         for trial in plan:
             for part in getattr(import_step(trial.step), "scale_parts_via_inputs", ()):
                 ancestors = {plan[k].step for k in trial.lineage.values() if k != trial.key}
-                hashed = {s for s in ancestors if any(k.split(".")[0] == part for k, _ in
-                                                      step_scale_description(s, plan.scale))}  # fmt: skip
+                hashed = {
+                    s
+                    for s in ancestors
+                    if any(k.split(".")[0] == part for k, _ in step_scale_description(s, plan.scale))
+                }
                 assert hashed, (path.name, trial.name, part)
 
 
 def test_exclude_leaves_out_matching_trials_and_what_would_read_them(tmp_path: Path) -> None:
     base = plan_of(tmp_path)
-    text = STUDY.replace("    grid: {k: [1, 2, 3]}\n", "    grid: {k: [1, 2, 3]}\n    exclude: [{k: 1, lr: 0.5}, {seed: 1, n: 4}]\n")
+    text = STUDY.replace(
+        "    grid: {k: [1, 2, 3]}\n", "    grid: {k: [1, 2, 3]}\n    exclude: [{k: 1, lr: 0.5}, {seed: 1, n: 4}]\n"
+    )
     plan = plan_of(tmp_path, text, "exclude.yaml")
     distill = plan.of_stage("distill")
     # 2 n x 2 lr x 3 k x 2 seeds = 24, less (k=1, lr=0.5) in 4 (n, seed) and (seed=1, n=4) in 6 (lr, k), one overlap

@@ -19,12 +19,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from mlflow import MlflowClient
-from rich.console import Console
-
 from ablations.server import free_port, start_server, stop_server
 from ablations.spec import load_study
 from ablations.sweep import run_sweep
+from mlflow import MlflowClient
+from rich.console import Console
 
 pytestmark = pytest.mark.usefixtures("ray_session")
 
@@ -54,18 +53,25 @@ def postgres() -> Iterator[tuple[str, Path]]:
         os.chown(root, nobody.pw_uid, nobody.pw_gid)
     data, log, port = root / "data", root / "postgres.log", free_port()
     run = {"check": True, "capture_output": True, "text": True, "timeout": 120, "cwd": root}
-    subprocess.run(_as_owner([str(bindir / "initdb"), "-D", str(data), "-U", "mlflow", "--auth=trust",
-                              "--no-sync", "-E", "UTF8"]), **run)  # fmt: skip
+    subprocess.run(
+        _as_owner([str(bindir / "initdb"), "-D", str(data), "-U", "mlflow", "--auth=trust", "--no-sync", "-E", "UTF8"]),
+        **run,
+    )
     options = f"-c listen_addresses=127.0.0.1 -p {port} -k {root} -c fsync=off -c synchronous_commit=off"
-    subprocess.run(_as_owner([str(bindir / "pg_ctl"), "-D", str(data), "-l", str(log), "-w", "-o", options,
-                              "start"]), **run)  # fmt: skip
+    subprocess.run(
+        _as_owner([str(bindir / "pg_ctl"), "-D", str(data), "-l", str(log), "-w", "-o", options, "start"]), **run
+    )
     try:
         subprocess.run([str(bindir / "createdb"), "-h", "127.0.0.1", "-p", str(port), "-U", "mlflow", "mlflow"], **run)
         # psycopg2 named explicitly: newer SQLAlchemy defaults to psycopg 3, which is not installed.
         yield f"postgresql+psycopg2://mlflow@127.0.0.1:{port}/mlflow", log
     finally:
-        subprocess.run(_as_owner([str(bindir / "pg_ctl"), "-D", str(data), "-m", "immediate", "-w", "stop"]),
-                       capture_output=True, timeout=60, cwd=root)  # fmt: skip
+        subprocess.run(
+            _as_owner([str(bindir / "pg_ctl"), "-D", str(data), "-m", "immediate", "-w", "stop"]),
+            capture_output=True,
+            timeout=60,
+            cwd=root,
+        )
         shutil.rmtree(root, ignore_errors=True)
 
 
@@ -99,8 +105,17 @@ def test_eight_concurrent_trials_log_through_a_postgres_backed_server(
     barrier = tmp_path / "barrier"
     barrier.mkdir()
     study_file = tmp_path / "chatty.yaml"
-    study_file.write_text(STUDY.format(name=f"toy-pg-{salt}", n_steps=N_STEPS, width=WIDTH, barrier=barrier,
-                                       n=N_TRIALS, grid=list(range(N_TRIALS)), salt=salt))  # fmt: skip
+    study_file.write_text(
+        STUDY.format(
+            name=f"toy-pg-{salt}",
+            n_steps=N_STEPS,
+            width=WIDTH,
+            barrier=barrier,
+            n=N_TRIALS,
+            grid=list(range(N_TRIALS)),
+            salt=salt,
+        )
+    )
     out = run_sweep(load_study(study_file), tracking_uri=uri, runs_root=tmp_path / "runs", console=Console(width=160))
     assert out.exit_code == 0 and out.ran == N_TRIALS
     assert len(list(barrier.glob("arrived-*"))) == N_TRIALS  # all eight were running at once

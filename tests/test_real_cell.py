@@ -217,7 +217,8 @@ def test_reset_sequence_files_and_their_errors(tmp_path):
     assert ResetSequence.from_file(as_json) == seq
     as_yaml = tmp_path / "reset.yaml"
     as_yaml.write_text(
-        "name: tiny\nsteps:\n  - {op: gripper, position: open}\n  - {op: move, at: {x: 0.5, y: 0.0, z: 0.3, yaw: 0.5}, speed: 0.1}\n"
+        "name: tiny\nsteps:\n  - {op: gripper, position: open}\n"
+        "  - {op: move, at: {x: 0.5, y: 0.0, z: 0.3, yaw: 0.5}, speed: 0.1}\n"
         "  - {op: wait, seconds: 0.5}\n  - {op: gripper, position: close, expect: holding}\n"
     )
     tiny = ResetSequence.from_file(as_yaml)

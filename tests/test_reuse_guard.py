@@ -13,15 +13,14 @@ import uuid
 from pathlib import Path
 
 import pytest
-from mlflow import MlflowClient
-from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
-from rich.console import Console
-
 from ablations.manifest import MANIFEST_ARTIFACT, TAG_MANIFEST, write_manifest
 from ablations.plan import build_plan
 from ablations.spec import load_study
 from ablations.sweep import SweepOutcome, run_sweep
 from ablations.track import FINISHED, TAG_KEY, TAG_ROLE, TAG_STAGE, TAG_SWEEP, Tracker
+from mlflow import MlflowClient
+from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
+from rich.console import Console
 
 pytestmark = pytest.mark.usefixtures("ray_session", "mlflow_server")
 
@@ -48,8 +47,7 @@ def _study(tmp_path: Path) -> Path:
 def _sweep(study_file: Path, runs: Path, uri: str) -> tuple[SweepOutcome, str]:
     """One sweep; its outcome and what it printed."""
     out = io.StringIO()
-    outcome = run_sweep(load_study(study_file), tracking_uri=uri, runs_root=runs,
-                        console=Console(file=out, width=400))  # fmt: skip
+    outcome = run_sweep(load_study(study_file), tracking_uri=uri, runs_root=runs, console=Console(file=out, width=400))
     assert outcome.exit_code == 0
     return outcome, out.getvalue()
 
@@ -58,8 +56,9 @@ def _by_stage(outcome: SweepOutcome) -> dict:
     return {r.stage: r for r in outcome.records}
 
 
-def _plant(client: MlflowClient, experiment_id: str, *, key: str, stage: str, sweep: str, result: dict,
-           manifest: bool) -> str:  # fmt: skip
+def _plant(
+    client: MlflowClient, experiment_id: str, *, key: str, stage: str, sweep: str, result: dict, manifest: bool
+) -> str:
     """A FINISHED run that looks like a trial of ``key`` (tags, result, with ``manifest`` a consistent one)."""
     run = client.create_run(experiment_id, tags={TAG_KEY: key, TAG_ROLE: "trial", TAG_STAGE: stage, TAG_SWEEP: sweep})
     run_id = run.info.run_id
@@ -91,8 +90,15 @@ def test_a_verified_run_is_reused_and_so_is_one_from_before_digests(tmp_path: Pa
 
     # A newer run in the study's own experiment claiming a digest it does not have: refused, and the
     # trial's earlier, verified run reused instead of recomputing it.
-    fake = _plant(client, first.experiment_id, key=data.key, stage="data", sweep=load_study(study_file).name,
-                  result={"n": 4, "mean": 0.99}, manifest=False)  # fmt: skip
+    fake = _plant(
+        client,
+        first.experiment_id,
+        key=data.key,
+        stage="data",
+        sweep=load_study(study_file).name,
+        result={"n": 4, "mean": 0.99},
+        manifest=False,
+    )
     client.set_tag(fake, TAG_MANIFEST, "0" * 64)
     third, printed = _sweep(study_file, runs, mlflow_server)
     assert third.reused == 2 and _by_stage(third)["data"].run_id == data.run_id
@@ -118,11 +124,25 @@ def test_a_planted_run_of_another_experiment_is_not_reused(tmp_path: Path, mlflo
     client = MlflowClient(mlflow_server)
     other = client.create_experiment(f"planted-{uuid.uuid4().hex[:8]}")
     # As the issue's probe did: tags of a trial and a made-up result, no digest ...
-    fake_data = _plant(client, other, key=keys["data"], stage="data", sweep=study.name,
-                       result={"n": 4, "mean": 0.99, "cpus": 1, "pid": 0}, manifest=False)  # fmt: skip
+    fake_data = _plant(
+        client,
+        other,
+        key=keys["data"],
+        stage="data",
+        sweep=study.name,
+        result={"n": 4, "mean": 0.99, "cpus": 1, "pid": 0},
+        manifest=False,
+    )
     # ... and one with a manifest consistent with its fake result: the experiment alone refuses it.
-    fake_train = _plant(client, other, key=keys["train"], stage="train", sweep=study.name,
-                        result={"loss": 0.01, "lr_used": 0.5}, manifest=True)  # fmt: skip
+    fake_train = _plant(
+        client,
+        other,
+        key=keys["train"],
+        stage="train",
+        sweep=study.name,
+        result={"loss": 0.01, "lr_used": 0.5},
+        manifest=True,
+    )
 
     outcome, printed = _sweep(study_file, runs, mlflow_server)
     by_stage = _by_stage(outcome)

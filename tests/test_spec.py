@@ -6,7 +6,6 @@ import textwrap
 from pathlib import Path
 
 import pytest
-
 from ablations.cli import main
 from ablations.spec import SpecError, load_study
 
@@ -121,13 +120,7 @@ BAD = [
         6,
         ["required field 'step' is missing"],
     ),
-    (
-        "missing stages",
-        "name: x\n",
-        "stages",
-        1,
-        ["required field 'stages' is missing"],
-    ),
+    ("missing stages", "name: x\n", "stages", 1, ["required field 'stages' is missing"]),
     (
         "unknown stage key",
         GOOD.replace("    max_concurrent: 2", "    max_concurency: 2"),
@@ -135,20 +128,8 @@ BAD = [
         16,
         ["unknown key 'max_concurency'", "max_concurrent"],
     ),
-    (
-        "unknown top-level key",
-        GOOD + "sumary: [train]\n",
-        "sumary",
-        17,
-        ["unknown key 'sumary'", "summary"],
-    ),
-    (
-        "unknown scale",
-        GOOD.replace("scale: cpu", "scale: huge"),
-        "scale",
-        3,
-        ["'huge'", "smoke, cpu, paper"],
-    ),
+    ("unknown top-level key", GOOD + "sumary: [train]\n", "sumary", 17, ["unknown key 'sumary'", "summary"]),
+    ("unknown scale", GOOD.replace("scale: cpu", "scale: huge"), "scale", 3, ["'huge'", "smoke, cpu, paper"]),
     (
         "negative retries",
         GOOD.replace("retries: 1", "retries: -1"),
@@ -177,13 +158,7 @@ BAD = [
         13,
         ["valid list"],
     ),
-    (
-        "unknown summary stage",
-        GOOD + "summary: [evaluate]\n",
-        "summary[0]",
-        17,
-        ["unknown stage 'evaluate'"],
-    ),
+    ("unknown summary stage", GOOD + "summary: [evaluate]\n", "summary[0]", 17, ["unknown stage 'evaluate'"]),
     (
         "duplicate key",
         GOOD.replace("    params: {n: 3}\n", "    params: {n: 3}\n    params: {n: 4}\n"),
@@ -240,13 +215,7 @@ BAD = [
         17,
         ["'my-lab' is not a module name"],
     ),
-    (
-        "max_trials below 1",
-        GOOD + "max_trials: 0\n",
-        "max_trials",
-        17,
-        ["greater than or equal to 1"],
-    ),
+    ("max_trials below 1", GOOD + "max_trials: 0\n", "max_trials", 17, ["greater than or equal to 1"]),
 ]
 
 
@@ -286,10 +255,11 @@ def test_type_hints_literal_path_optional_and_kwargs(tmp_path: Path) -> None:
 def test_constraints_in_the_signature_are_checked_at_load(tmp_path: Path) -> None:
     text = "name: bounded\nstages:\n  a:\n    step: tests.toy_steps:bounded\n    grid: {fraction: [0.5, 1]}\n"
     assert load_study(write(tmp_path, text)).stages["a"].grid["fraction"] == (0.5, 1)
-    for old, new, where, allowed in (("[0.5, 1]", "[0.5, 0]", "stages.a.grid.fraction[1]", "float > 0 and <= 1"),
-                                     ("[0.5, 1]", "[1.01]", "stages.a.grid.fraction[0]", "float > 0 and <= 1"),
-                                     ("grid: {fraction: [0.5, 1]}", "params: {fraction: 1, n: 0}",
-                                      "stages.a.params.n", "int >= 1")):
+    for old, new, where, allowed in (
+        ("[0.5, 1]", "[0.5, 0]", "stages.a.grid.fraction[1]", "float > 0 and <= 1"),
+        ("[0.5, 1]", "[1.01]", "stages.a.grid.fraction[0]", "float > 0 and <= 1"),
+        ("grid: {fraction: [0.5, 1]}", "params: {fraction: 1, n: 0}", "stages.a.params.n", "int >= 1"),
+    ):
         path = write(tmp_path, text.replace(old, new))
         with pytest.raises(SpecError) as info:
             load_study(path)
@@ -299,16 +269,19 @@ def test_constraints_in_the_signature_are_checked_at_load(tmp_path: Path) -> Non
 
 
 def test_needs_map_stages_to_the_inputs_a_step_declares(tmp_path: Path) -> None:
-    text = ("name: inputs\nstages:\n  samples:\n    step: tests.toy_steps:make_data\n    params: {n: 3}\n"
-            "  fit:\n    step: tests.toy_steps:learn\n    params: {lr: 0.1}\n    needs: {data: samples}\n")
+    text = (
+        "name: inputs\nstages:\n  samples:\n    step: tests.toy_steps:make_data\n    params: {n: 3}\n"
+        "  fit:\n    step: tests.toy_steps:learn\n    params: {lr: 0.1}\n    needs: {data: samples}\n"
+    )
     study = load_study(write(tmp_path, text))
     assert study.stages["fit"].needs == ("samples",) and study.stages["fit"].input_map == {"data": "samples"}
     assert study.stages["fit"].input_name("samples") == "data"
-    for needs, where, words in (("{dat: samples}", "stages.fit.needs.dat", "has no input 'dat'; its inputs: data "
-                                 "(optional: prior)"),
-                                ("[samples]", "stages.fit.needs[0]", "has no input 'samples'"),
-                                ("{data: sample}", "stages.fit.needs.data", "unknown stage 'sample'"),
-                                ("{prior: samples}", "stages.fit.needs", "reads input 'data': give the stage")):
+    for needs, where, words in (
+        ("{dat: samples}", "stages.fit.needs.dat", "has no input 'dat'; its inputs: data (optional: prior)"),
+        ("[samples]", "stages.fit.needs[0]", "has no input 'samples'"),
+        ("{data: sample}", "stages.fit.needs.data", "unknown stage 'sample'"),
+        ("{prior: samples}", "stages.fit.needs", "reads input 'data': give the stage"),
+    ):
         path = write(tmp_path, text.replace("{data: samples}", needs))
         with pytest.raises(SpecError) as info:
             load_study(path)
@@ -328,10 +301,9 @@ def test_unreadable_and_invalid_yaml(tmp_path: Path) -> None:
 def test_cli_exits_2_and_starts_nothing(
     tmp_path: Path, mlflow_server: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    import ablations.server
     import ray
     from mlflow import MlflowClient
-
-    import ablations.server
 
     started: list[str] = []
     monkeypatch.setattr(ray, "init", lambda *a, **k: started.append("ray.init"))

@@ -101,8 +101,12 @@ def test_student_can_weight_labels_by_teacher_score(pipeline, tmp_path):
     result = studies.train_student(ctx, epochs=1, weighting="teacher_score")
     assert result["n_train"] == len(labels)
     # one label per scene and step (the released code's top-n training), weighted within each scene
-    drawn = studies.train_student(InlineContext(tmp_path / "student-per-scene", upstreams=up), epochs=1,
-                                  weighting="teacher_score", label_draw="one_per_scene")
+    drawn = studies.train_student(
+        InlineContext(tmp_path / "student-per-scene", upstreams=up),
+        epochs=1,
+        weighting="teacher_score",
+        label_draw="one_per_scene",
+    )
     assert drawn["n_train"] == len(labels)
 
 
@@ -139,16 +143,21 @@ def test_label_sets_give_each_studys_labels_from_one_pass(pipeline, tmp_path):
     for k, n in ((4, 2), (2, 1), (2, 2)):
         own = InlineContext(tmp_path / f"own{k}{n}", upstreams=dict(up))
         mine = studies.pseudo_label(own, angles_sampled=k, top_n=n)
-        taken = InlineContext(tmp_path / f"taken{k}{n}", upstreams={"data": up["data"],
-                                                                  "label_sets": sets.as_upstream("label_sets", made)})
+        taken = InlineContext(
+            tmp_path / f"taken{k}{n}",
+            upstreams={"data": up["data"], "label_sets": sets.as_upstream("label_sets", made)},
+        )
         theirs = studies.select_pseudo_labels(taken, angles_sampled=k, top_n=n)
         assert mine.keys() == theirs.keys() and mine["n_labels"] == theirs["n_labels"]
         assert mine["mean_teacher_score"] == pytest.approx(theirs["mean_teacher_score"], rel=1e-5)
         a, b = read_dataset(own.artifact_root / "labels"), read_dataset(taken.artifact_root / "labels")
         assert list(a.scene_id) == list(b.scene_id) and (a.row == b.row).all() and (a.col == b.col).all()
         assert (a.angle_index == b.angle_index).all()
-        np.testing.assert_allclose(np.load(own.artifact_root / studies.LABEL_SCORES),
-                                   np.load(taken.artifact_root / studies.LABEL_SCORES), rtol=1e-5)
+        np.testing.assert_allclose(
+            np.load(own.artifact_root / studies.LABEL_SCORES),
+            np.load(taken.artifact_root / studies.LABEL_SCORES),
+            rtol=1e-5,
+        )
     for bad in ({"angles_sampled": 8, "top_n": 1}, {"angles_sampled": 4, "top_n": 3}):
         with pytest.raises(ValueError, match=r"labelled angle counts \[2, 4\] with top_n up to 2"):
             studies.select_pseudo_labels(taken, **bad)
@@ -212,8 +221,9 @@ def test_the_student_is_also_judged_at_its_teachers_angles(pipeline):
     splits = json.loads((ctxs["data"].artifact_root / "splits.json").read_text())
     val = table.select(scene_ids=splits["val"]).select(source="human")
     teacher_path = ctxs["teacher"].artifact_root / studies.MODEL_FILE
-    student_ctx = InlineContext(ctxs["labels"].root.parent / "judge", upstreams={
-        "data": ctxs["data"].as_upstream("data", {})})
+    student_ctx = InlineContext(
+        ctxs["labels"].root.parent / "judge", upstreams={"data": ctxs["data"].as_upstream("data", {})}
+    )
     # with all 64 angles and one label, the teacher's choice is its argmax over every angle
     judged = studies._at_teacher_angles(student_ctx, smoke, val, teacher_path=teacher_path, angles_sampled=64, top_n=1)
     teacher = load_model(teacher_path)
@@ -244,23 +254,55 @@ def test_the_online_student_step_trains_and_is_judged_both_ways(pipeline):
 LABEL_FRACTION = Path(__file__).resolve().parents[1] / "experiments" / "label_fraction.yaml"
 
 
-@pytest.mark.parametrize(("old", "new", "field", "words"), [
-    ("label_fraction: [0.01,", "label_fraction: [0,", "stages.teacher.grid.label_fraction[0]",
-     ["0 does not fit label_fraction: float > 0 and <= 1 of grasping.studies:train_teacher"]),
-    ("label_fraction: [0.01,", "label_fraction: [1.5,", "stages.teacher.grid.label_fraction[0]", ["<= 1"]),
-    ("needs: [data, proxy]\n    grid:", "needs: [data, proxy]\n    params: {replicate: -1}\n    grid:",
-     "stages.teacher.params.replicate", ["-1 does not fit replicate: int >= 0"]),
-    ("params: {angles_sampled: 16, top_n: 1}", "params: {angles_sampled: 16, top_n: 0}",
-     "stages.pseudo_labels.params.top_n", ["0 does not fit top_n: int >= 1"]),
-    ("params: {angles_sampled: 16, top_n: 1}", "params: {angles_sampled: 16, engine: spark}",
-     "stages.pseudo_labels.params.engine", ["'auto' or 'inline' or 'ray_data'"]),
-    ("needs: [data, proxy, teacher, pseudo_labels]", "needs: [data, proxy, teacher, pseudo_labels]\n"
-     "    params: {weighting: loudest}", "stages.student.params.weighting", ["'uniform' or 'teacher_score'"]),
-    ("params: {n_states: 1000, stride: 3}", "params: {n_states: 0, stride: 3}", "stages.bank.params.n_states",
-     ["0 does not fit n_states: int >= 1"]),
-    ("params: {n_states: 1000, stride: 3}", "params: {n_states: 10, labeller: oracle}",
-     "stages.bank.params.labeller", ["'human' or 'robot'"]),
-], ids=["fraction 0", "fraction 1.5", "replicate", "top_n", "engine", "weighting", "n_states", "labeller"])
+@pytest.mark.parametrize(
+    ("old", "new", "field", "words"),
+    [
+        (
+            "label_fraction: [0.01,",
+            "label_fraction: [0,",
+            "stages.teacher.grid.label_fraction[0]",
+            ["0 does not fit label_fraction: float > 0 and <= 1 of grasping.studies:train_teacher"],
+        ),
+        ("label_fraction: [0.01,", "label_fraction: [1.5,", "stages.teacher.grid.label_fraction[0]", ["<= 1"]),
+        (
+            "needs: [data, proxy]\n    grid:",
+            "needs: [data, proxy]\n    params: {replicate: -1}\n    grid:",
+            "stages.teacher.params.replicate",
+            ["-1 does not fit replicate: int >= 0"],
+        ),
+        (
+            "params: {angles_sampled: 16, top_n: 1}",
+            "params: {angles_sampled: 16, top_n: 0}",
+            "stages.pseudo_labels.params.top_n",
+            ["0 does not fit top_n: int >= 1"],
+        ),
+        (
+            "params: {angles_sampled: 16, top_n: 1}",
+            "params: {angles_sampled: 16, engine: spark}",
+            "stages.pseudo_labels.params.engine",
+            ["'auto' or 'inline' or 'ray_data'"],
+        ),
+        (
+            "needs: [data, proxy, teacher, pseudo_labels]",
+            "needs: [data, proxy, teacher, pseudo_labels]\n    params: {weighting: loudest}",
+            "stages.student.params.weighting",
+            ["'uniform' or 'teacher_score'"],
+        ),
+        (
+            "params: {n_states: 1000, stride: 3}",
+            "params: {n_states: 0, stride: 3}",
+            "stages.bank.params.n_states",
+            ["0 does not fit n_states: int >= 1"],
+        ),
+        (
+            "params: {n_states: 1000, stride: 3}",
+            "params: {n_states: 10, labeller: oracle}",
+            "stages.bank.params.labeller",
+            ["'human' or 'robot'"],
+        ),
+    ],
+    ids=["fraction 0", "fraction 1.5", "replicate", "top_n", "engine", "weighting", "n_states", "labeller"],
+)
 def test_a_steps_signature_refuses_out_of_range_values_when_the_file_loads(tmp_path, old, new, field, words):
     """The ranges live in the steps' signatures, so a study file is refused at load, at the value's line."""
     from ablations.spec import SpecError, load_study

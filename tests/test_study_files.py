@@ -22,13 +22,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from rich.console import Console
-
 from ablations.cli import main
 from ablations.spec import DEFAULT_MAX_TRIALS, DEFAULT_RETRIES, load_study
 from ablations.studyfile import MAX_DEPTH
 from ablations.sweep import run_sweep
 from ablations.track import FAILED, FINISHED
+from rich.console import Console
+
 from tests.toy_steps import wait_for
 
 ABLATIONS = str(Path(sys.executable).parent / "ablations")
@@ -36,9 +36,12 @@ ABLATIONS = str(Path(sys.executable).parent / "ablations")
 
 def alias_bomb(levels: int) -> str:
     """The billion-laughs study: each level a list of nine aliases of the one before (~50 bytes a level)."""
-    lines = ['name: bomb', 'l0: &l0 ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]']
+    lines = ["name: bomb", 'l0: &l0 ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]']
     lines += [f"l{i}: &l{i} [{','.join([f'*l{i - 1}'] * 9)}]" for i in range(1, levels)]
-    return "\n".join([*lines, f"stages: {{a: {{step: 'tests.toy_steps:summarize', params: {{salt: *l{levels - 1}}}}}}}"]) + "\n"
+    return (
+        "\n".join([*lines, f"stages: {{a: {{step: 'tests.toy_steps:summarize', params: {{salt: *l{levels - 1}}}}}}}"])
+        + "\n"
+    )
 
 
 def test_alias_bomb_is_refused_in_under_a_second(tmp_path: Path, subprocess_env: dict[str, str]) -> None:
@@ -46,11 +49,12 @@ def test_alias_bomb_is_refused_in_under_a_second(tmp_path: Path, subprocess_env:
     bomb.write_text(alias_bomb(9))  # 9^9 = 387 million strings once expanded
     assert len(bomb.read_bytes()) < 600
     # In a subprocess with a deadline: without the bounded loader this runs for minutes and gigabytes.
-    probe = ("import time; from ablations.spec import load_study, SpecError\n"
-             f"t = time.perf_counter()\ntry:\n    load_study({str(bomb)!r})\nexcept SpecError as e:\n"
-             "    print(f'{time.perf_counter() - t:.4f}'); print(e)\n")  # fmt: skip
-    out = subprocess.run([sys.executable, "-c", probe], env=subprocess_env, capture_output=True, text=True,
-                         timeout=60)  # fmt: skip
+    probe = (
+        "import time; from ablations.spec import load_study, SpecError\n"
+        f"t = time.perf_counter()\ntry:\n    load_study({str(bomb)!r})\nexcept SpecError as e:\n"
+        "    print(f'{time.perf_counter() - t:.4f}'); print(e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], env=subprocess_env, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     seconds, message = out.stdout.splitlines()
     assert float(seconds) < 1.0, seconds
@@ -74,28 +78,54 @@ LATIN1 = study_text().encode().replace(b"salt: x", b"salt: caf\xe9")  # café sa
 # (id, file contents, what the one line must say)
 BAD_FILES: list[tuple[str, bytes, list[str]]] = [
     ("alias bomb", alias_bomb(9).encode(), [":6: ", "more than 50000 values", "alias"]),
-    ("deep flow nesting", study_text(params="{salt: " + "[" * 5000 + "]" * 5000 + "}").encode(),
-     [":5: ", f"nested deeper than {MAX_DEPTH} levels"]),
-    ("deep block nesting", (study_text(params="") + "".join(" " * (i + 6) + f"k{i}:\n" for i in range(600))).encode(),
-     [":34: ", f"nested deeper than {MAX_DEPTH} levels"]),
+    (
+        "deep flow nesting",
+        study_text(params="{salt: " + "[" * 5000 + "]" * 5000 + "}").encode(),
+        [":5: ", f"nested deeper than {MAX_DEPTH} levels"],
+    ),
+    (
+        "deep block nesting",
+        (study_text(params="") + "".join(" " * (i + 6) + f"k{i}:\n" for i in range(600))).encode(),
+        [":34: ", f"nested deeper than {MAX_DEPTH} levels"],
+    ),
     ("recursive alias", study_text(params="&p {salt: x, again: *p}").encode(), [":5: ", "recursive"]),
     ("not UTF-8", LATIN1, [f"not UTF-8: byte 0xe9 at byte offset {LATIN1.index(0xE9)} (line 5, column 23)"]),
-    ("os:system", study_text(step="os:system", params="{}").encode(),
-     [":4: stages.a.step: os:system: ", "module 'os' is not this project's", "step_modules"]),
-    ("builtins:exec", study_text(step="builtins:exec", params="{}").encode(),
-     [":4: stages.a.step: builtins:exec: ", "module 'builtins' is not this project's"]),
-    ("first parameter not ctx", study_text(step="tests.toy_steps:announce", params="{text: hi}").encode(),
-     [":4: stages.a.step: ", "its first parameter is 'path'", "step(ctx, ...)"]),
-    ("a million trials", (study_text().replace("params: {salt: x}", "grid: {salt: [" + ",".join(map(str, range(1000)))
-                          + "], i: [" + ",".join(map(str, range(1000))) + "]}")
-                          .replace("summarize", "noop")).encode(),
-     ["stages.a.grid: the study would plan 1000000 trials", f"at most max_trials = {DEFAULT_MAX_TRIALS}"]),
+    (
+        "os:system",
+        study_text(step="os:system", params="{}").encode(),
+        [":4: stages.a.step: os:system: ", "module 'os' is not this project's", "step_modules"],
+    ),
+    (
+        "builtins:exec",
+        study_text(step="builtins:exec", params="{}").encode(),
+        [":4: stages.a.step: builtins:exec: ", "module 'builtins' is not this project's"],
+    ),
+    (
+        "first parameter not ctx",
+        study_text(step="tests.toy_steps:announce", params="{text: hi}").encode(),
+        [":4: stages.a.step: ", "its first parameter is 'path'", "step(ctx, ...)"],
+    ),
+    (
+        "a million trials",
+        (
+            study_text()
+            .replace(
+                "params: {salt: x}",
+                "grid: {salt: [" + ",".join(map(str, range(1000))) + "], i: [" + ",".join(map(str, range(1000))) + "]}",
+            )
+            .replace("summarize", "noop")
+        ).encode(),
+        ["stages.a.grid: the study would plan 1000000 trials", f"at most max_trials = {DEFAULT_MAX_TRIALS}"],
+    ),
 ]
 
 
 @pytest.mark.parametrize(("content", "words"), [b[1:] for b in BAD_FILES], ids=[b[0] for b in BAD_FILES])
 def test_bad_study_file_is_one_line_exit_2_before_anything_starts(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], content: bytes,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+    content: bytes,
     words: list[str],
 ) -> None:
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)  # so a sweep would start its embedded server
@@ -120,7 +150,8 @@ def test_a_module_outside_the_project_is_not_imported_unless_listed(
     marker = tmp_path / "imported"
     (outside / f"{module}.py").write_text(
         f"from pathlib import Path\nPath({str(marker)!r}).write_text('side effect')\n"
-        "def step(ctx, n: int = 1) -> dict:\n    return {'n': n}\n")  # fmt: skip
+        "def step(ctx, n: int = 1) -> dict:\n    return {'n': n}\n"
+    )
     monkeypatch.syspath_prepend(str(outside))
     text = study_text(step=f"{module}:step", params="{n: 2}")
     path = tmp_path / "outside.yaml"
@@ -148,9 +179,12 @@ def test_max_trials_is_configurable_and_counts_upstream_combinations(tmp_path: P
 
     assert len(build_plan(load_study(path))) == 18  # 2 seeds x 3, then those 6 x 2
     path.write_text(textwrap.dedent(text.format(cap=17)))
-    with pytest.raises(ValueError, match=r"stages\.b\.grid: the study would plan 18 trials \(6 before this stage "
-                                         r"and 12 of its own: 6 upstream combinations or seeds x 2 grid points\); "
-                                         r"at most max_trials = 17"):  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=r"stages\.b\.grid: the study would plan 18 trials \(6 before this stage "
+        r"and 12 of its own: 6 upstream combinations or seeds x 2 grid points\); "
+        r"at most max_trials = 17",
+    ):
         build_plan(load_study(path))
 
 
@@ -168,15 +202,26 @@ def shared_dir() -> Iterator[Path]:
         shutil.rmtree(path)
 
 
-def _sweep_cli(study: Path, runs_dir: Path, env: dict[str, str], *, read_only: bool = False) -> subprocess.CompletedProcess:
+def _sweep_cli(
+    study: Path, runs_dir: Path, env: dict[str, str], *, read_only: bool = False
+) -> subprocess.CompletedProcess:
     """``ablations sweep`` in a subprocess; ``read_only``: with ``runs_dir`` on a read-only mount, in a mount
     namespace of its own (root writes through any mode bits; the mount goes away with the process)."""
     env = {k: v for k, v in env.items() if k != "MLFLOW_TRACKING_URI"}
     command = [ABLATIONS, "sweep", str(study), "--runs-dir", str(runs_dir)]
     if read_only:
-        command = ["unshare", "--mount", "--propagation", "private", "sh", "-c",
-                   'mount --bind "$1" "$1" && mount -o remount,ro,bind "$1" && shift && exec "$@"', "sh",
-                   str(runs_dir), *command]  # fmt: skip
+        command = [
+            "unshare",
+            "--mount",
+            "--propagation",
+            "private",
+            "sh",
+            "-c",
+            'mount --bind "$1" "$1" && mount -o remount,ro,bind "$1" && shift && exec "$@"',
+            "sh",
+            str(runs_dir),
+            *command,
+        ]
     return subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
 
 
@@ -187,14 +232,18 @@ def _one_line_exit_2(out: subprocess.CompletedProcess, *words: str) -> None:
         assert word in out.stderr, out.stderr
 
 
-def test_runs_dir_that_is_a_file_or_under_one_is_one_line_exit_2(shared_dir: Path, subprocess_env: dict[str, str]) -> None:
+def test_runs_dir_that_is_a_file_or_under_one_is_one_line_exit_2(
+    shared_dir: Path, subprocess_env: dict[str, str]
+) -> None:
     study = shared_dir / "good.yaml"
     study.write_text(study_text(name="runs-dir-file"))
     taken = shared_dir / "notes.txt"
     taken.write_text("already written")
     _one_line_exit_2(_sweep_cli(study, taken, subprocess_env), f"--runs-dir {taken}: a file is in the way")
-    _one_line_exit_2(_sweep_cli(study, taken / "runs", subprocess_env),
-                     f"--runs-dir {taken / 'runs'}: cannot create it: Not a directory")  # fmt: skip
+    _one_line_exit_2(
+        _sweep_cli(study, taken / "runs", subprocess_env),
+        f"--runs-dir {taken / 'runs'}: cannot create it: Not a directory",
+    )
     assert taken.read_text() == "already written"
 
 
@@ -208,8 +257,10 @@ def test_read_only_runs_dir_is_one_line_exit_2(shared_dir: Path, subprocess_env:
     # chmod binds everyone but root; as root, the runs dir is also mounted read-only (EROFS, as on a
     # read-only volume) for the CLI's process alone.
     as_root = os.geteuid() == 0
-    _one_line_exit_2(_sweep_cli(study, runs, subprocess_env, read_only=as_root),
-                     f"--runs-dir {runs}: cannot write there: {'Read-only file system' if as_root else 'Permission denied'}")  # fmt: skip
+    _one_line_exit_2(
+        _sweep_cli(study, runs, subprocess_env, read_only=as_root),
+        f"--runs-dir {runs}: cannot write there: {'Read-only file system' if as_root else 'Permission denied'}",
+    )
     assert (runs / "mlflow.db").read_text() == "earlier runs" and sorted(os.listdir(runs)) == ["mlflow.db"]
 
 
@@ -274,8 +325,9 @@ def test_a_step_reads_its_inputs_from_the_stages_the_study_maps_to_them(tmp_path
     salt = uuid.uuid4().hex[:8]
     path = tmp_path / "renamed.yaml"
     path.write_text(RENAMED.format(name=f"toy-renamed-{salt}", salt=salt))
-    out = run_sweep(load_study(path), tracking_uri=mlflow_server, runs_root=tmp_path / "runs",
-                    console=Console(width=160))  # fmt: skip
+    out = run_sweep(
+        load_study(path), tracking_uri=mlflow_server, runs_root=tmp_path / "runs", console=Console(width=160)
+    )
     by_stage = {r.stage: r for r in out.records}
     assert out.exit_code == 0, {s: r.error for s, r in by_stage.items()}
     fit, refit = by_stage["fit"].result, by_stage["refit"].result

@@ -30,8 +30,13 @@ def describe_scale(scale: str, step: str) -> dict[str, Any]:
 
 def teach(ctx: Any, label_fraction: float, salt: Salt = "") -> dict[str, Any]:
     """A 'teacher' whose score grows with its labels: 0.5 + label_fraction / 4 (thirds are not round)."""
-    return {"role": "teacher", "score": 0.5 + label_fraction / 4 + 1 / 3000, "entropy": 1.0 - label_fraction / 3,
-            "n_train": int(round(1000 * label_fraction)), "seed": ctx.seed}  # fmt: skip
+    return {
+        "role": "teacher",
+        "score": 0.5 + label_fraction / 4 + 1 / 3000,
+        "entropy": 1.0 - label_fraction / 3,
+        "n_train": int(round(1000 * label_fraction)),
+        "seed": ctx.seed,
+    }
 
 
 def label(ctx: Any, angles_sampled: int, top_n: int, salt: Salt = "") -> dict[str, Any]:
@@ -44,8 +49,13 @@ def learn(ctx: Any, salt: Salt = "", **extra: Any) -> dict[str, Any]:
     logged (long keys and values, to test MLflow's limits)."""
     labels = ctx.upstream("pseudo")
     gain = 0.01 * labels.params["angles_sampled"] / labels.params["top_n"] + 1 / 7000
-    return {"role": "student", "score": labels.result["teacher_score"] + gain, "entropy": 0.5 + gain,
-            "n_train": 123456, "agreement": 2 / 3}  # fmt: skip
+    return {
+        "role": "student",
+        "score": labels.result["teacher_score"] + gain,
+        "entropy": 0.5 + gain,
+        "n_train": 123456,
+        "agreement": 2 / 3,
+    }
 
 
 STUDY = """\
@@ -73,7 +83,7 @@ LONG_KEY = "k" * 300
 """A student param named past MLflow's 250 characters of a key."""
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def lineage_sweep(tracking_uri: str) -> tuple[Path, Path, Any]:
     """(study file, runs dir, outcome) of the toy lineage study, run once per test session through the
     Python API (``ablations.sweep``), shared by the tests that read its runs back."""
@@ -81,13 +91,13 @@ def lineage_sweep(tracking_uri: str) -> tuple[Path, Path, Any]:
     import tempfile
     import uuid
 
-    from rich.console import Console
-
     import ablations
+    from rich.console import Console
 
     root = Path(tempfile.mkdtemp(prefix="toy-lineage-"))
     study = root / "lineage.yaml"
     study.write_text(STUDY.format(salt=uuid.uuid4().hex[:8], note="n" * LONG_VALUE, long_key=LONG_KEY))
-    outcome = ablations.sweep(study, tracking_uri=tracking_uri, runs_dir=root / "runs",
-                              console=Console(file=io.StringIO(), width=160))  # fmt: skip
+    outcome = ablations.sweep(
+        study, tracking_uri=tracking_uri, runs_dir=root / "runs", console=Console(file=io.StringIO(), width=160)
+    )
     return study, root / "runs", outcome

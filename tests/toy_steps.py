@@ -50,8 +50,15 @@ def train(ctx: Any, lr: float, epochs: int = 2, fail_at: float | None = None, sa
         ctx.log_metrics({"loss": loss}, step=epoch)
     (ctx.checkpoint_dir / "last.json").write_text(json.dumps({"loss": loss}))
     time.sleep(0.2)  # long enough that overlapping trials would show in _started/_ended
-    return {"loss": loss, "lr_used": lr, "epochs": epochs, "seed": ctx.seed, "scale": ctx.scale,
-            "_started": started, "_ended": time.time()}  # fmt: skip
+    return {
+        "loss": loss,
+        "lr_used": lr,
+        "epochs": epochs,
+        "seed": ctx.seed,
+        "scale": ctx.scale,
+        "_started": started,
+        "_ended": time.time(),
+    }
 
 
 def learn(ctx: Any, lr: float, salt: Salt = "") -> dict[str, Any]:
@@ -236,8 +243,9 @@ def where(ctx: Any, i: int = 0, salt: Salt = "") -> dict[str, Any]:
     }
 
 
-def chatty(ctx: Any, n_steps: int, width: int, i: int = 0, barrier_dir: str = "", parties: int = 0,
-           salt: Salt = "") -> dict[str, Any]:  # fmt: skip
+def chatty(
+    ctx: Any, n_steps: int, width: int, i: int = 0, barrier_dir: str = "", parties: int = 0, salt: Salt = ""
+) -> dict[str, Any]:
     """Log ``n_steps`` x ``width`` metrics, one batch per step (a trial that talks to the server a lot).
 
     With a ``barrier_dir``, first wait until ``parties`` trials have arrived: they then all log at once.

@@ -11,16 +11,9 @@ from grasping.data.augment import (
     translate,
 )
 from grasping.data.columns import SOURCES
-from grasping.data.format import (
-    DatasetError,
-    DatasetInfo,
-    dataset_info,
-    iter_row_batches,
-    read_dataset,
-    shard_paths,
-    write_dataset,
-)
+from grasping.data.format import DatasetError, DatasetInfo, dataset_info, shard_paths, write_dataset
 from grasping.data.importers import ImportFormatError, import_pickles, import_triples
+from grasping.data.reader import iter_row_batches, read_dataset
 from grasping.data.safe_pickle import UnreadablePickleError, UnsafePickleError, safe_load_pickle
 from grasping.data.splits import label_subset, split_by_scene
 from grasping.data.table import GraspTable, concat_tables

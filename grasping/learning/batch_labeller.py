@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from grasping.data.format import iter_row_batches
+from grasping.data.reader import iter_row_batches
 from grasping.learning.persist import load_model
 from grasping.learning.pseudo_labels import PseudoLabel, pseudo_label_sets, scene_angle_orders
 

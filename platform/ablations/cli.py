@@ -45,8 +45,10 @@ def _console() -> Console:
 
 def add_tracking_options(p: argparse.ArgumentParser) -> None:
     """``--tracking-uri`` and ``--runs-dir``, shared by every command that reads or writes runs."""
-    p.add_argument("--tracking-uri", help="MLflow tracking server (default: $MLFLOW_TRACKING_URI, else an "
-                   "embedded server over the runs dir)")  # fmt: skip
+    p.add_argument(
+        "--tracking-uri",
+        help="MLflow tracking server (default: $MLFLOW_TRACKING_URI, else an embedded server over the runs dir)",
+    )
     p.add_argument("--runs-dir", help="runs root of the embedded server (default: $ABLATIONS_RUNS_DIR or ./runs)")
 
 
@@ -70,8 +72,10 @@ def usable_runs_root(runs_dir: str | None) -> Path:
         os.close(fd)
         os.unlink(probe)
     except OSError as e:
-        raise UsageError(f"{name} {root}: cannot write there: {e.strerror}; the runs dir holds the runs, "
-                         "checkpoints and tracking database, so it must be writable") from None  # fmt: skip
+        raise UsageError(
+            f"{name} {root}: cannot write there: {e.strerror}; the runs dir holds the runs, "
+            "checkpoints and tracking database, so it must be writable"
+        ) from None
     return root
 
 
@@ -106,8 +110,15 @@ def _sweep(args: argparse.Namespace) -> int:
         except ValueError as e:
             raise UsageError(f"--scale: {e}") from None
     # As ablations.sweep(path) runs it from Python: the study, --force and the plan are checked first.
-    outcome = sweep(args.file, scale=args.scale, force=args.force, address=args.address, runs_dir=args.runs_dir,
-                    tracking_uri=args.tracking_uri, console=_console())  # fmt: skip
+    outcome = sweep(
+        args.file,
+        scale=args.scale,
+        force=args.force,
+        address=args.address,
+        runs_dir=args.runs_dir,
+        tracking_uri=args.tracking_uri,
+        console=_console(),
+    )
     return outcome.exit_code
 
 
@@ -115,8 +126,13 @@ def _register_sweep(sub: Any) -> None:
     p = sub.add_parser("sweep", help="run (or resume) a study file on Ray, tracked in MLflow")
     p.add_argument("file", type=Path, help="study YAML")
     p.add_argument("--scale", help="scale for every trial, one its step modules declare (default: the file's)")
-    p.add_argument("--force", action="append", default=[], metavar="STAGE",
-                   help="rerun this stage's trials and everything downstream (repeatable)")  # fmt: skip
+    p.add_argument(
+        "--force",
+        action="append",
+        default=[],
+        metavar="STAGE",
+        help="rerun this stage's trials and everything downstream (repeatable)",
+    )
     p.add_argument("--address", help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
     add_tracking_options(p)
     p.set_defaults(handler=_sweep)
@@ -200,9 +216,14 @@ def _replay(args: argparse.Namespace) -> int:
     import subprocess
 
     from ablations.record import (
-        DEFAULT_GRPC_PORT, compare_episodes, describe_episodes, fetch_episode, format_episodes, has_display,
+        DEFAULT_GRPC_PORT,
+        compare_episodes,
+        describe_episodes,
+        fetch_episode,
+        format_episodes,
+        has_display,
         viewer_launch,
-    )  # fmt: skip
+    )
     from ablations.server import free_port, port_is_free, resolve_runs_root
 
     cache_root = resolve_runs_root(args.runs_dir) / "cache"
@@ -247,16 +268,32 @@ def _register_replay(sub: Any) -> None:
     p = sub.add_parser("replay", help="open an episode recording a trial logged, in the rerun viewer")
     p.add_argument("run_id", help="MLflow run id of the trial")
     which = p.add_mutually_exclusive_group()
-    which.add_argument("--episode", type=int, help="which episode, 0-based in the order of --list (default 0: "
-                       "the first model the run names, e.g. the teacher)")  # fmt: skip
-    which.add_argument("--list", action="store_true", help="list the run's episodes (model, episode, picks, "
-                       "successes) and exit")  # fmt: skip
-    which.add_argument("--compare", type=int, nargs="*", metavar="I", help="open episodes I J ... of --list side "
-                       "by side on one timeline (none given: the first, beside the same episode of the next model)")  # fmt: skip
+    which.add_argument(
+        "--episode",
+        type=int,
+        help="which episode, 0-based in the order of --list (default 0: "
+        "the first model the run names, e.g. the teacher)",
+    )
+    which.add_argument(
+        "--list", action="store_true", help="list the run's episodes (model, episode, picks, successes) and exit"
+    )
+    which.add_argument(
+        "--compare",
+        type=int,
+        nargs="*",
+        metavar="I",
+        help="open episodes I J ... of --list side "
+        "by side on one timeline (none given: the first, beside the same episode of the next model)",
+    )
     p.add_argument("--web", action="store_true", help="use the web viewer (default when there is no display)")
     p.add_argument("--port", type=int, default=9090, help="web viewer port on 127.0.0.1 (default 9090)")
-    p.add_argument("--no-open", "--print-path", dest="no_open", action="store_true",
-                   help="only download the recording (or make the comparison) and print its path")  # fmt: skip
+    p.add_argument(
+        "--no-open",
+        "--print-path",
+        dest="no_open",
+        action="store_true",
+        help="only download the recording (or make the comparison) and print its path",
+    )
     add_tracking_options(p)
     p.set_defaults(handler=_replay)
 
@@ -265,8 +302,9 @@ def _register_replay(sub: Any) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ablations", description="Sweeps of step functions on Ray, "
-                                     "tracked in MLflow, replayed in rerun.")  # fmt: skip
+    parser = argparse.ArgumentParser(
+        prog="ablations", description="Sweeps of step functions on Ray, tracked in MLflow, replayed in rerun."
+    )
     from ablations import version
 
     parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")

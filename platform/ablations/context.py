@@ -54,8 +54,16 @@ from ablations.trialtask import TrialTask, claim_checkpoint_dir, cpus_for, writa
 from ablations.upstream import UpstreamInfo, UpstreamRun
 
 __all__ = [
-    "InProcessMapper", "Mapper", "TrialContext", "TrialTask", "UpstreamInfo", "UpstreamRun", "claim_checkpoint_dir",
-    "cpus_for", "run_trial", "tensor_signature",
+    "InProcessMapper",
+    "Mapper",
+    "TrialContext",
+    "TrialTask",
+    "UpstreamInfo",
+    "UpstreamRun",
+    "claim_checkpoint_dir",
+    "cpus_for",
+    "run_trial",
+    "tensor_signature",
 ]
 
 T = TypeVar("T")
@@ -66,15 +74,27 @@ _log = logging.getLogger(__name__)
 class Mapper(Protocol):
     """How ``ctx.map`` spreads work; the seam where an actor pool plugs in."""
 
-    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None,
-            on_done: Callable[[T, R], None] | None = None) -> list[R]: ...
+    def map(
+        self,
+        fn: Callable[[T], R],
+        items: Iterable[T],
+        *,
+        num_workers: int | None,
+        on_done: Callable[[T, R], None] | None = None,
+    ) -> list[R]: ...
 
 
 class InProcessMapper:
     """Runs ``fn`` over the items here, in order (no Ray: a ctx built outside a worker)."""
 
-    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None,
-            on_done: Callable[[T, R], None] | None = None) -> list[R]:
+    def map(
+        self,
+        fn: Callable[[T], R],
+        items: Iterable[T],
+        *,
+        num_workers: int | None,
+        on_done: Callable[[T, R], None] | None = None,
+    ) -> list[R]:
         return in_process(fn, items, on_done=on_done)
 
 
@@ -97,8 +117,7 @@ class TrialContext:
         self._checkpoint_dir.mkdir(parents=True, exist_ok=True)
         self._workdir = Path(tempfile.mkdtemp(prefix=f"ablations-{task.key}-"))
         self._upstream = {
-            stage: UpstreamRun(info, tracking_uri=task.tracking_uri, cache_root=root / "cache",
-                               on_read=self._log_input)
+            stage: UpstreamRun(info, tracking_uri=task.tracking_uri, cache_root=root / "cache", on_read=self._log_input)
             for stage, info in task.upstream.items()
         }
         self._inputs: set[tuple[str, str]] = set()
@@ -163,8 +182,9 @@ class TrialContext:
 
     def report_progress(self, *, done: float, total: float, unit: str) -> None:
         """How far the step is (``done`` of ``total`` ``unit``): the sweep shows it with an ETA."""
-        self._progress = TrialProgress.report(self._progress, done=done, total=total, unit=unit,
-                                              now_ms=int(time.time() * 1000))
+        self._progress = TrialProgress.report(
+            self._progress, done=done, total=total, unit=unit, now_ms=int(time.time() * 1000)
+        )
         self._runlog.set_tag(PROGRESS_TAG, self._progress.to_tag())
 
     def log_system_metrics(self) -> None:
@@ -200,8 +220,14 @@ class TrialContext:
 
     def _log_dataset(self, local: Path, *, source_run_id: str, artifact_path: str, context: str) -> None:
         try:
-            log_parquet_input(self._client, run_id=self.run_id, local_path=local, source_run_id=source_run_id,
-                              artifact_path=artifact_path, context=context)
+            log_parquet_input(
+                self._client,
+                run_id=self.run_id,
+                local_path=local,
+                source_run_id=source_run_id,
+                artifact_path=artifact_path,
+                context=context,
+            )
         except Exception as e:  # noqa: BLE001 - lineage is a courtesy: an hour of training never fails for it
             _log.warning("dataset input %s of run %s not logged: %s", artifact_path, source_run_id, e)
 
@@ -220,13 +246,26 @@ class TrialContext:
         if model_id:  # the logged model as an input: MLflow links the two runs
             with contextlib.suppress(Exception):
                 self._client.log_inputs(self.run_id, models=[LoggedModelInput(model_id=model_id)])
-        info = UpstreamInfo(stage=run.data.tags.get(TAG_STAGE, ref.name), key=run.data.tags.get(TAG_KEY, run_id),
-                            run_id=run_id, params=dict(run.data.params), result={}, name=ref.label)
+        info = UpstreamInfo(
+            stage=run.data.tags.get(TAG_STAGE, ref.name),
+            key=run.data.tags.get(TAG_KEY, run_id),
+            run_id=run_id,
+            params=dict(run.data.params),
+            result={},
+            name=ref.label,
+        )
         cache = self._root / "cache"
-        result = json.loads(UpstreamRun(info, tracking_uri=self._task.tracking_uri, cache_root=cache)
-                            .artifact(RESULT_ARTIFACT).read_text())
-        return UpstreamRun(replace(info, result=result), tracking_uri=self._task.tracking_uri, cache_root=cache,
-                           on_read=self._log_input)
+        result = json.loads(
+            UpstreamRun(info, tracking_uri=self._task.tracking_uri, cache_root=cache)
+            .artifact(RESULT_ARTIFACT)
+            .read_text()
+        )
+        return UpstreamRun(
+            replace(info, result=result),
+            tracking_uri=self._task.tracking_uri,
+            cache_root=cache,
+            on_read=self._log_input,
+        )
 
     def log_episode(self, rrd_path: Path) -> None:
         rrd_path = Path(rrd_path)
@@ -236,27 +275,48 @@ class TrialContext:
         self.episodes += 1
         self._client.set_tag(self.run_id, TAG_EPISODES, str(self.episodes))
 
-    def map(self, fn: Callable[[T], R], items: Iterable[T], *, num_workers: int | None = None,
-            on_done: Callable[[T, R], None] | None = None) -> list[R]:
+    def map(
+        self,
+        fn: Callable[[T], R],
+        items: Iterable[T],
+        *,
+        num_workers: int | None = None,
+        on_done: Callable[[T, R], None] | None = None,
+    ) -> list[R]:
         if on_done is None:  # a Mapper from before on_done keeps working
             return self._mapper.map(fn, items, num_workers=num_workers)
         return self._mapper.map(fn, items, num_workers=num_workers, on_done=on_done)
 
-    def serve(self, factory: Callable[[], Callable[[list], list]], *, max_batch: int = 64,
-              max_wait_ms: float = 2.0) -> Any:
+    def serve(
+        self, factory: Callable[[], Callable[[list], list]], *, max_batch: int = 64, max_wait_ms: float = 2.0
+    ) -> Any:
         """A batching actor on the trial's GPUs (``ablations.serve``), for a ``with`` block."""
         from ablations.serve import serve
 
         return serve(factory, num_gpus=self._task.gpus, max_batch=max_batch, max_wait_ms=max_wait_ms)
 
-    def map_batches(self, fn_class: type, *, dataset: Path, fn_kwargs: Mapping[str, Any], columns: list[str],
-                    rows_per_batch: int = 64, num_workers: int | None = None) -> list[dict[str, Any]]:
+    def map_batches(
+        self,
+        fn_class: type,
+        *,
+        dataset: Path,
+        fn_kwargs: Mapping[str, Any],
+        columns: list[str],
+        rows_per_batch: int = 64,
+        num_workers: int | None = None,
+    ) -> list[dict[str, Any]]:
         """Stream a Parquet dataset directory through a pool of ``fn_class`` workers (Ray Data)."""
         from ablations.batches import map_batches
 
-        return map_batches(fn_class, dataset=dataset, fn_kwargs=fn_kwargs, columns=columns,
-                           reserved_cpus=self._task.reserved_cpus, rows_per_batch=rows_per_batch,
-                           num_workers=num_workers)
+        return map_batches(
+            fn_class,
+            dataset=dataset,
+            fn_kwargs=fn_kwargs,
+            columns=columns,
+            reserved_cpus=self._task.reserved_cpus,
+            rows_per_batch=rows_per_batch,
+            num_workers=num_workers,
+        )
 
     def record_pool(self, stats: PoolStats) -> None:
         """Log one pool's throughput and utilisation, stepped by the pool's number in this attempt."""

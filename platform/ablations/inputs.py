@@ -22,8 +22,9 @@ def declared_inputs(fn: Callable[..., Any]) -> Mapping[str, bool] | None:
     declared = getattr(fn, "step_inputs", None)
     if declared is None:
         return None
-    if not isinstance(declared, Mapping) or not all(isinstance(k, str) and isinstance(v, bool)
-                                                    for k, v in declared.items()):  # fmt: skip
+    if not isinstance(declared, Mapping) or not all(
+        isinstance(k, str) and isinstance(v, bool) for k, v in declared.items()
+    ):
         raise TypeError(f"step_inputs = {declared!r}: a step declares its inputs as a mapping of name -> required")
     return declared
 

@@ -72,20 +72,30 @@ class Trial:
 
 
 def trial_key(
-    *, step: str, params: Mapping[str, Any], seed: int, scale: str, upstream_keys: list[str],
+    *,
+    step: str,
+    params: Mapping[str, Any],
+    seed: int,
+    scale: str,
+    upstream_keys: list[str],
     scale_config: str | None = None,
 ) -> str:
     """The stable content hash of a trial (short sha256 hex); ``scale_config`` is the step module's
     fingerprint of the scale, when it has one (keys of steps without one do not depend on it)."""
-    content: dict[str, Any] = {"step": step, "params": params, "seed": seed, "scale": scale,
-                               "upstream": sorted(upstream_keys)}  # fmt: skip
+    content: dict[str, Any] = {
+        "step": step,
+        "params": params,
+        "seed": seed,
+        "scale": scale,
+        "upstream": sorted(upstream_keys),
+    }
     if scale_config is not None:
         content["scale_config"] = scale_config
     blob = json.dumps(content, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:KEY_HEX]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def step_scale_fingerprint(step: str, scale: str) -> str | None:
     """``scale_fingerprint(scale, function name)`` of the step's module, or None where it has none."""
     module_name, _, function = step.partition(":")
@@ -93,7 +103,7 @@ def step_scale_fingerprint(step: str, scale: str) -> str | None:
     return None if fingerprint is None else str(fingerprint(scale, function))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def step_scale_description(step: str, scale: str) -> tuple[tuple[str, Any], ...]:
     """``describe_scale(scale, function name)`` of the step's module as (name, value) pairs (a tuple: the
     cache hands every caller the same object), or () where the module has none."""
@@ -164,15 +174,18 @@ def _too_many(study: Study, stage: Stage, *, planned: int, combos: int, exact: b
     (its trials are then combinations x grid points), else a lower bound."""
     points = math.prod(len(v) for v in stage.grid.values())
     if exact:
-        count = (f"{planned + combos * points} trials ({planned} before this stage and {combos * points} of its "
-                 f"own: {combos} upstream combinations or seeds x {points} grid points)")  # fmt: skip
+        count = (
+            f"{planned + combos * points} trials ({planned} before this stage and {combos * points} of its "
+            f"own: {combos} upstream combinations or seeds x {points} grid points)"
+        )
     else:
         count = f"more than {study.max_trials} trials ({planned} before this stage, the rest of its own)"
     return SpecError(
-        file=study.path, path=f"stages.{stage.name}" + (".grid" if points > 1 else ""),
+        file=study.path,
+        path=f"stages.{stage.name}" + (".grid" if points > 1 else ""),
         message=f"the study would plan {count}; at most max_trials = {study.max_trials} are allowed: shrink the "
         "grid, or raise max_trials in the study file if that many are meant",
-    )  # fmt: skip
+    )
 
 
 def _consistent(chosen: tuple[Trial, ...]) -> tuple[dict[str, str], int] | None:
@@ -238,17 +251,22 @@ def build_plan(study: Study, *, scale: str | None = None) -> Plan:
                 params = {**stage.params, **point}
                 upstream = {**{stage.input_name(t.stage): t.key for t in chosen}, **gathered}
                 key = trial_key(
-                    step=stage.step, params=params, seed=seed, scale=scale, upstream_keys=list(upstream.values()),
+                    step=stage.step,
+                    params=params,
+                    seed=seed,
+                    scale=scale,
+                    upstream_keys=list(upstream.values()),
                     scale_config=step_scale_fingerprint(stage.step, scale),
                 )
                 if key in points_of:
                     # Same step, params, seed and inputs as another trial: the two would share one run.
                     other = next(t.name for t in [*trials, *made] if t.key == key)
                     raise SpecError(
-                        file=study.path, path=f"stages.{stage_name}",
+                        file=study.path,
+                        path=f"stages.{stage_name}",
                         message=f"its trial with {point or 'no grid values'} computes exactly what {other} "
                         "computes (same step, params, seed and inputs); make their params differ",
-                    )  # fmt: skip
+                    )
                 full_lineage = {**lineage, **gathered, stage_name: key}
                 by_stage_points = {s: points_of[k] for s, k in lineage.items()} | {stage_name: point}
                 if _excluded(stage, by_stage_points, seed):

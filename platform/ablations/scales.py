@@ -20,10 +20,16 @@ def module_scales(module_name: str) -> tuple[str, ...] | None:
     declared = getattr(importlib.import_module(module_name), "SCALES", None)
     if declared is None:
         return None
-    if (not isinstance(declared, (tuple, list)) or not declared or len(set(declared)) != len(declared)
-            or not all(isinstance(s, str) and s for s in declared)):  # fmt: skip
-        raise TypeError(f"{module_name}.SCALES = {declared!r}: a step module declares its scales as a tuple of "
-                        "distinct non-empty names, e.g. ('small', 'full')")  # fmt: skip
+    if (
+        not isinstance(declared, (tuple, list))
+        or not declared
+        or len(set(declared)) != len(declared)
+        or not all(isinstance(s, str) and s for s in declared)
+    ):
+        raise TypeError(
+            f"{module_name}.SCALES = {declared!r}: a step module declares its scales as a tuple of "
+            "distinct non-empty names, e.g. ('small', 'full')"
+        )
     return tuple(declared)
 
 

@@ -34,8 +34,16 @@ _MODULE_NAME = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*$")
 Loc = tuple[str | int, ...]
 
 __all__ = [  # with what other modules import from here: the records, the error, the step importer
-    "DEFAULT_MAX_TRIALS", "DEFAULT_RETRIES", "Resources", "SpecError", "Stage", "Study", "import_step", "load_study",
-    "resolve_exception", "study_scale",
+    "DEFAULT_MAX_TRIALS",
+    "DEFAULT_RETRIES",
+    "Resources",
+    "SpecError",
+    "Stage",
+    "Study",
+    "import_step",
+    "load_study",
+    "resolve_exception",
+    "study_scale",
 ]
 
 
@@ -51,8 +59,10 @@ class _ResourcesModel(_Strict):
     gpus: float = Field(0.0, ge=0, description="GPUs reserved per trial (Ray num_gpus).")
     custom: dict[str, float] = Field(default_factory=dict, description="Custom Ray resources, e.g. robot_cell: 1.")
     actors: int | Literal["auto"] = Field(
-        0, description="Pool actors of a trial's ctx.map, 1 CPU each anywhere on the cluster ('auto': one per "
-        "CPU of the cluster); 0: the pool shares the trial's own CPUs.")
+        0,
+        description="Pool actors of a trial's ctx.map, 1 CPU each anywhere on the cluster ('auto': one per "
+        "CPU of the cluster); 0: the pool shares the trial's own CPUs.",
+    )
 
     @field_validator("actors")
     @classmethod
@@ -65,15 +75,18 @@ class _ResourcesModel(_Strict):
 class _StageModel(_Strict):
     step: str = Field(description="Import path 'module:function' of the step.")
     needs: list[str] | dict[str, str] = Field(
-        default_factory=list, description="Upstream stages, each read by its own name, or {input: stage}.")
-    gather: list[str] = Field(default_factory=list,
-                              description="Upstream stages every trial of which (same seed) feeds each trial.")
+        default_factory=list, description="Upstream stages, each read by its own name, or {input: stage}."
+    )
+    gather: list[str] = Field(
+        default_factory=list, description="Upstream stages every trial of which (same seed) feeds each trial."
+    )
     params: dict[str, Any] = Field(default_factory=dict, description="Fixed keyword parameters.")
     grid: dict[str, list[Any]] = Field(default_factory=dict, description="Lists whose product gives the trials.")
     resources: _ResourcesModel = Field(default_factory=_ResourcesModel)
     retries: int = Field(DEFAULT_RETRIES, ge=0, description="Retries of a trial whose worker or node was lost.")
-    retry_exceptions: list[str] = Field(default_factory=list,
-                                        description="Exception class names the step raises that are retried too.")
+    retry_exceptions: list[str] = Field(
+        default_factory=list, description="Exception class names the step raises that are retried too."
+    )
     max_concurrent: int | None = Field(None, ge=1, description="At most this many trials of the stage at once.")
     exclude: list[dict[str, Any]] = Field(
         default_factory=list, description="Combinations left out: grid values (own or upstream) or seed."
@@ -87,8 +100,9 @@ class _StudyModel(_Strict):
     seeds: list[int] = Field(default_factory=lambda: [0], min_length=1)
     stages: dict[str, _StageModel] = Field(min_length=1)
     summary: list[str] | None = None
-    step_modules: list[str] = Field(default_factory=list,
-                                    description="Modules (or packages) outside the project that steps may come from.")
+    step_modules: list[str] = Field(
+        default_factory=list, description="Modules (or packages) outside the project that steps may come from."
+    )
     max_trials: int = Field(DEFAULT_MAX_TRIALS, ge=1, description="The most trials the study may plan.")
 
 
@@ -182,8 +196,9 @@ def load_study(path: Path | str) -> Study:
                 if need == name:
                     raise fail(at, "a stage cannot need itself")
                 if section == "gather" and need in {stage for _, _, stage in needs}:
-                    raise fail(at, f"{need!r} is in needs too; a stage is either needed (one trial) or gathered "
-                                      "(every trial)")  # fmt: skip
+                    raise fail(
+                        at, f"{need!r} is in needs too; a stage is either needed (one trial) or gathered (every trial)"
+                    )
             if len({stage for _, _, stage in entries}) != len(entries):
                 raise fail((*sloc, section), "a stage is listed twice")
         for key, values in st.grid.items():
@@ -203,8 +218,9 @@ def load_study(path: Path | str) -> Study:
                 resolve_exception(exc)
             except (ImportError, ValueError) as e:
                 raise fail((*sloc, "retry_exceptions", i), f"{e}; use a builtin name or module.Class") from None
-        fn = check_step(step=st.step, params=st.params, grid=st.grid, loc=sloc, fail=fail,
-                        listed=tuple(raw.step_modules))  # fmt: skip
+        fn = check_step(
+            step=st.step, params=st.params, grid=st.grid, loc=sloc, fail=fail, listed=tuple(raw.step_modules)
+        )
         check_inputs(fn, step=st.step, entries=needs, loc=sloc, fail=fail)
         stages[name] = Stage(
             name=name,
@@ -214,8 +230,12 @@ def load_study(path: Path | str) -> Study:
             gather=tuple(st.gather),
             params=dict(st.params),
             grid={k: tuple(v) for k, v in st.grid.items()},
-            resources=Resources(cpus=st.resources.cpus, gpus=st.resources.gpus, custom=dict(st.resources.custom),
-                                actors=st.resources.actors),
+            resources=Resources(
+                cpus=st.resources.cpus,
+                gpus=st.resources.gpus,
+                custom=dict(st.resources.custom),
+                actors=st.resources.actors,
+            ),
             retries=st.retries,
             retry_exceptions=tuple(st.retry_exceptions),
             max_concurrent=st.max_concurrent,
@@ -266,13 +286,18 @@ def _study_scales(
     common = common_scales(s.step for s in stages.values())
     if common == ():
         modules = sorted({s.step.partition(":")[0] for s in stages.values()})
-        raise fail(("stages",), f"its step modules ({', '.join(modules)}) declare no scale in common (their SCALES)",
-                   key=True)  # fmt: skip
+        raise fail(
+            ("stages",), f"its step modules ({', '.join(modules)}) declare no scale in common (their SCALES)", key=True
+        )
     allowed = common or ()
     if raw.scale is None:
         if not allowed:
-            raise fail(("scale",), "required field 'scale' is missing: no step module of the study declares its "
-                                   "SCALES, so there is no default", key=True)  # fmt: skip
+            raise fail(
+                ("scale",),
+                "required field 'scale' is missing: no step module of the study declares its "
+                "SCALES, so there is no default",
+                key=True,
+            )
         return allowed, allowed[0]
     if allowed and raw.scale not in allowed:
         raise fail(("scale",), f"{raw.scale!r} is not a scale; allowed: {', '.join(allowed)}")

@@ -48,9 +48,15 @@ def check_with_step_module(stages: Mapping[str, Stage], name: str, fail: Callabl
         return
     # keyed as the step reads them: a needed stage by its input name, a gathered one by its stage name
     read_as = {n: (stage.input_name(n) if n in stage.needs else n) for n in stage.inputs}
-    problem = hook(step=function, params=dict(stage.params), grid={k: list(v) for k, v in stage.grid.items()},
-                   needs={read_as[n]: stages[n].step for n in stage.inputs}, cpus=stage.resources.cpus,
-                   gather=tuple(stage.gather), grids={read_as[n]: _lineage_grid(stages, n) for n in stage.inputs})
+    problem = hook(
+        step=function,
+        params=dict(stage.params),
+        grid={k: list(v) for k, v in stage.grid.items()},
+        needs={read_as[n]: stages[n].step for n in stage.inputs},
+        cpus=stage.resources.cpus,
+        gather=tuple(stage.gather),
+        grids={read_as[n]: _lineage_grid(stages, n) for n in stage.inputs},
+    )
     if problem:
         field_path, message = problem
         loc: Loc = ("stages", name, *(int(p) if p.isdigit() else p for p in field_path.split(".")))
@@ -86,7 +92,7 @@ def find_cycle(stages: Mapping[str, Stage]) -> list[str] | None:
         stack.append(name)
         for need in stages[name].inputs:
             if state.get(need) == 1:
-                return [*stack[stack.index(need):], need]
+                return [*stack[stack.index(need) :], need]
             if need not in state:
                 found = visit(need)
                 if found:

@@ -18,8 +18,9 @@ import sys
 from pathlib import Path
 
 # The Python installation: the standard library and every installed distribution live under these.
-_PYTHON_DIRS: tuple[Path, ...] = tuple({Path(p).resolve() for p in (sys.prefix, sys.exec_prefix, sys.base_prefix,
-                                                                     sys.base_exec_prefix)})  # fmt: skip
+_PYTHON_DIRS: tuple[Path, ...] = tuple(
+    {Path(p).resolve() for p in (sys.prefix, sys.exec_prefix, sys.base_prefix, sys.base_exec_prefix)}
+)
 _INSTALLED = frozenset({"site-packages", "dist-packages"})
 
 
@@ -84,6 +85,8 @@ def step_module_problem(module: str, *, listed: tuple[str, ...]) -> str | None:
     if origin is not None and _is_project_file(Path(origin).resolve(), root):
         return None
     where = f"its file is {origin}" if origin else "it has no source file: built into Python, frozen or a namespace"
-    return (f"module {module!r} is not this project's ({where}); a step comes from a module of the project "
-            f"under {root} (grasping, ablations, tests, ...; not its virtualenv) or from one listed in the "
-            "study's step_modules")  # fmt: skip
+    return (
+        f"module {module!r} is not this project's ({where}); a step comes from a module of the project "
+        f"under {root} (grasping, ablations, tests, ...; not its virtualenv) or from one listed in the "
+        "study's step_modules"
+    )

@@ -110,7 +110,12 @@ def describe_hint(annotation: Any) -> str:
 
 
 def check_step(
-    *, step: str, params: Mapping[str, Any], grid: Mapping[str, list[Any]], loc: Loc, fail: Callable[..., Exception],
+    *,
+    step: str,
+    params: Mapping[str, Any],
+    grid: Mapping[str, list[Any]],
+    loc: Loc,
+    fail: Callable[..., Exception],
     listed: tuple[str, ...],
 ) -> Callable[..., Any]:
     """The step function of a stage at ``loc``, once its path, module, signature and every value of its
@@ -128,13 +133,17 @@ def check_step(
     try:
         sig = inspect.signature(fn)
     except (TypeError, ValueError):
-        raise fail((*loc, "step"), f"{step}: its signature cannot be read, so it cannot be checked to be a "
-                                   "step(ctx, ...)") from None  # fmt: skip
+        raise fail(
+            (*loc, "step"), f"{step}: its signature cannot be read, so it cannot be checked to be a step(ctx, ...)"
+        ) from None
     ps = list(sig.parameters.values())
     if not ps or ps[0].name != "ctx" or ps[0].kind not in (ps[0].POSITIONAL_ONLY, ps[0].POSITIONAL_OR_KEYWORD):
         first = f"its first parameter is {ps[0].name!r}" if ps else "it takes no parameters"
-        raise fail((*loc, "step"), f"{step} is not a step: {first}; a step is step(ctx, ...), the trial's "
-                                   "context first, then keyword parameters")  # fmt: skip
+        raise fail(
+            (*loc, "step"),
+            f"{step} is not a step: {first}; a step is step(ctx, ...), the trial's "
+            "context first, then keyword parameters",
+        )
     by_name = {p.name: p for p in ps[1:] if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
     takes_kwargs = any(p.kind is p.VAR_KEYWORD for p in ps)
     hints = _type_hints(fn)

@@ -54,15 +54,18 @@ class _BoundedLoader(yaml.SafeLoader):
             node = super().compose_node(parent, index)
             size = self.sizes.get(id(node))
             if size is None:  # the alias names a node it is inside of: the data would contain itself
-                raise StudyFileError("an alias refers to a node that contains it (a recursive structure)",
-                                     line=mark.line + 1)  # fmt: skip
+                raise StudyFileError(
+                    "an alias refers to a node that contains it (a recursive structure)", line=mark.line + 1
+                )
             self._count(size, mark)
             return node
         mark = self.peek_event().start_mark
         self.depth += 1
         if self.depth > MAX_DEPTH:
-            raise StudyFileError(f"nested deeper than {MAX_DEPTH} levels; a study file is a few levels of "
-                                 "mappings and lists", line=mark.line + 1)  # fmt: skip
+            raise StudyFileError(
+                f"nested deeper than {MAX_DEPTH} levels; a study file is a few levels of mappings and lists",
+                line=mark.line + 1,
+            )
         before = self.values
         node = super().compose_node(parent, index)
         self.depth -= 1
@@ -75,8 +78,9 @@ class _BoundedLoader(yaml.SafeLoader):
         if self.values > MAX_VALUES:
             raise StudyFileError(
                 f"more than {MAX_VALUES} values once its aliases are expanded (an alias bomb?); anchors and "
-                "aliases may repeat small blocks only", line=mark.line + 1,
-            )  # fmt: skip
+                "aliases may repeat small blocks only",
+                line=mark.line + 1,
+            )
 
 
 def decode_utf8(data: bytes) -> str:
@@ -89,8 +93,9 @@ def decode_utf8(data: bytes) -> str:
         line = data.count(b"\n", 0, e.start) + 1
         raise StudyFileError(
             f"not UTF-8: byte 0x{data[e.start]:02x} at byte offset {e.start} (line {line}, column "
-            f"{e.start - line_start + 1}); save the study file as UTF-8 text", line=line,
-        ) from None  # fmt: skip
+            f"{e.start - line_start + 1}); save the study file as UTF-8 text",
+            line=line,
+        ) from None
 
 
 def read_text(path: Path) -> str:
@@ -109,16 +114,17 @@ def parse_yaml(text: str) -> tuple[yaml.Node | None, Any]:
     except yaml.reader.ReaderError as e:
         # A control character or the like: PyYAML gives a character position, not a line.
         code = e.character if isinstance(e.character, int) else ord(e.character)
-        raise StudyFileError(f"not valid YAML: character #x{code:04x} at character {e.position} is not allowed "
-                             "in YAML text", line=text.count("\n", 0, e.position) + 1) from None  # fmt: skip
+        raise StudyFileError(
+            f"not valid YAML: character #x{code:04x} at character {e.position} is not allowed in YAML text",
+            line=text.count("\n", 0, e.position) + 1,
+        ) from None
     try:
         root = loader.get_single_node()
         return root, (loader.construct_document(root) if root is not None else None)
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
         what = ", ".join(part for part in (e.context, e.problem) if part)
-        raise StudyFileError(f"not valid YAML: {what}",
-                             line=mark.line + 1 if mark else None) from None  # fmt: skip
+        raise StudyFileError(f"not valid YAML: {what}", line=mark.line + 1 if mark else None) from None
     except yaml.YAMLError as e:
         raise StudyFileError(f"not valid YAML: {e}") from None
     finally:

@@ -33,8 +33,14 @@ class UpstreamInfo:
 class UpstreamRun:
     """A finished upstream trial: its stage, params (seed included), result and artifacts."""
 
-    def __init__(self, info: UpstreamInfo, *, tracking_uri: str, cache_root: Path,
-                 on_read: Callable[[UpstreamRun, str, Path], None] | None = None) -> None:
+    def __init__(
+        self,
+        info: UpstreamInfo,
+        *,
+        tracking_uri: str,
+        cache_root: Path,
+        on_read: Callable[[UpstreamRun, str, Path], None] | None = None,
+    ) -> None:
         """``on_read(self, path, local)``: told of every artifact read (the trial logs Parquet ones as inputs)."""
         self._info = info
         self._uri = tracking_uri
