@@ -48,6 +48,11 @@ def test_simulated_studies_share_the_dataset_proxy_and_teachers():
     for name in judged:
         (evaluation,) = plans[name].of_stage("judged")
         assert evaluation.params["mode"] == "bank" and len(evaluation.upstream) > 4, name
+    # the decisive subset is label_fraction's own replicate 0 (nothing retrained), judged on the same bank
+    decisive = build_plan(load_study(EXPERIMENTS / "label_fraction_decisive.yaml"))
+    trained = {t.key for t in decisive.trials if t.stage != "judged"}
+    assert trained <= {t.key for t in plans["label_fraction"].trials}, "label_fraction_decisive retrains"
+    assert {t.key for t in decisive.of_stage("bank")} == {t.key for t in plans["label_fraction"].of_stage("bank")}
     # the replicates are new teachers (replicate 0 is label_fraction's own)
     assert not {t.key for t in plans["label_fraction_replicates"].of_stage("teacher")} & set(teachers)
     # the student replicates retrain from their study's own pseudo-labels; every student is new

@@ -1,0 +1,129 @@
+"""Pair the picks of evaluations that judged on the same bank, across studies: replicate against
+replicate of one arm (how far two trainings of the same recipe land apart), and a difference pooled
+over replicates (student - teacher at a fraction, averaged over the replicates, each state weighing
+once). Reads each study's judged run's ``outcomes.parquet`` (every pick) from a runs dir or a server.
+
+A bank's states are the same in every evaluation of the same bank trial, and a model's pick on a state
+is a pure function of both, so two evaluations pair state by state as if they were one.
+
+    python experiments/pair_across.py --runs-dir DIR \\
+        --arm r0=label_fraction_decisive --arm r1=label_fraction_replicates \\
+        --pair "student:label_fraction:0.05" "teacher:label_fraction:0.05" ...
+
+Model names are the evaluation's (``stage:grid:value...``); a replicate's ``:replicate:N`` suffix is
+dropped, so the same name finds an arm in each study. The last line printed is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def _judged_outcomes(client, study: str):  # MlflowClient, DataFrame: imported lazily
+    import pandas as pd
+
+    exps = [e.experiment_id for e in client.search_experiments()]
+    runs = client.search_runs(
+        exps, f"tags.`ablations.sweep` = '{study}' and attributes.status = 'FINISHED'", max_results=5000
+    )
+    found = [r for r in runs if "outcomes.parquet" in {a.path for a in client.list_artifacts(r.info.run_id)}]
+    if len(found) != 1:
+        raise SystemExit(f"pair_across: study {study!r} has {len(found)} finished evaluations with outcomes.parquet")
+    run = found[0]
+    bank = json.loads(run.data.tags.get("ablations.upstream", "{}")).get("bank", "")  # the bank trial's key
+    with tempfile.TemporaryDirectory() as tmp:
+        df = pd.read_parquet(client.download_artifacts(run.info.run_id, "outcomes.parquet", tmp))
+    df["model"] = df["model"].map(lambda m: re.sub(r":replicate:\d+", "", m))
+    return run.info.run_id, bank, df
+
+
+def _paired(a, b) -> dict[str, float]:  # DataFrames
+    from grasping.evaluation import PickRecord
+    from grasping.sim_eval import paired_summary
+
+    def records(df):
+        return [PickRecord(**{k: row[k] for k in PickRecord.__dataclass_fields__}) for row in df.to_dict("records")]
+
+    return paired_summary(records(a), records(b))
+
+
+def _pooled(diffs: list, clusters: np.ndarray) -> dict[str, float]:
+    from rates.intervals import cluster_sums_interval
+
+    d = np.mean(diffs, axis=0)
+    ids, inverse = np.unique(clusters, return_inverse=True)
+    lo, hi = cluster_sums_interval(
+        np.bincount(inverse, weights=d, minlength=len(ids)),
+        np.bincount(inverse, minlength=len(ids)).astype(np.float64),
+        n_boot=4000,
+        seed=0,
+        level=0.95,
+    )
+    return {"diff": float(d.mean()), "boot_ci_low": lo, "boot_ci_high": hi, "n": float(len(d))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--arm", action="append", required=True, help="NAME=STUDY: a study's evaluation, by name")
+    ap.add_argument("--pair", nargs=2, action="append", default=[], metavar=("FIRST", "SECOND"))
+    ap.add_argument("--runs-dir", default="runs")
+    ap.add_argument("--tracking-uri")
+    args = ap.parse_args()
+    arms = dict(a.split("=", 1) for a in args.arm)
+    from ablations.server import embedded_server
+    from mlflow import MlflowClient
+
+    def measure(uri: str) -> dict:
+        client = MlflowClient(uri)
+        got = {name: _judged_outcomes(client, study) for name, study in arms.items()}
+        banks = {bank for _, bank, _ in got.values()}
+        if len(banks) != 1:
+            raise SystemExit(f"pair_across: the evaluations judged on different banks: {sorted(banks)}")
+        out: dict = {"runs": {n: g[0] for n, g in got.items()}, "bank_run": banks.pop(), "across": {}, "pooled": {}}
+        frames = {n: g[2].sort_values("unit") for n, g in got.items()}
+        models = sorted(set.intersection(*(set(f.model) for f in frames.values())))
+        names = list(frames)
+        for m in models:  # replicate against replicate, each arm
+            for i, a in enumerate(names):
+                for b in names[i + 1 :]:
+                    fa, fb = frames[a][frames[a].model == m], frames[b][frames[b].model == m]
+                    out["across"][f"{m} {a} - {b}"] = _paired(fa, fb)
+        for first, second in args.pair:  # the difference averaged over replicates
+            diffs, clusters = [], None
+            for n, f in frames.items():
+                fa, fb = f[f.model == first].set_index("unit"), f[f.model == second].set_index("unit")
+                if fa.empty or fb.empty:
+                    raise SystemExit(f"pair_across: {n} has no picks of {first if fa.empty else second}")
+                diffs.append(fa.success.astype(float).to_numpy() - fb.success.astype(float).loc[fa.index].to_numpy())
+                clusters = fa.cluster.to_numpy()
+                out["pooled"].setdefault(f"{first} - {second}", {})[n] = float(diffs[-1].mean())
+            out["pooled"][f"{first} - {second}"]["mean"] = _pooled(diffs, clusters)
+        return out
+
+    if args.tracking_uri:
+        result = measure(args.tracking_uri)
+    else:
+        with embedded_server(Path(args.runs_dir).resolve()) as info:
+            result = measure(info.uri)
+    for name, s in result["across"].items():
+        print(
+            f"{name:60s} {100 * s['diff']:+5.1f} [{100 * s['ci_low']:+.1f}, {100 * s['ci_high']:+.1f}] "
+            f"p={s['mcnemar_p']:.2g} {s['only_first']:.0f}/{s['only_second']:.0f}"
+        )
+    for name, s in result["pooled"].items():
+        m = s["mean"]
+        each = ", ".join(f"{k} {100 * v:+.1f}" for k, v in s.items() if k != "mean")
+        ci = f"[{100 * m['boot_ci_low']:+.1f}, {100 * m['boot_ci_high']:+.1f}]"
+        print(f"{name:60s} pooled {100 * m['diff']:+5.1f} {ci} ({each})")
+    print(json.dumps(result), file=sys.stdout)
+
+
+if __name__ == "__main__":
+    main()
