@@ -28,7 +28,7 @@ from grasping.learning.config import NetConfig, TrainConfig
 from grasping.learning.pseudo_labels import pseudo_label, pseudo_label_sets, scene_angle_orders, scene_angle_sets
 from grasping.nets import RotationNet
 from grasping.sim.config import SimConfig
-from grasping.studies import LABEL_CHUNK_IMAGES
+from grasping.step_data import LABEL_CHUNK_IMAGES
 
 COUNTS = (1, 2, 4, 8, 16, 32, 64)
 TOP_N = 4

@@ -167,7 +167,7 @@ def test_ray_data_pseudo_labels_equal_inline_labelling(first_run, mlflow_server,
 
     import numpy as np
 
-    from grasping import studies
+    from grasping import step_data, studies
     from grasping.data import read_dataset
     from tests.inline_ctx import InlineContext, InlineUpstream
 
@@ -196,8 +196,8 @@ def test_ray_data_pseudo_labels_equal_inline_labelling(first_run, mlflow_server,
     assert (mine.row == theirs.row).all() and (mine.col == theirs.col).all()
     assert (mine.angle_index == theirs.angle_index).all()
     np.testing.assert_allclose(
-        np.load(ctx.artifact_root / studies.LABEL_SCORES),
-        np.load(_download(client, rec.run_id, studies.LABEL_SCORES, tmp_path / "scores")),
+        np.load(ctx.artifact_root / step_data.LABEL_SCORES),
+        np.load(_download(client, rec.run_id, step_data.LABEL_SCORES, tmp_path / "scores")),
         rtol=1e-5,
     )
 

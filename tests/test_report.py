@@ -63,9 +63,10 @@ scale: smoke
 seeds: [0, 1]
 stages:
   data: {{step: "grasping.studies:collect_sim_dataset"}}
-  teacher: {{step: "grasping.studies:train_teacher", needs: [data], grid: {{label_fraction: [0.25, 1.0]}}}}
+  proxy: {{step: "grasping.studies:train_affordance", needs: [data]}}
+  teacher: {{step: "grasping.studies:train_teacher", needs: [data, proxy], grid: {{label_fraction: [0.25, 1.0]}}}}
   pseudo_labels: {{step: "grasping.studies:pseudo_label", needs: [data, teacher], params: {{angles_sampled: 16}}}}
-  student: {{step: "grasping.studies:train_student", needs: [data, teacher, pseudo_labels]}}
+  student: {{step: "grasping.studies:train_student", needs: [data, proxy, teacher, pseudo_labels]}}
 """
 # A study whose maps trials finished but logged no maps: runs from before the step logged its artifact.
 MAPS_WITHOUT_ARTIFACT = """\
@@ -73,9 +74,10 @@ name: {name}
 scale: smoke
 stages:
   data: {{step: "grasping.studies:collect_sim_dataset"}}
-  teacher: {{step: "grasping.studies:train_teacher", needs: [data], grid: {{label_fraction: [0.5]}}}}
+  proxy: {{step: "grasping.studies:train_affordance", needs: [data]}}
+  teacher: {{step: "grasping.studies:train_teacher", needs: [data, proxy], grid: {{label_fraction: [0.5]}}}}
   pseudo_labels: {{step: "grasping.studies:pseudo_label", needs: [data, teacher]}}
-  student: {{step: "grasping.studies:train_student", needs: [data, teacher, pseudo_labels]}}
+  student: {{step: "grasping.studies:train_student", needs: [data, proxy, teacher, pseudo_labels]}}
   maps: {{step: "grasping.studies:affordance_maps", needs: [data, teacher, student]}}
 """
 # `ablations report` in a process where grasping cannot be imported; it says what heavy modules it loaded.

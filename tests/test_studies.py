@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from grasping import studies
+from grasping import step_base, step_data, student_steps, studies
 from grasping.data import read_dataset
 from tests.inline_ctx import InlineContext
 
@@ -91,7 +91,7 @@ def test_student_can_weight_labels_by_teacher_score(pipeline, tmp_path):
     import numpy as np
 
     _, ctxs = pipeline
-    scores = np.load(ctxs["labels"].artifact_root / studies.LABEL_SCORES)
+    scores = np.load(ctxs["labels"].artifact_root / step_data.LABEL_SCORES)
     labels = read_dataset(ctxs["labels"].artifact_root / "labels")
     assert len(scores) == len(labels) and np.all((scores > 0) & (scores <= 1))
     up = {name: ctxs[name].as_upstream(name, {}) for name in ("data",)}
@@ -121,7 +121,10 @@ def test_pseudo_labels_do_not_depend_on_the_engine_or_batching(pipeline, tmp_pat
         ctx = InlineContext(tmp_path / engine, upstreams=dict(up))
         result = studies.pseudo_label(ctx, angles_sampled=4, top_n=2, engine=engine)
         assert result["engine"] == engine
-        tables[engine] = (read_dataset(ctx.artifact_root / "labels"), np.load(ctx.artifact_root / studies.LABEL_SCORES))
+        tables[engine] = (
+            read_dataset(ctx.artifact_root / "labels"),
+            np.load(ctx.artifact_root / step_data.LABEL_SCORES),
+        )
     (a, sa), (b, sb) = tables["inline"], tables["ray_data"]
     assert list(a.scene_id) == list(b.scene_id)
     assert (a.row == b.row).all() and (a.col == b.col).all() and (a.angle_index == b.angle_index).all()
@@ -139,7 +142,7 @@ def test_label_sets_give_each_studys_labels_from_one_pass(pipeline, tmp_path):
     params = {"angle_counts": [2, 4], "top_n": 2}
     made = studies.label_sets(sets, **params)
     sets.log_params(params)  # as the platform does: a downstream trial reads them
-    assert made["n_labels"] > made["n_scenes"] and (sets.artifact_root / studies.LABEL_SETS).is_file()
+    assert made["n_labels"] > made["n_scenes"] and (sets.artifact_root / step_data.LABEL_SETS).is_file()
     for k, n in ((4, 2), (2, 1), (2, 2)):
         own = InlineContext(tmp_path / f"own{k}{n}", upstreams=dict(up))
         mine = studies.pseudo_label(own, angles_sampled=k, top_n=n)
@@ -154,8 +157,8 @@ def test_label_sets_give_each_studys_labels_from_one_pass(pipeline, tmp_path):
         assert list(a.scene_id) == list(b.scene_id) and (a.row == b.row).all() and (a.col == b.col).all()
         assert (a.angle_index == b.angle_index).all()
         np.testing.assert_allclose(
-            np.load(own.artifact_root / studies.LABEL_SCORES),
-            np.load(taken.artifact_root / studies.LABEL_SCORES),
+            np.load(own.artifact_root / step_data.LABEL_SCORES),
+            np.load(taken.artifact_root / step_data.LABEL_SCORES),
             rtol=1e-5,
         )
     for bad in ({"angles_sampled": 8, "top_n": 1}, {"angles_sampled": 4, "top_n": 3}):
@@ -174,8 +177,8 @@ def test_a_teacher_replicate_draws_other_labels_and_its_student_follows(pipeline
     for name, replicate in (("r0", 0), ("r1", 1)):
         ctx = InlineContext(tmp_path / name, upstreams=dict(up))
         studies.train_teacher(ctx, label_fraction=0.5, epochs=1, replicate=replicate)
-        weights[name] = torch.load(ctx.artifact_root / studies.MODEL_FILE, weights_only=False)
-    base = torch.load(ctxs["teacher"].artifact_root / studies.MODEL_FILE, weights_only=False)
+        weights[name] = torch.load(ctx.artifact_root / step_base.MODEL_FILE, weights_only=False)
+    base = torch.load(ctxs["teacher"].artifact_root / step_base.MODEL_FILE, weights_only=False)
 
     def same(a, b) -> bool:
         sa, sb = a["state_dict"], b["state_dict"]
@@ -194,10 +197,10 @@ def test_a_student_replicate_retrains_from_the_same_labels(pipeline, tmp_path):
     for name, replicate in (("r0", 0), ("r1", 1)):
         ctx = InlineContext(tmp_path / name, upstreams=dict(up))
         studies.train_student(ctx, epochs=1, replicate=replicate)
-        weights[name] = torch.load(ctx.artifact_root / studies.MODEL_FILE, weights_only=False)["state_dict"]
+        weights[name] = torch.load(ctx.artifact_root / step_base.MODEL_FILE, weights_only=False)["state_dict"]
     again = InlineContext(tmp_path / "r0-again", upstreams=dict(up))
     studies.train_student(again, epochs=1)
-    base = torch.load(again.artifact_root / studies.MODEL_FILE, weights_only=False)["state_dict"]
+    base = torch.load(again.artifact_root / step_base.MODEL_FILE, weights_only=False)["state_dict"]
     assert all(torch.equal(weights["r0"][k], base[k]) for k in base)
     assert not all(torch.equal(weights["r1"][k], base[k]) for k in base)
 
@@ -220,12 +223,14 @@ def test_the_student_is_also_judged_at_its_teachers_angles(pipeline):
     table = read_dataset(ctxs["data"].artifact_root / "dataset", load_rgb=False)
     splits = json.loads((ctxs["data"].artifact_root / "splits.json").read_text())
     val = table.select(scene_ids=splits["val"]).select(source="human")
-    teacher_path = ctxs["teacher"].artifact_root / studies.MODEL_FILE
+    teacher_path = ctxs["teacher"].artifact_root / step_base.MODEL_FILE
     student_ctx = InlineContext(
         ctxs["labels"].root.parent / "judge", upstreams={"data": ctxs["data"].as_upstream("data", {})}
     )
     # with all 64 angles and one label, the teacher's choice is its argmax over every angle
-    judged = studies._at_teacher_angles(student_ctx, smoke, val, teacher_path=teacher_path, angles_sampled=64, top_n=1)
+    judged = student_steps._at_teacher_angles(
+        student_ctx, smoke, val, teacher_path=teacher_path, angles_sampled=64, top_n=1
+    )
     teacher = load_model(teacher_path)
     mask = smoke.sim.workspace.graspable_mask()
     for depth, angle in zip(judged.depth, judged.angle_index):
@@ -233,7 +238,9 @@ def test_the_student_is_also_judged_at_its_teachers_angles(pipeline):
         maps[:, ~mask] = -np.inf
         assert int(angle) == int(np.unravel_index(np.argmax(maps), maps.shape)[0])
     # with one angle sampled, the teacher has no choice: the angle is the scene's one draw
-    one = studies._at_teacher_angles(student_ctx, smoke, val, teacher_path=teacher_path, angles_sampled=1, top_n=1)
+    one = student_steps._at_teacher_angles(
+        student_ctx, smoke, val, teacher_path=teacher_path, angles_sampled=1, top_n=1
+    )
     assert len(one) == len(val) and list(one.scene_id) == list(val.scene_id)
 
 
@@ -247,7 +254,7 @@ def test_the_online_student_step_trains_and_is_judged_both_ways(pipeline):
     result = studies.train_student_online(student, angles_sampled=4, top_n=2, epochs=1)
     assert result["role"] == "student" and 0.0 <= result["teacher_angle_proxy_success_rate"] <= 1.0
     assert 0.0 <= result["proxy_success_rate"] <= 1.0 and result["n_train"] == out["pseudo_labels"]["n_scenes"]
-    meta = read_model_file(student.artifact_root / studies.MODEL_FILE)["meta"]
+    meta = read_model_file(student.artifact_root / step_base.MODEL_FILE)["meta"]
     assert meta["role"] == "student" and meta["labels"] == "online" and meta["top_n"] == 2
 
 
