@@ -141,7 +141,11 @@ def test_the_page_books_and_cancels_and_agrees_with_the_cli(cell, browser, subpr
     carls = CellClient(url, user="carl").bookings(owner="carl")[0]["id"]
     reloaded(ben)
     seen = rows(ben)
-    assert seen[carls]["owner"] == "carl" and seen[carls]["state"] == "booked" and "0 / 5" in seen[carls]["text"]
+    assert (
+        seen[carls]["owner"] == "carl"
+        and seen[carls]["state"] == "booked"
+        and seen[carls]["text"].endswith("booked-picks 5")
+    )
     assert seen[mine[0]["id"]]["cancel"] and not seen[carls]["cancel"]  # ben may cancel his own only
     reloaded(olga)
     assert rows(olga)[carls]["cancel"]  # an operator may cancel any

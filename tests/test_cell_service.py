@@ -79,7 +79,9 @@ def test_users_booking_at_once_get_slots_that_never_overlap(runs, mlflow_server,
     dead = SlotBook(tmp_path / "slots.sqlite", min_length=timedelta(seconds=1))
     dead.grant_operator("olga", by="olga")
     dead.open_window(by="olga", start=now, end=now + timedelta(minutes=5))
-    stale = dead.book(who="carl", study="real_eval", models=["m"], start=now, length=timedelta(minutes=5), picks=3)
+    stale = dead.book(
+        who="carl", study="real_eval", models=["m"], start=now, length=timedelta(minutes=5), budget={"picks": 3}
+    )
     dead.start_run(stale.id, by="carl")
     with serve(tmp_path, mlflow_server) as (service, c):
         assert service.url.startswith("http://127.0.0.1:")  # loopback unless configured otherwise
@@ -260,7 +262,9 @@ def test_cancelling_a_running_slot_stops_its_job_between_picks_and_keeps_them(
         b = c["alice"].book(
             study="real_eval", models=_models(runs), start=now + timedelta(seconds=1), length_s=600, picks=500
         )
-        wait_until(lambda: c["alice"].job(b["job_id"])["progress"]["picks_done"] >= 2, timeout_s=300, what="two picks")
+        wait_until(
+            lambda: c["alice"].job(b["job_id"])["progress"].get("picks_done", 0) >= 2, timeout_s=300, what="two picks"
+        )
         _refused(lambda: c["bob"].cancel(b["id"]), 403, "forbidden")
         assert c["olga"].cancel(b["id"], reason="gripper pads worn")["state"] == "cancelled"
         wait_until(

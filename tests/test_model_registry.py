@@ -242,7 +242,9 @@ def test_a_booking_by_alias_starts_and_an_unknown_alias_is_refused_with_its_fiel
             picks=2,
         )
         wait_until(
-            lambda: alice.job(b["job_id"])["progress"]["picks_done"] >= 1, timeout_s=300, what="a pick of the job"
+            lambda: alice.job(b["job_id"])["progress"].get("picks_done", 0) >= 1,
+            timeout_s=300,
+            what="a pick of the job",
         )
         wait_until(
             lambda: service.runner.current is None and service.runner.outcomes, timeout_s=300, what="the job to end"

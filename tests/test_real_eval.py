@@ -148,7 +148,9 @@ def test_the_study_runs_end_to_end_from_booked_slots(models, mlflow_server, ray_
         )
         assert second["job_id"] == first["job_id"]
         # 3 picks into the first epoch (20 blocks; five failures in a row cannot have happened yet), end the slot
-        wait_until(lambda: alice.job(first["job_id"])["progress"]["picks_done"] >= 3, timeout_s=300, what="three picks")
+        wait_until(
+            lambda: alice.job(first["job_id"])["progress"].get("picks_done", 0) >= 3, timeout_s=300, what="three picks"
+        )
         clock.jump_to(datetime.fromisoformat(first["end"]))
         wait_until(lambda: alice.bookings(states=["interrupted"]), timeout_s=300, what="the first slot to end")
         job = wait_until(
