@@ -150,6 +150,7 @@ def test_a_module_outside_the_project_is_not_imported_unless_listed(
     marker = tmp_path / "imported"
     (outside / f"{module}.py").write_text(
         f"from pathlib import Path\nPath({str(marker)!r}).write_text('side effect')\n"
+        "SCALES = ('smoke',)\n"
         "def step(ctx, n: int = 1) -> dict:\n    return {'n': n}\n"
     )
     monkeypatch.syspath_prepend(str(outside))

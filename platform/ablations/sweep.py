@@ -226,12 +226,12 @@ def _run_locked(
                 TAG_ENV: environment_digest(),
             },
         )
-        tracker.client.log_text(parent_id, environment_text(), ENVIRONMENT_ARTIFACT)
         stale, spared = tracker.kill_stale_children(
             parent_id, experiment_id, proven_dead=lambda tag: proven_dead(tag, me=me)
         )
         try:
             tracker.write_trials(parent_id, records.values())
+            tracker.client.log_text(parent_id, environment_text(), ENVIRONMENT_ARTIFACT)
         except ArtifactRejected as e:
             # Every trial would fail at its first upload: stop now, one message, no run left RUNNING.
             tracker.fail_parent(parent_id, error=str(e))
