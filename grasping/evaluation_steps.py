@@ -158,6 +158,18 @@ def evaluate_in_sim(
         threads=1,
         chunk_size=deploy_chunk(device="cpu", image_px=scale.sim.image_px),
     )
+    judge = functools.partial(
+        _evaluate,
+        ctx,
+        mode=mode,
+        picks=picks,
+        states=states,
+        record_episodes=record_episodes,
+        score_with_proxy=score_with_proxy,
+        pairs=pairs,
+        trained=trained,
+        proxy=(proxy_protocols, proxy_statistics),
+    )
     if inference == "served":
         factory = functools.partial(
             BatchScorer,
@@ -169,30 +181,8 @@ def evaluate_in_sim(
         with ctx.serve(factory) as served:
             # the actors keep only the models' names: the service holds the networks
             setup = dataclasses.replace(setup, served=served, models={name: b"" for name in model_bytes})
-            return _evaluate(
-                ctx,
-                setup,
-                mode=mode,
-                picks=picks,
-                states=states,
-                record_episodes=record_episodes,
-                score_with_proxy=score_with_proxy,
-                pairs=pairs,
-                trained=trained,
-                proxy=(proxy_protocols, proxy_statistics),
-            )
-    return _evaluate(
-        ctx,
-        setup,
-        mode=mode,
-        picks=picks,
-        states=states,
-        record_episodes=record_episodes,
-        score_with_proxy=score_with_proxy,
-        pairs=pairs,
-        trained=trained,
-        proxy=(proxy_protocols, proxy_statistics),
-    )
+            return judge(setup)
+    return judge(setup)
 
 
 def _models(ctx: StepContext, models: tuple[str, ...] | list[str]) -> dict[str, Any]:
