@@ -20,8 +20,9 @@ keeps the finished runs of every step that does not read it.
 Study files name every step as ``grasping.studies:NAME``; this module defines the data, proxy and
 teacher steps and the scale fingerprint, and re-exports the others from where they live: labelling
 (``grasping.labelling_steps``), students (``grasping.student_steps``), evaluation and the bank
-(``grasping.evaluation_steps``), affordance maps (``grasping.affordance_maps``); what they share is in
-``grasping.step_data`` and ``grasping.step_base``.
+(``grasping.evaluation_steps``, and their study-file check ``check_stage``: ``grasping.evaluation_check``),
+affordance maps (``grasping.affordance_maps``); what they share is in ``grasping.step_data`` and
+``grasping.step_base``.
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ from grasping.context import StepContext
 from grasping.data import label_subset, read_dataset, split_by_scene, write_dataset
 from grasping.data.torch_dataset import GraspDataset
 from grasping.episode import collect_attempts, episode_id
-from grasping.evaluation_steps import bank_states, check_stage, evaluate_in_sim
+from grasping.evaluation_check import check_stage
+from grasping.evaluation_steps import bank_states, evaluate_in_sim
 from grasping.labelling_steps import label_sets, pseudo_label, select_pseudo_labels
 from grasping.learning.persist import load_model
 from grasping.learning.training import train_proxy, train_teacher as fit_teacher
