@@ -1,4 +1,5 @@
-"""What a step sees as ``ctx`` inside a Ray worker, and the worker-side entry point of a trial.
+"""What a step sees as ``ctx`` inside a Ray worker (``TrialContext``), and the worker-side entry point of
+a trial (``run_trial``: params, the step, its JSON-checked result).
 
 The task it runs is ``ablations.trialtask``'s, the upstream trials it reads ``ablations.upstream``'s (both
 re-exported here, where the driver and the cell's job runner import them from).
@@ -7,40 +8,36 @@ re-exported here, where the driver and the cell's job runner import them from).
 science): ``scale``, ``seed``, ``cpus``, ``workdir``, ``checkpoint_dir``, ``upstream(stage)``,
 ``log_params``, ``log_metrics``, ``log_artifact``, ``log_episode``, ``log_model``, ``registered_model`` and
 ``map``. It logs into the trial's child run through the tracking server whose URI the driver passed in, so
-workers on any node write to the same place and never touch the database behind it. A Parquet dataset a
-step logs or reads from an upstream trial becomes a dataset input of the run (``ablations.datasets``).
+workers on any node write to the same place and never touch the database behind it. What it reads
+(upstream trials, registered models, and the dataset lineage of what it reads and logs) is
+``ablations.trialinputs``'s; a model it logs, ``ablations.modellog``'s; ``map`` runs on an actor pool
+(``ablations.pool``) or through any ``Mapper`` (``ablations.mapper``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
-import logging
 import os
 import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import replace
 from pathlib import Path
-from typing import Any, Protocol, TypeVar
+from typing import Any, TypeVar
 
 from mlflow import MlflowClient
-from mlflow.entities import LoggedModelInput
 
 from ablations.checkpoints import CheckpointSync
-from ablations.datasets import INPUT, PRODUCED, log_parquet_input
-from ablations.pool import PoolMapper, PoolStats, in_process
-from ablations.registry import TAG_MODEL, TAG_REGISTERED, AliasRef, logged_model_id, parse_alias_ref, resolve_alias
+from ablations.mapper import InProcessMapper, Mapper
+from ablations.modellog import log_torch_model, tensor_signature
+from ablations.pool import PoolMapper, PoolStats
 from ablations.runlog import RunLog
 from ablations.stepsig import import_step
 from ablations.track import (
     EPISODES_DIR,
-    RESULT_ARTIFACT,
     STEP_SECONDS,
     TAG_EPISODES,
-    TAG_KEY,
-    TAG_STAGE,
     TAG_STEP_STARTED,
     ArtifactRejected,
     guard_uploads,
@@ -49,6 +46,7 @@ from ablations.track import (
     log_result,
     quiet_mlflow,
 )
+from ablations.trialinputs import TrialInputs
 from ablations.trialprogress import PROGRESS_TAG, TrialProgress
 from ablations.trialtask import TrialTask, claim_checkpoint_dir, cpus_for, writable_root
 from ablations.upstream import UpstreamInfo, UpstreamRun
@@ -68,34 +66,6 @@ __all__ = [
 
 T = TypeVar("T")
 R = TypeVar("R")
-_log = logging.getLogger(__name__)
-
-
-class Mapper(Protocol):
-    """How ``ctx.map`` spreads work; the seam where an actor pool plugs in."""
-
-    def map(
-        self,
-        fn: Callable[[T], R],
-        items: Iterable[T],
-        *,
-        num_workers: int | None,
-        on_done: Callable[[T, R], None] | None = None,
-    ) -> list[R]: ...
-
-
-class InProcessMapper:
-    """Runs ``fn`` over the items here, in order (no Ray: a ctx built outside a worker)."""
-
-    def map(
-        self,
-        fn: Callable[[T], R],
-        items: Iterable[T],
-        *,
-        num_workers: int | None,
-        on_done: Callable[[T, R], None] | None = None,
-    ) -> list[R]:
-        return in_process(fn, items, on_done=on_done)
 
 
 class TrialContext:
@@ -108,19 +78,21 @@ class TrialContext:
         guard_uploads(tracking_uri=task.tracking_uri, runs_root=Path(task.runs_root))
         self._task = task
         self._client = MlflowClient(tracking_uri=task.tracking_uri)
-        root = writable_root(Path(task.runs_root))
-        self._root = root
+        self._root = root = writable_root(Path(task.runs_root))
         # Kept across retries on this node; mirrored to the run when the task asks (ablations.checkpoints).
         self._checkpoint_dir = root / "checkpoints" / task.key
         if task.fresh_checkpoint:
             claim_checkpoint_dir(directory=self._checkpoint_dir, run_id=task.run_id)
         self._checkpoint_dir.mkdir(parents=True, exist_ok=True)
         self._workdir = Path(tempfile.mkdtemp(prefix=f"ablations-{task.key}-"))
-        self._upstream = {
-            stage: UpstreamRun(info, tracking_uri=task.tracking_uri, cache_root=root / "cache", on_read=self._log_input)
-            for stage, info in task.upstream.items()
-        }
-        self._inputs: set[tuple[str, str]] = set()
+        self._inputs = TrialInputs(
+            client=self._client,
+            run_id=task.run_id,
+            stage=task.stage,
+            upstream=task.upstream,
+            tracking_uri=task.tracking_uri,
+            cache_root=root / "cache",
+        )
         if pooled:
             mapper = PoolMapper(cpus=task.reserved_cpus, gpus=task.gpus, actors=task.actors, on_stats=self.record_pool)
         self._mapper = mapper or InProcessMapper()
@@ -159,18 +131,15 @@ class TrialContext:
         return self._task.run_id
 
     def upstream(self, stage: str) -> UpstreamRun:
-        try:
-            return self._upstream[stage]
-        except KeyError:
-            needs = ", ".join(self._upstream) or "nothing"
-            raise KeyError(f"stage {self._task.stage!r} does not need {stage!r}; it needs: {needs}") from None
+        return self._inputs.upstream(stage)
 
     def gathered(self, stage: str) -> list[UpstreamRun]:
         """Every trial of a stage this one gathers (its ``gather``), in plan order."""
-        found = [run for key, run in self._upstream.items() if run.stage == stage and key != stage]
-        if not found:
-            raise KeyError(f"stage {self._task.stage!r} gathers no trials of {stage!r}")
-        return found
+        return self._inputs.gathered(stage)
+
+    def registered_model(self, uri: str, *, field: str = "models") -> UpstreamRun:
+        """The finished run behind ``models:/NAME@ALIAS``, read as an upstream trial (``ablations.trialinputs``)."""
+        return self._inputs.registered_model(uri, field=field)
 
     def log_params(self, params: Mapping[str, Any]) -> None:
         log_params(self._client, self.run_id, params)
@@ -209,63 +178,7 @@ class TrialContext:
         else:
             raise FileNotFoundError(f"log_artifact: {local_path} does not exist")
         if logged_at:  # a Parquet dataset is also a dataset input of the run that made it (ablations.datasets)
-            self._log_dataset(local_path, source_run_id=self.run_id, artifact_path=logged_at, context=PRODUCED)
-
-    def _log_input(self, upstream: UpstreamRun, path: str, local: Path) -> None:
-        """An upstream artifact this trial read: a Parquet dataset becomes one of its dataset inputs, once."""
-        if (upstream.run_id, path) in self._inputs:
-            return
-        self._inputs.add((upstream.run_id, path))
-        self._log_dataset(local, source_run_id=upstream.run_id, artifact_path=path, context=INPUT)
-
-    def _log_dataset(self, local: Path, *, source_run_id: str, artifact_path: str, context: str) -> None:
-        try:
-            log_parquet_input(
-                self._client,
-                run_id=self.run_id,
-                local_path=local,
-                source_run_id=source_run_id,
-                artifact_path=artifact_path,
-                context=context,
-            )
-        except Exception as e:  # noqa: BLE001 - lineage is a courtesy: an hour of training never fails for it
-            _log.warning("dataset input %s of run %s not logged: %s", artifact_path, source_run_id, e)
-
-    def registered_model(self, uri: str, *, field: str = "models") -> UpstreamRun:
-        """The finished run behind ``models:/NAME@ALIAS`` (``ablations.registry``), read as an upstream trial:
-        its stage, params, result and artifacts (``model/model.pt``); ``UnknownModel`` naming ``field`` and
-        the value where the alias names nothing."""
-        version = resolve_alias(self._client, uri, field=field)
-        run_id = str(version.run_id)
-        run = self._client.get_run(run_id)
-        ref = parse_alias_ref(uri)
-        assert isinstance(ref, AliasRef)  # resolve_alias refused anything else
-        # What the alias meant when this trial read it (an alias moves; the trial's key does not).
-        self._client.set_tag(self.run_id, f"{TAG_REGISTERED}.{ref.label}", f"{run_id} (version {version.version})")
-        model_id = logged_model_id(version)
-        if model_id:  # the logged model as an input: MLflow links the two runs
-            with contextlib.suppress(Exception):
-                self._client.log_inputs(self.run_id, models=[LoggedModelInput(model_id=model_id)])
-        info = UpstreamInfo(
-            stage=run.data.tags.get(TAG_STAGE, ref.name),
-            key=run.data.tags.get(TAG_KEY, run_id),
-            run_id=run_id,
-            params=dict(run.data.params),
-            result={},
-            name=ref.label,
-        )
-        cache = self._root / "cache"
-        result = json.loads(
-            UpstreamRun(info, tracking_uri=self._task.tracking_uri, cache_root=cache)
-            .artifact(RESULT_ARTIFACT)
-            .read_text()
-        )
-        return UpstreamRun(
-            replace(info, result=result),
-            tracking_uri=self._task.tracking_uri,
-            cache_root=cache,
-            on_read=self._log_input,
-        )
+            self._inputs.log_produced(local_path, artifact_path=logged_at)
 
     def log_episode(self, rrd_path: Path) -> None:
         rrd_path = Path(rrd_path)
@@ -325,26 +238,9 @@ class TrialContext:
         self._maps += 1
 
     def log_model(self, model: Any, *, name: str, **kwargs: Any) -> str:
-        """Log a torch model to this trial's run (``mlflow.pytorch.log_model(..., name=name)``); its URI.
-
-        ``pip_requirements`` defaults to this torch version: inferring them would load the model again
-        in a subprocess, seconds per model on a small machine. Without an ``input_example`` the model is
-        pickled (MLflow's traced ``pt2`` format needs one to trace ``forward``); pass a ``signature``
-        (MLflow's, or as plain data: ``tensor_signature``).
-        The run is tagged with the URI (``ablations.registry.TAG_MODEL``): the driver registers the model
-        as ``<study>-<stage>@<alias>`` when the sweep ends.
-        """
-        import mlflow.pytorch  # lazily: only steps that log models pay for importing the flavour
-        import torch
-
-        kwargs.setdefault("pip_requirements", [f"torch=={torch.__version__.split('+')[0]}"])
-        if isinstance(kwargs.get("signature"), Mapping):
-            kwargs["signature"] = tensor_signature(kwargs["signature"])
-        if kwargs.get("input_example") is None:
-            kwargs.setdefault("serialization_format", "pickle")
-        info = mlflow.pytorch.log_model(model, name=name, run_id=self.run_id, **kwargs)
-        self._client.set_tag(self.run_id, TAG_MODEL, str(info.model_uri))
-        return str(info.model_uri)
+        """Log a torch model to this trial's run (``mlflow.pytorch.log_model(..., name=name)``); its URI. The
+        driver registers it when the sweep ends; defaults and ``signature`` as ``ablations.modellog`` says."""
+        return log_torch_model(client=self._client, run_id=self.run_id, model=model, name=name, **kwargs)
 
     def close(self) -> None:
         if self._system:
@@ -352,19 +248,6 @@ class TrialContext:
         with contextlib.suppress(Exception):  # best effort: run_trial flushes (and raises) before it closes
             self._runlog.close()
         shutil.rmtree(self._workdir, ignore_errors=True)
-
-
-def tensor_signature(spec: Mapping[str, Any]) -> Any:
-    """MLflow's signature from plain data: ``{"inputs": [{"name", "dtype", "shape"}, ...], "outputs": [...]}``
-    (a step describes its tensors without importing mlflow)."""
-    import numpy as np
-    from mlflow.models import ModelSignature
-    from mlflow.types.schema import Schema, TensorSpec
-
-    def schema(specs: Any) -> Schema:
-        return Schema([TensorSpec(np.dtype(s["dtype"]), tuple(s["shape"]), s.get("name")) for s in specs])
-
-    return ModelSignature(inputs=schema(spec["inputs"]), outputs=schema(spec["outputs"]) if "outputs" in spec else None)
 
 
 def run_trial(task: TrialTask, *, context: Callable[[TrialTask], TrialContext] | None = None) -> dict[str, Any]:
