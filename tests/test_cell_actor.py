@@ -18,9 +18,8 @@ from cellbook.cell import (
     CellUnavailable,
     capability_digest,
     new_capability,
-    start_cell_actor,
-    stop_cell_actor,
 )
+from cellbook.remotecell import start_cell_actor, stop_cell_actor
 
 from grasping.real.calibration import CalibrationError
 from grasping.real.cell import RealCell

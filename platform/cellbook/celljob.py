@@ -39,8 +39,9 @@ from ablations.track import TAG_EPISODES, TAG_ERROR, TAG_ROLE, TAG_STAGE, Tracke
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
-from cellbook.cell import RemoteCell, describe_error
+from cellbook.cell import describe_error
 from cellbook.cellconfig import MODEL_ARTIFACT
+from cellbook.remotecell import RemoteCell
 from cellbook.slotbook import Booking, BookingRefused, SlotBook
 
 TAG_JOB = "ablations.cell_job"

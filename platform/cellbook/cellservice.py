@@ -28,13 +28,13 @@ from typing import Any
 
 from ablations.spec import load_study
 
-from cellbook.cell import RemoteCell, start_cell_actor, stop_cell_actor
 from cellbook.cellapi import cell_app
 from cellbook.cellclient import CellServiceError
 from cellbook.cellconfig import CellServiceConfig, is_loopback
 from cellbook.cellhttp import CellServer, HTTPLimits
 from cellbook.celljob import JobRunner, check_budget_names, resolve_models
 from cellbook.cellrequests import BookRequest, ChangeRequest, check_user, loopback_hosts, requested_budget
+from cellbook.remotecell import RemoteCell, start_cell_actor, stop_cell_actor
 from cellbook.slotbook import Booking, BookingRefused, PermissionDenied, SlotBook
 
 log = logging.getLogger(__name__)
