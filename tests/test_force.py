@@ -14,9 +14,9 @@ import uuid
 from pathlib import Path
 
 import pytest
-from ablations.context import claim_checkpoint_dir
 from ablations.spec import load_study
 from ablations.sweep import SweepOutcome, run_sweep
+from ablations.trialtask import claim_checkpoint_dir
 from mlflow import MlflowClient
 from rich.console import Console
 

@@ -278,7 +278,9 @@ def test_failure_fails_trial_and_dependants_only(
 
 
 def test_trial_context_satisfies_the_step_protocol(tmp_path: Path, mlflow_server: str) -> None:
-    from ablations.context import TrialContext, TrialTask, UpstreamInfo
+    from ablations.context import TrialContext
+    from ablations.trialtask import TrialTask
+    from ablations.upstream import UpstreamInfo
 
     from grasping.context import StepContext, Upstream
 

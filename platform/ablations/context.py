@@ -1,8 +1,7 @@
 """What a step sees as ``ctx`` inside a Ray worker (``TrialContext``), and the worker-side entry point of
 a trial (``run_trial``: params, the step, its JSON-checked result).
 
-The task it runs is ``ablations.trialtask``'s, the upstream trials it reads ``ablations.upstream``'s (both
-re-exported here, where the driver and the cell's job runner import them from).
+The task it runs is ``ablations.trialtask``'s, the upstream trials it reads ``ablations.upstream``'s.
 
 ``TrialContext`` satisfies the step-context protocol structurally (the platform does not import the
 science): ``scale``, ``seed``, ``cpus``, ``workdir``, ``checkpoint_dir``, ``upstream(stage)``,
@@ -30,7 +29,7 @@ from mlflow import MlflowClient
 
 from ablations.checkpoints import CheckpointSync
 from ablations.mapper import InProcessMapper, Mapper
-from ablations.modellog import log_torch_model, tensor_signature
+from ablations.modellog import log_torch_model
 from ablations.pool import PoolMapper, PoolStats
 from ablations.runlog import RunLog
 from ablations.stepsig import import_step
@@ -48,21 +47,10 @@ from ablations.track import (
 )
 from ablations.trialinputs import TrialInputs
 from ablations.trialprogress import PROGRESS_TAG, TrialProgress
-from ablations.trialtask import TrialTask, claim_checkpoint_dir, cpus_for, writable_root
-from ablations.upstream import UpstreamInfo, UpstreamRun
+from ablations.trialtask import TrialTask, claim_checkpoint_dir, writable_root
+from ablations.upstream import UpstreamRun
 
-__all__ = [
-    "InProcessMapper",
-    "Mapper",
-    "TrialContext",
-    "TrialTask",
-    "UpstreamInfo",
-    "UpstreamRun",
-    "claim_checkpoint_dir",
-    "cpus_for",
-    "run_trial",
-    "tensor_signature",
-]
+__all__ = ["TrialContext", "run_trial"]
 
 T = TypeVar("T")
 R = TypeVar("R")

@@ -18,7 +18,7 @@ from typing import Any
 import ray
 from mlflow import MlflowClient
 
-from ablations.context import TrialTask, UpstreamInfo, cpus_for, run_trial
+from ablations.context import run_trial
 from ablations.environment import TAG_ENV, environment_digest
 from ablations.gitinfo import GitInfo
 from ablations.manifest import write_manifest
@@ -42,6 +42,8 @@ from ablations.track import (
     TrialRecord,
 )
 from ablations.trialprogress import ProgressPoller
+from ablations.trialtask import TrialTask, cpus_for
+from ablations.upstream import UpstreamInfo
 
 
 @ray.remote

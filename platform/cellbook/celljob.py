@@ -32,10 +32,12 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
-from ablations.context import TrialContext, TrialTask, UpstreamInfo, UpstreamRun, run_trial
+from ablations.context import TrialContext, run_trial
 from ablations.registry import MODELS_SCHEME, UnknownModel, resolve_alias
 from ablations.spec import Study, import_step
 from ablations.track import TAG_EPISODES, TAG_ERROR, TAG_ROLE, TAG_STAGE, Tracker, log_params
+from ablations.trialtask import TrialTask
+from ablations.upstream import UpstreamInfo, UpstreamRun
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
