@@ -102,8 +102,9 @@ def _model_role(client: MlflowClient, trials: list[TrialRecord]) -> str | None:
 
 
 def _legacy_role(of_stage: list[TrialRecord], roles: Mapping[str, str]) -> str:
-    """What a stage is from its records, for runs whose steps declared no role and logged no model (runs
-    from before steps declared one; the pseudo-labellers, which do not yet)."""
+    """What a stage is from its records, for runs whose steps declared no role and logged no model: runs
+    logged before every step of grasping declared one (2026-12-21), which a runs dir keeps and a sweep
+    reuses. Nothing newer comes here."""
     metric_names = {k for t in of_stage for k in t.metrics}
     if any(PSEUDO_PARAM in t.params for t in of_stage):
         return PSEUDO
@@ -122,14 +123,19 @@ def _legacy_role(of_stage: list[TrialRecord], roles: Mapping[str, str]) -> str:
 
 
 def _roles(stages: list[str], trials: list[TrialRecord], client: MlflowClient) -> dict[str, str]:
-    """Stage -> role: the role its finished runs declare in their results, else the name of the model they
-    logged (grasping's steps name a network by its role), else ``_legacy_role`` (in plan order, so that a
-    stage's upstream roles are known)."""
+    """Stage -> role: the role its finished runs declare in their results (``other`` for one the report
+    does not show apart, or where they disagree), else the name of the model they logged (grasping's steps
+    name a network by its role), else ``_legacy_role`` (in plan order, so that a stage's upstream roles
+    are known)."""
     roles: dict[str, str] = {}
     for stage in stages:
         of_stage = [t for t in trials if t.stage == stage]
         declared = {declared_role(t.result) for t in of_stage} - {None}
-        named = declared.pop() if len(declared) == 1 else _model_role(client, of_stage)
+        if declared:
+            role = declared.pop() if len(declared) == 1 else OTHER
+            roles[stage] = role if role in ROLES else OTHER
+            continue
+        named = _model_role(client, of_stage)
         roles[stage] = named if named in ROLES else _legacy_role(of_stage, roles)
     return roles
 

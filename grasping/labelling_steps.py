@@ -33,6 +33,11 @@ from grasping.step_data import (
     split_part,
 )
 
+PSEUDO_LABELS_ROLE = "pseudo_labels"
+"""The role a set of pseudo-labels declares in its result (``ablations.stepresult``), for readers of runs."""
+LABEL_SETS_ROLE = "label_sets"
+"""The role of one labelling pass at every angle count, from which the sets are selected."""
+
 
 @inputs("data", "teacher")
 @reads("sim", "grasp_train", "n_angles")
@@ -70,7 +75,7 @@ def label_sets(
         ctx.workdir / LABEL_SETS, **{k: (v.astype(str) if k == "scene_id" else v) for k, v in cols.items()}
     )
     ctx.log_artifact(ctx.workdir / LABEL_SETS)
-    return {"n_scenes": len(scenes), "n_labels": len(cols["rank"]), "engine": used}
+    return {"role": LABEL_SETS_ROLE, "n_scenes": len(scenes), "n_labels": len(cols["rank"]), "engine": used}
 
 
 @inputs("data", "label_sets")
@@ -154,6 +159,7 @@ def write_pseudo_labels(
     np.save(ctx.workdir / LABEL_SCORES, scores)
     ctx.log_artifact(ctx.workdir / LABEL_SCORES)
     return {
+        "role": PSEUDO_LABELS_ROLE,
         "n_scenes": len(scenes),
         "n_labels": len(index),
         "mean_teacher_score": float(scores.mean()) if len(scores) else float("nan"),

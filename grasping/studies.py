@@ -174,6 +174,7 @@ def train_affordance(ctx: StepContext, *, epochs: Count | None = None) -> dict[s
     save_network(ctx, model, role="proxy", meta={"scale": scale.name})
     kept = history[int(history[-1].get("best_epoch", len(history) - 1))]  # the epoch whose weights it keeps
     return {
+        "role": "proxy",
         "balanced_accuracy": float(kept.get("val_balanced_accuracy", float("nan"))),
         "accuracy": float(kept.get("val_accuracy", float("nan"))),
         "kept_epoch": int(kept.get("epoch", len(history) - 1)),

@@ -59,6 +59,19 @@ def test_collected_dataset_has_both_sources_and_disjoint_splits(pipeline):
     assert sum(len(s) for s in seen) == len(set().union(*seen)) == len(table.scenes())
 
 
+def test_every_step_that_makes_a_model_labels_or_a_judgement_declares_its_role(pipeline):
+    """Readers of runs (the report) group stages by the role a result declares, never by metric names."""
+    out, _ = pipeline
+    declared = {name: out[name].get("role") for name in ("proxy", "teacher", "pseudo_labels", "student", "evaluate")}
+    assert declared == {
+        "proxy": "proxy",
+        "teacher": "teacher",
+        "pseudo_labels": "pseudo_labels",
+        "student": "student",
+        "evaluate": "evaluation",
+    }
+
+
 def test_teacher_uses_its_label_fraction(pipeline):
     out, _ = pipeline
     assert 0 < out["teacher"]["n_labels"] < 40

@@ -12,12 +12,14 @@ from ablations.track import FINISHED, PENDING, REUSED, RUNNING, Tracker, TrialRe
 from dashboards.collect import collect_sweep
 
 
-def _trial(tracker: Tracker, *, experiment_id: str, parent_id: str, record: TrialRecord) -> str:
+def _trial(
+    tracker: Tracker, *, experiment_id: str, parent_id: str, record: TrialRecord, params: dict | None = None
+) -> str:
     return tracker.create_trial_run(
         experiment_id=experiment_id,
         parent_id=parent_id,
         record=record,
-        params={"seed": 0},
+        params=params or {"seed": 0},
         tags={},
         upstream={},
         upstream_runs={},
@@ -75,10 +77,16 @@ def test_the_report_takes_roles_from_results_and_logged_models_not_metric_names(
     exp = tracker.experiment_id(name)
     parent, _ = tracker.open_parent(experiment_id=exp, sweep=name, spec_hash="s", tags={})
     records = [
-        TrialRecord(key=f"k-{s}", stage=s, name=f"{s}[seed=0]", labels={"seed": 0}) for s in ("judge", "net", "misc")
+        TrialRecord(key=f"k-{s}", stage=s, name=f"{s}[seed=0]", labels={"seed": 0})
+        for s in ("judge", "net", "misc", "sets")
     ]
     tracker.write_trials(parent, records)
-    runs = {r.stage: _trial(tracker, experiment_id=exp, parent_id=parent, record=r) for r in records}
+    # "sets" has the parameter that runs from before steps declared roles were told apart by
+    params = {"sets": {"seed": 0, "angles_sampled": 64}}
+    runs = {
+        r.stage: _trial(tracker, experiment_id=exp, parent_id=parent, record=r, params=params.get(r.stage))
+        for r in records
+    }
     # a metric that reads as a grasp network's: what the run declares wins
     log_metrics(tracker.client, runs["judge"], {"proxy_success_rate": 0.5, "a_ci_low": 0.3})
     tracker.finish_trial(runs["judge"], result={"role": "evaluation", "score": 1.0})
@@ -87,9 +95,11 @@ def test_the_report_takes_roles_from_results_and_logged_models_not_metric_names(
     tracker.client.set_tag(runs["net"], TAG_MODEL, f"models:/{model.model_id}")
     tracker.finish_trial(runs["net"], result={"score": 2.0})
     tracker.finish_trial(runs["misc"], result={"score": 3.0})
+    # a role the report does not show apart is "other", not a guess from the parameters
+    tracker.finish_trial(runs["sets"], result={"role": "label_sets", "n_labels": 9})
 
     sweep = collect_sweep(tracking_uri=mlflow_server, sweep=name)
-    assert sweep.roles == {"judge": "evaluation", "net": "proxy", "misc": "other"}
+    assert sweep.roles == {"judge": "evaluation", "net": "proxy", "misc": "other", "sets": "other"}
     by_stage = {t.stage: t for t in sweep.trials}
     assert by_stage["judge"].metrics["a_ci_low"] == 0.3 and by_stage["net"].params == {"seed": 0}
     assert by_stage["net"].tags[TAG_MODEL] == f"models:/{model.model_id}"
