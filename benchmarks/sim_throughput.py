@@ -23,41 +23,61 @@ import subprocess
 import time
 
 
+class _Stopwatch:
+    """Wall and CPU seconds spent inside the calls it times."""
+
+    def __init__(self) -> None:
+        self.wall_s = self.cpu_s = 0.0
+
+    def timed(self, fn, *args):  # noqa: ANN001, ANN002, ANN202
+        t, c = time.perf_counter(), time.process_time()
+        try:
+            return fn(*args)
+        finally:
+            self.wall_s += time.perf_counter() - t
+            self.cpu_s += time.process_time() - c
+
+
+class _TimedCell:
+    """A cell whose simulator calls the stopwatch times, so that the shared pick loop runs it and the
+    policy's own time stays out of the figures."""
+
+    def __init__(self, cell: object, watch: _Stopwatch) -> None:
+        self.cell, self.watch = cell, watch
+
+    def observe(self):  # noqa: ANN201
+        return self.watch.timed(self.cell.observe)
+
+    def pick(self, grasp):  # noqa: ANN001, ANN201
+        return self.watch.timed(self.cell.pick, grasp)
+
+
 def worker(preset: str, n_picks: int, seed: int, barrier: object, results: object) -> None:
     """One process: build a cell and pick ``n_picks`` times, timing the simulator only (wall and CPU)."""
     import numpy as np
 
-    from grasping.episode import is_empty
+    from grasping.episode import pick_epoch
     from grasping.sim import SimCell, SimConfig
     from grasping.sim.labellers import HumanLikeOracle
 
     cfg = SimConfig.preset(preset)
-    sim_s = sim_cpu_s = 0.0
-    successes = picks = failures = 0
-
-    def timed(fn):  # noqa: ANN001, ANN202
-        nonlocal sim_s, sim_cpu_s
-        t, c = time.perf_counter(), time.process_time()
-        out = fn()
-        sim_s += time.perf_counter() - t
-        sim_cpu_s += time.process_time() - c
-        return out
+    successes = picks = 0
 
     barrier.wait()  # the processes of one run start their timed work together
     t0 = time.perf_counter()
-    cell = timed(lambda: SimCell(cfg, seed=seed).open())  # the first scene counts like any reset
+    watch = _Stopwatch()
+    cell = watch.timed(lambda: SimCell(cfg, seed=seed).open())  # the first scene counts like any reset
+    timed = _TimedCell(cell, watch)
     oracle = HumanLikeOracle(cell, rng=np.random.default_rng(seed))
     while picks < n_picks:
-        obs = timed(cell.observe)
-        if is_empty(obs) or failures >= 5:
-            timed(cell.reset_scene)
-            failures = 0
-            continue
-        grasp = oracle(obs)
-        outcome = timed(lambda grasp=grasp: cell.pick(grasp))
-        picks += 1
-        successes += outcome.success
-        failures = 0 if outcome.success else failures + 1
+        # the one pick loop of sim and real (empty bin or five failures in a row end an epoch)
+        left = n_picks - picks
+        epoch = pick_epoch(timed, oracle, stop=lambda made, left=left: "budget" if made >= left else None)
+        picks += len(epoch.outcomes)
+        successes += sum(o.success for o in epoch.outcomes)
+        if epoch.end != "budget":
+            watch.timed(cell.reset_scene)
+    sim_s, sim_cpu_s = watch.wall_s, watch.cpu_s
     timings, counts = dict(cell.timings), dict(cell.counts)
     cell.close()
     results.put(
