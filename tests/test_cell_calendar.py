@@ -97,6 +97,8 @@ def test_the_page_books_and_cancels_and_agrees_with_the_cli(cell, browser, subpr
     url, runs = cell
     olga = signed_in(browser, url, "olga")
     assert "operator" in olga.text("#me") and olga.evaluate("!document.getElementById('operator').hidden")
+    # the first load asked who she is; signing in answers it, so the page no longer asks
+    assert olga.text("#message") == "signed in as olga (operator)"
     olga.fill("win-start", "2031-03-03T08:00")
     olga.fill("win-end", "2031-03-03T18:00")
     assert acted(olga, "#open-window", what="opening a window").endswith(" opened")

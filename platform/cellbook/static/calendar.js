@@ -31,9 +31,11 @@ async function api(method, path, body) {
   return payload;
 }
 
-function say(kind, text, err) {
+// prompt: what the message asks of the user ("who": a name), so the load that answers it replaces it
+function say(kind, text, err, prompt = "") {
   const m = $("message");
   m.dataset.kind = kind;
+  m.dataset.prompt = prompt;
   m.dataset.status = err ? String(err.status) : "";
   m.dataset.field = err && err.field ? err.field : "";
   m.textContent = text;
@@ -136,12 +138,13 @@ async function load() {
   const number = ++requested;
   document.body.dataset.state = "loading";
   try {
-    if (!who().user) { say("error", "say who you are: type your user name and press Use"); return; }
+    if (!who().user) { say("error", "say who you are: type your user name and press Use", null, "who"); return; }
     const [mine, status, windows, bookings] = await Promise.all(
       [api("GET", "/me"), api("GET", "/status"), api("GET", "/windows"), api("GET", "/bookings")]);
     if (number !== requested) return;  // a newer load is under way: it renders
     me = mine;
     $("me").textContent = `signed in as ${me.user}${me.operator ? " (operator)" : ""}`;
+    if ($("message").dataset.prompt === "who") say("ok", $("me").textContent);  // the prompt is answered
     $("operator").hidden = !me.operator;
     const active = status.active ? `booking ${status.active.id} of ${status.active.owner} is in its slot` : "no slot now";
     const cell = status.cell || {};
