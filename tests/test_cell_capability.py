@@ -9,11 +9,14 @@ that attaches to the same Ray with ``ray.init(address=...)`` as any other job of
 from __future__ import annotations
 
 import json
+import os
 import pickle
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
+import time
 import uuid
 from pathlib import Path
 
@@ -180,32 +183,58 @@ def test_a_local_sweeps_ray_listens_on_loopback_only(tmp_path):
     assert not beyond, f"listening beyond loopback: {beyond}"
 
 
-def test_cell_serve_starts_its_own_loopback_ray_and_the_service(tmp_path, mlflow_server):
-    """``ablations cell serve`` without --address starts the robot's Ray through the same loopback start."""
+def _serve_command(tmp_path: Path, mlflow_server: str, *extra: str) -> tuple[list[str], dict[str, str], Path]:
+    """``ablations cell serve`` on the pybullet cell with a Ray of its own: the command, its environment and
+    the Ray temp dir (short: Ray's socket paths must fit 107 bytes), which the caller removes."""
     config = tmp_path / "cell.yaml"
     config.write_text(f"book: slots.sqlite\ncell_factory: tests.cell_rigs:sim_cell\nstudies: [{STUDY}]\nport: 0\n")
-    ray_tmp = Path(tempfile.mkdtemp(prefix="ray-", dir="/tmp"))  # short: Ray's socket paths must fit 107 bytes
+    ray_tmp = Path(tempfile.mkdtemp(prefix="ray-", dir="/tmp"))
     env = {k: v for k, v in worker_env().items() if k != "RAY_ADDRESS"}
     env["RAY_TMPDIR"] = str(ray_tmp)
+    argv = [str(Path(sys.executable).with_name("ablations")), "cell", "serve", "--config", str(config)]
+    return [*argv, "--tracking-uri", mlflow_server, "--runs-dir", str(tmp_path / "runs"), *extra], env, ray_tmp
+
+
+def test_cell_serve_starts_its_own_loopback_ray_and_the_service(tmp_path, mlflow_server):
+    """``ablations cell serve`` without --address starts the robot's Ray through the same loopback start."""
+    argv, env, ray_tmp = _serve_command(tmp_path, mlflow_server, "--once")
     try:
-        done = subprocess.run(
-            [
-                str(Path(sys.executable).with_name("ablations")),
-                "cell",
-                "serve",
-                "--config",
-                str(config),
-                "--tracking-uri",
-                mlflow_server,
-                "--runs-dir",
-                str(tmp_path / "runs"),
-                "--once",
-            ],
-            capture_output=True,
-            text=True,
-            env=env,
-            timeout=STRANGER_TIMEOUT_S,
-        )
+        done = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=STRANGER_TIMEOUT_S)
     finally:
         shutil.rmtree(ray_tmp, ignore_errors=True)
     assert done.returncode == 0 and "cell service on http://127.0.0.1:" in done.stdout, (done.stdout, done.stderr)
+
+
+def test_cell_serve_stops_on_sigterm_as_on_ctrl_c(tmp_path, mlflow_server):
+    """A service manager stops the service with SIGTERM: it ends as after Ctrl-C ("interrupted", exit 130,
+    its Ray shut down), not through Ray's own handler (a stack dump, an abort, nothing closed)."""
+    import psutil
+
+    argv, env, ray_tmp = _serve_command(tmp_path, mlflow_server)
+    out, err = tmp_path / "serve.out", tmp_path / "serve.err"
+    with out.open("w") as stdout, err.open("w") as stderr:
+        proc = subprocess.Popen(argv, stdout=stdout, stderr=stderr, env=env, start_new_session=True)
+    try:
+        deadline = time.monotonic() + STRANGER_TIMEOUT_S
+        while "cell service on" not in out.read_text() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert proc.poll() is None, (out.read_text(), err.read_text())
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=120)
+        # Ray's processes of this service are gone too (ray.shutdown ran)
+        while any(str(ray_tmp) in " ".join(_cmdline(p)) for p in psutil.process_iter()):
+            assert time.monotonic() < deadline, "the service's Ray outlived it"
+            time.sleep(0.5)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+    said = err.read_text()
+    assert code == 130 and "interrupted" in said and "SIGTERM received" not in said, (code, said)
+
+
+def _cmdline(process) -> list[str]:  # psutil.Process
+    try:
+        return process.cmdline()
+    except Exception:  # noqa: BLE001 - gone, or not ours to read
+        return []

@@ -25,12 +25,14 @@ import contextlib
 import logging
 import os
 import re
+import signal
 import socket
 import sys
+import threading
 import urllib.error
 import urllib.parse
 import urllib.request
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +55,28 @@ RAY_DATA_RESTART_FALSE_ALARM = (
     r"has constructor arguments in the object store and max_restarts > 0"
 )
 log = logging.getLogger(__name__)
+
+
+@contextlib.contextmanager
+def sigterm_kept() -> Iterator[Callable[[], None]]:
+    """Yield how to put the caller's SIGTERM handler back after ``ray.init`` replaced it (Ray's exits with
+    code 15, or aborts with a stack dump, past the CLI's "interrupted", exit 130, and the caller's clean-up);
+    it is put back when the block ends too. A caller with no handler of its own keeps Ray's inside the
+    block. Main thread only. Used by every command that starts Ray (a sweep, the cell service)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: None
+        return
+    previous = signal.getsignal(signal.SIGTERM)
+
+    def after_ray_init() -> None:
+        if callable(previous):
+            signal.signal(signal.SIGTERM, previous)
+
+    try:
+        yield after_ray_init
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def init_local_ray(**init_kwargs: Any) -> Any:

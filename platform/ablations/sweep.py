@@ -25,9 +25,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import signal
-import threading
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -42,7 +40,15 @@ from ablations.pool import cluster_cpus
 from ablations.progress import Summary, SweepProgress, build_summary, print_summary
 from ablations.registry import register_sweep_models
 from ablations.reuse import reuse_finished
-from ablations.runtime import alive_nodes, check_ray_address, check_tracking, infeasible, needs_of, ray_runtime
+from ablations.runtime import (
+    alive_nodes,
+    check_ray_address,
+    check_tracking,
+    infeasible,
+    needs_of,
+    ray_runtime,
+    sigterm_kept,
+)
 from ablations.spec import Study
 from ablations.sweeplock import DriverId, LockHeld, describe, proven_dead, sweep_lock, this_driver
 from ablations.track import (
@@ -118,27 +124,6 @@ def infeasible_stages(study: Study, stages: Iterable[str]) -> list[str]:
     return problems
 
 
-@contextlib.contextmanager
-def _sigterm_kept() -> Iterator[Callable[[], None]]:
-    """Yield how to put the caller's SIGTERM handler back after ``ray.init`` replaced it (Ray's exits with
-    code 15, past the CLI's "interrupted" and exit 130); it is put back when the sweep ends too. A caller
-    with no handler of its own keeps Ray's during the sweep (it still ends the runs). Main thread only."""
-    if threading.current_thread() is not threading.main_thread():
-        yield lambda: None
-        return
-    previous = signal.getsignal(signal.SIGTERM)
-
-    def after_ray_init() -> None:
-        if callable(previous):
-            signal.signal(signal.SIGTERM, previous)
-
-    try:
-        yield after_ray_init
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
-
-
 def run_sweep(
     study: Study,
     *,
@@ -155,7 +140,7 @@ def run_sweep(
     runs_root = Path(runs_root).resolve()
     me = this_driver(runs_root)
     try:
-        with sweep_lock(runs_root=runs_root, sweep=study.name, me=me) as taken_over, _sigterm_kept() as after_ray_init:
+        with sweep_lock(runs_root=runs_root, sweep=study.name, me=me) as taken_over, sigterm_kept() as after_ray_init:
             return _run_locked(
                 study,
                 tracking_uri=tracking_uri,

@@ -15,6 +15,7 @@ import getpass
 import os
 import re
 import threading
+from collections.abc import Callable
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
@@ -178,8 +179,17 @@ def _serve(args: argparse.Namespace) -> int:
         check_before_start(config)
     except CellConfigError as e:
         raise UsageError(str(e)) from None
+    from ablations.runtime import sigterm_kept
+
+    with sigterm_kept() as after_ray_init:
+        return _serve_on_ray(args, config, after_ray_init=after_ray_init)
+
+
+def _serve_on_ray(args: argparse.Namespace, config: Any, *, after_ray_init: Callable[[], None]) -> int:
+    """The service on this process's Ray (started here unless one is up): SIGTERM stops it as Ctrl-C does,
+    the slot book and the hardware actor closed, Ray shut down."""
     import ray
-    from ablations.cli import tracking
+    from ablations.cli import UsageError, tracking
     from ablations.runtime import init_local_ray
     from ablations.server import resolve_runs_root
 
@@ -197,6 +207,7 @@ def _serve(args: argparse.Namespace) -> int:
         else:  # the robot's own Ray: no other machine may attach a driver to it (loopback only)
             init_local_ray(include_dashboard=False, logging_level="WARNING", **extra)
         started_ray = True
+        after_ray_init()  # ray.init's own SIGTERM handler aborts with a stack dump, past the clean-up below
     try:
         with tracking(args) as (uri, _):
             service = CellService(config, tracking_uri=uri, runs_root=resolve_runs_root(args.runs_dir))
