@@ -1,8 +1,10 @@
 """The seam between the science and the platform: what a step function may ask of its ``ctx``.
 
-Step functions in ``grasping.studies`` are plain functions ``step(ctx, **params) -> dict``. The platform
-(``ablations``) passes a ctx that satisfies ``StepContext`` and wraps the call for Ray; tests pass a tiny
-in-memory ctx. Nothing here imports ray or mlflow.
+Step functions (the ones study files name as ``grasping.studies:NAME``, and the real cell's
+``grasping.real_evaluation:evaluate_on_cell``) are plain functions ``step(ctx, **params) -> dict``. The
+platform (``ablations``) passes a ctx that satisfies ``StepContext`` and wraps the call for Ray; the cell
+service's booked job passes one that also lends the cell (``grasping.real_evaluation.CellStepContext``);
+tests pass a tiny in-memory ctx. Nothing here imports ray or mlflow.
 """
 
 from __future__ import annotations

@@ -6,8 +6,10 @@ evaluation, the labellers and the bank (through ``run_epoch``, which then resets
 resumable real evaluation (which resets before an epoch, resumes a half-done one from its ledger and asks
 its slot before every observation). What differs is passed in: a ``stop`` hook, the failures an epoch
 resumes with, what to do with each pick. ``check_scenes_come_full`` is the one guard against a reset that
-leaves the scene empty. The functions here only talk to a ``Cell`` and a ``Policy``, so an evaluation
-cannot tell sim from real.
+leaves the scene empty. The loop only talks to a ``Cell`` and a ``Policy``, so an evaluation cannot tell
+sim from real. ``collect_attempts`` is the data collection on top of it: a scripted labeller's picks in a
+pybullet cell (imported when called, so the real cell never needs pybullet), each scene id naming its
+epoch (``episode_id``).
 """
 
 from __future__ import annotations

@@ -99,7 +99,7 @@ def check_stage(
 ) -> tuple[str, str] | None:
     """What ``evaluate_in_sim`` would refuse beyond its signature (combinations of its parameters, the
     models its upstream stages hold), found when the study file loads (the platform calls this for every
-    stage of this module): the field and what is allowed, or None."""
+    stage whose step is in ``grasping.studies``, which re-exports it): the field and what is allowed, or None."""
     if step != "evaluate_in_sim":  # bank_states' parameters carry their constraints in its signature
         return None
     for mode_at, mode in _values(params, grid, "mode", "episodes"):

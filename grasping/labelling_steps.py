@@ -1,7 +1,8 @@
 """The labelling steps: a teacher's pseudo-labels on every training scene (``pseudo_label``: K sampled
-angles, the top n grasps, ban windows), or one pass that scores every scene at all 64 angles, top-4,
-from which each study's sets are taken (``label_sets`` then ``select_pseudo_labels``: a scene's K angles
-are the first K of one draw, and greedy top-n holds every smaller n). Large passes run on Ray Data.
+angles, the top n grasps, ban windows), or one pass at the largest of several angle counts, up to
+``top_n`` grasps (``label_sets``; the angles and top-n studies label at 1 ... 64 angles, top-4), from
+which each study's sets are taken (``select_pseudo_labels``: a scene's K angles are the first K of one
+draw, and greedy top-n holds every smaller n). Large passes run on Ray Data (``ctx.map_batches``).
 Study files name them as ``grasping.studies:...`` (re-exported there).
 """
 

@@ -1,4 +1,5 @@
-"""Step functions: the only seam between the science and the platform.
+"""The step functions of the simulated studies: with ``grasping.context``, the seam between the science
+and the platform.
 
 Each step is a plain function ``step(ctx, **params) -> dict`` (see ``grasping.context``). The platform
 runs it as a Ray task inside an MLflow child run; tests run it in-process with a tiny ctx. Results are
@@ -17,8 +18,10 @@ upstream inputs it reads (``@inputs``; a study maps its stages to them) and the 
 reads (``@reads``): those parts, and its version, are its ``scale_fingerprint``, so re-sizing a part
 keeps the finished runs of every step that does not read it.
 
-Study files name every step as ``grasping.studies:NAME``; this module defines the data, proxy and
-teacher steps and the scale fingerprint, and re-exports the others from where they live: labelling
+The simulated studies name every step as ``grasping.studies:NAME`` (the real cell's evaluation is
+``grasping.real_evaluation:evaluate_on_cell``); this module defines the data, proxy and teacher steps and
+what the platform reads of a step module (``SCALES``, ``scale_fingerprint``, ``describe_scale``,
+``check_stage``), and re-exports the others from where they live: labelling
 (``grasping.labelling_steps``), students (``grasping.student_steps``), evaluation and the bank
 (``grasping.evaluation_steps``, and their study-file check ``check_stage``: ``grasping.evaluation_check``),
 affordance maps (``grasping.affordance_maps``); what they share is in ``grasping.step_data`` and

@@ -1,6 +1,6 @@
 """Importers of the paper's released data formats into ``Attempt`` lists.
 
-Formats (facts from the authors' code, see PAPER-NOTES.md):
+Formats (facts from the authors' code, see ``../shared/PAPER-NOTES.md`` beside the checkout):
 
 1. Triples per attempt ``t``: ``img_<t>.png`` (RGB), ``depth_<t>.npy`` (H x W heightmap, metres), ``desc_<t>.json``
    with ``grasping_index`` {row, col, angle_index}, ``successful``, ``num_rotations``.

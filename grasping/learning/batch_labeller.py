@@ -1,10 +1,11 @@
 """Algorithm 2's labelling as a callable over batches of dataset rows, for Ray Data and in-process alike.
 
 ``TeacherBatchLabeller`` takes a batch of rows of the on-disk dataset (columns ``scene_id`` and
-``depth`` as written by ``grasping.data.format``) and returns one row per pseudo-label. It is what a
-platform hands to ``ray.data.read_parquet(DIR).map_batches(...)`` so that a large unlabelled set is
-labelled by a pool of workers streaming the Parquet shards; ``label_dataset_inline`` runs the same
-callable over the same row batches in this process. Angles are drawn per scene from ``(seed, scene id)``, so
+``depth`` as written by ``grasping.data.format``) and returns one row per pseudo-label. It is the class a
+labelling step hands to ``ctx.map_batches`` (on the platform, Ray Data's ``map_batches`` over the
+dataset's Parquet shards), so that a large unlabelled set is labelled by a pool of workers, each
+building the labeller once; ``label_dataset_inline`` runs the same callable over the same row batches
+in this process. Angles are drawn per scene from ``(seed, scene id)``, so
 both paths give identical labels whatever the batch boundaries. One call labels several angle counts K
 at once (one teacher pass at the largest); ``select_labels`` takes one K and n out of the result.
 Nothing here imports ray.

@@ -1,8 +1,9 @@
 """The paper's evaluation protocol: the grasp-success proxy and the other logged metrics.
 
-Proxy success rate: for each validation scene, take the model's argmax over (row, col) at the scene's
-given angle (the dataset's for the teacher, the teacher's for the student), and count a success when
-the affordance proxy's sigmoid there exceeds 0.5. The paper reports its exponential moving average over
+Proxy success rate: for each validation scene, take the model's argmax over (row, col) at the angle of
+the scene's label (the human one; for a student also, the paper's protocol, the one its teacher chose:
+``grasping.learning.training`` judges a student both ways), and count a success when the affordance
+proxy's sigmoid there exceeds 0.5. The paper reports its exponential moving average over
 the epochs with alpha = 0.8. Also: the entropy of the model's map at that angle (the student's is much
 lower), and the top-5 rates (five grasps taken with the top-n ban; the released code's
 ``top-5-success-rate`` is the share of proxy hits among the five, ``top-5-max-rate`` whether any hits).

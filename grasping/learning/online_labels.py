@@ -3,10 +3,11 @@
 The offline recipe (``pseudo_labels.py``) labels each scene once before the student trains, from K angles
 drawn per scene. The authors' released code instead labels each (augmented) batch as it trains: K of
 the 64 angles drawn for the batch, the teacher's top-n grasps with the proximity ban, and the n-th best
-taken with n drawn uniformly in 1..N for the batch (PAPER-NOTES.md). So a scene seen in two epochs gets
-two draws of angles and of n, and its label follows the augmentation exactly. ``OnlineLabelLoss`` wraps
-the imitation loss with that labelling; the draws come from torch's generator, which ``fit`` seeds per
-epoch, so a run resumed from an epoch's checkpoint draws what an uninterrupted one would.
+taken with n drawn uniformly in 1..N for the batch (the project's notes on the released code,
+``../shared/PAPER-NOTES.md`` beside the checkout). So a scene seen in two epochs gets two draws of
+angles and of n, and its label follows the augmentation exactly. ``OnlineLabelLoss`` wraps the imitation
+loss with that labelling; the draws come from torch's generator, which ``fit`` seeds per epoch, so a run
+resumed from an epoch's checkpoint draws what an uninterrupted one would.
 
 The n = 2 mask bug of the released code (it can return the top-1 grasp) is not reproduced: the n-th
 label here is the n-th grasp after n - 1 bans.

@@ -7,10 +7,11 @@ chosen pixel is banned across all angles and the next argmax taken, n times. A s
 the first K of one draw, and top-n picks are greedy, so one pass at the largest K and n gives the
 labels of every smaller K and n (``pseudo_label_sets``): the angles and top-n studies share it.
 
-The released code drew these labels online at every training step; here they are drawn once, before
-the student trains, so that a study can store, inspect and reuse them (augmentation then turns the
-label with the scene, as for human labels). Each label's ``score`` is its Softmax3D probability over
-the K sampled maps, the teacher's confidence in it.
+The released code drew these labels online at every training step (``grasping.learning.online_labels``
+does that for ``train_student_online``); here they are drawn once, before the student trains, so that a
+study can store, inspect and reuse them (augmentation then turns the label with the scene, as for human
+labels). Each label's ``score`` is its Softmax3D probability over the K sampled maps, the teacher's
+confidence in it.
 """
 
 from __future__ import annotations

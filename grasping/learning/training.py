@@ -2,8 +2,9 @@
 ``train_teacher`` (imitation of the human labels, Algorithm 1), ``train_student`` and
 ``train_student_online`` (the teacher's pseudo-labels, offline or made on every batch as in the released
 code), and ``train_proxy`` (the affordance proxy on all robot experience, Algorithm 3, kept at its best
-validation balanced accuracy). Each validates its network on the human-labelled validation scenes by the
-proxy, students at the human angle and at their teacher's angles (metrics prefixed ``teacher_angle_``).
+validation balanced accuracy). Teacher and students are validated on the human-labelled validation scenes
+by the proxy, students at the human angle and at their teacher's angles (metrics prefixed
+``teacher_angle_``); the proxy by its own balanced accuracy on the validation picks.
 """
 
 from __future__ import annotations

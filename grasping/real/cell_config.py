@@ -1,4 +1,4 @@
-"""``RealCellConfig``: the real cell's layout and behaviour, as a frozen dataclass read from a JSON file.
+"""``RealCellConfig``: the real cell's layout and behaviour, as a frozen dataclass read from a JSON or YAML file.
 
 The base frame is the robot's (metres): where the heightmap's pixel grid lies (``workspace_x_min_m``,
 ``workspace_y_min_m``; row -> x, col -> y as everywhere), the home and drop poses, the motion limits,

@@ -1,9 +1,11 @@
 """``CellFault``: the one exception a cell raises when the hardware (or its stand-in) cannot go on.
 
 A fault is not a bug in the caller: it is the cell telling the evaluation loop "stop here, a person or a
-recovery routine must act". The loop catches ``CellFault``, records the attempt as not executed and
-either recovers (``fault.recoverable``) or ends the job cleanly. The pybullet stand-in raises the same
-class, so a study's fault handling is exercised without a robot.
+recovery routine must act". The real evaluation (``grasping.real_evaluation``) catches it, keeps every
+pick it measured (a faulted pick is not counted) and ends its session ``interrupted``; the cell
+service latches it, clearing a recoverable one (``fault.recoverable``) before the next job and the others
+only when an operator says so. A fault drill (``grasping.real.drill.FaultDrill``, e.g. around the
+pybullet cell) raises the same class, so a study's fault handling is exercised without a robot.
 """
 
 from __future__ import annotations
