@@ -1,16 +1,20 @@
 """What a step sees as ``ctx`` inside a Ray worker (``TrialContext``), and the worker-side entry point of
-a trial (``run_trial``: params, the step, its JSON-checked result).
+a trial (``run_trial``: params, the step, its JSON-checked result and ``result.json``), which the cell
+service's booked jobs run too, with a ctx of their own.
 
 The task it runs is ``ablations.trialtask``'s, the upstream trials it reads ``ablations.upstream``'s.
 
 ``TrialContext`` satisfies the step-context protocol structurally (the platform does not import the
 science): ``scale``, ``seed``, ``cpus``, ``workdir``, ``checkpoint_dir``, ``upstream(stage)``,
-``log_params``, ``log_metrics``, ``log_artifact``, ``log_episode``, ``log_model``, ``registered_model`` and
-``map``. It logs into the trial's child run through the tracking server whose URI the driver passed in, so
-workers on any node write to the same place and never touch the database behind it. What it reads
+``gathered(stage)``, ``registered_model``, ``log_params``, ``log_metrics``, ``report_progress``,
+``log_system_metrics``, ``log_artifact``, ``log_episode``, ``log_model``, ``map``, ``serve`` and
+``map_batches``. It logs into the trial's child run through the tracking server whose URI the driver passed
+in, so workers on any node write to the same place and never touch the database behind it. What it reads
 (upstream trials, registered models, and the dataset lineage of what it reads and logs) is
-``ablations.trialinputs``'s; a model it logs, ``ablations.modellog``'s; ``map`` runs on an actor pool
-(``ablations.pool``) or through any ``Mapper`` (``ablations.mapper``).
+``ablations.trialinputs``'s; a model it logs, ``ablations.modellog``'s; metrics and progress go out through
+``ablations.runlog`` and ``ablations.trialprogress``; ``map`` runs on an actor pool (``ablations.pool``) or
+through any ``Mapper`` (``ablations.mapper``), ``serve`` is ``ablations.serve``'s, ``map_batches``
+``ablations.batches``'.
 """
 
 from __future__ import annotations

@@ -16,7 +16,9 @@ cluster").
 
 While a sweep holds Ray, the workers' lines Ray forwards to the driver come without colour codes where
 the driver's output is not a terminal (a file, a pipe, CI), and without one known false alarm
-(``quiet_driver_logs``).
+(``quiet_driver_logs``). ``ray.init`` replaces the process's SIGTERM handler with Ray's, which exits
+past the command's clean-up: every command that starts Ray (a sweep, the cell service) puts its own back
+(``sigterm_kept``).
 """
 
 from __future__ import annotations

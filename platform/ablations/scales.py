@@ -4,8 +4,8 @@ A scale is a name the platform hands each step as ``ctx.scale`` and hashes into 
 name means (how big a network, how many epochs) is the science's. A step module declares the names its
 steps run at as a module-level tuple ``SCALES`` (e.g. ``("smoke", "cpu", "paper")``, the first being
 the default); a module without one runs at any scale. A study may run at the scales every one of its
-step modules declares (in the order of the first module that declares any), by default the first; a
-study whose modules declare none must name its ``scale``.
+step modules declares (in the order of the first module that declares any), by default its own ``scale``
+field, else the first of them; a study whose modules declare none must name its ``scale``.
 """
 
 from __future__ import annotations

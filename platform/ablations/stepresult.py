@@ -6,8 +6,9 @@ read it back. Two keys are reserved, every other one is the step's own:
 
 - ``role`` (``ROLE``): what the run is, in the step's words (``teacher``, ``student``, ``proxy``,
   ``evaluation``, ...). The platform knows no science: ``ablations runs`` pairs a ``student`` with its
-  own ``teacher`` for the difference columns, the report groups stages by role; neither looks at metric
-  names to guess one.
+  own ``teacher`` for the difference columns, the report groups stages by role; neither guesses one from
+  metric names where a result declares it (the report guesses only for runs logged before steps declared
+  roles: ``dashboards.collect``).
 - ``table`` (``TABLE``): a mapping of column -> scalar (number, string or bool), what the summary tables
   show for the trial, in that order. Without it, the result's top-level scalars are shown.
 

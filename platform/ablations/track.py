@@ -4,8 +4,9 @@ Everything goes through ``MlflowClient(tracking_uri=...)`` against a tracking se
 or a cluster's), never a local store, so that the driver and any number of Ray workers can write at
 once. A trial's identity is its content key (tag ``ablations.trial_key``): a FINISHED run with that key
 is a result that can be reused, if it passes ``ablations.reuse``'s checks (a platform experiment, the
-artifacts verify against the digests logged at finish). The driver owns each run's lifecycle (create,
-``result.json``, terminal status); workers only log params, metrics and artifacts into it.
+artifacts verify against the digests logged at finish). The driver owns each run's lifecycle: it creates
+the run and sets its terminal status; the worker logs params, metrics, artifacts, ``result.json`` and the
+manifest into it (``ablations.context.run_trial``, ``ablations.manifest``).
 
 An artifact the server refuses to store (a read-only or full store: HTTP 500) fails at once with the
 server's reason (``ablations.uploads``, which every ``Tracker`` sets up); the driver then keeps a trial's

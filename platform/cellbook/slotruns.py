@@ -59,7 +59,8 @@ class SlotRuns(SlotStore):
     def end_run(
         self, booking_id: int, *, finished: bool, progress: Mapping[str, int] | None = None, now: datetime | None = None
     ) -> Booking:
-        """End a running slot: ``done`` if the job finished (its later bookings are released), else ``interrupted``."""
+        """End a running slot: ``done`` if the job finished (its later bookings are released), else
+        ``interrupted``; a slot cancelled while it ran stays ``cancelled`` (its progress still counts)."""
         with self._tx() as conn:
             row = self._get(conn, booking_id)
             if row["state"] not in ("running", "cancelled"):
