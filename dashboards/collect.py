@@ -2,10 +2,10 @@
 
 The report never trusts stage names to say what a stage computed: a study may call its teacher stage
 ``teacher`` or ``imitation``. Roles come from what the runs record: the ``role`` a step declares in its
-result (``ablations.stepresult``: ``teacher``, ``student``, ``evaluation``, ``affordance_maps``, ...),
-else the name of the model the run logged (a network is logged by its role: ``proxy``, ``teacher``,
-``student``). Only a stage whose runs do neither (the pseudo-labellers, and runs from before steps
-declared roles) is read from its records: an ``angles_sampled`` parameter makes a pseudo-labeller,
+result (``ablations.stepresult``: ``teacher``, ``student``, ``proxy``, ``pseudo_labels``, ``evaluation``,
+``affordance_maps``; any other is ``other``), else the name of the model the run logged (a network is
+logged by its role: ``proxy``, ``teacher``, ``student``). Only a stage whose runs do neither (runs logged
+before every step declared its role) is read from its records: an ``angles_sampled`` parameter makes a pseudo-labeller,
 ``<model>_success_rate`` with ``<model>_ci_low`` metrics an evaluation, ``proxy_success_rate`` a teacher
 (a student when it reads a pseudo-labeller), ``balanced_accuracy`` in its result a proxy.
 """
