@@ -208,6 +208,9 @@ def test_a_robot_cell_stage_runs_only_on_the_node_that_has_the_cell(
     # The code came with the job: imported from Ray's copy of the checkout, not from the checkout itself.
     for r in on_cell + anywhere:
         assert "runtime_resources" in r["toy_steps_file"] and not r["toy_steps_file"].startswith(str(REPO_ROOT))
+        # and so did every package of platform/, not an older copy installed on the nodes
+        for package, file in r["platform_files"].items():
+            assert "runtime_resources" in file and not file.startswith(str(REPO_ROOT)), (package, file)
         assert "working_dir_files" in r["cwd"]
     client = MlflowClient(mlflow_server)
     assert {client.get_run(r.run_id).info.status for r in records} == {"FINISHED"}

@@ -230,7 +230,9 @@ def gated(ctx: Any, i: int, signal_dir: str, hold: int = -1, salt: Salt = "") ->
 
 def where(ctx: Any, i: int = 0, salt: Salt = "") -> dict[str, Any]:
     """Which node ran this trial, what that node offers, and from where this code was imported."""
+    import ablations
     import ray
+    import rates
 
     node_id = ray.get_runtime_context().get_node_id()
     node = next(n for n in ray.nodes() if n["NodeID"] == node_id)
@@ -239,6 +241,8 @@ def where(ctx: Any, i: int = 0, salt: Salt = "") -> dict[str, Any]:
         "node_has_robot_cell": node["Resources"].get("robot_cell", 0) >= 1,
         "marker": os.environ.get("TOY_NODE_MARKER", ""),
         "toy_steps_file": __file__,
+        # the platform's packages a step may import (grasping.stats imports rates)
+        "platform_files": {"ablations": ablations.__file__, "rates": rates.__file__},
         "cwd": os.getcwd(),
     }
 
