@@ -231,8 +231,8 @@ def gated(ctx: Any, i: int, signal_dir: str, hold: int = -1, salt: Salt = "") ->
 def where(ctx: Any, i: int = 0, salt: Salt = "") -> dict[str, Any]:
     """Which node ran this trial, what that node offers, and from where this code was imported."""
     import ablations
-    import ray
     import rates
+    import ray
 
     node_id = ray.get_runtime_context().get_node_id()
     node = next(n for n in ray.nodes() if n["NodeID"] == node_id)

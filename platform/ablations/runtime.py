@@ -6,8 +6,9 @@ naming the address and what was tried, not minutes of client retries.
 
 On a cluster (``--address`` / ``RAY_ADDRESS``) the driver's checkout travels with the job's runtime
 environment: ``working_dir`` is the checkout (so ``tests.toy_steps`` or ``grasping.studies`` import on
-any worker) and ``py_modules`` adds ``ablations``, which lives under ``platform/`` and is not importable
-from the checkout's top level. Workers get the tracking URI in their environment.
+any worker) and ``py_modules`` adds the packages under ``platform/`` (``ablations``, ``rates``,
+``cellbook``), which are not importable from the checkout's top level. Workers get the tracking URI in
+their environment.
 
 A local Ray (no address) listens on loopback only (GCS, raylet, agents, workers): ``ray.init`` alone binds
 every interface and advertises the machine's address, so anyone who can reach this machine could attach
@@ -207,11 +208,14 @@ def shipped_runtime_env(*, project_root: Path, tracking_uri: str) -> dict[str, o
     """The runtime environment a cluster job gets: this checkout, the platform, the tracking URI."""
     import ablations
 
+    # The platform's packages (ablations, rates, cellbook) live in platform/, not at the checkout's top
+    # level; each goes along, or a worker imports whatever copy its image installed (grasping imports rates).
+    platform = Path(ablations.__file__).parent.parent
+    packages = sorted(str(d) for d in platform.iterdir() if (d / "__init__.py").is_file())
     return {
         "working_dir": str(project_root),
         "excludes": WORKING_DIR_EXCLUDES,
-        # The platform lives in platform/ablations, not at the checkout's top level.
-        "py_modules": [str(Path(ablations.__file__).parent)],
+        "py_modules": packages,
         "env_vars": _worker_env(tracking_uri),
     }
 
