@@ -2,15 +2,21 @@
 
 A booking names a study the cell service knows (a study file with one stage whose step drives the
 cell), the models to judge (MLflow run ids or registered models ``models:/NAME@ALIAS``, as ``name=REF``
-or bare) and the job's budget in all. When its slot begins the scheduler marks it running, resolves
-each alias to its run (so a job judges what the alias names when its slot starts), fetches the model
-files from MLflow, reopens the job's one MLflow run (tag ``ablations.cell_job``; a job spans its owner's
-slots) and runs the step through the core's trial runner (``ablations.context.run_trial``, as a sweep
-trial runs) with a ``CellJobContext``: a trial context plus ``cell`` (the hardware actor) and
-``keep_going``, which records progress in the slot book and answers False once the slot is about to end
-or was cancelled. The booking ends ``done`` or ``interrupted`` (resumable). A step that raises (a cell
-fault it did not handle, a lost actor) also leaves the booking interrupted; what it measured stays in
-its ledger under the job's checkpoint directory.
+or bare) and the job's budget in all. When its slot begins the scheduler marks it running, reopens the
+job's one MLflow run (tag ``ablations.cell_job``; a job spans its owner's slots; its first slot makes it),
+fetches the model files from MLflow and runs the step through the core's trial runner
+(``ablations.context.run_trial``, as a sweep trial runs) with a ``CellJobContext``: a trial context plus
+``cell`` (the hardware actor) and ``keep_going``, which records progress in the slot book and answers False
+once the slot is about to end or was cancelled. The booking ends ``done`` or ``interrupted`` (resumable). A
+step that raises (a cell fault it did not handle, a lost actor) also leaves the booking interrupted; what it
+measured stays in its ledger under the job's checkpoint directory.
+
+A job's models are pinned when its first slot starts: each alias is resolved to its run then, and the job
+run's params hold the runs (``model_runs.NAME``) and the references as booked (``model_refs.NAME``), which no
+later slot can rewrite (MLflow params are write-once). Every later slot judges those runs (``job_models``)
+and reads the alias only to say, in the job run's tag ``ablations.cell_pinned.NAME`` and the service log,
+that it names another run now: a moved alias never changes a running job, so its ledger holds one model's
+picks under each name. A later booking naming a model the job did not start with is refused at its slot.
 
 What a cell step agrees to, and all this module knows of it: it takes the models' files as
 ``model_paths`` (``CELL_MODELS``); its keyword parameters that the stage leaves unset are its budget
@@ -27,13 +33,13 @@ import json
 import logging
 import threading
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
 from ablations.context import TrialContext, run_trial
-from ablations.registry import MODELS_SCHEME, UnknownModel, resolve_alias
+from ablations.registry import MODELS_SCHEME, UnknownModel, parse_alias_ref, resolve_alias
 from ablations.spec import Study, import_step
 from ablations.track import TAG_EPISODES, TAG_ERROR, TAG_ROLE, TAG_STAGE, Tracker, log_params
 from ablations.trialtask import TrialTask
@@ -49,6 +55,10 @@ from cellbook.slotbook import Booking, BookingRefused, SlotBook
 TAG_JOB = "ablations.cell_job"
 TAG_OWNER = "ablations.cell_owner"
 TAG_STATE = "ablations.cell_state"
+TAG_PINNED = "ablations.cell_pinned"
+"""Prefix of the tags a later slot sets on its job's run for each booked alias that names another run now:
+``ablations.cell_pinned.NAME`` = which booking saw it, what the alias names now and the pinned run it judged."""
+MODEL_RUNS, MODEL_REFS = "model_runs", "model_refs"
 log = logging.getLogger("cellbook.cell")
 
 
@@ -91,6 +101,56 @@ def resolve_models(client: MlflowClient, models: Sequence[str], *, artifact: str
             )
         out[name] = run_id
     return out
+
+
+def _prefixed(params: Mapping[str, str], prefix: str) -> dict[str, str]:
+    return {k[len(prefix) + 1 :]: v for k, v in params.items() if k.startswith(f"{prefix}.")}
+
+
+def _reference(ref: str) -> str:
+    """A booked model's reference as the job records it: an alias by the alias rule (``@f0.5`` is ``@f0_5``)."""
+    parsed = parse_alias_ref(ref)
+    return parsed.uri if parsed is not None else ref
+
+
+def _names_now(client: MlflowClient, ref: str, *, where: str) -> tuple[str | None, str]:
+    """The run an alias names now (None where it names none), and that in words."""
+    try:
+        version = resolve_alias(client, ref, field=where)
+    except UnknownModel as e:
+        return None, f"no run ({e})"
+    return str(version.run_id), f"run {version.run_id} (version {version.version})"
+
+
+def job_models(
+    client: MlflowClient, params: Mapping[str, str], models: Sequence[str], *, artifact: str
+) -> tuple[dict[str, str], dict[str, str]]:
+    """A later slot's models: each booked model -> the run its job pinned (the job run's ``params``,
+    ``model_runs.NAME``, found by the name given or by the reference it was booked as); and, by name, a note
+    for each alias that names another run now. Refused (``bad_request``) for a model the job did not start with."""
+    pinned, refs = _prefixed(params, MODEL_RUNS), _prefixed(params, MODEL_REFS)
+    out: dict[str, str] = {}
+    moved: dict[str, str] = {}
+    for i, booked in enumerate(models):
+        name, ref = parse_model_ref(booked)
+        ref, alias = _reference(ref), ref.startswith(MODELS_SCHEME)
+        if name is None:  # bare: the name the job's first slot gave this reference
+            name = next((n for n, r in pinned.items() if refs.get(n, r) == ref), None)
+        if name is None:  # an alias of a job pinned before its references were recorded: the name of its run
+            name = next(iter(resolve_models(client, [booked], artifact=artifact)))
+        if name not in pinned or refs.get(name, ref if alias else pinned[name]) != ref:
+            was = ", ".join(f"{n}={refs.get(n, r)}" for n, r in pinned.items())
+            raise BookingRefused(
+                "bad_request",
+                f"models[{i}]={booked!r}: this job judges {was}, pinned when its first slot started; "
+                "book a new job to judge another model",
+            )
+        if alias:
+            now, said = _names_now(client, ref, where=f"models[{i}]")
+            if now != pinned[name]:
+                moved[name] = f"{ref} names {said} now; judged run {pinned[name]}, pinned at the job's first slot"
+        out[name] = pinned[name]
+    return out, moved
 
 
 CELL_MODELS = "model_paths"
@@ -149,6 +209,8 @@ class JobOutcome:
     result: Mapping[str, Any] | None
     error: str | None
     run_id: str | None
+    models: Mapping[str, str] = field(default_factory=dict)
+    """The runs the slot judged (name -> run id); empty where it stopped before its models were known."""
 
 
 class _SlotProgress:
@@ -215,6 +277,7 @@ class JobRunner:
         self.current = booking
         progress = _SlotProgress(booking, self.book.job(booking.job_id).progress)
         run_id: str | None = None
+        models: dict[str, str] = {}
         result: Mapping[str, Any] | None = None
         error: str | None = None
 
@@ -234,8 +297,7 @@ class JobRunner:
                 )
             check_budget_names(study, booking.budget)
             stage = next(iter(study.stages.values()))
-            models = resolve_models(self.tracker.client, booking.models, artifact=self.model_artifact)
-            run_id = self._job_run(study.name, stage.name, booking, models)
+            run_id, models = self._job_run(study.name, stage.name, booking)
             paths = {
                 name: str(
                     UpstreamRun(
@@ -275,24 +337,44 @@ class JobRunner:
         if error is None and result is not None and result.get("fault"):
             error = json.dumps(result["fault"])
         outcome = JobOutcome(
-            booking_id=booking.id, job_id=booking.job_id, state=ended.state, result=result, error=error, run_id=run_id
+            booking_id=booking.id,
+            job_id=booking.job_id,
+            state=ended.state,
+            result=result,
+            error=error,
+            run_id=run_id,
+            models=models,
         )
         self.outcomes.append(outcome)
         return outcome
 
-    def _job_run(self, experiment: str, stage: str, booking: Booking, models: Mapping[str, str]) -> str:
+    def _job_run(self, experiment: str, stage: str, booking: Booking) -> tuple[str, dict[str, str]]:
+        """Reopen the job's run, or make it at the job's first slot, pinning the booking's models in it; the runs
+        this slot judges (name -> run id)."""
         client = self.tracker.client
         exp_id = self.tracker.experiment_id(experiment)
         found = client.search_runs([exp_id], filter_string=f"tags.`{TAG_JOB}` = '{booking.job_id}'", max_results=1)
+        params = found[0].data.params if found else {}
+        pinned = bool(_prefixed(params, MODEL_RUNS))
+        if pinned:  # a later slot: the runs of the job's first, whatever their aliases name now
+            models, moved = job_models(client, params, booking.models, artifact=self.model_artifact)
+        else:
+            models, moved = resolve_models(client, booking.models, artifact=self.model_artifact), {}
         if found:
             run_id = found[0].info.run_id
             client.update_run(run_id, status="RUNNING")
         else:
             tags = {TAG_JOB: booking.job_id, TAG_OWNER: booking.owner, TAG_ROLE: "cell_job", TAG_STAGE: stage}
             run_id = client.create_run(exp_id, tags=tags, run_name=f"{booking.study}-{booking.job_id}").info.run_id
-            log_params(client, run_id, {"job_id": booking.job_id, "owner": booking.owner, "model_runs": dict(models)})
+        if not pinned:
+            refs = {name: _reference(parse_model_ref(ref)[1]) for name, ref in zip(models, booking.models, strict=True)}
+            pin = {MODEL_RUNS: dict(models), MODEL_REFS: refs}
+            log_params(client, run_id, {"job_id": booking.job_id, "owner": booking.owner, **pin})
+        for name, note in moved.items():
+            client.set_tag(run_id, f"{TAG_PINNED}.{name}", f"booking {booking.id}: {note}")
+            log.warning("booking %s (job %s) model %s: %s", booking.id, booking.job_id, name, note)
         client.set_tag(run_id, TAG_STATE, "running")
-        return run_id
+        return run_id, models
 
     def _close_run(self, run_id: str, *, state: str, error: str | None) -> None:
         client = self.tracker.client
