@@ -26,6 +26,17 @@ Count = Annotated[int, Ge(1)]
 Replicate = Annotated[int, Ge(0)]
 """A replicate index; 0 is the trial as it was before replicates existed."""
 
+ALIAS_CODES = {
+    "label_fraction": "f",
+    "angles_sampled": "k",
+    "top_n": "n",
+    "replicate": "r",
+    "weighting": "w",
+    "label_draw": "d",
+}
+"""How the steps' grid parameters are shortened in registered models' aliases (``ablations.registry``):
+``student[label_fraction=0.1,angles_sampled=16,seed=0]`` is ``...-student@f0_1-k16``."""
+
 F = TypeVar("F", bound=Callable[..., Any])
 SCALE_PARTS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Scale))
 """The parts of a ``Scale`` a step may read (``name`` it always may: the keys hash it anyway)."""

@@ -20,8 +20,8 @@ keeps the finished runs of every step that does not read it.
 
 The simulated studies name every step as ``grasping.studies:NAME`` (the real cell's evaluation is
 ``grasping.real_evaluation:evaluate_on_cell``); this module defines the data, proxy and teacher steps and
-what the platform reads of a step module (``SCALES``, ``scale_fingerprint``, ``describe_scale``,
-``check_stage``), and re-exports the others from where they live: labelling
+what the platform reads of a step module (``SCALES``, ``ALIAS_CODES``, ``scale_fingerprint``,
+``describe_scale``, ``check_stage``), and re-exports the others from where they live: labelling
 (``grasping.labelling_steps``), students (``grasping.student_steps``), evaluation and the bank
 (``grasping.evaluation_steps``, and their study-file check ``check_stage``: ``grasping.evaluation_check``),
 affordance maps (``grasping.affordance_maps``); what they share is in ``grasping.step_data`` and
@@ -49,6 +49,7 @@ from grasping.learning.training import train_proxy, train_teacher as fit_teacher
 from grasping.live_training import LiveTraining
 from grasping.presets import SCALES, scale as scale_named
 from grasping.step_base import (
+    ALIAS_CODES,
     MODEL_FILE,
     Count,
     Fraction,
@@ -222,9 +223,10 @@ def train_teacher(
     return {**grasp_result(history, len(train), role="teacher"), "n_labels": len(labelled)}
 
 
-# Steps of other modules, named here in study files (``grasping.studies:NAME``), and the scales the
-# steps run at (the platform reads SCALES).
+# Steps of other modules, named here in study files (``grasping.studies:NAME``), the scales the steps
+# run at and how aliases shorten their parameters (the platform reads SCALES and ALIAS_CODES).
 __all__ = [
+    "ALIAS_CODES",
     "SCALES",
     "affordance_maps",
     "bank_states",

@@ -15,7 +15,7 @@ import pytest
 import torch
 from ablations.cli import main
 from ablations.datasets import CONTEXT_TAG, INPUT, PRODUCED, parquet_digest
-from ablations.registry import TAG_MODEL, alias_for, parse_alias_ref, registered_name
+from ablations.registry import TAG_MODEL, alias_codes, alias_for, parse_alias_ref, registered_name
 from ablations.spec import SpecError, load_study
 from ablations.sweep import run_sweep
 from cellbook.cellclient import CellClient, CellServiceError
@@ -94,7 +94,9 @@ def test_the_alias_of_a_smoke_sweeps_model_resolves_to_its_runs_model(
 
     client = MlflowClient(mlflow_server)
     study, runs = trained["study"], trained["runs"]
-    assert alias_for(trained["labels"]["student"]) == "f0_5"  # label_fraction=0.5, seed 0
+    # label_fraction=0.5, seed 0: shortened by the code grasping's step module declares, not the platform
+    assert alias_for(trained["labels"]["student"]) == "label_fraction0_5"
+    assert alias_for(trained["labels"]["student"], codes=alias_codes(["grasping.studies:train_student"])) == "f0_5"
     for stage in ("proxy", "teacher", "student"):
         name = registered_name(study=study, stage=stage)
         alias = "base" if stage == "proxy" else "f0_5"
@@ -254,3 +256,22 @@ def test_a_booking_by_alias_starts_and_an_unknown_alias_is_refused_with_its_fiel
     params = MlflowClient(mlflow_server).get_run(outcome.run_id).data.params
     runs = trained["runs"]
     assert params["model_runs.teacher"] == runs["teacher"] and params["model_runs.student"] == runs["student"]
+
+
+def test_alias_codes_come_from_the_step_modules_and_must_agree(tmp_path: Path, monkeypatch) -> None:
+    """A module without codes shortens nothing; a code that is not a name, or two modules that give one
+    parameter two codes, is refused naming the module and the parameter."""
+    for name, body in (
+        ("codes_plain", "def step(ctx):\n    return {}\n"),
+        ("codes_a", "ALIAS_CODES = {'lr': 'l'}\ndef step(ctx):\n    return {}\n"),
+        ("codes_b", "ALIAS_CODES = {'lr': 'x'}\n"),
+        ("codes_bad", "ALIAS_CODES = {'lr': ''}\n"),
+    ):
+        (tmp_path / f"{name}.py").write_text(body)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert alias_codes(["codes_plain:step"]) == {}
+    assert alias_for({"lr": 0.1, "seed": 2}, codes=alias_codes(["codes_plain:step", "codes_a:step"])) == "l0_1-s2"
+    with pytest.raises(TypeError, match=r"codes_b.ALIAS_CODES: 'lr' -> 'x', another module says 'l'"):
+        alias_codes(["codes_a:step", "codes_b:step"])
+    with pytest.raises(TypeError, match=r"codes_bad.ALIAS_CODES = \{'lr': ''\}"):
+        alias_codes(["codes_bad:step"])

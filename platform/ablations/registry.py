@@ -4,13 +4,14 @@ the trial's grid values, and ``models:/NAME@ALIAS`` names it wherever a run id w
 
 The alias rule (``alias_for``), so that a name is guessable from the table of ``ablations runs``: the trial's
 grid values along its lineage, in the order of its name, each a short code and its value, joined by ``-``,
-then ``s<seed>`` unless the seed is 0. Codes: ``label_fraction`` f, ``angles_sampled`` k, ``top_n`` n,
-``replicate`` r, ``weighting`` w, ``label_draw`` d; any other parameter its own name; ``stage.param`` (two
-stages sweep one name) ``stage_code``. A value is written as in trial names (0.2, 1, true) with each
-character an MLflow alias may not hold (only letters, digits, ``_`` and ``-``) as ``_``; a trial without grid
-values is ``base``. So ``teacher[label_fraction=0.2,seed=0]`` is ``quickstart-teacher@f0_2`` and
-``student[label_fraction=0.1,angles_sampled=16,top_n=2,seed=1]`` is ``...-student@f0_1-k16-n2-s1``. A
-reference is read by the same rule, so ``models:/label_fraction-student@f0.2`` finds ``@f0_2``.
+then ``s<seed>`` unless the seed is 0. The codes are the step modules' own (``ALIAS_CODES``, e.g.
+grasping's ``label_fraction`` f, ``angles_sampled`` k, ``top_n`` n); a parameter without one is its own
+name; ``stage.param`` (two stages sweep one name) ``stage_code``. A value is written as in trial names
+(0.2, 1, true) with each character an MLflow alias may not hold (only letters, digits, ``_`` and ``-``) as
+``_``; a trial without grid values is ``base``. So with grasping's codes ``teacher[label_fraction=0.2,seed=0]``
+is ``quickstart-teacher@f0_2`` and ``student[label_fraction=0.1,angles_sampled=16,top_n=2,seed=1]`` is
+``...-student@f0_1-k16-n2-s1``. A reference is read by the same rule, so
+``models:/label_fraction-student@f0.2`` finds ``@f0_2``.
 
 The driver registers at the end of a sweep every trial it ran or reused that logged a model: a study that
 reuses another study's teachers still has its own ``<study>-teacher`` aliases. An alias moves to the newest
@@ -21,6 +22,7 @@ ids (old runs, never registered, included) reads the same file.
 
 from __future__ import annotations
 
+import importlib
 import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -37,15 +39,9 @@ from ablations.track import FINISHED, REUSED
 MODELS_SCHEME = "models:/"
 TAG_MODEL = "ablations.model_uri"
 """Set on a run by ``ctx.log_model``: the logged model's URI (``models:/m-...``), what the driver registers."""
-CODES = {
-    "label_fraction": "f",
-    "angles_sampled": "k",
-    "top_n": "n",
-    "replicate": "r",
-    "weighting": "w",
-    "label_draw": "d",
-    "seed": "s",
-}
+ALIAS_CODES = "ALIAS_CODES"
+"""The module-level mapping (parameter name -> short code) by which a step module shortens its parameters
+in aliases (``alias_codes``); the platform knows none of its own."""
 TAG_REGISTERED = "ablations.registered"
 """Prefix of the tags a trial that read ``models:/NAME@ALIAS`` sets: ``ablations.registered.NAME:ALIAS`` =
 ``RUN_ID (version N)``, what the alias meant then."""
@@ -84,14 +80,37 @@ def alias_text(text: str) -> str:
     return _NOT_ALIAS.sub("_", text)
 
 
-def alias_for(labels: Mapping[str, Any]) -> str:
-    """The alias of a trial from its labels (grid values along its lineage, then ``seed``; ``Trial.labels``)."""
+def alias_codes(step_paths: Iterable[str]) -> dict[str, str]:
+    """The ``ALIAS_CODES`` the modules of ``step_paths`` (``module:function``) declare, merged; ``TypeError``
+    for a declaration that is not a mapping of names to non-empty codes, or two modules that give one
+    parameter different codes."""
+    merged: dict[str, str] = {}
+    for module_name in dict.fromkeys(path.partition(":")[0] for path in step_paths):
+        declared = getattr(importlib.import_module(module_name), ALIAS_CODES, None)
+        if declared is None:
+            continue
+        if not isinstance(declared, Mapping) or not all(
+            isinstance(k, str) and isinstance(v, str) and v for k, v in declared.items()
+        ):
+            raise TypeError(f"{module_name}.{ALIAS_CODES} = {declared!r}: a mapping of parameter name -> short code")
+        for param, code in declared.items():
+            if merged.setdefault(param, code) != code:
+                raise TypeError(
+                    f"{module_name}.{ALIAS_CODES}: {param!r} -> {code!r}, another module says {merged[param]!r}"
+                )
+    return merged
+
+
+def alias_for(labels: Mapping[str, Any], *, codes: Mapping[str, str] | None = None) -> str:
+    """The alias of a trial from its labels (grid values along its lineage, then ``seed``; ``Trial.labels``),
+    each parameter shortened by ``codes`` (``alias_codes``; a parameter without one is its own name)."""
+    codes = codes or {}
     parts = []
     for name, value in labels.items():
         if name == "seed":
             continue
         stage, _, param = name.rpartition(".")
-        code = CODES.get(param, param)
+        code = codes.get(param, param)
         parts.append(alias_text(f"{stage}_{code}" if stage else code) + alias_text(format_value(value)))
     seed = labels.get("seed", 0)
     if seed not in (0, None):
@@ -168,7 +187,12 @@ class ModelTrial:
 
 
 def register_models(
-    client: MlflowClient, *, study: str, trials: Iterable[ModelTrial], experiment_ids: list[str]
+    client: MlflowClient,
+    *,
+    study: str,
+    trials: Iterable[ModelTrial],
+    experiment_ids: list[str],
+    codes: Mapping[str, str] | None = None,
 ) -> list[str]:
     """Register every model these trials' runs logged (``TAG_MODEL``) as ``<study>-<stage>@<alias>``; the
     references registered or moved (an alias already on its run is left alone: a resumed sweep re-registers
@@ -188,7 +212,7 @@ def register_models(
     done: list[str] = []
     for run_id, model_uri in logged.items():
         trial = by_run[run_id]
-        ref = AliasRef(name=registered_name(study=study, stage=trial.stage), alias=alias_for(trial.labels))
+        ref = AliasRef(name=registered_name(study=study, stage=trial.stage), alias=alias_for(trial.labels, codes=codes))
         try:
             if client.get_model_version_by_alias(ref.name, ref.alias).run_id == run_id:
                 continue
@@ -212,16 +236,22 @@ def register_models(
     return done
 
 
-def register_sweep_models(tracker: Any, *, study: str, records: Iterable[Any], console: Any) -> list[str]:
-    """At the end of a sweep: register the models of its finished and reused trials (``register_models``),
-    and say how many on ``console``. A registry that fails is a warning: the sweep's results stand."""
+def register_sweep_models(
+    tracker: Any, *, study: str, records: Iterable[Any], console: Any, steps: Iterable[str] = ()
+) -> list[str]:
+    """At the end of a sweep: register the models of its finished and reused trials (``register_models``,
+    aliases shortened by the ``ALIAS_CODES`` of the study's ``steps``), and say how many on ``console``. A
+    registry that fails is a warning: the sweep's results stand."""
     trials = [
         ModelTrial(stage=r.stage, run_id=r.run_id, labels=dict(r.labels))
         for r in records
         if r.status in (FINISHED, REUSED) and r.run_id
     ]
     try:
-        done = register_models(tracker.client, study=study, trials=trials, experiment_ids=tracker.experiment_ids())
+        codes = alias_codes(steps)
+        done = register_models(
+            tracker.client, study=study, trials=trials, experiment_ids=tracker.experiment_ids(), codes=codes
+        )
     except Exception as e:  # noqa: BLE001 - the models stay in their runs; the next sweep registers them
         console.print(f"[yellow]warning:[/] models not registered: {escape(str(e))}")
         return []

@@ -265,7 +265,13 @@ def _run_locked(
             status = "FAILED" if any(r.status == FAILED for r in records.values()) else "FINISHED"
         finally:
             tracker.close_parent(parent_id, status=status, records=records.values())
-        register_sweep_models(tracker, study=study.name, records=records.values(), console=console)
+        register_sweep_models(
+            tracker,
+            study=study.name,
+            records=records.values(),
+            console=console,
+            steps=[stage.step for stage in study.stages.values()],
+        )
 
     ordered = [records[t.key] for t in plan]
     failed = [r for r in ordered if r.status == FAILED]
