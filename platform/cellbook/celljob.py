@@ -7,9 +7,10 @@ job's one MLflow run (tag ``ablations.cell_job``; a job spans its owner's slots;
 fetches the model files from MLflow and runs the step through the core's trial runner
 (``ablations.context.run_trial``, as a sweep trial runs) with a ``CellJobContext``: a trial context plus
 ``cell`` (the hardware actor) and ``keep_going``, which records progress in the slot book and answers False
-once the slot is about to end or was cancelled. The booking ends ``done`` or ``interrupted`` (resumable). A
-step that raises (a cell fault it did not handle, a lost actor) also leaves the booking interrupted; what it
-measured stays in its ledger under the job's checkpoint directory.
+once the slot is about to end or was cancelled. The booking ends ``done``, ``interrupted`` (resumable) or,
+cancelled while it ran, ``cancelled``. A step that raises (a cell fault it did not handle, a lost actor)
+also leaves the booking interrupted; what it measured stays in its ledger under the job's checkpoint
+directory.
 
 A job's models are pinned when its first slot starts: each alias is resolved to its run then, and the job
 run's params hold the runs (``model_runs.NAME``) and the references as booked (``model_refs.NAME``), which no
