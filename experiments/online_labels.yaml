@@ -4,11 +4,13 @@
 # scene). The variant the issue asks for where the angles study does not reproduce: with offline labels
 # a scene keeps one draw of angles for all epochs; online it gets a new one every batch. Judged by paired
 # picks on the shared 1 000-state bank; the offline students, labels and bank are reused from
-# angles_sampled.yaml (same keys), so this file trains only the online students.
+# angles_sampled.yaml (same keys), so this file trains only the online students. The ends of the angles
+# grid only (K = 1 and 64, where the angles finding stands or falls): on 2 cores an online student at K = 64
+# labels 64 angles of every batch, and K = 16 as well would not fit one sitting beside the other studies.
 #   ablations sweep experiments/online_labels.yaml
 name: online_labels
 description: >
-  One teacher (all human labels); students at K = 1, 16, 64 angles sampled with offline labels (one
+  One teacher (all human labels); students at K = 1 and 64 angles sampled with offline labels (one
   labelling pass before training) and with the released code's online labels (the teacher labels each
   batch), judged by paired simulated picks on a bank of bin states and by the affordance proxy.
 scale: cpu
@@ -33,14 +35,14 @@ stages:
     step: grasping.studies:select_pseudo_labels
     needs: [data, label_sets]
     params: {top_n: 1}
-    grid: {angles_sampled: [1, 16, 64]}
+    grid: {angles_sampled: [1, 64]}
   student:
     step: grasping.studies:train_student
     needs: [data, proxy, teacher, pseudo_labels]
   student_online:
     step: grasping.studies:train_student_online
     needs: [data, proxy, teacher]
-    grid: {angles_sampled: [1, 16, 64]}
+    grid: {angles_sampled: [1, 64]}
   bank:
     step: grasping.studies:bank_states
     params: {n_states: 1000, stride: 3}
@@ -55,7 +57,6 @@ stages:
       score_with_proxy: true
       pairs:
         - [student_online:angles_sampled:1, student:angles_sampled:1]
-        - [student_online:angles_sampled:16, student:angles_sampled:16]
         - [student_online:angles_sampled:64, student:angles_sampled:64]
         - [student_online:angles_sampled:64, student_online:angles_sampled:1]
         - [student:angles_sampled:64, student:angles_sampled:1]
