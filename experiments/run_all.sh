@@ -16,7 +16,7 @@ done
 mkdir -p "$runs_dir"
 # The paper's studies, then the replicates that say how much of a small difference is noise.
 STUDIES=(label_fraction sim_eval angles_sampled top_n
-         label_fraction_replicates top_n_replicates angles_sampled_replicates)
+         label_fraction_replicates label_fraction_replicate2 top_n_replicates angles_sampled_replicates)
 for study in "${STUDIES[@]}"; do
   start=$(date +%s)
   "${ablations[@]}" sweep "experiments/$study.yaml" "$@"

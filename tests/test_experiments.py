@@ -53,8 +53,14 @@ def test_simulated_studies_share_the_dataset_proxy_and_teachers():
     trained = {t.key for t in decisive.trials if t.stage != "judged"}
     assert trained <= {t.key for t in plans["label_fraction"].trials}, "label_fraction_decisive retrains"
     assert {t.key for t in decisive.of_stage("bank")} == {t.key for t in plans["label_fraction"].of_stage("bank")}
-    # the replicates are new teachers (replicate 0 is label_fraction's own)
+    # the replicates are new teachers (replicate 0 is label_fraction's own), each file its own, on one bank
     assert not {t.key for t in plans["label_fraction_replicates"].of_stage("teacher")} & set(teachers)
+    third = build_plan(load_study(EXPERIMENTS / "label_fraction_replicate2.yaml"))
+    for stage in ("data", "proxy", "bank"):
+        assert {t.key for t in third.of_stage(stage)} == {t.key for t in plans["label_fraction"].of_stage(stage)}
+    seen = set(teachers) | {t.key for t in plans["label_fraction_replicates"].of_stage("teacher")}
+    assert {t.labels["replicate"] for t in third.of_stage("teacher")} == {2}
+    assert not {t.key for t in third.of_stage("teacher")} & seen
     # the student replicates retrain from their study's own pseudo-labels; every student is new
     for name in ("top_n", "angles_sampled"):
         reps = build_plan(load_study(EXPERIMENTS / f"{name}_replicates.yaml"))
