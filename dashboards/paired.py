@@ -123,7 +123,7 @@ def figure(panel: Panel) -> Rendered:
         ax.plot([p.low, p.high], [y, y], color=colour, linewidth=4, solid_capstyle="butt")
         ax.plot([p.diff], [y], "o", color="white", markeredgecolor=colour, markersize=7)
         ax.annotate(
-            f"{100 * p.diff:+.1f} pts, p={p.p:.2g}, n={p.n}",
+            f"{100 * p.diff:+.1f} pts" + (f", p={p.p:.2g}" if math.isfinite(p.p) else "") + f", n={p.n}",
             (max(p.high, p.boot_high), y),
             xytext=(6, 0),
             textcoords="offset points",

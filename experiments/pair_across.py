@@ -69,12 +69,49 @@ def _pooled(diffs: list, clusters: np.ndarray) -> dict[str, float]:
     return {"diff": float(d.mean()), "boot_ci_low": lo, "boot_ci_high": hi, "n": float(len(d))}
 
 
+def _figure(result: dict) -> bytes:
+    """The report's forest plot (``dashboards.paired``): each pair in each replicate (Newcombe and episode
+    bootstrap, the bank's MDD in grey), then pooled (the bootstrap interval only)."""
+    from dashboards.aggregate import Panel
+    from dashboards.paired import PairedDiff, figure
+
+    def diff(label: str, s: dict, *, pooled: bool = False) -> PairedDiff:
+        low, high = (s["boot_ci_low"], s["boot_ci_high"]) if pooled else (s["ci_low"], s["ci_high"])
+        nan = float("nan")
+        return PairedDiff(
+            label=label,
+            diff=s["diff"],
+            low=low,
+            high=high,
+            boot_low=s["boot_ci_low"],
+            boot_high=s["boot_ci_high"],
+            p=s.get("mcnemar_p", nan),
+            only_first=int(s.get("only_first", 0)),
+            only_second=int(s.get("only_second", 0)),
+            n=int(s["n"]),
+            mdd=s.get("mdd80", nan),
+            proxy={},
+        )
+
+    points = []
+    for pair, pooled in result["pooled"].items():
+        points += [
+            diff(f"{pair} ({arm})", s)
+            for key, s in result["each"].items()
+            for arm in [key[len(pair) + 1 :]]
+            if key.startswith(f"{pair} ")
+        ]
+        points.append(diff(f"{pair} (pooled)", pooled["mean"], pooled=True))
+    return figure(Panel(points)).png
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arm", action="append", required=True, help="NAME=STUDY: a study's evaluation, by name")
     ap.add_argument("--pair", nargs=2, action="append", default=[], metavar=("FIRST", "SECOND"))
     ap.add_argument("--runs-dir", default="runs")
     ap.add_argument("--tracking-uri")
+    ap.add_argument("--figure", help="PNG file: each pair in each replicate and pooled, as the report draws them")
     args = ap.parse_args()
     arms = dict(a.split("=", 1) for a in args.arm)
     from ablations.server import embedded_server
@@ -86,7 +123,13 @@ def main() -> None:
         banks = {bank for _, bank, _ in got.values()}
         if len(banks) != 1:
             raise SystemExit(f"pair_across: the evaluations judged on different banks: {sorted(banks)}")
-        out: dict = {"runs": {n: g[0] for n, g in got.items()}, "bank_run": banks.pop(), "across": {}, "pooled": {}}
+        out: dict = {
+            "runs": {n: g[0] for n, g in got.items()},
+            "bank_run": banks.pop(),
+            "across": {},
+            "pooled": {},
+            "each": {},
+        }
         frames = {n: g[2].sort_values("unit") for n, g in got.items()}
         models = sorted(set.intersection(*(set(f.model) for f in frames.values())))
         names = list(frames)
@@ -104,6 +147,7 @@ def main() -> None:
                 diffs.append(fa.success.astype(float).to_numpy() - fb.success.astype(float).loc[fa.index].to_numpy())
                 clusters = fa.cluster.to_numpy()
                 out["pooled"].setdefault(f"{first} - {second}", {})[n] = float(diffs[-1].mean())
+                out["each"][f"{first} - {second} {n}"] = _paired(fa.reset_index(), fb.loc[fa.index].reset_index())
             out["pooled"][f"{first} - {second}"]["mean"] = _pooled(diffs, clusters)
         return out
 
@@ -122,6 +166,9 @@ def main() -> None:
         each = ", ".join(f"{k} {100 * v:+.1f}" for k, v in s.items() if k != "mean")
         ci = f"[{100 * m['boot_ci_low']:+.1f}, {100 * m['boot_ci_high']:+.1f}]"
         print(f"{name:60s} pooled {100 * m['diff']:+5.1f} {ci} ({each})")
+    if args.figure:
+        Path(args.figure).write_bytes(_figure(result))
+        print(f"figure: {args.figure}")
     print(json.dumps(result), file=sys.stdout)
 
 
