@@ -43,6 +43,9 @@ stages:
     step: grasping.studies:train_student_online
     needs: [data, proxy, teacher]
     grid: {angles_sampled: [1, 64]}
+    # both cores: at K = 64 the teacher scores 64 angles of every batch (6.6 s a step of 8 on one core here,
+    # about 56 min an epoch)
+    resources: {cpus: 2}
   bank:
     step: grasping.studies:bank_states
     params: {n_states: 1000, stride: 3}
