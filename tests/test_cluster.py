@@ -152,6 +152,17 @@ def two_nodes() -> Iterator[str]:
         shutil.rmtree(temp, ignore_errors=True)
 
 
+def _sweep_on_cluster(study_file: Path, *, address: str, tracking_uri: str, runs: Path) -> subprocess.CompletedProcess:
+    """``ablations sweep --address`` from the checkout, as a user runs it; it must succeed."""
+    # The driver imports the steps to validate the study (as a user's checkout does); the nodes cannot.
+    env = {**_node_env("driver"), "PYTHONPATH": str(REPO_ROOT)}
+    command = [str(Path(sys.executable).parent / "ablations"), "sweep", str(study_file), "--address", address]
+    command += ["--tracking-uri", tracking_uri, "--runs-dir", str(runs)]
+    done = subprocess.run(command, env=env, cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return done
+
+
 STUDY = """\
 name: {name}
 stages:
@@ -180,21 +191,7 @@ def test_a_robot_cell_stage_runs_only_on_the_node_that_has_the_cell(
     name = f"toy-cluster-{salt}"
     study_file = tmp_path / "cluster.yaml"
     study_file.write_text(STUDY.format(name=name, salt=salt))
-    # The driver imports the steps to validate the study (as a user's checkout does); the nodes cannot.
-    env = {**_node_env("driver"), "PYTHONPATH": str(REPO_ROOT)}
-    command = [
-        str(Path(sys.executable).parent / "ablations"),
-        "sweep",
-        str(study_file),
-        "--address",
-        two_nodes,
-        "--tracking-uri",
-        mlflow_server,
-        "--runs-dir",
-        str(tmp_path / "runs"),
-    ]
-    done = subprocess.run(command, env=env, cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stdout + done.stderr
+    done = _sweep_on_cluster(study_file, address=two_nodes, tracking_uri=mlflow_server, runs=tmp_path / "runs")
     assert "ran 6, failed 0" in done.stdout
 
     _, records = read_sweep(Tracker(mlflow_server), name)
@@ -242,20 +239,7 @@ def test_simulation_shards_run_on_both_nodes_and_give_the_same_bank(
     name = f"bank-cluster-{uuid.uuid4().hex[:8]}"
     study_file = tmp_path / "bank.yaml"
     study_file.write_text(BANK_STUDY.format(name=name))
-    env = {**_node_env("driver"), "PYTHONPATH": str(REPO_ROOT)}
-    command = [
-        str(Path(sys.executable).parent / "ablations"),
-        "sweep",
-        str(study_file),
-        "--address",
-        two_nodes,
-        "--tracking-uri",
-        mlflow_server,
-        "--runs-dir",
-        str(tmp_path / "runs"),
-    ]
-    done = subprocess.run(command, env=env, cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stdout + done.stderr
+    _sweep_on_cluster(study_file, address=two_nodes, tracking_uri=mlflow_server, runs=tmp_path / "runs")
     (rec,) = read_sweep(Tracker(mlflow_server), name)[1]
     client = MlflowClient(mlflow_server)
     metrics = client.get_run(rec.run_id).data.metrics
