@@ -95,12 +95,7 @@ def _figure(result: dict) -> bytes:
 
     points = []
     for pair, pooled in result["pooled"].items():
-        points += [
-            diff(f"{pair} ({arm})", s)
-            for key, s in result["each"].items()
-            for arm in [key[len(pair) + 1 :]]
-            if key.startswith(f"{pair} ")
-        ]
+        points += [diff(f"{pair} ({arm})", s) for arm, s in result["each"][pair].items()]
         points.append(diff(f"{pair} (pooled)", pooled["mean"], pooled=True))
     return figure(Panel(points)).png
 
@@ -147,7 +142,9 @@ def main() -> None:
                 diffs.append(fa.success.astype(float).to_numpy() - fb.success.astype(float).loc[fa.index].to_numpy())
                 clusters = fa.cluster.to_numpy()
                 out["pooled"].setdefault(f"{first} - {second}", {})[n] = float(diffs[-1].mean())
-                out["each"][f"{first} - {second} {n}"] = _paired(fa.reset_index(), fb.loc[fa.index].reset_index())
+                out["each"].setdefault(f"{first} - {second}", {})[n] = _paired(
+                    fa.reset_index(), fb.loc[fa.index].reset_index()
+                )
             out["pooled"][f"{first} - {second}"]["mean"] = _pooled(diffs, clusters)
         return out
 
