@@ -71,3 +71,17 @@ def test_simulated_studies_share_the_dataset_proxy_and_teachers():
         assert len(students) == sum(t.stage.startswith("student") for t in plans[name].trials)
     distinct = {t.key for plan in plans.values() for t in plan.trials}
     assert len(distinct) < sum(len(plan.trials) for plan in plans.values())
+
+
+def test_the_longer_students_are_the_only_new_models_of_the_epochs_variant():
+    decisive = build_plan(load_study(EXPERIMENTS / "label_fraction_decisive.yaml"))
+    variant = build_plan(load_study(EXPERIMENTS / "student_epochs.yaml"))
+    new = {t.stage for t in variant.trials if t.key not in {d.key for d in decisive.trials}}
+    assert new == {"student_long", "judged"}
+    longer = variant.of_stage("student_long")
+    assert sorted(t.params["epochs"] for t in longer) == [4, 8]
+    assert {t.labels["label_fraction"] for t in longer} == {0.1}
+    # the 2-epoch student it is measured against is replicate 0's own
+    assert {t.key for t in variant.of_stage("student")} == {
+        t.key for t in decisive.of_stage("student") if t.labels["label_fraction"] == 0.1
+    }
