@@ -2,6 +2,9 @@
 accuracy on the picks the trained policies made in the simulator (every ``outcomes.parquet`` of the
 sweep's evaluation runs scored with ``score_with_proxy: true``) and on the dataset's validation picks
 (the proxy's own training run). The issue's target at cpu scale: >= 0.70 on the policies' picks.
+Beside it, threshold-free: the proxy's ROC AUC on those picks, and the ceiling any single threshold could
+reach on them (where the ceiling is below 0.70, no calibration of the judge meets the target; a better
+ranking is needed).
 
 The last line printed is one JSON object.
 
@@ -19,10 +22,24 @@ from pathlib import Path
 import numpy as np
 
 
-def balanced_accuracy(probs: np.ndarray, actual: np.ndarray) -> float:
+def balanced_accuracy(probs: np.ndarray, actual: np.ndarray, *, threshold: float = 0.5) -> float:
     from grasping.learning.proxy import balanced_accuracy_from
 
-    return float(balanced_accuracy_from(np.asarray(probs, np.float64), np.asarray(actual, np.float64)))
+    return float(
+        balanced_accuracy_from(np.asarray(probs, np.float64), np.asarray(actual, np.float64), threshold=threshold)
+    )
+
+
+def ranking_auc(probs: np.ndarray, actual: np.ndarray) -> float:
+    from grasping.learning.proxy import ranking_auc as auc
+
+    return auc(probs, actual)
+
+
+def best_threshold_balanced_accuracy(probs: np.ndarray, actual: np.ndarray) -> float:
+    """The highest balanced accuracy of ``probs > t`` over every threshold t between observed values."""
+    cuts = np.unique(probs)
+    return max(balanced_accuracy(probs, actual, threshold=float(t)) for t in np.r_[cuts[0] - 1.0, cuts])
 
 
 def main() -> None:
@@ -64,22 +81,25 @@ def main() -> None:
             )
             raise SystemExit(2)
         picks = pd.concat(frames)
+        probs, actual = picks.proxy_prob.to_numpy(np.float64), picks.success.to_numpy(np.float64)
         per_run = {
             name: round(balanced_accuracy(g.proxy_prob.to_numpy(), g.success.to_numpy()), 4)
             for name, g in picks.groupby("run")
         }
         for name, value in per_run.items():
             print(f"{name}: balanced accuracy {value:.3f} on its picks", file=sys.stderr)
+        on_picks = balanced_accuracy(probs, actual)
         return {
-            "proxy_bacc_policy_picks": round(
-                balanced_accuracy(picks.proxy_prob.to_numpy(), picks.success.to_numpy()), 4
-            ),
+            "proxy_bacc_policy_picks": round(on_picks, 4),
             "proxy_bacc_validation": round(float(np.mean(validation)), 4) if validation else None,
             "proxy_bacc_by_run": per_run,
+            # threshold-free: how well the proxy ranks the policies' successes above their failures; and
+            # the best balanced accuracy any one threshold could reach on these picks (a ceiling read off
+            # the judged picks themselves, so never a judge's setting)
+            "proxy_auc_policy_picks": round(ranking_auc(probs, actual), 4),
+            "proxy_bacc_ceiling_any_threshold": round(best_threshold_balanced_accuracy(probs, actual), 4),
             "picks": int(len(picks)),
-            "target_met_ge_0_70": bool(
-                balanced_accuracy(picks.proxy_prob.to_numpy(), picks.success.to_numpy()) >= 0.70
-            ),
+            "target_met_ge_0_70": bool(on_picks >= 0.70),
         }
 
     if args.tracking_uri:

@@ -335,20 +335,23 @@ def report_evaluation(
 
 
 def proxy_agreement(rows: list[PickRecord]) -> dict[str, float]:
-    """How well the proxy's verdicts (probability > 0.5) match the simulated outcomes of the same picks."""
-    from grasping.learning.proxy import balanced_accuracy_from
+    """How well the proxy's verdicts (probability > 0.5) match the simulated outcomes of the same picks, and how
+    well its probabilities rank them (``proxy_auc``, where both outcomes occur)."""
+    from grasping.learning.proxy import balanced_accuracy_from, ranking_auc
 
     scored = [r for r in rows if np.isfinite(r.proxy_prob)]
     if not scored:
         return {"proxy_picks": 0}
     probs = np.array([r.proxy_prob for r in scored])
     actual = np.array([float(r.success) for r in scored])
-    return {
+    agreement = {
         "proxy_balanced_accuracy": balanced_accuracy_from(probs, actual),
         "proxy_accuracy": float(((probs > 0.5) == (actual > 0.5)).mean()),
         "proxy_mean_prob": float(probs.mean()),
         "proxy_picks": len(scored),
     }
+    auc = ranking_auc(probs, actual)  # undefined where every pick succeeded (or failed)
+    return agreement | ({"proxy_auc": auc} if np.isfinite(auc) else {})
 
 
 INFERENCE = ("local", "served")

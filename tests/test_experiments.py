@@ -85,3 +85,14 @@ def test_the_longer_students_are_the_only_new_models_of_the_epochs_variant():
     assert {t.key for t in variant.of_stage("student")} == {
         t.key for t in decisive.of_stage("student") if t.labels["label_fraction"] == 0.1
     }
+
+
+def test_the_longer_proxy_judges_replicate_zeros_own_models():
+    decisive = build_plan(load_study(EXPERIMENTS / "label_fraction_decisive.yaml"))
+    variant = build_plan(load_study(EXPERIMENTS / "proxy_epochs.yaml"))
+    new = [t for t in variant.trials if t.key not in {d.key for d in decisive.trials}]
+    assert sorted(t.stage for t in new) == ["judged", "proxy_long"]
+    (longer,) = variant.of_stage("proxy_long")
+    (judged,) = variant.of_stage("judged")
+    assert longer.params["epochs"] == 16 and judged.upstream["proxy"] == longer.key
+    assert {t.key for t in variant.of_stage("proxy")} == {t.key for t in decisive.of_stage("proxy")}

@@ -18,7 +18,7 @@ from torch import nn
 from grasping.learning.config import NetConfig
 from grasping.learning.loop import fit
 from grasping.learning.metrics import ema, evaluate_with_proxy, map_entropy
-from grasping.learning.proxy import ProxyLoss, balanced_accuracy, balanced_weights, success_labels
+from grasping.learning.proxy import ProxyLoss, balanced_accuracy, balanced_weights, ranking_auc, success_labels
 from grasping.learning.pseudo_labels import (
     PseudoLabelDataset,
     pseudo_label,
@@ -360,3 +360,15 @@ def test_entropy_of_a_uniform_and_a_peaked_map() -> None:
     peaked = torch.full((1, 8, 8), -1e4)
     peaked[0, 3, 3] = 0.0
     assert float(map_entropy(peaked)[0]) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_ranking_auc_is_the_share_of_success_failure_pairs_ranked_right_ties_half() -> None:
+    rng = np.random.default_rng(3)
+    probs = rng.integers(0, 6, 200) / 5.0  # many ties
+    labels = (rng.random(200) < 0.3 + 0.5 * probs).astype(float)
+    pos, neg = probs[labels > 0.5], probs[labels < 0.5]
+    brute = ((pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()) / (len(pos) * len(neg))
+    assert ranking_auc(probs, labels) == pytest.approx(brute)
+    assert ranking_auc(np.array([0.1, 0.9]), np.array([0.0, 1.0])) == 1.0
+    assert ranking_auc(np.array([0.9, 0.1]), np.array([0.0, 1.0])) == 0.0
+    assert np.isnan(ranking_auc(np.array([0.2, 0.4]), np.ones(2)))

@@ -101,6 +101,25 @@ def balanced_accuracy_from(probs: np.ndarray, labels: np.ndarray, *, threshold: 
     return float(np.mean(recalls))
 
 
+def ranking_auc(probs: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve: the chance that a random success scores above a random failure (ties count
+    half), by the Mann-Whitney rank sum. Threshold-free: where it is low, no threshold gives a high balanced
+    accuracy. NaN when only one class is present."""
+    probs = np.asarray(probs, np.float64)
+    actual = np.asarray(labels) > 0.5
+    n_pos, n_neg = int(actual.sum()), int((~actual).sum())
+    if not n_pos or not n_neg:
+        return float("nan")
+    order = np.argsort(probs, kind="mergesort")
+    ranks = np.empty(len(probs), np.float64)
+    ranks[order] = np.arange(1, len(probs) + 1)
+    # ties share the mean of their ranks
+    unique, inverse, counts = np.unique(probs, return_inverse=True, return_counts=True)
+    if len(unique) < len(probs):
+        ranks = (np.bincount(inverse, weights=ranks) / counts)[inverse]
+    return float((ranks[actual].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
 def balanced_accuracy(model: nn.Module, dataset: Dataset, *, batch_size: int, n_angles: int = 64) -> float:
     """Balanced accuracy of the proxy (sigmoid > 0.5) at the labelled grasps of ``dataset``."""
     probs, labels = predict_at_labels(model, dataset, batch_size=batch_size, n_angles=n_angles)
