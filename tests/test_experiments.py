@@ -79,7 +79,7 @@ def test_the_longer_students_are_the_only_new_models_of_the_epochs_variant():
     new = {t.stage for t in variant.trials if t.key not in {d.key for d in decisive.trials}}
     assert new == {"student_long", "judged"}
     longer = variant.of_stage("student_long")
-    assert sorted(t.params["epochs"] for t in longer) == [4, 8]
+    assert [t.params["epochs"] for t in longer] == [8]
     assert {t.labels["label_fraction"] for t in longer} == {0.1}
     # the 2-epoch student it is measured against is replicate 0's own
     assert {t.key for t in variant.of_stage("student")} == {
