@@ -94,6 +94,11 @@ def test_evaluation_counts_picks_and_records_an_episode(pipeline):
     # the proxy's verdict on every executed pick, against the simulated outcome
     assert result["proxy_picks"] == 12
     assert 0.0 <= result["proxy_accuracy"] <= 1.0 and 0.0 <= result["proxy_balanced_accuracy"] <= 1.0
+    successes = round(sum(result[f"{n}_success_rate"] * result[f"{n}_attempts"] for n in ("teacher", "student")))
+    if 0 < successes < 12:  # the ranking is defined where both outcomes occur
+        assert 0.0 <= result["proxy_auc"] <= 1.0
+    else:
+        assert "proxy_auc" not in result
     assert ctxs["evaluate"].episodes, "no episode recorded"
     for rrd in ctxs["evaluate"].episodes:
         subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], check=True, capture_output=True)
