@@ -61,18 +61,19 @@ def main() -> None:
             print(f"proxy_judge: no sweep named {args.sweep!r} on {uri}", file=sys.stderr)
             raise SystemExit(2)
         _, records = found
-        frames, validation = [], []
+        frames, validation, judges = [], {}, set()
         for rec in records:
             if not rec.run_id or rec.status not in (FINISHED, REUSED):
                 continue
             if rec.result and "balanced_accuracy" in rec.result and "n_val" in rec.result:
-                validation.append(float(rec.result["balanced_accuracy"]))
+                validation[rec.key] = float(rec.result["balanced_accuracy"])
             names = {a.path for a in client.list_artifacts(rec.run_id)}
             if "outcomes.parquet" in names:
                 with tempfile.TemporaryDirectory() as tmp:
                     df = pd.read_parquet(client.download_artifacts(rec.run_id, "outcomes.parquet", tmp))
                 df = df[np.isfinite(df.proxy_prob)]
                 if len(df):
+                    judges.add(rec.upstream.get("proxy"))
                     frames.append(df.assign(run=rec.name))
         if not frames:
             print(
@@ -89,9 +90,11 @@ def main() -> None:
         for name, value in per_run.items():
             print(f"{name}: balanced accuracy {value:.3f} on its picks", file=sys.stderr)
         on_picks = balanced_accuracy(probs, actual)
+        scoring = [validation[key] for key in judges if key in validation] or list(validation.values())
         return {
             "proxy_bacc_policy_picks": round(on_picks, 4),
-            "proxy_bacc_validation": round(float(np.mean(validation)), 4) if validation else None,
+            # the validation of the proxy that scored these picks (a sweep may train more than one)
+            "proxy_bacc_validation": round(float(np.mean(scoring)), 4) if scoring else None,
             "proxy_bacc_by_run": per_run,
             # threshold-free: how well the proxy ranks the policies' successes above their failures; and
             # the best balanced accuracy any one threshold could reach on these picks (a ceiling read off
