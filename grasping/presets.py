@@ -57,7 +57,9 @@ def _student_train(name: str, grasp_train: TrainConfig) -> TrainConfig:
     # of the simulated studies' cost, and 4 epochs put the set near three hours on 2 cores. Two epochs:
     # a student's epoch is every training scene (3 863), so 2 of them are 7 726 samples, more than the
     # all-labels teacher's 4 x 1 583; and the cpu students' per-epoch proxy success was level from
-    # the second epoch on (label_fraction at commit ad23f51, experiments/README.md).
+    # the second epoch on (label_fraction at commit ad23f51, experiments/README.md). The simulator later
+    # disagreed: a student at 0.1 trained 8 epochs picks 5.6 points better than its 2-epoch twin on the
+    # bank (experiments/student_epochs.yaml); the preset stays until the studies can be retrained with it.
     if name == "cpu":
         return dataclasses.replace(grasp_train, epochs=CPU_STUDENT_EPOCHS)
     return grasp_train
