@@ -110,13 +110,9 @@ def ranking_auc(probs: np.ndarray, labels: np.ndarray) -> float:
     n_pos, n_neg = int(actual.sum()), int((~actual).sum())
     if not n_pos or not n_neg:
         return float("nan")
-    order = np.argsort(probs, kind="mergesort")
-    ranks = np.empty(len(probs), np.float64)
-    ranks[order] = np.arange(1, len(probs) + 1)
-    # ties share the mean of their ranks
-    unique, inverse, counts = np.unique(probs, return_inverse=True, return_counts=True)
-    if len(unique) < len(probs):
-        ranks = (np.bincount(inverse, weights=ranks) / counts)[inverse]
+    # each distinct value's rank is the mean of the 1-based ranks its ties occupy
+    _, inverse, counts = np.unique(probs, return_inverse=True, return_counts=True)
+    ranks = (np.cumsum(counts) - (counts - 1) / 2)[inverse]
     return float((ranks[actual].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
