@@ -87,6 +87,21 @@ def test_the_longer_students_are_the_only_new_models_of_the_epochs_variant():
     }
 
 
+def test_the_epochs_study_trains_only_the_curve_points_it_lacks():
+    earlier = [build_plan(load_study(EXPERIMENTS / f"{n}.yaml")) for n in ("label_fraction_decisive", "student_epochs")]
+    known = {t.key for plan in earlier for t in plan.trials}
+    study = build_plan(load_study(EXPERIMENTS / "training_epochs.yaml"))
+    new = [t for t in study.trials if t.key not in known]
+    assert sorted(t.stage for t in new) == ["judged", "student_4", "student_4", "student_4", "teacher_long"]
+    assert {t.labels["label_fraction"] for t in study.of_stage("student_4")} == {0.05, 0.1, 1.0}
+    assert {t.params["epochs"] for t in study.of_stage("student_4")} == {4}
+    (long_teacher,) = study.of_stage("teacher_long")
+    assert long_teacher.params["epochs"] == 8 and long_teacher.labels["label_fraction"] == 1.0
+    # the 4-epoch students learn from the same pseudo-labels as the 2-epoch ones
+    labels = {t.key for t in study.of_stage("pseudo_labels")}
+    assert {t.upstream["pseudo_labels"] for t in study.of_stage("student_4")} == labels
+
+
 def test_the_longer_proxy_judges_replicate_zeros_own_models():
     decisive = build_plan(load_study(EXPERIMENTS / "label_fraction_decisive.yaml"))
     variant = build_plan(load_study(EXPERIMENTS / "proxy_epochs.yaml"))
