@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from grasping.learning.config import NetConfig, TrainConfig
+from grasping.learning.hooks import TrainHooks
 from grasping.learning.loop import fit
 from grasping.learning.persist import load_model, save_model
 from grasping.learning.teacher import ImitationLoss
@@ -115,6 +116,51 @@ def test_a_restarted_fit_continues_from_its_last_checkpoint(tmp_path: Path) -> N
             checkpoint_dir=tmp_path / "b",
             progress=False,
         )
+
+
+def test_a_fit_stopped_inside_an_epoch_resumes_at_the_step_it_saved(tmp_path: Path) -> None:
+    """A long epoch (the online K = 64 student's is most of an hour here) must not be lost to a stop:
+    the checkpoint inside it carries the batches done and the random states, so the resumed fit trains
+    only the steps left and ends on the weights of an unbroken one."""
+    data = noise_items(24)  # 6 batches an epoch
+    config = smoke(epochs=2, batch_size=4)
+
+    class Noisy(ImitationLoss):
+        # a loss that draws from the global generator, as the online labeller draws its angles
+        def __call__(self, model: nn.Module, batch: dict) -> torch.Tensor:
+            return super().__call__(model, batch) * (1.0 + torch.rand(()))
+
+    def run(directory: Path, steps: list[int], stop_at: int | None = None) -> RotationNet:
+        def on_step(step: int, loss: float) -> None:
+            if step == stop_at:
+                raise _Crash
+            steps.append(step)
+
+        torch.manual_seed(0)
+        net = tiny_net()
+        fit(
+            net,
+            data,
+            loss_fn=Noisy(),
+            config=config,
+            seed=7,
+            checkpoint_dir=directory,
+            progress=False,
+            hooks=TrainHooks(on_step=on_step, every=1),
+            checkpoint_every_s=0.0,
+        )
+        return net
+
+    unbroken = run(tmp_path / "a", [])
+    first: list[int] = []
+    with pytest.raises(_Crash):
+        run(tmp_path / "b", first, stop_at=9)  # epoch 2's third step: its last checkpoint is after step 8
+    assert first == list(range(1, 9))
+    second: list[int] = []
+    resumed = run(tmp_path / "b", second)
+    assert second == [9, 10, 11, 12]
+    for a, b in zip(unbroken.state_dict().values(), resumed.state_dict().values()):
+        assert torch.equal(a, b)
 
 
 class _Crash(Exception):

@@ -1,9 +1,11 @@
 """The training loop shared by teacher, student and proxy (their recipes are ``grasping.learning.training``).
 
 ``fit`` is the paper's recipe: Adam (or AdamW), lr 1e-3, weight decay 1e-5, a cosine schedule (stepped
-per batch) down to the minimum lr, a checkpoint after every epoch, and a restarted call that finds a
-checkpoint continues after its last finished epoch. Every epoch reseeds torch, numpy and the shuffling
-from (seed, epoch), so a resumed run draws the same batches, distant angles and noise as an unbroken one.
+per batch) down to the minimum lr, a checkpoint after every epoch (and inside a long one, every
+``checkpoint_every_s``), and a restarted call that finds a checkpoint continues where it was written.
+Every epoch reseeds torch, numpy and the shuffling from (seed, epoch), and a checkpoint inside an epoch
+carries the global random states, so a resumed run draws the same batches, distant angles and noise as
+an unbroken one.
 """
 
 from __future__ import annotations
@@ -12,14 +14,14 @@ import math
 import os
 import random
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, Dataset, Sampler, WeightedRandomSampler
+from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, Sampler, WeightedRandomSampler
 from tqdm.auto import tqdm
 
 from grasping.learning.config import TrainConfig
@@ -54,6 +56,50 @@ def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]
     return {k: v.to(device, non_blocking=True) if isinstance(v, Tensor) else v for k, v in batch.items()}
 
 
+def _rng_states() -> dict[str, Any]:
+    """The global random states a loss may draw from (the online labeller draws its angles there)."""
+    np_state = np.random.get_state()
+    states: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
+        "python": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]],
+    }
+    if torch.cuda.is_available():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def _set_rng_states(states: Mapping[str, Any]) -> None:
+    torch.set_rng_state(states["torch"])
+    name, keys, *rest = states["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))
+    version, internal, gauss = states["python"]
+    random.setstate((version, tuple(internal), gauss))
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+
+
+class _FromBatch(Sampler[list[int]]):
+    """An epoch's batches from number ``skip`` on. The earlier ones are still drawn, so the generator
+    moves as in an unbroken epoch, but never loaded; ``before_first`` runs just before the first batch
+    is handed out (after the DataLoader's own seed draw), where a resumed epoch restores its random
+    states."""
+
+    def __init__(self, batches: BatchSampler, *, skip: int, before_first: Callable[[], None] | None) -> None:
+        self.batches, self.skip, self.before_first = batches, skip, before_first
+
+    def __len__(self) -> int:
+        return len(self.batches) - self.skip
+
+    def __iter__(self) -> Iterator[list[int]]:
+        it = iter(self.batches)
+        for _ in range(self.skip):
+            next(it)
+        if self.before_first is not None:
+            self.before_first()
+        yield from it
+
+
 def _save_atomic(state: dict[str, Any], path: Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
@@ -77,6 +123,7 @@ def fit(
     ema_alpha: float = 0.8,
     keep_best: str | None = None,
     hooks: TrainHooks | None = None,
+    checkpoint_every_s: float | None = 600.0,
 ) -> list[dict[str, float]]:
     """Train ``model`` in place on ``train_ds`` (data-contract items) and return the per-epoch history.
 
@@ -90,7 +137,9 @@ def fit(
     epochs of a small training set until they hold that many gradient steps. ``keep_best`` (a metric of
     ``val_fn``, higher is better) leaves ``model`` with the weights of the epoch where it was highest, not
     the last; every record's ``best_epoch`` says which that is so far. ``hooks`` (``TrainHooks``) see
-    every epoch, the loss every few steps and the epochs done, as they happen.
+    every epoch, the loss every few steps and the epochs done, as they happen. Inside an epoch a
+    checkpoint is written once ``checkpoint_every_s`` seconds have passed since the last (None: at
+    epoch ends only), so a stop loses minutes, not an epoch; when it was written changes nothing trained.
     """
     n = len(train_ds)
     if n == 0:
@@ -116,6 +165,7 @@ def fit(
     )
     history: list[dict[str, float]] = []
     start_epoch = 0
+    partial: dict[str, Any] | None = None  # the epoch a checkpoint was written inside of, so far
     ckpt_path = None
     if checkpoint_dir is not None:
         ckpt_dir = Path(checkpoint_dir)
@@ -135,6 +185,7 @@ def fit(
             scheduler.load_state_dict(state["scheduler"])
             history = [dict(r) for r in state["history"]]
             start_epoch = int(state["epoch"])
+            partial = state.get("partial")
     best: dict[str, Any] | None = None
     best_path = None if ckpt_path is None else ckpt_path.with_name(BEST_NAME)
     if keep_best is not None and best_path is not None and best_path.exists() and start_epoch > 0:
@@ -142,7 +193,24 @@ def fit(
     hooks = hooks or TrainHooks()
     if hooks.on_progress is not None:
         hooks.on_progress(start_epoch, epochs)
-    window: list[float] = []  # the losses since the last on_step
+    window: list[float] = [] if partial is None else list(partial["window"])  # the losses since the last on_step
+    last_saved = time.perf_counter()
+
+    def checkpoint(epoch_done: int, partial_state: dict[str, Any] | None) -> None:
+        assert ckpt_path is not None
+        state = {
+            "epoch": epoch_done,
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "history": history,
+            "seed": seed,
+            "config": config.to_dict(),
+            "n_train": n,
+        }
+        if partial_state is not None:
+            state["partial"] = partial_state
+        _save_atomic(state, ckpt_path)
 
     for epoch in range(start_epoch, epochs):
         # A dataset that draws its augmentation from (seed, epoch, index) must be told the epoch, or every
@@ -159,20 +227,39 @@ def fit(
         elif sample_weights is not None:
             weights = torch.as_tensor(np.asarray(sample_weights, dtype=np.float64))
             sampler = WeightedRandomSampler(weights, num_samples=n, replacement=True, generator=gen)
+        # The samplers a DataLoader would build for itself, built here so a resumed epoch can skip the
+        # batches it already trained on; the generator draws in the same order either way.
+        resumed = partial if epoch == start_epoch else None
+        skip = 0 if resumed is None else int(resumed["step"])
+        batches = BatchSampler(
+            sampler if sampler is not None else RandomSampler(train_ds, generator=gen),
+            batch_size=config.batch_size,
+            drop_last=drop_last,
+        )
         loader = DataLoader(
             train_ds,
-            batch_size=config.batch_size,
-            shuffle=sampler is None,
-            sampler=sampler,
+            batch_sampler=_FromBatch(
+                batches,
+                skip=skip,
+                before_first=None if resumed is None else lambda r=resumed: _set_rng_states(r["rng"]),
+            ),
             generator=gen if sampler is None else None,
-            drop_last=drop_last,
             num_workers=config.num_workers,
             pin_memory=device.type == "cuda",
         )
         model.train()
-        losses, seen, t0 = [], 0, time.perf_counter()
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{epochs}", disable=not progress, leave=False)
-        for step, batch in enumerate(bar):
+        losses: list[float] = [] if resumed is None else list(resumed["losses"])
+        seen = 0 if resumed is None else int(resumed["seen"])
+        t0 = time.perf_counter() - (0.0 if resumed is None else float(resumed["elapsed"]))
+        bar = tqdm(
+            loader,
+            desc=f"epoch {epoch + 1}/{epochs}",
+            disable=not progress,
+            leave=False,
+            initial=skip,
+            total=len(batches),
+        )
+        for step, batch in enumerate(bar, start=skip):
             batch = _to_device(batch, device)
             loss = loss_fn(model, batch)
             if not torch.isfinite(loss):
@@ -189,6 +276,25 @@ def fit(
                 hooks.on_step(global_step, float(np.mean(window)))
                 window.clear()
             bar.set_postfix(loss=f"{losses[-1]:.4f}")
+            now = time.perf_counter()
+            if (
+                ckpt_path is not None
+                and checkpoint_every_s is not None
+                and now - last_saved >= checkpoint_every_s
+                and step + 1 < len(batches)
+            ):
+                checkpoint(
+                    epoch,
+                    {
+                        "step": step + 1,
+                        "losses": losses,
+                        "seen": seen,
+                        "elapsed": now - t0,
+                        "window": window,
+                        "rng": _rng_states(),
+                    },
+                )
+                last_saved = time.perf_counter()
         bar.close()
         elapsed = time.perf_counter() - t0
         record: dict[str, float] = {
@@ -221,19 +327,8 @@ def fit(
             record["best_epoch"] = float(best["epoch"])
         history.append(record)
         if ckpt_path is not None:
-            _save_atomic(
-                {
-                    "epoch": epoch + 1,
-                    "model": model.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "scheduler": scheduler.state_dict(),
-                    "history": history,
-                    "seed": seed,
-                    "config": config.to_dict(),
-                    "n_train": n,
-                },
-                ckpt_path,
-            )
+            checkpoint(epoch + 1, None)
+            last_saved = time.perf_counter()
         if on_epoch is not None:
             on_epoch(dict(record))
         if hooks.on_epoch is not None:
