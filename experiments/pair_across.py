@@ -11,7 +11,10 @@ is a pure function of both, so two evaluations pair state by state as if they we
         --pair "student:label_fraction:0.05" "teacher:label_fraction:0.05" ...
 
 Model names are the evaluation's (``stage:grid:value...``); a replicate's ``:replicate:N`` suffix is
-dropped, so the same name finds an arm in each study. The last line printed is one JSON object.
+dropped, so the same name finds an arm in each study. Where one arm's study calls the same recipe by
+another name (a variant's ``student_4:label_fraction:0.1:epochs:4`` is the ``student:label_fraction:0.1``
+of a study run after the preset took 4 epochs), ``--rename ARM:FROM=TO`` calls it TO in that arm. The
+last line printed is one JSON object.
 """
 
 from __future__ import annotations
@@ -42,6 +45,42 @@ def _judged_outcomes(client, study: str):  # MlflowClient, DataFrame: imported l
         df = pd.read_parquet(client.download_artifacts(run.info.run_id, "outcomes.parquet", tmp))
     df["model"] = df["model"].map(lambda m: re.sub(r":replicate:\d+", "", m))
     return run.info.run_id, bank, df
+
+
+def parse_renames(specs: list[str], arms: list[str]) -> dict[str, dict[str, str]]:
+    """``ARM:FROM=TO`` specs as {arm: {from: to}}; a spec of another shape or an unknown arm is refused."""
+    out: dict[str, dict[str, str]] = {}
+    for spec in specs:
+        arm, sep, rest = spec.partition(":")
+        old, eq, new = rest.partition("=")
+        if not (sep and eq and arm and old and new):
+            raise ValueError(
+                f"--rename {spec!r}: expected ARM:FROM=TO, "
+                "e.g. r0:student_4:label_fraction:0.1:epochs:4=student:label_fraction:0.1"
+            )
+        if arm not in arms:
+            raise ValueError(f"--rename {spec!r}: no arm {arm!r}; the arms are {', '.join(arms)}")
+        out.setdefault(arm, {})[old] = new
+    return out
+
+
+def renamed(df, mapping: dict[str, str], *, arm: str):  # DataFrame -> DataFrame
+    """The arm's picks with its models renamed; a FROM the arm never picked with is refused."""
+    missing = sorted(set(mapping) - set(df["model"]))
+    if missing:
+        raise ValueError(
+            f"--rename: arm {arm!r} has no model {missing[0]!r}; it has {', '.join(sorted(set(df['model'])))}"
+        )
+    before = sorted(set(df["model"]))
+    after = [mapping.get(m, m) for m in before]
+    for name in sorted(set(after)):
+        sources = [m for m, n in zip(before, after) if n == name]
+        if len(sources) > 1:  # two recipes under one name would pool as one model's picks
+            raise ValueError(
+                f"--rename: in arm {arm!r}, {' and '.join(repr(m) for m in sources)} would both be {name!r}; "
+                f"rename {name if name in sources else sources[0]!r} too"
+            )
+    return df.assign(model=df["model"].map(lambda m: mapping.get(m, m)))
 
 
 def _paired(a, b) -> dict[str, float]:  # DataFrames
@@ -104,11 +143,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arm", action="append", required=True, help="NAME=STUDY: a study's evaluation, by name")
     ap.add_argument("--pair", nargs=2, action="append", default=[], metavar=("FIRST", "SECOND"))
+    ap.add_argument(
+        "--rename", action="append", default=[], metavar="ARM:FROM=TO", help="call a model another name in one arm"
+    )
     ap.add_argument("--runs-dir", default="runs")
     ap.add_argument("--tracking-uri")
     ap.add_argument("--figure", help="PNG file: each pair in each replicate and pooled, as the report draws them")
     args = ap.parse_args()
     arms = dict(a.split("=", 1) for a in args.arm)
+    try:
+        renames = parse_renames(args.rename, list(arms))
+    except ValueError as exc:
+        ap.error(str(exc))
     from ablations.server import embedded_server
     from mlflow import MlflowClient
 
@@ -125,7 +171,10 @@ def main() -> None:
             "pooled": {},
             "each": {},
         }
-        frames = {n: g[2].sort_values("unit") for n, g in got.items()}
+        try:
+            frames = {n: renamed(g[2], renames.get(n, {}), arm=n).sort_values("unit") for n, g in got.items()}
+        except ValueError as exc:
+            raise SystemExit(f"pair_across: {exc}") from exc
         models = sorted(set.intersection(*(set(f.model) for f in frames.values())))
         names = list(frames)
         for m in models:  # replicate against replicate, each arm

@@ -3,6 +3,7 @@ says they share: one dataset, one proxy and the teachers, by content key."""
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import pytest
@@ -111,3 +112,31 @@ def test_the_longer_proxy_judges_replicate_zeros_own_models():
     (judged,) = variant.of_stage("judged")
     assert longer.params["epochs"] == 16 and judged.upstream["proxy"] == longer.key
     assert {t.key for t in variant.of_stage("proxy")} == {t.key for t in decisive.of_stage("proxy")}
+
+
+def _pair_across():
+    spec = importlib.util.spec_from_file_location("pair_across", EXPERIMENTS / "pair_across.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_pair_across_renames_a_variants_model_in_one_arm_and_refuses_a_collision():
+    import pandas as pd
+
+    pa = _pair_across()
+    four = "student_4:label_fraction:0.1:epochs:4"
+    renames = pa.parse_renames(
+        [f"r0:{four}=student:label_fraction:0.1", f"r0:student:label_fraction:0.1={four}"], ["r0", "r1"]
+    )
+    picks = pd.DataFrame({"model": [four, "student:label_fraction:0.1", "teacher:label_fraction:1"], "unit": [0, 0, 0]})
+    swapped = pa.renamed(picks, renames["r0"], arm="r0")
+    assert list(swapped.model) == ["student:label_fraction:0.1", four, "teacher:label_fraction:1"]
+    with pytest.raises(ValueError, match="'student:label_fraction:0.1' too"):
+        pa.renamed(picks, {four: "student:label_fraction:0.1"}, arm="r0")
+    with pytest.raises(ValueError, match="arm 'r0' has no model 'student:label_fraction:0.5'"):
+        pa.renamed(picks, {"student:label_fraction:0.5": "x"}, arm="r0")
+    with pytest.raises(ValueError, match="no arm 'r2'; the arms are r0, r1"):
+        pa.parse_renames(["r2:a=b"], ["r0", "r1"])
+    with pytest.raises(ValueError, match="expected ARM:FROM=TO"):
+        pa.parse_renames(["r0:student"], ["r0", "r1"])
