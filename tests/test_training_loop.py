@@ -118,12 +118,23 @@ def test_a_restarted_fit_continues_from_its_last_checkpoint(tmp_path: Path) -> N
         )
 
 
-def test_a_fit_stopped_inside_an_epoch_resumes_at_the_step_it_saved(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("workers", "grouped", "stop_at", "left"),
+    [(0, False, 9, [9, 10, 11, 12]), (2, True, 5, [5, 6, 7, 8, 9, 10])],
+    ids=["in-process", "two-workers-one-per-group"],
+)
+def test_a_fit_stopped_inside_an_epoch_resumes_at_the_step_it_saved(
+    tmp_path: Path, workers: int, grouped: bool, stop_at: int, left: list[int]
+) -> None:
     """A long epoch (the online K = 64 student's is most of an hour here) must not be lost to a stop:
     the checkpoint inside it carries the batches done and the random states, so the resumed fit trains
-    only the steps left and ends on the weights of an unbroken one."""
-    data = noise_items(24)  # 6 batches an epoch
-    config = smoke(epochs=2, batch_size=4)
+    only the steps left and ends on the weights of an unbroken one. With workers, the loader prefetches
+    (a second iterator built by the progress bar once drew from the epoch's generator before the real
+    one); one per group draws lazily item by item, so a skipped batch must not move its draws."""
+    n = 80 if grouped else 24  # in-process: 6 batches an epoch, 2 epochs; one per group: 40 scenes, 10 batches, 1 epoch
+    data = noise_items(n)
+    config = smoke(epochs=1 if grouped else 2, batch_size=4, num_workers=workers)
+    groups = [i // 2 for i in range(n)] if grouped else None
 
     class Noisy(ImitationLoss):
         # a loss that draws from the global generator, as the online labeller draws its angles
@@ -148,17 +159,18 @@ def test_a_fit_stopped_inside_an_epoch_resumes_at_the_step_it_saved(tmp_path: Pa
             progress=False,
             hooks=TrainHooks(on_step=on_step, every=1),
             checkpoint_every_s=0.0,
+            groups=groups,
         )
         return net
 
     unbroken = run(tmp_path / "a", [])
     first: list[int] = []
     with pytest.raises(_Crash):
-        run(tmp_path / "b", first, stop_at=9)  # epoch 2's third step: its last checkpoint is after step 8
-    assert first == list(range(1, 9))
+        run(tmp_path / "b", first, stop_at=stop_at)  # inside an epoch: its last checkpoint is one step before
+    assert first == list(range(1, stop_at))
     second: list[int] = []
     resumed = run(tmp_path / "b", second)
-    assert second == [9, 10, 11, 12]
+    assert second == left
     for a, b in zip(unbroken.state_dict().values(), resumed.state_dict().values()):
         assert torch.equal(a, b)
 

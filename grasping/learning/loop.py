@@ -56,7 +56,7 @@ def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]
     return {k: v.to(device, non_blocking=True) if isinstance(v, Tensor) else v for k, v in batch.items()}
 
 
-def _rng_states() -> dict[str, Any]:
+def _rng_states(device: torch.device) -> dict[str, Any]:
     """The global random states a loss may draw from (the online labeller draws its angles there)."""
     np_state = np.random.get_state()
     states: dict[str, Any] = {
@@ -64,19 +64,21 @@ def _rng_states() -> dict[str, Any]:
         "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
         "python": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]],
     }
-    if torch.cuda.is_available():
+    if device.type == "cuda":  # asking a CPU run would start CUDA for nothing
         states["cuda"] = torch.cuda.get_rng_state_all()
     return states
 
 
 def _set_rng_states(states: Mapping[str, Any]) -> None:
-    torch.set_rng_state(states["torch"])
+    # the checkpoint is loaded onto the training device; generator states must be CPU byte tensors
+    torch.set_rng_state(states["torch"].cpu())
     name, keys, *rest = states["numpy"]
-    np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))
+    np.random.set_state((name, keys.cpu().numpy().astype(np.uint32), *rest))
     version, internal, gauss = states["python"]
     random.setstate((version, tuple(internal), gauss))
-    if "cuda" in states and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(states["cuda"])
+    cuda = states.get("cuda")
+    if cuda is not None and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all([c.cpu() for c in cuda])
 
 
 class _FromBatch(Sampler[list[int]]):
@@ -139,7 +141,8 @@ def fit(
     the last; every record's ``best_epoch`` says which that is so far. ``hooks`` (``TrainHooks``) see
     every epoch, the loss every few steps and the epochs done, as they happen. Inside an epoch a
     checkpoint is written once ``checkpoint_every_s`` seconds have passed since the last (None: at
-    epoch ends only), so a stop loses minutes, not an epoch; when it was written changes nothing trained.
+    epoch ends only), so a stop loses minutes, not an epoch; when it was written changes nothing trained
+    (on CPU bit for bit; on a GPU as far as its kernels are deterministic).
     """
     n = len(train_ds)
     if n == 0:
@@ -251,8 +254,13 @@ def fit(
         losses: list[float] = [] if resumed is None else list(resumed["losses"])
         seen = 0 if resumed is None else int(resumed["seen"])
         t0 = time.perf_counter() - (0.0 if resumed is None else float(resumed["elapsed"]))
+        # tqdm.auto's constructor calls iter() on an iterable and drops the iterator: with workers that
+        # iterator already prefetches, drawing from ``gen`` before the real one (and a resumed epoch would
+        # draw differently). Hand it the one real iterator; the dropped one's single seed draw is made here
+        # so that a run without workers trains exactly as before.
+        torch.empty((), dtype=torch.int64).random_(generator=loader.generator)
         bar = tqdm(
-            loader,
+            iter(loader),
             desc=f"epoch {epoch + 1}/{epochs}",
             disable=not progress,
             leave=False,
@@ -291,7 +299,7 @@ def fit(
                         "seen": seen,
                         "elapsed": now - t0,
                         "window": window,
-                        "rng": _rng_states(),
+                        "rng": _rng_states(device),
                     },
                 )
                 last_saved = time.perf_counter()
