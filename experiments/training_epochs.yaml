@@ -4,9 +4,12 @@
 # proxy did not see. This file measures the curve in between and the teachers' side of it: students at
 # 0.05, 0.1 and 1.0 at 2 (the preset), 4 (the paper's equal-epoch ratio: the student trains as many
 # epochs as its teacher) and, at 0.1, 8 epochs; the all-labels teacher at 4 (the preset) and 8 epochs.
-# The teachers, labels and 2/8-epoch students are label_fraction_decisive.yaml's and
-# student_epochs.yaml's trials (same keys); the new work is three 4-epoch students, one 8-epoch teacher
-# and the judged run. All on the same 1 000-state bank, so every model pairs state by state.
+# Run at 49adaeb, when the preset was teachers 4 and students 2 epochs (its teachers, labels and 2- and
+# 8-epoch students were then label_fraction_decisive.yaml's and student_epochs.yaml's trials by key).
+# The preset it chose (teachers 8, students 4) is in grasping/learning/config.py and grasping/presets.py;
+# this file pins every epoch count it measures, so it measures the same curve under any preset (its keys
+# moved when the epochs were pinned: in an older runs dir it retrains). All on the same 1 000-state bank,
+# so every model pairs state by state.
 #   ablations sweep experiments/training_epochs.yaml
 name: training_epochs
 description: >
@@ -25,6 +28,7 @@ stages:
     step: grasping.studies:train_teacher
     needs: [data, proxy]
     grid: {label_fraction: [0.05, 0.1, 1.0]}
+    params: {epochs: 4}
   teacher_long:
     step: grasping.studies:train_teacher
     needs: [data, proxy]
@@ -36,6 +40,7 @@ stages:
   student:
     step: grasping.studies:train_student
     needs: [data, proxy, teacher, pseudo_labels]
+    params: {epochs: 2}
   student_4:
     step: grasping.studies:train_student
     needs: [data, proxy, teacher, pseudo_labels]

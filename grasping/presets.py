@@ -48,18 +48,18 @@ class Scale:
             raise ValueError(f"Scale.n_angles_deploy={self.n_angles_deploy}: must divide n_angles={self.n_angles}")
 
 
-CPU_STUDENT_EPOCHS = 2
-"""Student epochs at ``cpu`` scale (the teacher's: 4)."""
+CPU_STUDENT_EPOCHS = 4
+"""Student epochs at ``cpu`` scale (the teacher's: 8)."""
 
 
 def _student_train(name: str, grasp_train: TrainConfig) -> TrainConfig:
     # The paper trains the student exactly as the teacher (30 epochs). At cpu scale the students are most
-    # of the simulated studies' cost, and 4 epochs put the set near three hours on 2 cores. Two epochs:
-    # a student's epoch is every training scene (3 863), so 2 of them are 7 726 samples, more than the
-    # all-labels teacher's 4 x 1 583; and the cpu students' per-epoch proxy success was level from
-    # the second epoch on (label_fraction at commit ad23f51, experiments/README.md). The simulator later
-    # disagreed: a student at 0.1 trained 8 epochs picks 5.6 points better than its 2-epoch twin on the
-    # bank (experiments/student_epochs.yaml); the preset stays until the studies can be retrained with it.
+    # of the simulated studies' cost; a student's epoch is every training scene (3 863), so its 4 epochs
+    # are 1.2 times the all-labels teacher's 8 x 1 583 samples. Chosen by paired picks on the bank
+    # (experiments/training_epochs.yaml, by a rule fixed before it ran): 4 epochs beat 2 at every label
+    # fraction measured (+3.5, +3.6, +5.3 points, each resolved); 8 did not beat 4 (+2.0 [-0.8, +4.8] at
+    # 0.1). Until then 2 epochs, chosen on the proxy's word (its per-epoch success was level from the
+    # second epoch), which the simulator contradicted.
     if name == "cpu":
         return dataclasses.replace(grasp_train, epochs=CPU_STUDENT_EPOCHS)
     return grasp_train

@@ -74,33 +74,24 @@ def test_simulated_studies_share_the_dataset_proxy_and_teachers():
     assert len(distinct) < sum(len(plan.trials) for plan in plans.values())
 
 
-def test_the_longer_students_are_the_only_new_models_of_the_epochs_variant():
-    decisive = build_plan(load_study(EXPERIMENTS / "label_fraction_decisive.yaml"))
-    variant = build_plan(load_study(EXPERIMENTS / "student_epochs.yaml"))
-    new = {t.stage for t in variant.trials if t.key not in {d.key for d in decisive.trials}}
-    assert new == {"student_long", "judged"}
-    longer = variant.of_stage("student_long")
-    assert [t.params["epochs"] for t in longer] == [8]
-    assert {t.labels["label_fraction"] for t in longer} == {0.1}
-    # the 2-epoch student it is measured against is replicate 0's own
-    assert {t.key for t in variant.of_stage("student")} == {
-        t.key for t in decisive.of_stage("student") if t.labels["label_fraction"] == 0.1
-    }
-
-
-def test_the_epochs_study_trains_only_the_curve_points_it_lacks():
-    earlier = [build_plan(load_study(EXPERIMENTS / f"{n}.yaml")) for n in ("label_fraction_decisive", "student_epochs")]
-    known = {t.key for plan in earlier for t in plan.trials}
+def test_the_epochs_study_pins_every_epoch_count_it_measures():
+    """training_epochs.yaml chose the cpu preset; it must go on measuring the same curve under it."""
     study = build_plan(load_study(EXPERIMENTS / "training_epochs.yaml"))
-    new = [t for t in study.trials if t.key not in known]
-    assert sorted(t.stage for t in new) == ["judged", "student_4", "student_4", "student_4", "teacher_long"]
-    assert {t.labels["label_fraction"] for t in study.of_stage("student_4")} == {0.05, 0.1, 1.0}
-    assert {t.params["epochs"] for t in study.of_stage("student_4")} == {4}
-    (long_teacher,) = study.of_stage("teacher_long")
-    assert long_teacher.params["epochs"] == 8 and long_teacher.labels["label_fraction"] == 1.0
-    # the 4-epoch students learn from the same pseudo-labels as the 2-epoch ones
+
+    def epochs(stage: str) -> dict[float, int]:
+        return {t.labels["label_fraction"]: t.params["epochs"] for t in study.of_stage(stage)}
+
+    assert epochs("teacher") == {0.05: 4, 0.1: 4, 1.0: 4}
+    assert epochs("teacher_long") == {1.0: 8}
+    assert epochs("student") == {0.05: 2, 0.1: 2, 1.0: 2}
+    assert epochs("student_4") == {0.05: 4, 0.1: 4, 1.0: 4}
+    assert epochs("student_long") == {0.1: 8}
+    # every student learns from the 4-epoch teachers' labels
     labels = {t.key for t in study.of_stage("pseudo_labels")}
-    assert {t.upstream["pseudo_labels"] for t in study.of_stage("student_4")} == labels
+    for stage in ("student", "student_4", "student_long"):
+        assert {t.upstream["pseudo_labels"] for t in study.of_stage(stage)} <= labels
+    teachers = {t.key for t in study.of_stage("teacher")}
+    assert {t.upstream["teacher"] for t in study.of_stage("pseudo_labels")} == teachers
 
 
 def test_the_longer_proxy_judges_replicate_zeros_own_models():

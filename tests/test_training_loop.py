@@ -280,6 +280,7 @@ def test_train_config_validates_and_names_presets() -> None:
 
 
 def test_students_train_as_teachers_but_for_fewer_epochs_at_cpu_scale() -> None:
+    """The cpu preset's epochs are the ones experiments/training_epochs.yaml chose by paired picks."""
     from dataclasses import replace
 
     from grasping.presets import CPU_STUDENT_EPOCHS, scale
@@ -287,8 +288,9 @@ def test_students_train_as_teachers_but_for_fewer_epochs_at_cpu_scale() -> None:
     for name in ("smoke", "paper"):
         assert scale(name).student_train == scale(name).grasp_train
     cpu = scale("cpu")
-    assert (cpu.grasp_train.epochs, cpu.student_train.epochs) == (4, CPU_STUDENT_EPOCHS) == (4, 2)
-    assert replace(cpu.student_train, epochs=4) == cpu.grasp_train
+    assert (cpu.grasp_train.epochs, cpu.student_train.epochs) == (8, CPU_STUDENT_EPOCHS) == (8, 4)
+    assert replace(cpu.student_train, epochs=8) == cpu.grasp_train
+    assert cpu.proxy_train.epochs == 4  # the proxy's key is every teacher's: it kept its epochs
 
 
 def test_fit_gives_each_epoch_its_own_augmentation() -> None:

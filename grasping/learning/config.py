@@ -177,8 +177,12 @@ class TrainConfig:
             return cls(epochs=30, batch_size=batch)
         if name == "cpu":
             # A floor of 300 steps, inside the paper's 60-600 for its teachers at 1-10% of the labels
-            # (30 epochs of 2-20 steps); 4 epochs alone gave them 8-80.
-            return cls(epochs=4, batch_size=batch, eval_batch_size=16, min_steps=300 if role == "grasp" else 0)
+            # (30 epochs of 2-20 steps); 4 epochs alone gave them 8-80. Teachers train 8 epochs, the proxy
+            # 4: by paired picks the all-labels teacher of 8 epochs picks 10.6 points [+7.5, +13.7] better
+            # than its 4-epoch twin (experiments/training_epochs.yaml, the rule fixed before it ran). The
+            # proxy stays at 4: every teacher is validated by it, so its key is theirs.
+            epochs = 8 if role == "grasp" else 4
+            return cls(epochs=epochs, batch_size=batch, eval_batch_size=16, min_steps=300 if role == "grasp" else 0)
         return cls(epochs=3, batch_size=batch, eval_batch_size=16)
 
     def ban_radius_px(self, image_side_px: int) -> int:
