@@ -149,6 +149,8 @@ def test_a_fit_stopped_inside_an_epoch_resumes_at_the_step_it_saved(
 
         torch.manual_seed(0)
         net = tiny_net()
+        # a checkpoint after every step but an epoch's last, and every step reported
+        saving = {"checkpoint_every_s": 0.0, "hooks": TrainHooks(on_step=on_step, every=1)}
         fit(
             net,
             data,
@@ -156,10 +158,9 @@ def test_a_fit_stopped_inside_an_epoch_resumes_at_the_step_it_saved(
             config=config,
             seed=7,
             checkpoint_dir=directory,
-            progress=False,
-            hooks=TrainHooks(on_step=on_step, every=1),
-            checkpoint_every_s=0.0,
             groups=groups,
+            progress=False,
+            **saving,
         )
         return net
 
