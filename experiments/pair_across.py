@@ -14,7 +14,8 @@ Model names are the evaluation's (``stage:grid:value...``); a replicate's ``:rep
 dropped, so the same name finds an arm in each study. Where one arm's study calls the same recipe by
 another name (a variant's ``student_4:label_fraction:0.1:epochs:4`` is the ``student:label_fraction:0.1``
 of a study run after the preset took 4 epochs), ``--rename ARM:FROM=TO`` calls it TO in that arm. The
-last line printed is one JSON object.
+last line printed is one JSON object. An arm reads its study's newest finished evaluation, or the one
+named by ``STUDY@RUN_ID``; the JSON's ``runs`` says which.
 """
 
 from __future__ import annotations
@@ -29,17 +30,35 @@ from pathlib import Path
 import numpy as np
 
 
-def _judged_outcomes(client, study: str):  # MlflowClient, DataFrame: imported lazily
+def choose_evaluation(study: str, found: list[tuple[str, int]], run_id: str | None) -> str:
+    """The evaluation to read among a study's finished ones, ``(run id, start time)`` each: the one named
+    by ``run_id``, else the newest (a study re-run under a new preset keeps its older evaluation)."""
+    if not found:
+        raise ValueError(f"study {study!r} has no finished evaluation with outcomes.parquet")
+    ids = [r for r, _ in sorted(found, key=lambda f: f[1], reverse=True)]
+    if run_id is None:
+        return ids[0]
+    if run_id not in ids:
+        raise ValueError(
+            f"study {study!r} has no finished evaluation {run_id!r}; it has {', '.join(ids)} (newest first)"
+        )
+    return run_id
+
+
+def _judged_outcomes(client, spec: str):  # MlflowClient, DataFrame: imported lazily
     import pandas as pd
 
+    study, _, run_id = spec.partition("@")
     exps = [e.experiment_id for e in client.search_experiments()]
     runs = client.search_runs(
         exps, f"tags.`ablations.sweep` = '{study}' and attributes.status = 'FINISHED'", max_results=5000
     )
     found = [r for r in runs if "outcomes.parquet" in {a.path for a in client.list_artifacts(r.info.run_id)}]
-    if len(found) != 1:
-        raise SystemExit(f"pair_across: study {study!r} has {len(found)} finished evaluations with outcomes.parquet")
-    run = found[0]
+    try:
+        chosen = choose_evaluation(study, [(r.info.run_id, r.info.start_time) for r in found], run_id or None)
+    except ValueError as exc:
+        raise SystemExit(f"pair_across: {exc}") from exc
+    run = next(r for r in found if r.info.run_id == chosen)
     bank = json.loads(run.data.tags.get("ablations.upstream", "{}")).get("bank", "")  # the bank trial's key
     with tempfile.TemporaryDirectory() as tmp:
         df = pd.read_parquet(client.download_artifacts(run.info.run_id, "outcomes.parquet", tmp))
@@ -141,7 +160,12 @@ def _figure(result: dict) -> bytes:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--arm", action="append", required=True, help="NAME=STUDY: a study's evaluation, by name")
+    ap.add_argument(
+        "--arm",
+        action="append",
+        required=True,
+        help="NAME=STUDY[@RUN_ID]: a study's evaluation (its newest, or that run)",
+    )
     ap.add_argument("--pair", nargs=2, action="append", default=[], metavar=("FIRST", "SECOND"))
     ap.add_argument(
         "--rename", action="append", default=[], metavar="ARM:FROM=TO", help="call a model another name in one arm"

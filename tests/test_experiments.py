@@ -131,3 +131,14 @@ def test_pair_across_renames_a_variants_model_in_one_arm_and_refuses_a_collision
         pa.parse_renames(["r2:a=b"], ["r0", "r1"])
     with pytest.raises(ValueError, match="expected ARM:FROM=TO"):
         pa.parse_renames(["r0:student"], ["r0", "r1"])
+
+
+def test_pair_across_reads_a_studys_newest_evaluation_or_the_one_named():
+    pa = _pair_across()
+    found = [("old", 100), ("new", 200)]
+    assert pa.choose_evaluation("s", found, None) == "new"
+    assert pa.choose_evaluation("s", found, "old") == "old"
+    with pytest.raises(ValueError, match="no finished evaluation 'gone'; it has new, old"):
+        pa.choose_evaluation("s", found, "gone")
+    with pytest.raises(ValueError, match="study 's' has no finished evaluation"):
+        pa.choose_evaluation("s", [], None)
