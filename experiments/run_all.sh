@@ -20,7 +20,7 @@ mkdir -p "$runs_dir"
 STUDIES=(label_fraction sim_eval angles_sampled top_n
          label_fraction_decisive label_fraction_replicates label_fraction_replicate2
          top_n_replicates angles_sampled_replicates
-         online_labels training_epochs)
+         online_labels training_epochs teacher_steps)
 for study in "${STUDIES[@]}"; do
   start=$(date +%s)
   "${ablations[@]}" sweep "experiments/$study.yaml" "$@"

@@ -142,3 +142,16 @@ def test_pair_across_reads_a_studys_newest_evaluation_or_the_one_named():
         pa.choose_evaluation("s", found, "gone")
     with pytest.raises(ValueError, match="study 's' has no finished evaluation"):
         pa.choose_evaluation("s", [], None)
+
+
+def test_the_teacher_steps_variant_relabels_and_retrains_only_from_its_longer_teacher():
+    decisive = build_plan(load_study(EXPERIMENTS / "label_fraction_decisive.yaml"))
+    variant = build_plan(load_study(EXPERIMENTS / "teacher_steps.yaml"))
+    new = sorted(t.stage for t in variant.trials if t.key not in {d.key for d in decisive.trials})
+    assert new == ["judged", "pseudo_labels_long", "student_long", "teacher_long"]
+    (teacher,) = variant.of_stage("teacher_long")
+    (labels,) = variant.of_stage("pseudo_labels_long")
+    (student,) = variant.of_stage("student_long")
+    assert teacher.params["epochs"] == 30 and teacher.labels["label_fraction"] == 0.1
+    assert labels.upstream["teacher"] == teacher.key
+    assert student.upstream["pseudo_labels"] == labels.key and "epochs" not in student.params
