@@ -58,11 +58,12 @@ def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]
 
 def _rng_states(device: torch.device) -> dict[str, Any]:
     """The global random states a loss may draw from (the online labeller draws its angles there)."""
-    np_state = np.random.get_state()
+    np_name, np_keys, *np_rest = np.random.get_state()
+    py_version, py_internal, py_gauss = random.getstate()
     states: dict[str, Any] = {
         "torch": torch.get_rng_state(),
-        "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
-        "python": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]],
+        "numpy": [np_name, torch.from_numpy(np_keys.astype(np.int64)), *np_rest],
+        "python": [py_version, list(py_internal), py_gauss],
     }
     if device.type == "cuda":  # asking a CPU run would start CUDA for nothing
         states["cuda"] = torch.cuda.get_rng_state_all()
