@@ -31,6 +31,10 @@ stages:
   student:
     step: grasping.studies:train_student
     needs: [data, proxy, teacher, pseudo_labels]
+  maps:
+    step: grasping.studies:affordance_maps
+    needs: [data, teacher, student]
+    # each student's and its teacher's maps on the same validation scenes (the entropy-drop verdict)
   bank:
     step: grasping.studies:bank_states
     params: {n_states: 1000, stride: 3}
@@ -49,4 +53,4 @@ stages:
         - [student:label_fraction:1:replicate:1, teacher:label_fraction:1:replicate:1]
         - [student:label_fraction:0.1:replicate:1, teacher:label_fraction:1:replicate:1]
     resources: {cpus: 1, actors: auto}
-summary: [teacher, student, judged]
+summary: [teacher, student, maps, judged]
