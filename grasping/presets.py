@@ -1,4 +1,5 @@
-"""Named scales: one ``Scale`` bundles every part's configuration for ``smoke``, ``cpu`` or ``paper``.
+"""Named scales: one ``Scale`` bundles every part's configuration for ``smoke``, ``cpu`` or ``paper``,
+and for the variants of one of them that a study measures (``cpu96``: the cpu preset's cell at 96 px).
 
 Each part owns its config class and presets (``SimConfig``, ``NetConfig``, ``TrainConfig``,
 ``AugmentConfig``); this module only composes them, so a step asks for one name and gets a consistent set.
@@ -8,12 +9,21 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 from grasping.data.augment import AugmentConfig
 from grasping.learning.config import NetConfig, TrainConfig
 from grasping.sim.config import SimConfig
 
-SCALES = ("smoke", "cpu", "paper")
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
+    # The angles study's variant (issue 15): does success rise with the angles sampled once the heightmap
+    # resolves more than 64 px? 96 px is 2.25 times the pixels of cpu (about that much more training and
+    # labelling) and the real cell's cpu heightmap; the paper's 338 px is a GPU's.
+    "cpu96": ("cpu", {"image_px": 96})
+}
+"""Scales that are another scale's presets with some of the cell's fields overridden: name -> (base, fields)."""
+
+SCALES = ("smoke", "cpu", "paper", *VARIANTS)
 
 
 @dataclass(frozen=True)
@@ -21,7 +31,7 @@ class Scale:
     """Everything a study needs to know about one scale."""
 
     name: str
-    """Preset name: ``smoke`` (tests, seconds), ``cpu`` (a 2-core machine), ``paper`` (a GPU)."""
+    """Preset name: ``smoke`` (tests, seconds), ``cpu`` (a 2-core machine), ``paper`` (a GPU), or a variant."""
     sim: SimConfig
     """The simulated cell (image resolution, blocks per scene, physics)."""
     grasp_net: NetConfig
@@ -69,14 +79,15 @@ def scale(name: str) -> Scale:
     """The named scale; an unknown name raises, listing the allowed ones."""
     if name not in SCALES:
         raise ValueError(f"scale {name!r} is unknown; allowed: {', '.join(SCALES)}")
-    grasp_train = TrainConfig.preset(name, role="grasp")
+    base, sim_fields = VARIANTS.get(name, (name, {}))
+    grasp_train = TrainConfig.preset(base, role="grasp")
     return Scale(
         name=name,
-        sim=SimConfig.preset(name),
-        grasp_net=NetConfig.preset(name, role="grasp"),
-        proxy_net=NetConfig.preset(name, role="proxy"),
+        sim=SimConfig.preset(base, **sim_fields),
+        grasp_net=NetConfig.preset(base, role="grasp"),
+        proxy_net=NetConfig.preset(base, role="proxy"),
         grasp_train=grasp_train,
-        student_train=_student_train(name, grasp_train),
-        proxy_train=TrainConfig.preset(name, role="proxy"),
-        augment=AugmentConfig.preset(name),
+        student_train=_student_train(base, grasp_train),
+        proxy_train=TrainConfig.preset(base, role="proxy"),
+        augment=AugmentConfig.preset(base),
     )
