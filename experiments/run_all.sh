@@ -16,11 +16,11 @@ done
 mkdir -p "$runs_dir"
 # The paper's studies, then the replicates that say how much of a small difference is noise, then the
 # variants that test a likely cause where a finding did not reproduce (online labels for the angles study,
-# longer students for the 10-fold claim).
+# longer training for the 10-fold claim).
 STUDIES=(label_fraction sim_eval angles_sampled top_n
          label_fraction_decisive label_fraction_replicates label_fraction_replicate2
          top_n_replicates angles_sampled_replicates
-         online_labels training_epochs teacher_steps)
+         online_labels training_epochs teacher_steps paper_epochs)
 for study in "${STUDIES[@]}"; do
   start=$(date +%s)
   "${ablations[@]}" sweep "experiments/$study.yaml" "$@"
