@@ -155,3 +155,29 @@ def test_the_teacher_steps_variant_relabels_and_retrains_only_from_its_longer_te
     assert teacher.params["epochs"] == 30 and teacher.labels["label_fraction"] == 0.1
     assert labels.upstream["teacher"] == teacher.key
     assert student.upstream["pseudo_labels"] == labels.key and "epochs" not in student.params
+
+
+def test_the_paper_epochs_variant_adds_only_the_all_labels_teachers_30_epochs_and_what_follows():
+    known = {
+        t.key
+        for name in ("label_fraction_decisive", "teacher_steps")
+        for t in build_plan(load_study(EXPERIMENTS / f"{name}.yaml")).trials
+    }
+    variant = build_plan(load_study(EXPERIMENTS / "paper_epochs.yaml"))
+    new = [t for t in variant.trials if t.key not in known]
+    assert sorted(t.stage for t in new) == ["judged", "pseudo_labels_long", "student_long", "teacher_long"]
+    by_stage = {t.stage: t for t in new}
+    assert by_stage["teacher_long"].params["epochs"] == 30 and by_stage["teacher_long"].labels["label_fraction"] == 1
+    assert by_stage["pseudo_labels_long"].upstream["teacher"] == by_stage["teacher_long"].key
+    assert by_stage["student_long"].upstream["pseudo_labels"] == by_stage["pseudo_labels_long"].key
+    assert all(t.params["epochs"] == 30 for t in variant.of_stage("teacher_long"))  # both fractions at 30
+
+
+def test_the_cpu96_angles_variant_is_the_angles_study_at_another_scale():
+    base = build_plan(load_study(EXPERIMENTS / "angles_sampled.yaml"))
+    variant = build_plan(load_study(EXPERIMENTS / "angles_sampled_cpu96.yaml"))
+    assert variant.scale == "cpu96" and base.scale == "cpu"
+    assert [(t.stage, t.labels, t.params) for t in variant.trials] == [
+        (t.stage, t.labels, t.params) for t in base.trials
+    ]
+    assert not {t.key for t in variant.trials} & {t.key for t in base.trials}  # nothing of the cpu study is reused
