@@ -3,8 +3,8 @@
 # that the teacher cannot tell one angle's grasp from another's. The same study with every stage rebuilt
 # at scale cpu96 (the cpu preset with a 96 px heightmap: 4.7 mm a pixel, a short side 6-9 pixels; the
 # paper's is 338 px): dataset, bank, proxy, all-labels teacher, one 64-angle labelling pass, students
-# K = 1, 4, 16, 64, the same judged pairs. About 2.25 times the pixels of the cpu study: near three hours
-# on 2 cores from nothing.
+# K = 1, 4, 16, 64, the same judged pairs. The networks see a rotation-padded 160 px square (cpu: 96 px),
+# about 2.8 times the network work of the cpu study: three to four hours on 2 cores from nothing.
 #   ablations sweep experiments/angles_sampled_cpu96.yaml
 name: angles_sampled_cpu96
 description: >
@@ -25,9 +25,9 @@ stages:
     needs: [data, proxy]
     params: {label_fraction: 1.0}
   label_sets:
-    # One teacher pass for every label set of the angles and top-n studies: a scene's K angles are the
-    # first K of one draw of 64 and top-n picks are greedy, so each (K, n) below is what its own
-    # pseudo_label trial would give (the trial is shared by every study that names it the same way).
+    # One teacher pass for every label set (as in angles_sampled.yaml, whose stages this file repeats at
+    # another scale; no other cpu96 study shares it yet): a scene's K angles are the first K of one draw
+    # of 64, so each K below is what its own pseudo_label trial would give.
     step: grasping.studies:label_sets
     needs: [data, teacher]
     params: {angle_counts: [1, 2, 4, 8, 16, 32, 64], top_n: 4}

@@ -17,13 +17,19 @@ from grasping.sim.config import SimConfig
 
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     # The angles study's variant (issue 15): does success rise with the angles sampled once the heightmap
-    # resolves more than 64 px? 96 px is 2.25 times the pixels of cpu (about that much more training and
-    # labelling) and the real cell's cpu heightmap; the paper's 338 px is a GPU's.
+    # resolves more than 64 px? At 96 px the networks see a rotation-padded 160 px square (cpu: 96), about
+    # 2.8 times the network work; 96 px is also the real cell's cpu heightmap; the paper's 338 px is a GPU's.
     "cpu96": ("cpu", {"image_px": 96})
 }
 """Scales that are another scale's presets with some of the cell's fields overridden: name -> (base, fields)."""
 
 SCALES = ("smoke", "cpu", "paper", *VARIANTS)
+
+
+def base_scale(name: str) -> str:
+    """The preset a scale is built on: a variant's base, else the name itself (for per-preset tables of
+    parts a variant does not override, such as the real cell's)."""
+    return VARIANTS[name][0] if name in VARIANTS else name
 
 
 @dataclass(frozen=True)
@@ -79,7 +85,7 @@ def scale(name: str) -> Scale:
     """The named scale; an unknown name raises, listing the allowed ones."""
     if name not in SCALES:
         raise ValueError(f"scale {name!r} is unknown; allowed: {', '.join(SCALES)}")
-    base, sim_fields = VARIANTS.get(name, (name, {}))
+    base, sim_fields = base_scale(name), VARIANTS.get(name, (name, {}))[1]
     grasp_train = TrainConfig.preset(base, role="grasp")
     return Scale(
         name=name,

@@ -10,9 +10,10 @@ import torch
 
 from grasping.nets import RotationNet
 from grasping.policy import GraspPolicy
-from grasping.presets import SCALES, VARIANTS, scale
+from grasping.presets import SCALES, VARIANTS, base_scale, scale
+from grasping.real.cell_config import RealCellConfig
 from grasping.sim import SimCell
-from grasping.studies import scale_fingerprint
+from grasping.studies import describe_scale, scale_fingerprint
 
 STEPS = ("collect_sim_dataset", "bank_states", "train_affordance", "train_teacher", "train_student")
 
@@ -33,11 +34,24 @@ def test_cpu96_is_the_cpu_preset_with_a_96_px_cell() -> None:
 @pytest.mark.parametrize("step", STEPS)
 def test_a_variants_trials_never_reuse_its_bases(step: str) -> None:
     assert scale_fingerprint("cpu96", step) != scale_fingerprint("cpu", step)
+    # not only by name: a step that reads the cell hashes the overridden heightmap, and nothing else moves
+    base, variant = describe_scale("cpu", step), describe_scale("cpu96", step)
+    assert (variant["sim.image_px"], base["sim.image_px"]) == (96, 64)
+    assert {k: v for k, v in variant.items() if k not in ("name", "sim.image_px")} == {
+        k: v for k, v in base.items() if k not in ("name", "sim.image_px")
+    }
 
 
 def test_an_unknown_scale_names_the_allowed_ones() -> None:
-    with pytest.raises(ValueError, match="scale 'cpu128' is unknown; allowed: smoke, cpu, paper, cpu96"):
+    with pytest.raises(ValueError, match="scale 'cpu128' is unknown; allowed: smoke, cpu, paper, .*cpu96"):
         scale("cpu128")
+
+
+def test_a_variant_keeps_its_bases_real_cell() -> None:
+    assert base_scale("cpu96") == "cpu" and base_scale("paper") == "paper"
+    assert RealCellConfig.preset("cpu96") == RealCellConfig.preset("cpu")
+    with pytest.raises(ValueError, match="unknown RealCellConfig preset 'huge'"):
+        RealCellConfig.preset("huge")
 
 
 def test_the_cpu_network_deploys_on_the_96_px_cell() -> None:

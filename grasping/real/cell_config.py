@@ -23,6 +23,15 @@ from grasping.real.reset import ResetSequence, two_box_reset
 _PRESETS: dict[str, dict[str, Any]] = {"smoke": {"image_px": 64}, "cpu": {"image_px": 96}, "paper": {"image_px": 338}}
 
 
+def _preset_fields(name: str) -> dict[str, Any]:
+    from grasping.presets import base_scale
+
+    base = base_scale(name)
+    if base not in _PRESETS:
+        raise ValueError(f"unknown RealCellConfig preset {name!r}; allowed: {sorted(_PRESETS)} and their variants")
+    return dict(_PRESETS[base])
+
+
 def _pose6(name: str, pose: Any) -> tuple[float, ...]:
     if not (
         isinstance(pose, (list, tuple))
@@ -111,10 +120,9 @@ class RealCellConfig:
 
     @classmethod
     def preset(cls, name: str) -> RealCellConfig:
-        """The cell at a named scale: only the heightmap resolution differs."""
-        if name not in _PRESETS:
-            raise ValueError(f"unknown RealCellConfig preset {name!r}; allowed: {sorted(_PRESETS)}")
-        return cls(**_PRESETS[name])
+        """The cell at a named scale: only the heightmap resolution differs (a variant of a scale, such as
+        ``cpu96``, overrides the simulated cell only, so the real cell is its base's)."""
+        return cls(**_preset_fields(name))
 
     @property
     def workspace(self) -> Workspace:
@@ -143,7 +151,7 @@ class RealCellConfig:
         for k in data:
             if k not in known:
                 raise ValueError(f"{path}: unknown field {k!r}; allowed: {sorted(known)}")
-        kw: dict[str, Any] = dict(_PRESETS[scale]) if scale else {}
+        kw: dict[str, Any] = _preset_fields(scale) if scale else {}
         try:
             for k, v in data.items():
                 if k == "camera":

@@ -108,13 +108,15 @@ def main(argv: list[str] | None = None) -> None:
     from rich.progress import Progress
     from rich.table import Table
 
+    from grasping.presets import SCALES, scale  # the scales and their variants (it imports the networks' configs)
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scale", default="cpu", choices=("smoke", "cpu", "paper"))
+    ap.add_argument("--scale", default="cpu", choices=SCALES)
     ap.add_argument("--attempts", type=int, default=400, help="attempts per labeller and seed")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--labellers", nargs="+", default=list(LABELLERS), choices=LABELLERS)
     args = ap.parse_args(argv)
-    config = SimConfig.preset(args.scale)
+    config = scale(args.scale).sim
     totals = {name: Rate(name) for name in args.labellers}
     with Progress() as progress:
         task = progress.add_task("labeller picks", total=len(totals) * len(args.seeds))
