@@ -19,6 +19,7 @@ from typing import Any, Literal
 import numpy as np
 
 from grasping.context import StepContext
+from grasping.eval_ledger import EPISODE_LEDGER, JobLedger
 from grasping.evaluation import EvalSetup
 from grasping.evaluation_check import REGISTERED_PREFIX, model_label, registered_label
 from grasping.inference import BatchScorer
@@ -233,11 +234,22 @@ def _evaluate(
 ) -> dict[str, Any]:
     started = time.perf_counter()
     per_model = int(picks) if mode == "episodes" else len(states or [])
-    # Each finished job's picks count towards the trial's progress while the pool still works.
-    map_fn = functools.partial(ctx.map, on_done=PickMeter(ctx, total=per_model * len(setup.models)))
+    # Each finished job's picks count towards the trial's progress while the pool still works; an
+    # episodic evaluation also keeps each finished job, so that a restarted trial resumes (the bank's
+    # jobs are minutes, episodes an hour and more).
+    ledger = JobLedger(ctx.checkpoint_dir / EPISODE_LEDGER) if mode == "episodes" else None
+    completed = ledger.load() if ledger is not None else {}
+    meter = PickMeter(ctx, total=per_model * len(setup.models), done=sum(len(r.records) for r in completed.values()))
+
+    def on_done(job: Any, result: Any) -> None:
+        if ledger is not None:
+            ledger.append(job, result)
+        meter(job, result)
+
+    map_fn = functools.partial(ctx.map, on_done=on_done)
     if mode == "episodes":
         by_model, recordings, jobs = run_episodes(
-            setup=setup, picks=int(picks), map_fn=map_fn, record_episodes=record_episodes
+            setup=setup, picks=int(picks), map_fn=map_fn, record_episodes=record_episodes, completed=completed
         )
         for (name, episode), blob in sorted(recordings.items()):
             path = ctx.workdir / "episodes" / f"{name}-episode{episode:03d}.rrd"
@@ -264,9 +276,9 @@ def _evaluate(
 class PickMeter:
     """The picks done of all the models' ``total``, reported as the trial's progress (``on_done`` of its map)."""
 
-    def __init__(self, ctx: StepContext, *, total: int) -> None:
-        self._ctx, self.total, self.done = ctx, total, 0
-        ctx.report_progress(done=0, total=total, unit="picks")
+    def __init__(self, ctx: StepContext, *, total: int, done: int = 0) -> None:
+        self._ctx, self.total, self.done = ctx, total, min(total, done)
+        ctx.report_progress(done=self.done, total=total, unit="picks")
 
     def __call__(self, _job: Any, result: Any) -> None:
         # an episode may end past the picks asked of its model: those are not counted in the result either

@@ -53,12 +53,15 @@ def run_episodes(
     record_episodes: int = 0,
     on_wave: Callable[[dict[str, int]], None] | None = None,
     worker: EvalWorker | None = None,
+    completed: Mapping[tuple[str, int], JobResult] | None = None,
 ) -> tuple[dict[str, list[PickRecord]], dict[tuple[str, int], bytes], list[JobResult]]:
     """Each model's first ``picks`` picks over episodes 0, 1, 2, ... (every model the same episodes).
 
     Returns the records by model (in episode and pick order), the recordings of the first
     ``record_episodes`` episodes of each model by (model, episode), and every job's result (for costs).
-    ``worker``: what the actors run (default ``EvalWorker(setup)``)."""
+    ``worker``: what the actors run (default ``EvalWorker(setup)``). ``completed``: jobs finished by an
+    earlier, interrupted run of the same evaluation (``grasping.eval_ledger``), by (model, episode); they
+    are not run again, and the waves are planned as before, so the result is the uninterrupted run's."""
     if isinstance(picks, bool) or not isinstance(picks, int) or picks < 1:
         raise ValueError(f"picks={picks!r}: must be an integer >= 1")
     map_fn = map_fn or _serial_map
@@ -93,10 +96,18 @@ def run_episodes(
             break
         # Interleave the models so that both progress together on any number of actors.
         wave.sort(key=lambda j: (j.episode, models.index(j.model)))
-        out = map_fn(worker or EvalWorker(setup), wave, **({"num_workers": num_workers} if num_workers else {}))
-        for job, res in zip(wave, out):
-            done[(job.model, job.episode)] = res
-        results.extend(out)
+        kept = completed or {}
+        todo = [j for j in wave if (j.model, j.episode) not in kept]
+        out = (
+            map_fn(worker or EvalWorker(setup), todo, **({"num_workers": num_workers} if num_workers else {}))
+            if todo
+            else []
+        )
+        fresh = {(j.model, j.episode): res for j, res in zip(todo, out)}
+        for job in wave:
+            key = (job.model, job.episode)
+            done[key] = fresh[key] if key in fresh else kept[key]
+            results.append(done[key])
         if on_wave is not None:
             on_wave({m: sum(len(done[(m, e)].records) for e in range(next_episode[m])) for m in models})
     else:
