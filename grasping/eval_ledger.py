@@ -24,6 +24,9 @@ EPISODE_LEDGER = "episode_jobs"
 JobKey = tuple[str, int]
 """(model, episode): what identifies an episode job within one evaluation."""
 
+_COSTS = tuple(f.name for f in dataclasses.fields(JobResult) if f.name not in ("records", "recording"))
+"""A job result's fields other than its picks and recording: kept as they are, as JSON values."""
+
 
 def _write(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
@@ -52,11 +55,7 @@ class JobLedger:
             "episode": job.episode,
             "recorded": result.recording is not None,
             "records": [dataclasses.asdict(r) for r in result.records],
-            **{
-                f.name: getattr(result, f.name)
-                for f in dataclasses.fields(result)
-                if f.name not in ("records", "recording")
-            },
+            **{name: getattr(result, name) for name in _COSTS},
         }
         _write(stem.with_suffix(".json"), json.dumps(body).encode())
 
@@ -65,7 +64,6 @@ class JobLedger:
         found: dict[JobKey, JobResult] = {}
         if not self.directory.is_dir():
             return found
-        costs = [f.name for f in dataclasses.fields(JobResult) if f.name not in ("records", "recording")]
         for path in sorted(self.directory.glob("episode-*.json")):
             try:
                 body = json.loads(path.read_text())
@@ -74,7 +72,7 @@ class JobLedger:
                 result = JobResult(
                     records=[PickRecord(**r) for r in body["records"]],
                     recording=recording,
-                    **{name: body[name] for name in costs},
+                    **{name: body[name] for name in _COSTS},
                 )
             except (OSError, ValueError, KeyError, TypeError):
                 continue  # not whole: the job runs again

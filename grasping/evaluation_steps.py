@@ -241,12 +241,11 @@ def _evaluate(
     completed = ledger.load() if ledger is not None else {}
     meter = PickMeter(ctx, total=per_model * len(setup.models), done=sum(len(r.records) for r in completed.values()))
 
-    def on_done(job: Any, result: Any) -> None:
-        if ledger is not None:
-            ledger.append(job, result)
+    def kept_and_counted(job: Any, result: Any) -> None:
+        ledger.append(job, result)  # type: ignore[union-attr] - only wired in episodes mode
         meter(job, result)
 
-    map_fn = functools.partial(ctx.map, on_done=on_done)
+    map_fn = functools.partial(ctx.map, on_done=meter if ledger is None else kept_and_counted)
     if mode == "episodes":
         by_model, recordings, jobs = run_episodes(
             setup=setup, picks=int(picks), map_fn=map_fn, record_episodes=record_episodes, completed=completed

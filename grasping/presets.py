@@ -85,7 +85,7 @@ def scale(name: str) -> Scale:
     """The named scale; an unknown name raises, listing the allowed ones."""
     if name not in SCALES:
         raise ValueError(f"scale {name!r} is unknown; allowed: {', '.join(SCALES)}")
-    base, sim_fields = base_scale(name), VARIANTS.get(name, (name, {}))[1]
+    base, sim_fields = VARIANTS.get(name, (name, {}))
     grasp_train = TrainConfig.preset(base, role="grasp")
     return Scale(
         name=name,

@@ -74,6 +74,7 @@ def run_episodes(
     # the picks asked of a trained model.)
     per_episode_guess = max(1.0, 2.0 * setup.sim.n_blocks)
     results: list[JobResult] = []
+    kept = completed or {}
     for _ in range(_MAX_WAVES):
         wave: list[EpisodeJob] = []
         for m in models:
@@ -96,7 +97,6 @@ def run_episodes(
             break
         # Interleave the models so that both progress together on any number of actors.
         wave.sort(key=lambda j: (j.episode, models.index(j.model)))
-        kept = completed or {}
         todo = [j for j in wave if (j.model, j.episode) not in kept]
         out = (
             map_fn(worker or EvalWorker(setup), todo, **({"num_workers": num_workers} if num_workers else {}))
