@@ -4,7 +4,9 @@ sweep's evaluation runs scored with ``score_with_proxy: true``) and on the datas
 (the proxy's own training run). The issue's target at cpu scale: >= 0.70 on the policies' picks.
 Beside it, threshold-free: the proxy's ROC AUC on those picks, and the ceiling any single threshold could
 reach on them (where the ceiling is below 0.70, no calibration of the judge meets the target; a better
-ranking is needed).
+ranking is needed). Where the sweep has a ``refit_affordance`` trial (the proxy trained again with the
+policies' picks of half the bank's bins), its held-out balanced accuracy and the original proxy's on the
+same held-out picks (``proxy_refit_heldout``).
 
 The last line printed is one JSON object.
 
@@ -20,6 +22,16 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+
+REFIT_KEYS = (
+    "heldout_balanced_accuracy",
+    "base_heldout_balanced_accuracy",
+    "heldout_auc",
+    "base_heldout_auc",
+    "balanced_accuracy",
+    "n_fitted_picks",
+    "n_heldout_picks",
+)
 
 
 def balanced_accuracy(probs: np.ndarray, actual: np.ndarray, *, threshold: float = 0.5) -> float:
@@ -61,10 +73,12 @@ def main() -> None:
             print(f"proxy_judge: no sweep named {args.sweep!r} on {uri}", file=sys.stderr)
             raise SystemExit(2)
         _, records = found
-        frames, validation, judges = [], {}, set()
+        frames, validation, judges, refits = [], {}, set(), []
         for rec in records:
             if not rec.run_id or rec.status not in (FINISHED, REUSED):
                 continue
+            if rec.result and "heldout_balanced_accuracy" in rec.result:
+                refits.append(rec.result)
             if rec.result and "balanced_accuracy" in rec.result and "n_val" in rec.result:
                 validation[rec.key] = float(rec.result["balanced_accuracy"])
             names = {a.path for a in client.list_artifacts(rec.run_id)}
@@ -103,6 +117,12 @@ def main() -> None:
             "proxy_bacc_ceiling_any_threshold": round(best_threshold_balanced_accuracy(probs, actual), 4),
             "picks": int(len(picks)),
             "target_met_ge_0_70": bool(on_picks >= 0.70),
+            # grasping.proxy_refit: the proxy trained again with the policies' picks of half the bank's
+            # bins, and the original, both on the picks of the other half (one entry per refit trial)
+            "proxy_refit_heldout": [
+                {k: round(float(r[k]), 4) if isinstance(r[k], float) else r[k] for k in REFIT_KEYS if k in r}
+                for r in refits
+            ],
         }
 
     if args.tracking_uri:

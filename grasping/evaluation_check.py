@@ -16,7 +16,7 @@ from typing import Any
 
 from grasping.sim_eval import PROXY_PROTOCOLS, PROXY_STATISTICS, evaluation_problem
 
-MODEL_STEPS = ("train_teacher", "train_student", "train_student_online", "train_affordance")
+MODEL_STEPS = ("train_teacher", "train_student", "train_student_online", "train_affordance", "refit_affordance")
 """Steps whose runs hold a model (``model/model.pt``): what an evaluation may name in ``models``."""
 REGISTERED_PREFIX = "models:/"
 """An evaluation's ``models`` entry that names a registered model, ``models:/NAME@ALIAS`` (resolved when the

@@ -1,8 +1,8 @@
 """What the training steps share (``grasping.studies``, ``grasping.labelling_steps``,
 ``grasping.student_steps``): the dataset and its episode splits read from the ``data`` input, one split
 (optionally one source) of it, a preset's training config with its epochs overridden, a replicate's
-seed salt, a trained network saved as the project's model file and as an MLflow model, and the
-last-epoch result of a grasp network.
+seed salt, a trained network saved as the project's model file and as an MLflow model, the proxy trained
+and saved (its data and step vary), and the last-epoch result of a grasp network.
 """
 
 from __future__ import annotations
@@ -66,6 +66,31 @@ def save_network(ctx: StepContext, model: torch.nn.Module, *, role: str, meta: d
     path = save_model(model, ctx.workdir / MODEL_FILE, meta=meta)
     ctx.log_artifact(path, "model")
     log_network(ctx, model, role=role, meta=meta)
+
+
+def fit_and_save_proxy(
+    ctx: StepContext, *, scale: Any, train: Any, val: Any, epochs: int | None, seed: int, meta: dict[str, Any]
+) -> tuple[torch.nn.Module, list[dict[str, float]], dict[str, float]]:
+    """Algorithm 3 on the ``train`` dataset, judged by ``val`` every epoch, its epochs and metrics logged
+    live; saved as the trial's proxy. Returns the network, the history and the history's entry of the
+    epoch whose weights it keeps (the best by validation balanced accuracy)."""
+    from grasping.learning.training import train_proxy
+    from grasping.live_training import LiveTraining
+
+    live = LiveTraining(ctx)  # epochs, step losses, progress and system metrics as it trains
+    model, history = train_proxy(
+        train,
+        val_ds=val,
+        net_config=scale.proxy_net,
+        train_config=train_config(scale.proxy_train, epochs),
+        seed=seed,
+        checkpoint_dir=ctx.checkpoint_dir,
+        progress=False,
+        hooks=live.hooks,
+    )
+    live.finish(history)
+    save_network(ctx, model, role="proxy", meta={"scale": scale.name, **meta})
+    return model, history, history[int(history[-1].get("best_epoch", len(history) - 1))]
 
 
 def grasp_result(history: list[dict[str, float]], n_train: int, *, role: str) -> dict[str, Any]:

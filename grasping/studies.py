@@ -24,7 +24,8 @@ what the platform reads of a step module (``SCALES``, ``ALIAS_CODES``, ``scale_f
 ``describe_scale``, ``check_stage``), and re-exports the others from where they live: labelling
 (``grasping.labelling_steps``), students (``grasping.student_steps``), evaluation and the bank
 (``grasping.evaluation_steps``, and their study-file check ``check_stage``: ``grasping.evaluation_check``),
-affordance maps (``grasping.affordance_maps``); what they share is in ``grasping.step_data`` and
+affordance maps (``grasping.affordance_maps``), the proxy refit with the policies' picks
+(``grasping.proxy_refit``); what they share is in ``grasping.step_data`` and
 ``grasping.step_base``.
 """
 
@@ -45,9 +46,10 @@ from grasping.evaluation_check import check_stage
 from grasping.evaluation_steps import bank_states, evaluate_in_sim
 from grasping.labelling_steps import label_sets, pseudo_label, select_pseudo_labels
 from grasping.learning.persist import load_model
-from grasping.learning.training import train_proxy, train_teacher as fit_teacher
+from grasping.learning.training import train_teacher as fit_teacher
 from grasping.live_training import LiveTraining
 from grasping.presets import SCALES, scale as scale_named
+from grasping.proxy_refit import refit_affordance
 from grasping.step_base import (
     ALIAS_CODES,
     MODEL_FILE,
@@ -62,6 +64,7 @@ from grasping.step_base import (
 from grasping.step_data import (
     SPLITS,
     dataset_and_splits,
+    fit_and_save_proxy,
     grasp_result,
     replicate_salt,
     save_network,
@@ -163,20 +166,9 @@ def train_affordance(ctx: StepContext, *, epochs: Count | None = None) -> dict[s
         split_part(table, splits, "train"), n_angles=scale.n_angles, augment=scale.augment, seed=_seed(ctx, 10)
     )
     val = GraspDataset(split_part(table, splits, "val"), n_angles=scale.n_angles, augment=None, seed=0)
-    live = LiveTraining(ctx)  # epochs, step losses, progress and system metrics as it trains
-    model, history = train_proxy(
-        train,
-        val_ds=val,
-        net_config=scale.proxy_net,
-        train_config=train_config(scale.proxy_train, epochs),
-        seed=_seed(ctx, 11),
-        checkpoint_dir=ctx.checkpoint_dir,
-        progress=False,
-        hooks=live.hooks,
+    _, history, kept = fit_and_save_proxy(
+        ctx, scale=scale, train=train, val=val, epochs=epochs, seed=_seed(ctx, 11), meta={}
     )
-    live.finish(history)
-    save_network(ctx, model, role="proxy", meta={"scale": scale.name})
-    kept = history[int(history[-1].get("best_epoch", len(history) - 1))]  # the epoch whose weights it keeps
     return {
         "role": "proxy",
         "balanced_accuracy": float(kept.get("val_balanced_accuracy", float("nan"))),
@@ -234,6 +226,7 @@ __all__ = [
     "evaluate_in_sim",
     "label_sets",
     "pseudo_label",
+    "refit_affordance",
     "select_pseudo_labels",
     "train_student",
     "train_student_online",

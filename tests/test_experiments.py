@@ -181,3 +181,12 @@ def test_the_cpu96_angles_variant_is_the_angles_study_at_another_scale():
         (t.stage, t.labels, t.params) for t in base.trials
     ]
     assert not {t.key for t in variant.trials} & {t.key for t in base.trials}  # nothing of the cpu study is reused
+
+
+def test_the_proxy_refit_file_is_paper_epochs_and_one_refit_of_its_judged_picks():
+    paper = build_plan(load_study(EXPERIMENTS / "paper_epochs.yaml"))
+    refit = build_plan(load_study(EXPERIMENTS / "proxy_policy_picks.yaml"))
+    new = [t for t in refit.trials if t.key not in {p.key for p in paper.trials}]
+    assert [t.stage for t in new] == ["refit"]
+    (judged,) = paper.of_stage("judged")
+    assert new[0].upstream["judged"] == judged.key and new[0].params["holdout"] == 0.5
