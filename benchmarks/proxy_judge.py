@@ -6,7 +6,8 @@ Beside it, threshold-free: the proxy's ROC AUC on those picks, and the ceiling a
 reach on them (where the ceiling is below 0.70, no calibration of the judge meets the target; a better
 ranking is needed). Where the sweep has a ``refit_affordance`` trial (the proxy trained again with the
 policies' picks of half the bank's bins), its held-out balanced accuracy and the original proxy's on the
-same held-out picks (``proxy_refit_heldout``).
+same held-out picks, and the refit's gain in both with intervals over the held-out bins
+(``proxy_refit_heldout``).
 
 The last line printed is one JSON object.
 
@@ -78,7 +79,12 @@ def main() -> None:
             if not rec.run_id or rec.status not in (FINISHED, REUSED):
                 continue
             if rec.result and "heldout_balanced_accuracy" in rec.result:
-                refits.append(rec.result)
+                from grasping.proxy_refit import HELDOUT_FILE, heldout_gain
+
+                with tempfile.TemporaryDirectory() as tmp:
+                    held = pd.read_parquet(client.download_artifacts(rec.run_id, HELDOUT_FILE, tmp))
+                gain = {k: round(float(v), 4) for k, v in heldout_gain(held).items()}
+                refits.append({**{k: rec.result[k] for k in REFIT_KEYS if k in rec.result}, **gain})
             if rec.result and "balanced_accuracy" in rec.result and "n_val" in rec.result:
                 validation[rec.key] = float(rec.result["balanced_accuracy"])
             names = {a.path for a in client.list_artifacts(rec.run_id)}
@@ -120,8 +126,7 @@ def main() -> None:
             # grasping.proxy_refit: the proxy trained again with the policies' picks of half the bank's
             # bins, and the original, both on the picks of the other half (one entry per refit trial)
             "proxy_refit_heldout": [
-                {k: round(float(r[k]), 4) if isinstance(r[k], float) else r[k] for k in REFIT_KEYS if k in r}
-                for r in refits
+                {k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()} for r in refits
             ],
         }
 

@@ -174,3 +174,36 @@ def _log_heldout(ctx: StepContext, frame: Any, *, refit: np.ndarray, base: np.nd
     path = ctx.workdir / HELDOUT_FILE
     out.to_parquet(path, index=False)
     ctx.log_artifact(path)
+
+
+def heldout_gain(frame: Any, *, n_boot: int = 2000, seed: int = 0) -> dict[str, float]:
+    """Refit - original on the held-out picks (a ``heldout_picks.parquet`` frame): the differences of
+    balanced accuracy and of ROC AUC, each with a 95% percentile interval over the held-out bins
+    resampled whole (the picks of one bin are correlated, as in every paired interval of the bank)."""
+    y = frame["success"].to_numpy(np.float64)
+    refit, base = frame["refit_prob"].to_numpy(np.float64), frame["base_prob"].to_numpy(np.float64)
+    clusters = frame["cluster"].to_numpy()
+    ids = np.unique(clusters)
+    members = [np.flatnonzero(clusters == c) for c in ids]
+
+    def gains(rows: np.ndarray) -> tuple[float, float]:
+        yy = y[rows]
+        return (
+            balanced_accuracy_from(refit[rows], yy) - balanced_accuracy_from(base[rows], yy),
+            ranking_auc(refit[rows], yy) - ranking_auc(base[rows], yy),
+        )
+
+    rng = np.random.default_rng(seed)
+    resampled = (np.concatenate([members[i] for i in rng.integers(0, len(ids), len(ids))]) for _ in range(n_boot))
+    draws = np.array([gains(rows) for rows in resampled])
+    point = gains(np.arange(len(y)))
+    lo, hi = np.nanpercentile(draws, [2.5, 97.5], axis=0)
+    return {
+        "bacc_gain": point[0],
+        "bacc_gain_ci_low": float(lo[0]),
+        "bacc_gain_ci_high": float(hi[0]),
+        "auc_gain": point[1],
+        "auc_gain_ci_low": float(lo[1]),
+        "auc_gain_ci_high": float(hi[1]),
+        "heldout_clusters": len(ids),
+    }

@@ -135,3 +135,15 @@ def test_a_study_with_the_refit_loads_and_a_holdout_outside_0_1_is_refused(tmp_p
     path.write_text(textwrap.dedent(STUDY.replace("HOLDOUT", "1.0")))
     with pytest.raises(SpecError, match=r"stages\.refit\.params\.holdout"):
         load_study(path)
+
+
+def test_the_refits_gain_has_an_interval_over_the_held_out_bins(refit):
+    from grasping.proxy_refit import heldout_gain
+
+    _, ctx, _, _ = refit
+    held = pd.read_parquet(ctx.artifact_root / HELDOUT_FILE)
+    gain = heldout_gain(held, n_boot=200)
+    assert gain["bacc_gain_ci_low"] <= gain["bacc_gain"] <= gain["bacc_gain_ci_high"]
+    assert gain["heldout_clusters"] == held.cluster.nunique()
+    same = heldout_gain(held.assign(refit_prob=held.base_prob), n_boot=50)
+    assert same["bacc_gain"] == same["bacc_gain_ci_low"] == same["bacc_gain_ci_high"] == 0.0
