@@ -28,10 +28,10 @@ from grasping.learning.persist import load_model
 from grasping.learning.proxy import balanced_accuracy_from, predict_at_labels, ranking_auc
 from grasping.sim.bank import BANK_FILE, BankState, read_bank, sim_fingerprint
 from grasping.sim.config import SimConfig
+from grasping.sim_eval import OUTCOMES_FILE
 from grasping.step_base import MODEL_FILE, Count, begin as _begin, derived_seed as _seed, inputs, reads
 from grasping.step_data import dataset_and_splits, fit_and_save_proxy, split_part
 
-OUTCOMES_FILE = "outcomes.parquet"
 HELDOUT_FILE = "heldout_picks.parquet"
 POLICY_SOURCE = "robot"
 """The source the policies' picks carry in the proxy's data: executed picks with outcomes, as the robot's."""
